@@ -1,0 +1,1 @@
+//! End-to-end tests of the fare server live in `tests/` of this package (issue 6).
