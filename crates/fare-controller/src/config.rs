@@ -260,7 +260,7 @@ pub enum PeakPolicy {
     /// `P* = P` (after the progress policy below) (default).
     #[default]
     ResetToCurrent,
-    /// Keep the episode's peak.
+    /// Keep the episode's peak (raised to `P` if a rollback put `P` above it).
     Keep,
 }
 

@@ -595,9 +595,12 @@ impl Controller {
                 ep.trigger.stagnation_steps = 0;
                 ep.trigger.peak_stall_steps = 0;
             }
-            if after.peak == PeakPolicy::ResetToCurrent {
-                ep.trigger.peak = ep.trigger.accumulated;
-            }
+            ep.trigger.peak = match after.peak {
+                PeakPolicy::ResetToCurrent => ep.trigger.accumulated,
+                // A rollback can raise P above a peak reset at an earlier recovery; the
+                // peak stays a maximum of the P values.
+                PeakPolicy::Keep => ep.trigger.peak.max(ep.trigger.accumulated),
+            };
         } else {
             ep.cooldown_remaining = ep.cooldown_remaining.saturating_sub(1);
         }
