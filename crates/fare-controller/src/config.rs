@@ -8,7 +8,7 @@
 //! # Choices the paper leaves open, and why the defaults are what they are
 //!
 //! - **What counts as an intervention** ([`TriggerConfig::max_interventions`]): every
-//!   decision step at which recovery runs (`r_t = 1`), whichever hypothesis wins. §IV-E
+//!   decision step at which recovery runs (`r_t = 1`), whichever hypothesis wins. §IV-D
 //!   bounds the *verification* cost by "at most five such interventions per episode",
 //!   so the budget counts verification rounds, not only Prefix/Reset commits.
 //! - **Budget without the trigger** ([`TriggerConfig::budget_without_trigger`], default
@@ -68,7 +68,7 @@ pub const N_K: u32 = 3;
 pub const TAU_A: f64 = 1e-4;
 /// §IV-B: `tau_g`, gripper-variation threshold of the admissibility gate.
 pub const TAU_G: f64 = 0.002;
-/// §IV-E: at most five interventions per episode.
+/// §IV-D ("Inference Latency"): at most five interventions per episode.
 pub const MAX_INTERVENTIONS: u32 = 5;
 /// §IV-B: `r_min`, chunks between the current step and the latest admissible anchor.
 pub const R_MIN: usize = 2;
@@ -215,7 +215,9 @@ impl Default for ScoreTerms {
 #[serde(default, deny_unknown_fields)]
 pub struct VerificationConfig {
     /// `false` = Table III (iii) "w/o Hypothesis Verification": commit Prefix when an
-    /// anchor exists, else Reset, without generating anything.
+    /// anchor exists, else Reset, without generating anything (among the enabled
+    /// hypotheses: with Prefix disabled it is always Reset; with Reset disabled too,
+    /// Continue).
     pub enabled: bool,
     /// The hypothesis subset (Table IV).
     pub hypotheses: HypothesisSet,

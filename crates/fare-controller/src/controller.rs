@@ -32,11 +32,13 @@ use crate::types::{
     check_observation, check_progress, HypothesisResult, Observation, Revision, StepInput,
 };
 use crate::vision::{max_view_mse, mean_observation};
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
 /// What the server must do for the step `begin_step` opened.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "action", content = "revisions", rename_all = "snake_case")]
 pub enum PlanAction {
     /// Generate this revision (no scoring needed), then call `commit`. `Continue` on the
     /// nominal path; Prefix/Reset under "no verification" or when only one hypothesis is
@@ -48,7 +50,7 @@ pub enum PlanAction {
 }
 
 /// The answer of `begin_step`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepPlan {
     /// Decision step `t` (chunks executed so far).
     pub step: u64,
@@ -57,7 +59,7 @@ pub struct StepPlan {
 }
 
 /// The answer of `submit_hypotheses`: the choice to commit and the scores behind it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Verdict {
     /// `q* = argmax_q J_q`.
     pub choice: Revision,
@@ -367,7 +369,7 @@ impl Controller {
                 (list.clone(), Revision::Continue, Stage::AwaitingHypotheses)
             }
         };
-        let used = ep.interventions + u32::from(triggered);
+        let used = ep.interventions.saturating_add(u32::from(triggered));
         let record = DecisionRecord {
             step,
             cache_chunks: ep.cache_chunks,
@@ -568,7 +570,7 @@ impl Controller {
         }
 
         if record.triggered {
-            ep.interventions += 1;
+            ep.interventions = ep.interventions.saturating_add(1);
             ep.cooldown_remaining = cfg.trigger.cooldown_steps;
             let after = &cfg.after_recovery;
             match record.choice {

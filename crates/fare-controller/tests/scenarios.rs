@@ -52,7 +52,7 @@ impl Driver {
     }
 }
 
-/// Fig. 4 / §IV-F: intermittent positive progress never beats the peak by more than
+/// Fig. 4 / §IV-E (simulated scenario): intermittent positive progress never beats the peak by more than
 /// epsilon_p, so k reaches N_k while s never reaches N_s. Prefix wins with the paper's
 /// scores J = 0.50 vs Continue 0.25 and Reset 0.33.
 #[test]
@@ -655,4 +655,22 @@ fn default_working_resolution_end_to_end() {
         obs(&FareConfig::default(), 0.0).bytes(),
         (80 * 64 * 3 + 2 * 40 * 32 * 3) * 4
     );
+}
+
+/// The server moves a controller into its session task and traces plans.
+#[test]
+fn controller_is_send_sync_and_plans_serialize() {
+    fn assert_send_sync<T: Send + Sync + 'static>() {}
+    assert_send_sync::<Controller>();
+    let plan = PlanAction::Verify(vec![Revision::Continue, Revision::Prefix { anchor: 2 }]);
+    assert_eq!(
+        serde_json::to_value(&plan).unwrap(),
+        serde_json::json!({
+            "action": "verify",
+            "revisions": [{"kind": "continue"}, {"kind": "prefix", "anchor": 2}]
+        })
+    );
+    let commit = PlanAction::Commit(Revision::Reset);
+    let back: PlanAction = serde_json::from_str(&serde_json::to_string(&commit).unwrap()).unwrap();
+    assert_eq!(back, commit);
 }
