@@ -55,7 +55,7 @@ impl std::fmt::Display for Phase {
 #[derive(Debug, Clone, PartialEq, Error)]
 #[non_exhaustive]
 pub enum Error {
-    /// The configuration given to [`crate::Controller::new`] or [`crate::replay`] is invalid.
+    /// The configuration given to [`crate::Controller::new`] or [`crate::replay()`] is invalid.
     #[error("invalid config: {0}")]
     Config(#[from] ConfigError),
 

@@ -4,7 +4,7 @@
 //!
 //! The crate does no I/O and owns no model: it is driven sans-I/O by the server (see
 //! [`Controller`]). It asks for hypotheses to be generated and takes the results back, so
-//! scripted fakes can drive it in tests and [`replay`] can re-run a recorded episode under
+//! scripted fakes can drive it in tests and [`replay()`] can re-run a recorded episode under
 //! another config.
 //!
 //! # Indexing

@@ -2,7 +2,7 @@
 //! chunks in robot units, per-step inputs and per-hypothesis results, and the
 //! [`Revision`] a hypothesis stands for.
 //!
-//! All of them are plain serde data so a trace can store them and [`crate::replay`] can
+//! All of them are plain serde data so a trace can store them and [`crate::replay()`] can
 //! feed them back.
 
 use crate::error::Error;
