@@ -1,0 +1,437 @@
+//! The per-session KV cache: an ordered list of immutable, reference-counted segments.
+//!
+//! Every forward pass that writes to the cache adds one [`SegmentData`]: the K (after
+//! QK-RMSNorm and RoPE) and V of its tokens for every layer, `[rows, tokens, width]` per layer,
+//! tagged real or predicted. Segments are never modified; eviction drops whole segments or hides
+//! the earliest tokens of the oldest one behind a start offset. The list itself sits behind an
+//! `Arc`, so [`KvCache::clone`] is the snapshot: O(1), no tensor copy, and branches that write
+//! afterwards copy only the list of segment handles (copy-on-write), never each other's tensors.
+//!
+//! Eviction follows the reference's slot pool of `capacity` tokens: before every forward pass of
+//! `n` tokens (temporary or not) the oldest tokens are evicted until `n` fit, and what a
+//! temporary pass evicts stays gone. When only part of the oldest entry must go, its earliest
+//! tokens go (the reference's choice there rests on an unstable sort; DESIGN.md §2).
+//!
+//! Chunk bookkeeping: after cache construction of chunk i the cache keeps a [`ChunkRecord`]
+//! (its real latents and executed actions), so `truncate(i)` can restore `frame_st_id`, and a
+//! prefix can be rebuilt by replay ([`crate::WorldActionModel::replay`]) when truncation is not
+//! exact because tokens of the kept prefix were evicted.
+
+use std::sync::Arc;
+
+use candle_core::Tensor;
+
+use crate::actions::ActionChunk;
+use crate::error::{Result, WamError};
+
+/// Whether an entry holds real (observed / executed) or predicted (imagined) tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EntryKind {
+    /// Written by cache construction from what the robot observed and executed.
+    Real,
+    /// Written by the final pass of a generation loop; dropped by the next cache construction.
+    Predicted,
+}
+
+/// Which kind of tokens an entry holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Modality {
+    /// Video latent tokens.
+    Video,
+    /// Action tokens.
+    Action,
+}
+
+/// The K/V written by one forward pass, for every layer. Immutable once built.
+#[derive(Debug)]
+pub struct SegmentData {
+    /// Chunk index this entry belongs to.
+    pub chunk: usize,
+    /// Real or predicted.
+    pub kind: EntryKind,
+    /// Video or action tokens.
+    pub modality: Modality,
+    /// Batch rows stored (2 = [cond, uncond]).
+    pub rows: usize,
+    /// Tokens stored.
+    pub len: usize,
+    /// Per layer, `[rows, len, width]`, keys after norm and RoPE.
+    pub k: Vec<Tensor>,
+    /// Per layer, `[rows, len, width]`.
+    pub v: Vec<Tensor>,
+}
+
+impl SegmentData {
+    /// Bytes held by this segment's tensors.
+    pub fn bytes(&self) -> usize {
+        self.k
+            .iter()
+            .chain(self.v.iter())
+            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+            .sum()
+    }
+}
+
+/// A view of a segment: the tokens from `start` on are visible.
+#[derive(Debug, Clone)]
+pub struct Segment {
+    /// The shared, immutable data.
+    pub data: Arc<SegmentData>,
+    /// Number of the earliest tokens hidden by partial eviction.
+    pub start: usize,
+}
+
+impl Segment {
+    /// Visible tokens.
+    pub fn len(&self) -> usize {
+        self.data.len - self.start
+    }
+
+    /// Whether no token is visible.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Visible keys of `layer`, row `row`: `[len, width]`.
+    pub fn k(&self, layer: usize, row: usize) -> Result<Tensor> {
+        self.view(&self.data.k[layer], row)
+    }
+
+    /// Visible values of `layer`, row `row`: `[len, width]`.
+    pub fn v(&self, layer: usize, row: usize) -> Result<Tensor> {
+        self.view(&self.data.v[layer], row)
+    }
+
+    fn view(&self, t: &Tensor, row: usize) -> Result<Tensor> {
+        if row >= self.data.rows {
+            return Err(WamError::invalid(
+                "cache row",
+                format!(
+                    "segment of chunk {} holds {} row(s), row {row} was asked for",
+                    self.data.chunk, self.data.rows
+                ),
+            ));
+        }
+        Ok(t.get(row)?.narrow(0, self.start, self.len())?)
+    }
+}
+
+/// What cache construction consumed for one chunk; enough to rebuild the cache by replay.
+#[derive(Debug, Clone)]
+pub struct ChunkRecord {
+    /// `frame_st_id` before this chunk's real entries were written.
+    pub frame_start: usize,
+    /// The real latents written, `[1, C, F, h, w]` (for a pinned chunk the pinned first frame is
+    /// included).
+    pub latents: Tensor,
+    /// The executed actions, in robot units.
+    pub executed: ActionChunk,
+}
+
+impl ChunkRecord {
+    /// Latent frames this chunk wrote (and by which `frame_st_id` advanced).
+    pub fn frames(&self) -> usize {
+        self.latents.dims().get(2).copied().unwrap_or(0)
+    }
+}
+
+/// The persistent KV cache of one session. `clone()` is an O(1) snapshot.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    segments: Arc<Vec<Segment>>,
+    records: Arc<Vec<ChunkRecord>>,
+    capacity: usize,
+    frame_st_id: usize,
+    /// Highest chunk index whose real tokens were (partly) evicted.
+    evicted_through: Option<usize>,
+    /// The pinned first frame of the chunk being generated, prepended to its real latents by
+    /// cache construction (chunk 0, and the first chunk after a Prefix or Reset revision).
+    pending_first_frame: Option<Tensor>,
+}
+
+impl KvCache {
+    /// An empty cache holding at most `capacity` tokens.
+    pub fn new(capacity: usize) -> Self {
+        KvCache {
+            segments: Arc::new(Vec::new()),
+            records: Arc::new(Vec::new()),
+            capacity,
+            frame_st_id: 0,
+            evicted_through: None,
+            pending_first_frame: None,
+        }
+    }
+
+    /// The O(1) snapshot (same as `clone`, named for readability at call sites).
+    pub fn snapshot(&self) -> Self {
+        self.clone()
+    }
+
+    /// Token capacity (the reference's slot pool size).
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Visible tokens.
+    pub fn len(&self) -> usize {
+        self.segments.iter().map(Segment::len).sum()
+    }
+
+    /// Whether the cache holds no token.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The segments in insertion order.
+    pub fn segments(&self) -> &[Segment] {
+        &self.segments
+    }
+
+    /// Completed chunks (cache construction done).
+    pub fn num_chunks(&self) -> usize {
+        self.records.len()
+    }
+
+    /// Records of the completed chunks.
+    pub fn records(&self) -> &[ChunkRecord] {
+        &self.records
+    }
+
+    /// Latent frame index where the next chunk starts.
+    pub fn frame_st_id(&self) -> usize {
+        self.frame_st_id
+    }
+
+    /// The pinned first frame of the chunk in progress, if any.
+    pub fn pending_first_frame(&self) -> Option<&Tensor> {
+        self.pending_first_frame.as_ref()
+    }
+
+    pub(crate) fn set_pending_first_frame(&mut self, frame: Option<Tensor>) {
+        self.pending_first_frame = frame;
+    }
+
+    /// Bytes of K/V held by this cache (shared segments counted once per cache).
+    pub fn bytes(&self) -> usize {
+        self.segments.iter().map(|s| s.data.bytes()).sum()
+    }
+
+    /// Whether `truncate(chunk)` gives exactly what replaying chunks `0..=chunk` would:
+    /// true when none of their real tokens was evicted.
+    pub fn truncation_is_exact(&self, chunk: usize) -> bool {
+        self.evicted_through.is_none_or(|e| e > chunk)
+    }
+
+    /// Keeps chunks `0..=chunk` (their real entries and records) and restores `frame_st_id`
+    /// to the end of that chunk. Fails when the chunk does not exist or when tokens of the kept
+    /// prefix were evicted (then rebuild it with [`crate::WorldActionModel::replay`]).
+    pub fn truncate(&mut self, chunk: usize) -> Result<()> {
+        self.keep_chunks(chunk + 1)
+    }
+
+    /// Keeps the first `n` chunks (`n = 0` empties the cache).
+    pub fn keep_chunks(&mut self, n: usize) -> Result<()> {
+        if n > self.records.len() {
+            return Err(WamError::invalid(
+                "chunk",
+                format!(
+                    "cannot keep {n} chunks: the cache has {} completed chunk(s)",
+                    self.records.len()
+                ),
+            ));
+        }
+        if n > 0 && !self.truncation_is_exact(n - 1) {
+            return Err(WamError::invalid(
+                "chunk",
+                format!(
+                    "tokens of chunks up to {} were evicted, so truncating to chunk {} is not \
+                     exact; rebuild the prefix by replay",
+                    self.evicted_through.unwrap_or_default(),
+                    n - 1
+                ),
+            ));
+        }
+        let keep: Vec<Segment> = self
+            .segments
+            .iter()
+            .filter(|s| s.data.chunk < n && s.data.kind == EntryKind::Real)
+            .cloned()
+            .collect();
+        self.segments = Arc::new(keep);
+        let records: Vec<ChunkRecord> = self.records[..n].to_vec();
+        self.frame_st_id = records.last().map_or(0, |r| r.frame_start + r.frames());
+        self.records = Arc::new(records);
+        self.pending_first_frame = None;
+        if n == 0 {
+            self.evicted_through = None;
+        }
+        Ok(())
+    }
+
+    /// Evicts the oldest tokens until `n` more fit (the reference does this before every
+    /// forward pass, temporary or not).
+    pub fn make_room(&mut self, n: usize) -> Result<()> {
+        if n > self.capacity {
+            return Err(WamError::invalid(
+                "tokens",
+                format!(
+                    "a pass of {n} tokens does not fit a cache of {} tokens",
+                    self.capacity
+                ),
+            ));
+        }
+        let mut len = self.len();
+        if len + n <= self.capacity {
+            return Ok(());
+        }
+        let segs = Arc::make_mut(&mut self.segments);
+        while len + n > self.capacity {
+            let need = len + n - self.capacity;
+            let first = &mut segs[0];
+            if first.data.kind == EntryKind::Real {
+                let c = first.data.chunk;
+                self.evicted_through = Some(self.evicted_through.map_or(c, |e| e.max(c)));
+            }
+            if first.len() <= need {
+                len -= first.len();
+                segs.remove(0);
+            } else {
+                first.start += need;
+                len -= need;
+            }
+        }
+        Ok(())
+    }
+
+    /// Appends a segment (after [`Self::make_room`] made space for it).
+    pub fn push(&mut self, data: SegmentData) -> Result<()> {
+        if self.len() + data.len > self.capacity {
+            return Err(WamError::invalid(
+                "tokens",
+                "segment does not fit: call make_room first",
+            ));
+        }
+        Arc::make_mut(&mut self.segments).push(Segment {
+            data: Arc::new(data),
+            start: 0,
+        });
+        Ok(())
+    }
+
+    /// Drops every predicted entry (first step of cache construction).
+    pub fn drop_predicted(&mut self) {
+        if self
+            .segments
+            .iter()
+            .any(|s| s.data.kind == EntryKind::Predicted)
+        {
+            Arc::make_mut(&mut self.segments).retain(|s| s.data.kind == EntryKind::Real);
+        }
+    }
+
+    /// Accounts for a pass whose K/V is never read (the action loop's final predicted write,
+    /// which the next cache construction drops before anything attends to it): its eviction
+    /// still happens, as in the reference.
+    pub fn reserve_unread(&mut self, n: usize) -> Result<()> {
+        // Nothing is written between that pass and the drop, so its eviction is its only effect.
+        self.make_room(n)
+    }
+
+    pub(crate) fn finish_chunk(&mut self, record: ChunkRecord) {
+        self.frame_st_id = record.frame_start + record.frames();
+        Arc::make_mut(&mut self.records).push(record);
+        self.pending_first_frame = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    fn seg(chunk: usize, kind: EntryKind, len: usize, fill: f32) -> SegmentData {
+        let t =
+            (Tensor::ones((1, len, 4), DType::F32, &Device::Cpu).unwrap() * fill as f64).unwrap();
+        SegmentData {
+            chunk,
+            kind,
+            modality: Modality::Video,
+            rows: 1,
+            len,
+            k: vec![t.clone()],
+            v: vec![t],
+        }
+    }
+
+    fn record(frame_start: usize, frames: usize) -> ChunkRecord {
+        ChunkRecord {
+            frame_start,
+            latents: Tensor::zeros((1, 1, frames, 1, 1), DType::F32, &Device::Cpu).unwrap(),
+            executed: ActionChunk {
+                data: vec![],
+                steps: 0,
+                channels: 0,
+            },
+        }
+    }
+
+    #[test]
+    fn eviction_drops_oldest_and_trims_earliest_tokens() {
+        let mut c = KvCache::new(10);
+        c.make_room(4).unwrap();
+        c.push(seg(0, EntryKind::Real, 4, 1.0)).unwrap();
+        c.make_room(4).unwrap();
+        c.push(seg(1, EntryKind::Real, 4, 2.0)).unwrap();
+        // a temporary pass of 5 tokens evicts 3 tokens of the oldest entry
+        c.make_room(5).unwrap();
+        assert_eq!(c.len(), 5);
+        assert_eq!(c.segments()[0].start, 3);
+        assert_eq!(c.segments()[0].len(), 1);
+        // chunk 0 lost tokens, so no prefix that keeps it truncates exactly
+        assert!(!c.truncation_is_exact(0));
+        assert!(!c.truncation_is_exact(1));
+        // the next pass of 9 drops the trimmed entry entirely and trims chunk 1
+        c.make_room(9).unwrap();
+        assert_eq!(c.len(), 1);
+        assert_eq!(c.segments().len(), 1);
+        assert_eq!(c.segments()[0].data.chunk, 1);
+        assert!(c.make_room(11).is_err());
+    }
+
+    #[test]
+    fn snapshot_is_isolated_from_later_writes() {
+        let mut c = KvCache::new(100);
+        c.push(seg(0, EntryKind::Real, 4, 1.0)).unwrap();
+        let snap = c.snapshot();
+        c.push(seg(0, EntryKind::Predicted, 3, 2.0)).unwrap();
+        assert_eq!(snap.len(), 4);
+        assert_eq!(c.len(), 7);
+        // the shared segment is the same allocation in both
+        assert!(Arc::ptr_eq(&snap.segments()[0].data, &c.segments()[0].data));
+        c.drop_predicted();
+        assert_eq!(c.len(), 4);
+    }
+
+    #[test]
+    fn truncate_restores_frame_start() {
+        let mut c = KvCache::new(100);
+        c.push(seg(0, EntryKind::Real, 4, 1.0)).unwrap();
+        c.finish_chunk(record(0, 2));
+        c.push(seg(1, EntryKind::Real, 4, 1.0)).unwrap();
+        c.finish_chunk(record(2, 2));
+        c.push(seg(2, EntryKind::Predicted, 4, 1.0)).unwrap();
+        assert_eq!(c.frame_st_id(), 4);
+        let mut t = c.snapshot();
+        t.truncate(0).unwrap();
+        assert_eq!(t.frame_st_id(), 2);
+        assert_eq!(t.num_chunks(), 1);
+        assert_eq!(t.len(), 4);
+        assert!(t.truncate(3).is_err());
+        let mut e = c.snapshot();
+        e.keep_chunks(0).unwrap();
+        assert!(e.is_empty());
+        assert_eq!(e.frame_st_id(), 0);
+        // the original is untouched
+        assert_eq!(c.len(), 12);
+    }
+}

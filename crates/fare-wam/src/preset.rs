@@ -1,0 +1,143 @@
+//! Model presets with deterministic random weights, and checkpoint writing in the reference
+//! folder layout (`transformer/config.json` + `transformer/diffusion_pytorch_model.safetensors`).
+//!
+//! - `tiny`: about the parity fixture's size, for tests (2 heads × 24, 2 layers).
+//! - `small`: the embedded default. RoboTwin layout (3 cameras on a 24×20 latent canvas),
+//!   chunk of 2 latent frames × 16 actions, 25 video / 50 action steps, guidance 5, width 256 =
+//!   2 heads × head dim 128 (the real head dim, so the real RoPE split 44/42/42 is exercised),
+//!   4 layers, FFN 1024, text_dim 256.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{RunConfig, WanConfig, MODEL_CLASS_NAME};
+use crate::error::{Result, WamError};
+use crate::model::Transformer;
+use crate::weights::TensorSource;
+
+/// File name of the transformer weights in a diffusers folder.
+pub const WEIGHTS_FILE: &str = "diffusion_pytorch_model.safetensors";
+
+/// A named model size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Test size (about the parity fixture's).
+    Tiny,
+    /// The embedded default: real chunk layout, small width.
+    Small,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = WamError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "small" => Ok(Preset::Small),
+            other => Err(WamError::invalid(
+                "preset",
+                format!("unknown preset `{other}` (expected tiny or small)"),
+            )),
+        }
+    }
+}
+
+impl Preset {
+    /// The preset's model config.
+    pub fn config(self) -> WanConfig {
+        let (heads, head_dim, text_dim, freq_dim, ffn, layers) = match self {
+            Preset::Tiny => (2, 24, 32, 32, 96, 2),
+            Preset::Small => (2, 128, 256, 256, 1024, 4),
+        };
+        WanConfig {
+            patch_size: [1, 2, 2],
+            num_attention_heads: heads,
+            attention_head_dim: head_dim,
+            in_channels: 48,
+            out_channels: 48,
+            action_dim: 30,
+            text_dim,
+            freq_dim,
+            ffn_dim: ffn,
+            num_layers: layers,
+            cross_attn_norm: true,
+            eps: 1e-6,
+            rope_max_seq_len: 1024,
+            pos_embed_seq_len: None,
+            attn_mode: "torch".into(),
+            class_name: Some(MODEL_CLASS_NAME.into()),
+        }
+    }
+
+    /// The preset's run config.
+    pub fn run_config(self) -> RunConfig {
+        match self {
+            Preset::Tiny => RunConfig {
+                lat_h: 6,
+                lat_w: 4,
+                frame_chunk_size: 2,
+                action_per_frame: 4,
+                video_steps: 4,
+                action_steps: 5,
+                attn_window: 20,
+                ..RunConfig::default()
+            },
+            Preset::Small => RunConfig::default(),
+        }
+    }
+
+    /// Text embedding length the preset is meant to be fed (the real model uses 512).
+    pub fn text_len(self) -> usize {
+        match self {
+            Preset::Tiny => 8,
+            Preset::Small => 64,
+        }
+    }
+}
+
+/// Builds the preset's transformer from its seed, in memory.
+pub fn preset_transformer(preset: Preset, seed: u64, device: &Device) -> Result<Transformer> {
+    let src = TensorSource::random(seed);
+    Transformer::load(&preset.config(), &src, device)
+}
+
+/// The preset's tensors by reference name, as the checkpoint writer stores them. Besides what
+/// the forward pass reads, this includes `condition_embedder_action.text_embedder.*` (the
+/// reference module is a deep copy of `condition_embedder`, so the released checkpoint has it
+/// although only `condition_embedder.text_embedder` is used): a copy, so reference loaders find
+/// every tensor they expect.
+pub fn preset_tensors(preset: Preset, seed: u64) -> Result<HashMap<String, Tensor>> {
+    let src = TensorSource::random(seed);
+    Transformer::load(&preset.config(), &src, &Device::Cpu)?;
+    let mut map: HashMap<String, Tensor> = src.take_recorded().into_iter().collect();
+    let copies: Vec<(String, Tensor)> = map
+        .iter()
+        .filter(|(k, _)| k.starts_with("condition_embedder.text_embedder."))
+        .map(|(k, v)| {
+            (
+                k.replacen("condition_embedder.", "condition_embedder_action.", 1),
+                v.clone(),
+            )
+        })
+        .collect();
+    map.extend(copies);
+    Ok(map)
+}
+
+/// Writes `dir/transformer/config.json` and the weights for a preset.
+pub fn write_preset_checkpoint(preset: Preset, seed: u64, dir: &Path) -> Result<()> {
+    let tdir = dir.join("transformer");
+    std::fs::create_dir_all(&tdir)?;
+    let cfg = preset.config();
+    let json = serde_json::to_string_pretty(&cfg).map_err(|e| WamError::Checkpoint {
+        path: tdir.display().to_string(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(tdir.join("config.json"), json)?;
+    let tensors = preset_tensors(preset, seed)?;
+    candle_core::safetensors::save(&tensors, tdir.join(WEIGHTS_FILE))?;
+    Ok(())
+}

@@ -1,0 +1,41 @@
+//! Parity with the reference fixture `shared/fixtures/lingbot-va-tiny`.
+
+use std::path::PathBuf;
+
+fn fixture(name: &str) -> PathBuf {
+    let base = std::env::var_os("FARE_SHARED_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")));
+    let p = base.join("fixtures").join(name);
+    assert!(
+        p.join("case_config.json").is_file(),
+        "fixture {} not found: the shared/ folder must sit beside the repository (or set FARE_SHARED_DIR)",
+        p.display()
+    );
+    p
+}
+
+#[test]
+fn lingbot_va_tiny_matches_reference() {
+    let report = fare_wam::check_parity(&fixture("lingbot-va-tiny")).unwrap();
+    for t in &report.tensors {
+        println!(
+            "{:<24} max_abs {:.3e} max_rel {:.3e}",
+            t.name, t.max_abs, t.max_rel
+        );
+    }
+    let names: Vec<&str> = report.tensors.iter().map(|t| t.name.as_str()).collect();
+    for want in [
+        "fwd.video_out",
+        "fwd.action_out",
+        "chunk0.pred_latents",
+        "chunk2.pred_actions",
+    ] {
+        assert!(names.contains(&want), "{want} was not compared: {names:?}");
+    }
+    assert!(
+        report.passed(),
+        "worst relative error {:.3e}",
+        report.worst_rel()
+    );
+}
