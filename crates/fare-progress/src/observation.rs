@@ -127,20 +127,15 @@ pub struct EpisodeContext {
 impl EpisodeContext {
     /// Validate and build a context.
     ///
-    /// Errors: `instruction` empty (after trimming); `goal.views` count differing from
-    /// `reference_start.views`.
+    /// Errors: `goal.views` count differing from `reference_start.views`. An empty
+    /// instruction is accepted here (the `goal`, `client` and `none` backends do not read
+    /// it); the `openai` backend rejects it per estimate (field `instruction`).
     pub fn new(
         instruction: impl Into<String>,
         reference_start: Observation,
         goal: Option<Observation>,
     ) -> Result<Self, ProgressError> {
         let instruction = instruction.into();
-        if instruction.trim().is_empty() {
-            return Err(ProgressError::invalid(
-                "instruction",
-                "the task instruction must not be empty",
-            ));
-        }
         if let Some(g) = &goal {
             if g.num_views() != reference_start.num_views() {
                 return Err(ProgressError::invalid(
@@ -270,9 +265,11 @@ mod tests {
     #[test]
     fn context_validation() {
         let start = Observation::new(vec![img(4, 4), img(2, 2)]).unwrap();
-        let e = EpisodeContext::new("  ", start.clone(), None).unwrap_err();
-        assert!(
-            matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "instruction")
+        assert_eq!(
+            EpisodeContext::new("", start.clone(), None)
+                .unwrap()
+                .instruction(),
+            ""
         );
         let goal = Observation::new(vec![img(4, 4)]).unwrap();
         let e = EpisodeContext::new("task", start.clone(), Some(goal)).unwrap_err();

@@ -144,6 +144,23 @@ mod tests {
     use crate::config::{GoalConfig, OpenAiConfig};
     use image::RgbImage;
 
+    fn is_send_sync<T: Send + Sync>() {}
+    fn is_send<T: Send>(_: &T) {}
+
+    /// The server shares these across tasks and spawns the futures.
+    #[test]
+    fn thread_safety() {
+        is_send_sync::<ProgressModels>();
+        is_send_sync::<EpisodeContext>();
+        is_send_sync::<Observation>();
+        let m = ProgressModels::from_config(&ProgressConfig::default(), "progress").unwrap();
+        let o = Observation::new(vec![RgbImage::new(1, 1)]).unwrap();
+        let ctx = EpisodeContext::new("t", o.clone(), None).unwrap();
+        let imagined = [&o];
+        is_send(&m.estimate_executed(&ctx, &o, &o));
+        is_send(&m.estimate_imagined(&ctx, &o, &imagined, Duration::from_secs(1)));
+    }
+
     #[test]
     fn default_roles() {
         let m = ProgressModels::from_config(&ProgressConfig::default(), "progress").unwrap();

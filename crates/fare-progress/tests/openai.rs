@@ -562,6 +562,19 @@ async fn wrong_view_count_is_rejected_before_sending() {
 }
 
 #[tokio::test]
+async fn empty_instruction_is_rejected_before_sending() {
+    let h = harness().await;
+    let ctx = EpisodeContext::new(" ", obs(0.0), None).unwrap();
+    let e = h
+        .backend
+        .estimate(&ctx, &obs(0.1), &obs(0.2))
+        .await
+        .unwrap_err();
+    assert!(matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "instruction"));
+    assert_eq!(h.fake.chat_requests(), 0);
+}
+
+#[tokio::test]
 async fn api_key_from_env_is_sent() {
     let var = format!("FARE_PROGRESS_TEST_KEY_{}", std::process::id());
     // A variable name unique to this test; nothing else reads it.

@@ -498,6 +498,12 @@ impl ProgressBackend for OpenAiBackend {
         let started = Instant::now();
         bump(&self.counters.estimates);
         ctx.check_pair(before, after)?;
+        if ctx.instruction().trim().is_empty() {
+            return Err(ProgressError::invalid(
+                "instruction",
+                "GRM needs the task instruction; it is empty",
+            ));
+        }
         if ctx.num_views() != self.template.views() {
             return Err(ProgressError::invalid(
                 "after.views",
