@@ -576,18 +576,18 @@ async fn empty_instruction_is_rejected_before_sending() {
 
 #[tokio::test]
 async fn api_key_from_env_is_sent() {
-    let var = format!("FARE_PROGRESS_TEST_KEY_{}", std::process::id());
-    // A variable name unique to this test; nothing else reads it.
-    std::env::set_var(&var, "sekrit");
-    let h = harness_with(|c| c.api_key_env = Some(var.clone())).await;
+    // Read a variable every process here has rather than setting one: set_var races
+    // with the getenv calls of other test threads.
+    let path = std::env::var("PATH").expect("PATH is set for cargo");
+    let h = harness_with(|c| c.api_key_env = Some("PATH".into())).await;
     h.estimate().await.unwrap();
     assert_eq!(
-        h.fake.requests()[0].authorization.as_deref(),
-        Some("Bearer sekrit")
+        h.fake.requests()[0].authorization,
+        Some(format!("Bearer {path}"))
     );
-    std::env::remove_var(&var);
-    // No variable, no header.
-    let h = harness().await;
+    // An unset variable (or none configured): no header.
+    let h = harness_with(|c| c.api_key_env = Some("FARE_PROGRESS_TEST_UNSET_VARIABLE_9F3A".into()))
+        .await;
     h.estimate().await.unwrap();
     assert_eq!(h.fake.requests()[0].authorization, None);
 }
