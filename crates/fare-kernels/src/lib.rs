@@ -1,3 +1,55 @@
-//! Vectorised CPU kernels where candle is slow: activations, norms, softmax attention.
+//! Vectorised CPU kernels where candle is slow: activations, norms, RoPE, gated residuals,
+//! `gemm`-backed linear layers and flash-style softmax attention over a segmented KV cache.
+//! Plain Rust on row-major `f32` slices; fare-wam wraps them for candle tensors.
 //!
-//! Not implemented yet: this crate is a placeholder in the workspace skeleton.
+//! # Layout
+//! - [`activation`] - `gelu_tanh_inplace`, `silu_inplace`, `exp_inplace`.
+//! - [`norm`] - `layer_norm_modulate` (adaptive LN of a DiT block), `layer_norm_affine`,
+//!   `rms_norm`.
+//! - [`residual`] - `gated_residual_add`.
+//! - [`rope`] - `rope_interleaved_inplace`.
+//! - [`matmul`] - `linear` (PyTorch weight layout, bias folded in), `matmul`.
+//! - [`attention`] - `attention`, `attention_batched` over a list of [`KvBlock`]s.
+//! - [`isa`] - run-time instruction-set choice ([`Isa`]); `error`: [`KernelError`].
+//! - internal: `simd` (one vector trait for AVX-512, AVX2+FMA and scalar), `par` (fixed
+//!   work splitting).
+//!
+//! # Contracts
+//! - **Shapes**: every kernel validates its arguments first and returns a [`KernelError`]
+//!   naming the offending argument; on error nothing has been written. No kernel panics on
+//!   bad input.
+//! - **Determinism**: results are bitwise identical for any rayon thread count and across
+//!   runs: work is split into tiles/chunks whose sizes depend only on the shapes, each
+//!   reduction runs inside one task, and elementwise tails use the same vector code as the
+//!   body. Results may differ in the last bits between instruction sets ([`Isa::active`]
+//!   is fixed per process; set `FARE_KERNELS_ISA` to force one).
+//! - **Accuracy** (each tested against an f64 reference on every supported instruction set):
+//!   exp/silu relative `<= 1e-6`; gelu `<= 1e-6 |ref| + 1e-7 |x|` (relative `<= 1e-6` for
+//!   `x >= -2`); norms `<= 1e-6 (|ref| + 1)`; RoPE `<= 2.5e-7` of the pair norm; gated
+//!   residual one rounding; linear/matmul `<= 1e-5` of `sum |a||b|`; attention
+//!   `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
+//! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
+//!   one); small inputs stay on the calling thread. `gemm` is always called single-threaded
+//!   inside our own tiles.
+
+pub mod activation;
+pub mod attention;
+mod error;
+pub mod isa;
+pub mod matmul;
+pub mod norm;
+mod par;
+pub mod residual;
+pub mod rope;
+mod simd;
+#[cfg(test)]
+mod testutil;
+
+pub use activation::{exp_inplace, gelu_tanh_inplace, silu_inplace};
+pub use attention::{attention, attention_batched, AttentionJob, KvBlock, Tiling};
+pub use error::KernelError;
+pub use isa::Isa;
+pub use matmul::{linear, matmul};
+pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
+pub use residual::gated_residual_add;
+pub use rope::rope_interleaved_inplace;

@@ -1,0 +1,640 @@
+//! Row normalisations: LayerNorm with per-group modulation, LayerNorm with affine, RMSNorm.
+//!
+//! Semantics follow PyTorch: biased variance, `eps` inside the square root,
+//! `rms_norm(x) = x * rsqrt(mean(x^2) + eps) * w`.
+//!
+//! Accuracy: the row mean is computed in two steps (a first f32 mean `m0`, then the mean `c`
+//! of `x - m0`), so a large common offset costs no precision; lane sums are combined in f64.
+//! Against an f64 reference the error is `<= 1e-6 * (|ref| + 1)` for rows with
+//! `|mean| / std <= 100` (tested; PyTorch's own f32 kernel is no more accurate).
+//!
+//! Determinism: a row's result depends only on that row (and its tables); rows are grouped into
+//! parallel tasks of fixed size, so any thread count gives identical bits.
+//! NaN/inf anywhere in a row makes that row NaN (other rows are unaffected).
+
+use crate::error::{check_eps, exact, mul, positive, KernelError};
+use crate::par::for_row_chunks;
+use crate::simd::{simd_entry, F32x};
+use crate::Isa;
+
+/// Sum of a row, 4 vector accumulators, lanes combined in f64.
+#[inline(always)]
+pub(crate) unsafe fn row_sum<V: F32x>(x: &[f32]) -> f64 {
+    let n = x.len();
+    let p = x.as_ptr();
+    let l = V::LANES;
+    // SAFETY: loads stay inside x (full vectors while in range, then a partial one).
+    unsafe {
+        let (mut a0, mut a1, mut a2, mut a3) =
+            (V::splat(0.0), V::splat(0.0), V::splat(0.0), V::splat(0.0));
+        let mut j = 0;
+        while j + 4 * l <= n {
+            a0 = a0.add(V::load(p.add(j)));
+            a1 = a1.add(V::load(p.add(j + l)));
+            a2 = a2.add(V::load(p.add(j + 2 * l)));
+            a3 = a3.add(V::load(p.add(j + 3 * l)));
+            j += 4 * l;
+        }
+        while j + l <= n {
+            a0 = a0.add(V::load(p.add(j)));
+            j += l;
+        }
+        if j < n {
+            a1 = a1.add(V::load_partial(p.add(j), n - j, 0.0));
+        }
+        a0.add(a1).add(a2.add(a3)).hsum_f64()
+    }
+}
+
+/// `(sum(x - m), sum((x - m)^2))` of a row.
+#[inline(always)]
+unsafe fn row_dev_moments<V: F32x>(x: &[f32], m: f32) -> (f64, f64) {
+    let n = x.len();
+    let p = x.as_ptr();
+    let l = V::LANES;
+    // SAFETY: loads stay inside x; tail lanes are filled with `m`, so their deviation is 0.
+    unsafe {
+        let mv = V::splat(m);
+        let (mut s0, mut s1, mut q0, mut q1) =
+            (V::splat(0.0), V::splat(0.0), V::splat(0.0), V::splat(0.0));
+        let mut j = 0;
+        while j + 2 * l <= n {
+            let d0 = V::load(p.add(j)).sub(mv);
+            let d1 = V::load(p.add(j + l)).sub(mv);
+            s0 = s0.add(d0);
+            s1 = s1.add(d1);
+            q0 = d0.mul_add(d0, q0);
+            q1 = d1.mul_add(d1, q1);
+            j += 2 * l;
+        }
+        while j < n {
+            let d = if j + l <= n {
+                V::load(p.add(j))
+            } else {
+                V::load_partial(p.add(j), n - j, m)
+            }
+            .sub(mv);
+            s0 = s0.add(d);
+            q0 = d.mul_add(d, q0);
+            j += l;
+        }
+        (s0.add(s1).hsum_f64(), q0.add(q1).hsum_f64())
+    }
+}
+
+/// Sum of squares of a row.
+#[inline(always)]
+unsafe fn row_sum_sq<V: F32x>(x: &[f32]) -> f64 {
+    let n = x.len();
+    let p = x.as_ptr();
+    let l = V::LANES;
+    // SAFETY: loads stay inside x (full vectors while in range, then a partial one).
+    unsafe {
+        let (mut a0, mut a1) = (V::splat(0.0), V::splat(0.0));
+        let mut j = 0;
+        while j + 2 * l <= n {
+            let v0 = V::load(p.add(j));
+            let v1 = V::load(p.add(j + l));
+            a0 = v0.mul_add(v0, a0);
+            a1 = v1.mul_add(v1, a1);
+            j += 2 * l;
+        }
+        while j < n {
+            let v = if j + l <= n {
+                V::load(p.add(j))
+            } else {
+                V::load_partial(p.add(j), n - j, 0.0)
+            };
+            a0 = v.mul_add(v, a0);
+            j += l;
+        }
+        a0.add(a1).hsum_f64()
+    }
+}
+
+/// Loads `cnt` elements of `s` at `j` (a full vector when `cnt == LANES`, zero-filled otherwise).
+#[inline(always)]
+pub(crate) unsafe fn load_at<V: F32x>(s: &[f32], j: usize, cnt: usize) -> V {
+    debug_assert!(j + cnt <= s.len());
+    // SAFETY: the caller guarantees j + cnt <= s.len().
+    unsafe {
+        if cnt == V::LANES {
+            V::load(s.as_ptr().add(j))
+        } else {
+            V::load_partial(s.as_ptr().add(j), cnt, 0.0)
+        }
+    }
+}
+
+/// `out[j] = f(x[j..], j, cnt)` vector by vector; the closure loads its other operands with
+/// [`load_at`]`(.., j, cnt)`.
+#[inline(always)]
+pub(crate) unsafe fn map_row<V: F32x>(
+    x: &[f32],
+    out: &mut [f32],
+    f: impl Fn(V, usize, usize) -> V,
+) {
+    let n = x.len();
+    debug_assert_eq!(out.len(), n);
+    let l = V::LANES;
+    let mut j = 0;
+    // SAFETY: every access is inside x and out, which have the same length.
+    unsafe {
+        while j + l <= n {
+            f(V::load(x.as_ptr().add(j)), j, l).store(out.as_mut_ptr().add(j));
+            j += l;
+        }
+        if j < n {
+            let cnt = n - j;
+            f(V::load_partial(x.as_ptr().add(j), cnt, 0.0), j, cnt)
+                .store_partial(out.as_mut_ptr().add(j), cnt);
+        }
+    }
+}
+
+/// Mean correction and reciprocal std of a row: `(m0, c, rstd)` with the normalised value
+/// `((x - m0) - c) * rstd`.
+#[inline(always)]
+unsafe fn ln_stats<V: F32x>(x: &[f32], eps: f32) -> (f32, f32, f32) {
+    let n = x.len() as f64;
+    // SAFETY: forwarded instruction-set guarantee.
+    unsafe {
+        let m0 = (row_sum::<V>(x) / n) as f32;
+        let (sd, sdd) = row_dev_moments::<V>(x, m0);
+        let c = sd / n;
+        let var = (sdd / n - c * c).max(0.0);
+        let rstd = 1.0 / (var + f64::from(eps)).sqrt();
+        (m0, c as f32, rstd as f32)
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn ln_modulate_rows<V: F32x>(
+    x: &[f32],
+    width: usize,
+    eps: f32,
+    shift: &[f32],
+    scale: &[f32],
+    groups: &[u32],
+    first_row: usize,
+    out: &mut [f32],
+) {
+    for (i, o) in out.chunks_exact_mut(width).enumerate() {
+        let r = first_row + i;
+        let xr = &x[r * width..(r + 1) * width];
+        let g = groups[r] as usize;
+        let sh = &shift[g * width..(g + 1) * width];
+        let sc = &scale[g * width..(g + 1) * width];
+        // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
+        unsafe {
+            let (m0, c, rstd) = ln_stats::<V>(xr, eps);
+            let (m0, c, rstd, one) = (V::splat(m0), V::splat(c), V::splat(rstd), V::splat(1.0));
+            map_row::<V>(xr, o, |v, j, cnt| {
+                let y = v.sub(m0).sub(c).mul(rstd);
+                let onep = one.add(load_at::<V>(sc, j, cnt));
+                y.mul_add(onep, load_at::<V>(sh, j, cnt))
+            });
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn ln_affine_rows<V: F32x>(
+    x: &[f32],
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    bias: &[f32],
+    first_row: usize,
+    out: &mut [f32],
+) {
+    for (i, o) in out.chunks_exact_mut(width).enumerate() {
+        let r = first_row + i;
+        let xr = &x[r * width..(r + 1) * width];
+        // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
+        unsafe {
+            let (m0, c, rstd) = ln_stats::<V>(xr, eps);
+            let (m0, c, rstd) = (V::splat(m0), V::splat(c), V::splat(rstd));
+            map_row::<V>(xr, o, |v, j, cnt| {
+                let y = v.sub(m0).sub(c).mul(rstd);
+                y.mul_add(load_at::<V>(weight, j, cnt), load_at::<V>(bias, j, cnt))
+            });
+        }
+    }
+}
+
+#[inline(always)]
+unsafe fn rms_rows<V: F32x>(
+    x: &[f32],
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    first_row: usize,
+    out: &mut [f32],
+) {
+    for (i, o) in out.chunks_exact_mut(width).enumerate() {
+        let r = first_row + i;
+        let xr = &x[r * width..(r + 1) * width];
+        // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
+        unsafe {
+            let ms = row_sum_sq::<V>(xr) / width as f64;
+            let inv = V::splat((1.0 / (ms + f64::from(eps)).sqrt()) as f32);
+            map_row::<V>(xr, o, |v, j, cnt| {
+                v.mul(inv).mul(load_at::<V>(weight, j, cnt))
+            });
+        }
+    }
+}
+
+simd_entry!(fn ln_modulate_isa(x: &[f32], width: usize, eps: f32, shift: &[f32], scale: &[f32],
+    groups: &[u32], first_row: usize, out: &mut [f32]) => ln_modulate_rows);
+simd_entry!(fn ln_affine_isa(x: &[f32], width: usize, eps: f32, weight: &[f32], bias: &[f32],
+    first_row: usize, out: &mut [f32]) => ln_affine_rows);
+simd_entry!(fn rms_isa(x: &[f32], width: usize, eps: f32, weight: &[f32], first_row: usize,
+    out: &mut [f32]) => rms_rows);
+
+/// Validates `x` and `out` of shape `[rows, width]`; returns `rows * width`.
+fn check_rows(x: &[f32], out: &[f32], rows: usize, width: usize) -> Result<usize, KernelError> {
+    positive("width", width)?;
+    let n = mul(rows, width, "x")?;
+    exact("x", x.len(), n)?;
+    exact("out", out.len(), n)?;
+    Ok(n)
+}
+
+/// Validates `[G, width]` tables and the per-row group indices; returns G.
+pub(crate) fn check_groups(
+    tables: &[(&'static str, &[f32])],
+    row_group: &[u32],
+    rows: usize,
+    width: usize,
+) -> Result<usize, KernelError> {
+    exact("row_group", row_group.len(), rows)?;
+    let (first_name, first) = tables[0];
+    let groups = first.len() / width;
+    if first.len() % width != 0 || groups == 0 {
+        return Err(KernelError::Length {
+            name: first_name,
+            expected: width * groups.max(1),
+            actual: first.len(),
+        });
+    }
+    for (name, t) in &tables[1..] {
+        exact(name, t.len(), groups * width)?;
+    }
+    if let Some((row, &group)) = row_group
+        .iter()
+        .enumerate()
+        .find(|(_, &g)| g as usize >= groups)
+    {
+        return Err(KernelError::Group { row, group, groups });
+    }
+    Ok(groups)
+}
+
+/// `out[r] = LN(x[r]) * (1 + scale_table[g]) + shift_table[g]` with `g = row_group[r]`:
+/// the adaptive LayerNorm of a DiT block (LN without affine, PyTorch semantics). `x` and `out`
+/// are `[rows, width]`, the tables `[G, width]` (G inferred), `row_group` has `rows` entries.
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_modulate(
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    shift_table: &[f32],
+    scale_table: &[f32],
+    row_group: &[u32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    layer_norm_modulate_isa(
+        Isa::active(),
+        x,
+        rows,
+        width,
+        eps,
+        shift_table,
+        scale_table,
+        row_group,
+        out,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn layer_norm_modulate_isa(
+    isa: Isa,
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    shift_table: &[f32],
+    scale_table: &[f32],
+    row_group: &[u32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    check_rows(x, out, rows, width)?;
+    check_eps(eps)?;
+    check_groups(
+        &[("shift_table", shift_table), ("scale_table", scale_table)],
+        row_group,
+        rows,
+        width,
+    )?;
+    for_row_chunks(out, rows, width, |first, _n, chunk| {
+        ln_modulate_isa(
+            isa,
+            x,
+            width,
+            eps,
+            shift_table,
+            scale_table,
+            row_group,
+            first,
+            chunk,
+        )
+    });
+    Ok(())
+}
+
+/// `out[r] = LN(x[r]) * weight + bias` (PyTorch `layer_norm` with elementwise affine);
+/// `x`, `out`: `[rows, width]`; `weight`, `bias`: `[width]`.
+pub fn layer_norm_affine(
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    layer_norm_affine_isa(Isa::active(), x, rows, width, eps, weight, bias, out)
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn layer_norm_affine_isa(
+    isa: Isa,
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    check_rows(x, out, rows, width)?;
+    check_eps(eps)?;
+    exact("weight", weight.len(), width)?;
+    exact("bias", bias.len(), width)?;
+    for_row_chunks(out, rows, width, |first, _n, chunk| {
+        ln_affine_isa(isa, x, width, eps, weight, bias, first, chunk)
+    });
+    Ok(())
+}
+
+/// `out[r] = x[r] * rsqrt(mean(x[r]^2) + eps) * weight` (PyTorch `rms_norm`);
+/// `x`, `out`: `[rows, width]`; `weight`: `[width]`.
+pub fn rms_norm(
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    rms_norm_isa(Isa::active(), x, rows, width, eps, weight, out)
+}
+
+pub(crate) fn rms_norm_isa(
+    isa: Isa,
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    weight: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    check_rows(x, out, rows, width)?;
+    check_eps(eps)?;
+    exact("weight", weight.len(), width)?;
+    for_row_chunks(out, rows, width, |first, _n, chunk| {
+        rms_isa(isa, x, width, eps, weight, first, chunk)
+    });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{bits, in_pool, Rng};
+
+    fn ln_ref(x: &[f32], eps: f32) -> Vec<f64> {
+        let n = x.len() as f64;
+        let mean = x.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+        let var = x
+            .iter()
+            .map(|&v| (f64::from(v) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        let rstd = 1.0 / (var + f64::from(eps)).sqrt();
+        x.iter().map(|&v| (f64::from(v) - mean) * rstd).collect()
+    }
+
+    /// `want` holds (value, magnitude): the bound is relative to the magnitude of the terms
+    /// (`|y * w| + |b|`), since `y * w + b` may cancel.
+    fn check(got: &[f32], want: &[(f64, f64)], what: &str) {
+        for (j, (&g, &(w, mag))) in got.iter().zip(want).enumerate() {
+            let err = (f64::from(g) - w).abs();
+            assert!(
+                err <= 1e-6 * (mag + 1.0),
+                "{what}[{j}] = {g}, ref {w}, err {err:e}"
+            );
+        }
+    }
+
+    /// Shapes with odd widths, one row, widths below one vector.
+    const SHAPES: [(usize, usize); 8] = [
+        (1, 1),
+        (1, 7),
+        (3, 15),
+        (5, 17),
+        (2, 256),
+        (7, 1000),
+        (33, 3072),
+        (1, 33),
+    ];
+
+    #[test]
+    fn layer_norm_modulate_matches_f64() {
+        let mut rng = Rng::new(11);
+        for isa in Isa::supported() {
+            for (rows, width) in SHAPES {
+                for offset in [0.0f32, 3.0, -50.0] {
+                    let x: Vec<f32> = (0..rows * width).map(|_| rng.normal() + offset).collect();
+                    let g = 3;
+                    let shift = rng.normals(g * width, 0.5);
+                    let scale = rng.normals(g * width, 0.5);
+                    let groups: Vec<u32> = (0..rows).map(|_| rng.range(0, g - 1) as u32).collect();
+                    let mut out = vec![0.0; rows * width];
+                    layer_norm_modulate_isa(
+                        isa, &x, rows, width, 1e-6, &shift, &scale, &groups, &mut out,
+                    )
+                    .unwrap();
+                    for r in 0..rows {
+                        let gi = groups[r] as usize;
+                        let want: Vec<(f64, f64)> = ln_ref(&x[r * width..(r + 1) * width], 1e-6)
+                            .iter()
+                            .enumerate()
+                            .map(|(j, y)| {
+                                let a = y * (1.0 + f64::from(scale[gi * width + j]));
+                                let b = f64::from(shift[gi * width + j]);
+                                (a + b, a.abs() + b.abs())
+                            })
+                            .collect();
+                        check(
+                            &out[r * width..(r + 1) * width],
+                            &want,
+                            &format!("{isa:?} r{r}"),
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_affine_and_rms_match_f64() {
+        let mut rng = Rng::new(12);
+        for isa in Isa::supported() {
+            for (rows, width) in SHAPES {
+                let x: Vec<f32> = (0..rows * width)
+                    .map(|_| rng.normal() * 2.0 + 1.0)
+                    .collect();
+                let w = rng.normals(width, 1.0);
+                let b = rng.normals(width, 1.0);
+                let mut out = vec![0.0; rows * width];
+                layer_norm_affine_isa(isa, &x, rows, width, 1e-5, &w, &b, &mut out).unwrap();
+                for r in 0..rows {
+                    let want: Vec<(f64, f64)> = ln_ref(&x[r * width..(r + 1) * width], 1e-5)
+                        .iter()
+                        .enumerate()
+                        .map(|(j, y)| {
+                            let a = y * f64::from(w[j]);
+                            (a + f64::from(b[j]), a.abs() + f64::from(b[j]).abs())
+                        })
+                        .collect();
+                    check(&out[r * width..(r + 1) * width], &want, "affine");
+                }
+                rms_norm_isa(isa, &x, rows, width, 1e-6, &w, &mut out).unwrap();
+                for r in 0..rows {
+                    let xr = &x[r * width..(r + 1) * width];
+                    let ms = xr.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / width as f64;
+                    let inv = 1.0 / (ms + 1e-6).sqrt();
+                    let want: Vec<(f64, f64)> = xr
+                        .iter()
+                        .zip(&w)
+                        .map(|(&v, &wj)| {
+                            let y = f64::from(v) * inv * f64::from(wj);
+                            (y, y.abs())
+                        })
+                        .collect();
+                    check(&out[r * width..(r + 1) * width], &want, "rms");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn constant_rows_give_zero_not_nan() {
+        // var = 0: the result is 0 * rsqrt(eps) = 0 (then the modulation's shift).
+        for isa in Isa::supported() {
+            let x = vec![5.0f32; 40];
+            let mut out = vec![1.0; 40];
+            layer_norm_affine_isa(isa, &x, 2, 20, 1e-6, &[1.0; 20], &[0.25; 20], &mut out).unwrap();
+            assert!(out.iter().all(|&v| v == 0.25), "{out:?}");
+            let mut out = vec![1.0; 40];
+            rms_norm_isa(isa, &[0.0; 40], 2, 20, 1e-6, &[1.0; 20], &mut out).unwrap();
+            assert!(out.iter().all(|&v| v == 0.0));
+        }
+    }
+
+    #[test]
+    fn nan_stays_in_its_row() {
+        let mut x = vec![1.0f32; 64];
+        x[3] = f32::NAN;
+        x[40] = 2.0;
+        let mut out = vec![0.0; 64];
+        layer_norm_affine(&x, 2, 32, 1e-6, &[1.0; 32], &[0.0; 32], &mut out).unwrap();
+        assert!(out[..32].iter().all(|v| v.is_nan()));
+        assert!(out[32..].iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn bad_shapes_are_typed_errors_and_write_nothing() {
+        let x = vec![1.0f32; 12];
+        let mut out = vec![7.0f32; 12];
+        let t = vec![0.0f32; 8];
+        let e = layer_norm_modulate(&x, 3, 4, 1e-6, &t, &t, &[0, 1, 2], &mut out).unwrap_err();
+        assert_eq!(
+            e,
+            KernelError::Group {
+                row: 2,
+                group: 2,
+                groups: 2
+            }
+        );
+        let e = layer_norm_modulate(&x, 3, 4, 1e-6, &t, &t[..4], &[0, 0, 0], &mut out).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                KernelError::Length {
+                    name: "scale_table",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let e = layer_norm_modulate(&x, 3, 4, 1e-6, &t[..6], &t, &[0, 0, 0], &mut out).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                KernelError::Length {
+                    name: "shift_table",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let e = layer_norm_affine(&x, 4, 4, 1e-6, &[1.0; 4], &[0.0; 4], &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Length { name: "x", .. }));
+        let e = rms_norm(&x, 3, 4, f32::NAN, &[1.0; 4], &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Param { name: "eps", .. }));
+        let e = rms_norm(&x, 3, 4, 1e-6, &[1.0; 3], &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Length { name: "weight", .. }));
+        let e = rms_norm(&x, 3, 0, 1e-6, &[], &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Dim { name: "width", .. }));
+        assert!(out.iter().all(|&v| v == 7.0));
+        // Zero rows is a valid no-op.
+        rms_norm(&[], 0, 4, 1e-6, &[1.0; 4], &mut []).unwrap();
+    }
+
+    #[test]
+    fn bitwise_identical_for_1_2_3_threads() {
+        let mut rng = Rng::new(5);
+        let (rows, width) = (480, 257);
+        let x = rng.normals(rows * width, 1.0);
+        let sh = rng.normals(4 * width, 1.0);
+        let sc = rng.normals(4 * width, 1.0);
+        let groups: Vec<u32> = (0..rows).map(|r| (r % 4) as u32).collect();
+        let run = || {
+            let mut a = vec![0.0; rows * width];
+            let mut b = vec![0.0; rows * width];
+            layer_norm_modulate(&x, rows, width, 1e-6, &sh, &sc, &groups, &mut a).unwrap();
+            rms_norm(&x, rows, width, 1e-6, &sh[..width], &mut b).unwrap();
+            (bits(&a), bits(&b))
+        };
+        let one = in_pool(1, run);
+        assert_eq!(one, in_pool(2, run));
+        assert_eq!(one, in_pool(3, run));
+    }
+}
