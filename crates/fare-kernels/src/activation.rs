@@ -18,7 +18,7 @@
 //! Determinism: each output depends only on its input value and the instruction set.
 
 use crate::par::for_chunks;
-use crate::simd::{exp, map_inplace, simd_entry, F32x};
+use crate::simd::{exp, map_inplace, simd_entry, F32x, Map};
 use crate::Isa;
 
 /// `2 sqrt(2/pi)`: GELU's `2u = x (GELU_Z1 + GELU_Z3 x^2)`.
@@ -50,22 +50,51 @@ pub(crate) unsafe fn silu_v<V: F32x>(x: V) -> V {
     }
 }
 
+/// The three activations as [`Map`] operations.
+struct GeluOp;
+struct SiluOp;
+struct ExpOp;
+
+impl<V: F32x> Map<V> for GeluOp {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V) -> V {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { gelu_v(v) }
+    }
+}
+
+impl<V: F32x> Map<V> for SiluOp {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V) -> V {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { silu_v(v) }
+    }
+}
+
+impl<V: F32x> Map<V> for ExpOp {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V) -> V {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { exp(v) }
+    }
+}
+
 #[inline(always)]
 unsafe fn gelu_slice<V: F32x>(x: &mut [f32]) {
     // SAFETY: forwarded instruction-set guarantee.
-    unsafe { map_inplace::<V>(x, |v| gelu_v(v)) }
+    unsafe { map_inplace::<V, _>(x, &GeluOp) }
 }
 
 #[inline(always)]
 unsafe fn silu_slice<V: F32x>(x: &mut [f32]) {
     // SAFETY: forwarded instruction-set guarantee.
-    unsafe { map_inplace::<V>(x, |v| silu_v(v)) }
+    unsafe { map_inplace::<V, _>(x, &SiluOp) }
 }
 
 #[inline(always)]
 unsafe fn exp_slice<V: F32x>(x: &mut [f32]) {
     // SAFETY: forwarded instruction-set guarantee.
-    unsafe { map_inplace::<V>(x, |v| exp(v)) }
+    unsafe { map_inplace::<V, _>(x, &ExpOp) }
 }
 
 simd_entry!(fn gelu_isa(x: &mut [f32]) => gelu_slice);

@@ -73,10 +73,12 @@ pub struct Tiling {
     pub k_tile: usize,
 }
 
-/// Query rows per task: with 240 queries and 2 heads this gives 2 x 2 tasks of 120 rows; at
-/// 32 queries 2 tasks of 32 rows (one per head). Large enough to amortise packing K and V.
-pub const DEFAULT_Q_TILE: usize = 128;
-/// Target keys per key tile (the scratch `S` tile is `q_tile * k_tile` f32, 256 KiB).
+/// Query rows per task: each task packs `K^T` of its head once per key tile, so whole query
+/// sets (240 video or 32 action tokens) per task are cheapest; parallelism then comes from
+/// heads and batch rows (2 heads x 2 guidance rows = 4 tasks in the small preset).
+pub const DEFAULT_Q_TILE: usize = 256;
+/// Target keys per key tile: the packed `K^T` tile (`k_tile * head_dim` f32, 256 KiB at
+/// d = 128) and the score tile stay in a 2 MiB L2 (measured best of 256/512/1024).
 pub const DEFAULT_K_TILE: usize = 512;
 
 impl Default for Tiling {
@@ -128,6 +130,7 @@ pub fn attention_batched(
         heads,
         head_dim,
         scale,
+        Path::Auto,
     )
 }
 
@@ -139,7 +142,15 @@ pub fn attention_batched_with_tiling(
     head_dim: usize,
     scale: f32,
 ) -> Result<(), KernelError> {
-    attention_batched_with(Isa::active(), tiling, jobs, heads, head_dim, scale)
+    attention_batched_with(
+        Isa::active(),
+        tiling,
+        jobs,
+        heads,
+        head_dim,
+        scale,
+        Path::Auto,
+    )
 }
 
 /// A contiguous run of rows of one block inside a key tile.
@@ -253,6 +264,26 @@ thread_local! {
     static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
+/// Which implementation runs the tile products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Path {
+    /// Our register-blocked micro-kernels when `head_dim` is a multiple of the lane count,
+    /// else `gemm`.
+    Auto,
+    /// Always `gemm` (kept for other head dims; tests compare both).
+    #[cfg_attr(not(test), allow(dead_code))]
+    Gemm,
+}
+
+/// Lanes of the vectors `isa` runs on.
+fn lanes(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => 16,
+        Isa::Avx2 => 8,
+        Isa::Scalar => 1,
+    }
+}
+
 pub(crate) fn attention_batched_with(
     isa: Isa,
     tiling: Tiling,
@@ -260,6 +291,7 @@ pub(crate) fn attention_batched_with(
     heads: usize,
     head_dim: usize,
     scale: f32,
+    path: Path,
 ) -> Result<(), KernelError> {
     positive("heads", heads)?;
     positive("head_dim", head_dim)?;
@@ -300,10 +332,19 @@ pub(crate) fn attention_batched_with(
             }
         }
     }
+    let isa = crate::simd::usable(isa);
+    let tiled = path == Path::Auto && head_dim.is_multiple_of(lanes(isa));
     let run = |&(ji, h, q0, mq): &(usize, usize, usize, usize)| {
         // SAFETY: shapes were validated above; the task writes only rows q0..q0+mq, columns
-        // h*head_dim..(h+1)*head_dim of its job's output, disjoint from every other task.
-        unsafe { task(isa, &parts[ji], h, q0, mq, head_dim, scale) }
+        // h*head_dim..(h+1)*head_dim of its job's output, disjoint from every other task; the
+        // tiled path additionally needs head_dim to be a multiple of the lane count (checked).
+        unsafe {
+            if tiled {
+                task_tiled_entry(isa, &parts[ji], h, q0, mq, head_dim, scale)
+            } else {
+                task(isa, &parts[ji], h, q0, mq, head_dim, scale)
+            }
+        }
     };
     if tasks.len() == 1 {
         run(&tasks[0]);
@@ -421,6 +462,295 @@ unsafe fn task(isa: Isa, job: &JobParts<'_>, h: usize, q0: usize, mq: usize, d: 
     });
 }
 
+thread_local! {
+    /// Per-thread row-pointer scratch of the tiled path (queries, keys, values of a tile).
+    static PTRS: RefCell<Vec<*const f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Register-blocked path, per instruction set: `MR` query rows per micro-tile, `NS` key vectors
+/// per score micro-tile, `NP` value vectors per output micro-tile (accumulators `MR * NS` and
+/// `MR * NP` fit the register file: 32 zmm, 16 ymm).
+///
+/// # Safety
+/// As [`task`], and `d` must be a multiple of `V::LANES`.
+#[inline(always)]
+unsafe fn task_tiled<V: F32x>(
+    job: &JobParts<'_>,
+    h: usize,
+    q0: usize,
+    mq: usize,
+    d: usize,
+    scale: f32,
+) {
+    // SAFETY: forwarded.
+    unsafe {
+        if V::LANES == 16 {
+            task_tiled_p::<V, 8, 3, 3>(job, h, q0, mq, d, scale)
+        } else if V::LANES == 8 {
+            task_tiled_p::<V, 4, 2, 2>(job, h, q0, mq, d, scale)
+        } else {
+            task_tiled_p::<V, 4, 4, 4>(job, h, q0, mq, d, scale)
+        }
+    }
+}
+
+simd_entry!(unsafe fn task_tiled_entry(job: &JobParts<'_>, h: usize, q0: usize, mq: usize,
+    d: usize, scale: f32) => task_tiled);
+
+/// One task of the tiled path. Per key tile: gather row pointers, pack `K^T` into panels of
+/// `LANES` keys (`kp[g][c][lane]`, zero-padded), `S = scale * Q K^T` by `MR x NS` micro-tiles
+/// (queries read in place through row pointers, padded rows point at zeros), the online
+/// softmax, then `O = alpha * O + P V` by `MR x NP` micro-tiles (values read in place).
+///
+/// # Safety
+/// As [`task_tiled`].
+#[inline(always)]
+unsafe fn task_tiled_p<V: F32x, const MR: usize, const NS: usize, const NP: usize>(
+    job: &JobParts<'_>,
+    h: usize,
+    q0: usize,
+    mq: usize,
+    d: usize,
+    scale: f32,
+) {
+    let l = V::LANES;
+    let tiles = &job.tiles;
+    let mq_pad = mq.div_ceil(MR) * MR;
+    let max_groups = tiles.max_width.div_ceil(l).div_ceil(NS) * NS;
+    let ld = max_groups * l;
+    let (kp_len, s_len, o_len) = (max_groups * l * d, mq_pad * ld, mq_pad * d);
+    let need = d + kp_len + s_len + o_len + 3 * mq_pad;
+    let need_ptrs = mq_pad + ld + tiles.max_width;
+    // The buffers are taken out of the thread-locals (and put back at the end) instead of
+    // being used inside `with` closures: closures do not inherit the caller's target features,
+    // so the vector code must stay in this function's body.
+    let mut buf = SCRATCH.with(|c| c.take());
+    let mut pbuf = PTRS.with(|c| c.take());
+    if buf.len() < need {
+        buf.resize(need, 0.0);
+    }
+    if pbuf.len() < need_ptrs {
+        pbuf.resize(need_ptrs, std::ptr::null());
+    }
+    let (zero, rest) = buf[..need].split_at_mut(d);
+    let (kp, rest) = rest.split_at_mut(kp_len);
+    let (s, rest) = rest.split_at_mut(s_len);
+    let (o, rest) = rest.split_at_mut(o_len);
+    let (m, rest) = rest.split_at_mut(mq_pad);
+    let (alpha, lsum) = rest.split_at_mut(mq_pad);
+    zero.fill(0.0);
+    m.fill(f32::NEG_INFINITY);
+    lsum.fill(0.0);
+    // Padded rows keep alpha = 0 (their S and P rows are exactly 0).
+    alpha.fill(0.0);
+    let (qrow, rest) = pbuf[..need_ptrs].split_at_mut(mq_pad);
+    let (krow, vrow) = rest.split_at_mut(ld);
+    let zp = zero.as_ptr();
+    for (i, p) in qrow.iter_mut().enumerate() {
+        *p = if i < mq {
+            // SAFETY: row q0+i < q_len, head columns inside the validated q slice.
+            unsafe { job.q.add((q0 + i) * job.q_rs + h * d) }
+        } else {
+            zp
+        };
+    }
+    for (t, &(p0, p1, width)) in tiles.ranges.iter().enumerate() {
+        let mut n = 0;
+        for p in &tiles.pieces[p0..p1] {
+            let b = &job.blocks[p.block];
+            for r in 0..p.len {
+                let off = (p.start + r) * b.row_stride + h * d;
+                // SAFETY: rows of the block, head columns: inside the validated k, v.
+                unsafe {
+                    krow[n] = b.k.as_ptr().add(off);
+                    vrow[n] = b.v.as_ptr().add(off);
+                }
+                n += 1;
+            }
+        }
+        let groups = width.div_ceil(l).div_ceil(NS) * NS;
+        for p in &mut krow[width..groups * l] {
+            *p = zp;
+        }
+        // SAFETY (block): every pointer in qrow/krow/vrow addresses d readable floats
+        // (a q/k/v row's head columns or the zero row); scratch offsets stay inside
+        // kp (groups*l*d), s (mq_pad*ld), o (mq_pad*d); d is a multiple of l.
+        unsafe {
+            for g in 0..groups {
+                let rows = &krow[g * l..(g + 1) * l];
+                for c0 in (0..d).step_by(l) {
+                    V::transpose_block(rows, c0, kp.as_mut_ptr().add(g * d * l + c0 * l));
+                }
+            }
+            // Key panels outer, query rows inner: the NS panels (NS*L*d floats) stay in L1
+            // while the query rows stream past.
+            for g0 in (0..groups).step_by(NS) {
+                for i0 in (0..mq_pad).step_by(MR) {
+                    score_block::<V, MR, NS>(
+                        &qrow[i0..i0 + MR],
+                        kp.as_ptr().add(g0 * d * l),
+                        d,
+                        scale,
+                        s.as_mut_ptr().add(i0 * ld + g0 * l),
+                        ld,
+                    );
+                }
+            }
+            softmax_tile_v::<V>(
+                &mut s[..mq * ld],
+                ld,
+                width,
+                &mut m[..mq],
+                &mut lsum[..mq],
+                &mut alpha[..mq],
+            );
+            // Value columns outer, query rows inner: the column slab of V (width * NP*L
+            // floats) stays in L1 while the P rows stream past.
+            let mut c0 = 0;
+            while c0 < d {
+                let nv = NP.min((d - c0) / l);
+                for i0 in (0..mq_pad).step_by(MR) {
+                    let args = (
+                        s.as_ptr().add(i0 * ld),
+                        ld,
+                        &vrow[..width],
+                        c0,
+                        o.as_mut_ptr().add(i0 * d + c0),
+                        d,
+                        &alpha[i0..i0 + MR],
+                        t == 0,
+                    );
+                    macro_rules! pv {
+                        ($n:literal) => {
+                            pv_block::<V, MR, $n>(
+                                args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7,
+                            )
+                        };
+                    }
+                    // Fringe widths below NP (NP <= 4 for every instruction set).
+                    match nv {
+                        n if n == NP => pv_block::<V, MR, NP>(
+                            args.0, args.1, args.2, args.3, args.4, args.5, args.6, args.7,
+                        ),
+                        3 => pv!(3),
+                        2 => pv!(2),
+                        _ => pv!(1),
+                    }
+                }
+                c0 += nv * l;
+            }
+        }
+    }
+    for i in 0..mq {
+        let inv = 1.0 / lsum[i];
+        let src = &o[i * d..(i + 1) * d];
+        // SAFETY: row q0+i, columns h*d..(h+1)*d of the output: inside the validated
+        // slice and written by this task only.
+        unsafe {
+            let dst = job.out.0.add((q0 + i) * job.out_rs + h * d);
+            for (c, &v) in src.iter().enumerate() {
+                *dst.add(c) = v * inv;
+            }
+        }
+    }
+    SCRATCH.with(|c| c.replace(buf));
+    PTRS.with(|c| c.replace(pbuf));
+}
+
+/// `S[i][v*L..] = scale * sum_c q_i[c] * kp[v][c][..]` for an `MR x (NS*L)` micro-tile.
+///
+/// # Safety
+/// `qrow[i]` address `d` readable floats, `kp` holds `NS` panels of `d*L` floats, `s` has
+/// `MR` rows of `NS*L` writable floats `ld` apart.
+// Index loops over the const-size accumulator arrays read like the math and unroll fully.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn score_block<V: F32x, const MR: usize, const NS: usize>(
+    qrow: &[*const f32],
+    kp: *const f32,
+    d: usize,
+    scale: f32,
+    s: *mut f32,
+    ld: usize,
+) {
+    let l = V::LANES;
+    // SAFETY: per the contract above; the instruction set is forwarded.
+    unsafe {
+        let mut acc = [[V::splat(0.0); NS]; MR];
+        let mut q = [std::ptr::null::<f32>(); MR];
+        q.copy_from_slice(&qrow[..MR]);
+        for c in 0..d {
+            let mut kv = [V::splat(0.0); NS];
+            for (v, k) in kv.iter_mut().enumerate() {
+                *k = V::load(kp.add(v * d * l + c * l));
+            }
+            for i in 0..MR {
+                let qb = V::splat(*q[i].add(c));
+                for v in 0..NS {
+                    acc[i][v] = qb.mul_add(kv[v], acc[i][v]);
+                }
+            }
+        }
+        let sc = V::splat(scale);
+        for (i, row) in acc.iter().enumerate() {
+            for (v, a) in row.iter().enumerate() {
+                a.mul(sc).store(s.add(i * ld + v * l));
+            }
+        }
+    }
+}
+
+/// `O[i][c0..c0+NP*L] = alpha_i * O[i][..] + sum_t P[i][t] * v_t[c0..]` for an `MR x (NP*L)`
+/// micro-tile (`first`: start from zero instead of `alpha * O`).
+///
+/// # Safety
+/// `p` has `MR` rows `ld` apart with `vrow.len()` readable floats; each `vrow[t]` addresses
+/// `c0 + NP*L` readable floats; `o` has `MR` rows `ldo` apart with `NP*L` floats each.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn pv_block<V: F32x, const MR: usize, const NP: usize>(
+    p: *const f32,
+    ld: usize,
+    vrow: &[*const f32],
+    c0: usize,
+    o: *mut f32,
+    ldo: usize,
+    alpha: &[f32],
+    first: bool,
+) {
+    let l = V::LANES;
+    // SAFETY: per the contract above; the instruction set is forwarded.
+    unsafe {
+        let mut acc = [[V::splat(0.0); NP]; MR];
+        if !first {
+            for i in 0..MR {
+                let a = V::splat(alpha[i]);
+                for v in 0..NP {
+                    acc[i][v] = V::load(o.add(i * ldo + v * l)).mul(a);
+                }
+            }
+        }
+        for (t, &vr) in vrow.iter().enumerate() {
+            let vr = vr.add(c0);
+            let mut vv = [V::splat(0.0); NP];
+            for (v, x) in vv.iter_mut().enumerate() {
+                *x = V::load(vr.add(v * l));
+            }
+            for i in 0..MR {
+                let pb = V::splat(*p.add(i * ld + t));
+                for v in 0..NP {
+                    acc[i][v] = pb.mul_add(vv[v], acc[i][v]);
+                }
+            }
+        }
+        for (i, row) in acc.iter().enumerate() {
+            for (v, a) in row.iter().enumerate() {
+                a.store(o.add(i * ldo + v * l));
+            }
+        }
+    }
+}
+
 /// Online-softmax update of a score tile: per row, the new running max `m`, `P = exp(S - m)`
 /// in place, the running sum `l` and the accumulator factor `alpha = exp(m_old - m_new)`.
 #[inline(always)]
@@ -479,6 +809,17 @@ unsafe fn softmax_tile_v<V: F32x>(
     }
 }
 
+/// Multiplication by a constant vector.
+struct ScaleBy<V>(V);
+
+impl<V: F32x> crate::simd::Map<V> for ScaleBy<V> {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V) -> V {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { v.mul(self.0) }
+    }
+}
+
 /// `o[i, :] *= alpha[i]` for the `d`-wide rows of the accumulator.
 #[inline(always)]
 unsafe fn rescale_rows_v<V: F32x>(o: &mut [f32], d: usize, alpha: &[f32]) {
@@ -487,10 +828,7 @@ unsafe fn rescale_rows_v<V: F32x>(o: &mut [f32], d: usize, alpha: &[f32]) {
             continue;
         }
         // SAFETY: forwarded instruction-set guarantee; map stays inside the row.
-        unsafe {
-            let av = V::splat(a);
-            crate::simd::map_inplace::<V>(row, |v| v.mul(av));
-        }
+        unsafe { crate::simd::map_inplace::<V, _>(row, &ScaleBy(V::splat(a))) }
     }
 }
 
@@ -600,6 +938,9 @@ mod tests {
                 .collect()
         }
         fn run(&self, isa: Isa, tiling: Tiling, out_rs: usize) -> Vec<f32> {
+            self.run_path(isa, tiling, out_rs, Path::Auto)
+        }
+        fn run_path(&self, isa: Isa, tiling: Tiling, out_rs: usize, path: Path) -> Vec<f32> {
             let blocks = self.blocks();
             let mut out = vec![f32::NAN; self.q_len.max(1) * out_rs];
             let mut jobs = [AttentionJob {
@@ -611,7 +952,8 @@ mod tests {
                 out_row_stride: out_rs,
             }];
             let scale = 1.0 / (self.d as f32).sqrt();
-            attention_batched_with(isa, tiling, &mut jobs, self.heads, self.d, scale).unwrap();
+            attention_batched_with(isa, tiling, &mut jobs, self.heads, self.d, scale, path)
+                .unwrap();
             out
         }
         fn check(&self, got: &[f32], out_rs: usize, what: &str) {
@@ -664,18 +1006,19 @@ mod tests {
             (40, vec![240, 32, 240], 2, 128),
             (33, vec![64], 3, 40),
             (7, vec![0, 13, 0, 2], 1, 12),
+            (9, vec![3, 17, 1], 2, 16),
+            (20, vec![100, 1, 50], 1, 48),
         ];
         for isa in Isa::supported() {
             for (q_len, lens, heads, d) in &cases {
                 let case = Case::new(&mut rng, *q_len, lens, *heads, *d, 3);
                 for tiling in tilings {
-                    let out_rs = heads * d + 2;
-                    let got = case.run(isa, tiling, out_rs);
-                    case.check(
-                        &got,
-                        out_rs,
-                        &format!("{isa:?} {tiling:?} q{q_len} {lens:?}"),
-                    );
+                    for path in [Path::Auto, Path::Gemm] {
+                        let out_rs = heads * d + 2;
+                        let got = case.run_path(isa, tiling, out_rs, path);
+                        let what = format!("{isa:?} {path:?} {tiling:?} q{q_len} {lens:?} d{d}");
+                        case.check(&got, out_rs, &what);
+                    }
                 }
             }
         }
@@ -689,16 +1032,16 @@ mod tests {
         for x in case.q.iter_mut() {
             *x *= 12.0;
         }
-        for isa in Isa::supported() {
-            let got = case.run(
-                isa,
-                Tiling {
-                    q_tile: 4,
-                    k_tile: 16,
-                },
-                32,
-            );
-            case.check(&got, 32, &format!("{isa:?} large"));
+        for (isa, path) in Isa::supported()
+            .into_iter()
+            .flat_map(|i| [(i, Path::Auto), (i, Path::Gemm)])
+        {
+            let tiling = Tiling {
+                q_tile: 4,
+                k_tile: 16,
+            };
+            let got = case.run_path(isa, tiling, 32, path);
+            case.check(&got, 32, &format!("{isa:?} {path:?} large"));
         }
     }
 

@@ -15,13 +15,15 @@ use crate::par::SharedMut;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-/// Multiply-adds per output tile the tiler aims for (about 10-20 microseconds of one core):
-/// big enough to amortise `gemm`'s packing and dispatch, small enough for 2-8 cores to balance.
-pub const TILE_TARGET_MACS: usize = 1 << 21;
-/// Largest output-tile width in columns.
-pub const TILE_MAX_COLS: usize = 256;
-/// Row tiles are multiples of this (a multiple of gemm's register block heights).
-pub const TILE_ROW_QUANTUM: usize = 16;
+/// Largest output-tile height: tiles keep all rows up to this many (measured: `gemm` runs at
+/// near its single-core peak on 480-row tiles, and loses 30-60% on 16-64-row tiles, where
+/// its 48-wide register blocks and per-call packing dominate).
+pub const TILE_MAX_ROWS: usize = 512;
+/// Target output-tile width in columns (tiles are balanced to `ceil(n / ceil(n / 128))`):
+/// 2 tiles for width 256, 8 for 1024, enough to keep 2-8 cores busy.
+pub const TILE_COLS: usize = 128;
+/// Tile sides are rounded up to multiples of this.
+pub const TILE_QUANTUM: usize = 16;
 /// Products with fewer multiply-adds than this run as one tile on the calling thread.
 pub const SERIAL_BELOW_MACS: usize = 1 << 19;
 
@@ -39,15 +41,16 @@ unsafe impl Send for Operand {}
 unsafe impl Sync for Operand {}
 
 /// Output tile size `(rows, cols)` for an `m x n` result with inner dimension `k`. Depends only
-/// on the shape.
+/// on the shape, never on the thread count.
 pub fn tile_shape(m: usize, n: usize, k: usize) -> (usize, usize) {
     if m.saturating_mul(n).saturating_mul(k) < SERIAL_BELOW_MACS {
         return (m.max(1), n.max(1));
     }
-    let cols = n.clamp(1, TILE_MAX_COLS);
-    let rows = (TILE_TARGET_MACS / (cols * k.max(1))).max(1);
-    let rows = rows.div_ceil(TILE_ROW_QUANTUM) * TILE_ROW_QUANTUM;
-    (rows.min(m).max(1), cols)
+    let balanced = |len: usize, target: usize| {
+        let tiles = len.div_ceil(target).max(1);
+        (len.div_ceil(tiles).div_ceil(TILE_QUANTUM) * TILE_QUANTUM).clamp(1, len.max(1))
+    };
+    (balanced(m, TILE_MAX_ROWS), balanced(n, TILE_COLS))
 }
 
 /// `out = a * b (+ bias per column)` on a fixed tile grid. `out` is `m x n` row-major.

@@ -126,14 +126,16 @@ pub(crate) unsafe fn load_at<V: F32x>(s: &[f32], j: usize, cnt: usize) -> V {
     }
 }
 
-/// `out[j] = f(x[j..], j, cnt)` vector by vector; the closure loads its other operands with
-/// [`load_at`]`(.., j, cnt)`.
+/// A row operation `out[j..j+cnt] = op(x[j..j+cnt], j, cnt)`; implementations load their
+/// other operands with [`load_at`]`(.., j, cnt)`. A trait, not a closure, so the intrinsics
+/// inline (closures do not get the caller's target features).
+pub(crate) trait RowMap<V: F32x> {
+    unsafe fn apply(&self, v: V, j: usize, cnt: usize) -> V;
+}
+
+/// Runs `op` over a row vector by vector (a partial vector for the tail).
 #[inline(always)]
-pub(crate) unsafe fn map_row<V: F32x>(
-    x: &[f32],
-    out: &mut [f32],
-    f: impl Fn(V, usize, usize) -> V,
-) {
+pub(crate) unsafe fn map_row<V: F32x, M: RowMap<V>>(x: &[f32], out: &mut [f32], op: &M) {
     let n = x.len();
     debug_assert_eq!(out.len(), n);
     let l = V::LANES;
@@ -141,14 +143,96 @@ pub(crate) unsafe fn map_row<V: F32x>(
     // SAFETY: every access is inside x and out, which have the same length.
     unsafe {
         while j + l <= n {
-            f(V::load(x.as_ptr().add(j)), j, l).store(out.as_mut_ptr().add(j));
+            op.apply(V::load(x.as_ptr().add(j)), j, l)
+                .store(out.as_mut_ptr().add(j));
             j += l;
         }
         if j < n {
             let cnt = n - j;
-            f(V::load_partial(x.as_ptr().add(j), cnt, 0.0), j, cnt)
+            op.apply(V::load_partial(x.as_ptr().add(j), cnt, 0.0), j, cnt)
                 .store_partial(out.as_mut_ptr().add(j), cnt);
         }
+    }
+}
+
+/// `((x - m0) - c) * rstd`, the normalised value.
+#[derive(Clone, Copy)]
+struct Normalise<V> {
+    m0: V,
+    c: V,
+    rstd: V,
+}
+
+impl<V: F32x> Normalise<V> {
+    #[inline(always)]
+    unsafe fn new(stats: (f32, f32, f32)) -> Self {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe {
+            Normalise {
+                m0: V::splat(stats.0),
+                c: V::splat(stats.1),
+                rstd: V::splat(stats.2),
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn apply(&self, v: V) -> V {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { v.sub(self.m0).sub(self.c).mul(self.rstd) }
+    }
+}
+
+/// `norm(x) * (1 + scale) + shift`.
+struct Modulate<'a, V> {
+    norm: Normalise<V>,
+    shift: &'a [f32],
+    scale: &'a [f32],
+}
+
+impl<V: F32x> RowMap<V> for Modulate<'_, V> {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V, j: usize, cnt: usize) -> V {
+        // SAFETY: j + cnt <= width for both tables; instruction set forwarded.
+        unsafe {
+            let onep = V::splat(1.0).add(load_at::<V>(self.scale, j, cnt));
+            self.norm
+                .apply(v)
+                .mul_add(onep, load_at::<V>(self.shift, j, cnt))
+        }
+    }
+}
+
+/// `norm(x) * weight + bias`.
+struct Affine<'a, V> {
+    norm: Normalise<V>,
+    weight: &'a [f32],
+    bias: &'a [f32],
+}
+
+impl<V: F32x> RowMap<V> for Affine<'_, V> {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V, j: usize, cnt: usize) -> V {
+        // SAFETY: j + cnt <= width for weight and bias; instruction set forwarded.
+        unsafe {
+            self.norm.apply(v).mul_add(
+                load_at::<V>(self.weight, j, cnt),
+                load_at::<V>(self.bias, j, cnt),
+            )
+        }
+    }
+}
+
+/// `(x * inv_rms) * weight`.
+struct Rms<'a, V> {
+    inv: V,
+    weight: &'a [f32],
+}
+
+impl<V: F32x> RowMap<V> for Rms<'_, V> {
+    #[inline(always)]
+    unsafe fn apply(&self, v: V, j: usize, cnt: usize) -> V {
+        // SAFETY: j + cnt <= width for weight; instruction set forwarded.
+        unsafe { v.mul(self.inv).mul(load_at::<V>(self.weight, j, cnt)) }
     }
 }
 
@@ -188,13 +272,12 @@ unsafe fn ln_modulate_rows<V: F32x>(
         let sc = &scale[g * width..(g + 1) * width];
         // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
         unsafe {
-            let (m0, c, rstd) = ln_stats::<V>(xr, eps);
-            let (m0, c, rstd, one) = (V::splat(m0), V::splat(c), V::splat(rstd), V::splat(1.0));
-            map_row::<V>(xr, o, |v, j, cnt| {
-                let y = v.sub(m0).sub(c).mul(rstd);
-                let onep = one.add(load_at::<V>(sc, j, cnt));
-                y.mul_add(onep, load_at::<V>(sh, j, cnt))
-            });
+            let op = Modulate {
+                norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
+                shift: sh,
+                scale: sc,
+            };
+            map_row::<V, _>(xr, o, &op);
         }
     }
 }
@@ -215,12 +298,12 @@ unsafe fn ln_affine_rows<V: F32x>(
         let xr = &x[r * width..(r + 1) * width];
         // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
         unsafe {
-            let (m0, c, rstd) = ln_stats::<V>(xr, eps);
-            let (m0, c, rstd) = (V::splat(m0), V::splat(c), V::splat(rstd));
-            map_row::<V>(xr, o, |v, j, cnt| {
-                let y = v.sub(m0).sub(c).mul(rstd);
-                y.mul_add(load_at::<V>(weight, j, cnt), load_at::<V>(bias, j, cnt))
-            });
+            let op = Affine {
+                norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
+                weight,
+                bias,
+            };
+            map_row::<V, _>(xr, o, &op);
         }
     }
 }
@@ -240,10 +323,11 @@ unsafe fn rms_rows<V: F32x>(
         // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
         unsafe {
             let ms = row_sum_sq::<V>(xr) / width as f64;
-            let inv = V::splat((1.0 / (ms + f64::from(eps)).sqrt()) as f32);
-            map_row::<V>(xr, o, |v, j, cnt| {
-                v.mul(inv).mul(load_at::<V>(weight, j, cnt))
-            });
+            let op = Rms {
+                inv: V::splat((1.0 / (ms + f64::from(eps)).sqrt()) as f32),
+                weight,
+            };
+            map_row::<V, _>(xr, o, &op);
         }
     }
 }

@@ -45,6 +45,11 @@ pub(crate) trait F32x: Copy {
     /// `self * 2^n` for integer-valued `n` in `[-150, 129]` (overflow gives inf, underflow 0).
     unsafe fn scale_pow2(self, n: Self) -> Self;
 
+    /// Transposes the `LANES x LANES` block whose row `r` starts at `rows[r] + offset` (LANES
+    /// readable elements each) and stores its columns contiguously:
+    /// `dst[x * LANES + r] = rows[r][offset + x]`.
+    unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32);
+
     /// Sum of the lanes in lane order, in f64.
     #[inline(always)]
     unsafe fn hsum_f64(self) -> f64 {
@@ -146,6 +151,11 @@ impl F32x for Scalar {
         Scalar(self.0.round_ties_even())
     }
     #[inline(always)]
+    unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32) {
+        // SAFETY: one readable element at rows[0] + offset, one writable at dst (contract).
+        unsafe { *dst = *rows[0].add(offset) }
+    }
+    #[inline(always)]
     unsafe fn scale_pow2(self, n: Self) -> Self {
         // `as` saturates and maps NaN to 0; a NaN `n` only comes with a NaN `self`.
         let n = n.0 as i32;
@@ -166,49 +176,31 @@ pub(crate) const F32_EXP_BIAS: i32 = 127;
 /// IEEE-754 single precision stored mantissa bits.
 pub(crate) const F32_MANTISSA_BITS: u32 = 23;
 
-/// Generates a safe entry point `$name(isa, args..)` for the generic kernel `$generic::<V>`:
+/// Generates an entry point `$name(isa, args..)` for the generic kernel `$generic::<V>`:
 /// AVX-512 and AVX2 variants are compiled with their `#[target_feature]`s; an unsupported `isa`
-/// falls back to the best supported one below it, so the entry point is safe for any `isa`.
+/// falls back to the best supported one below it, so the entry point is safe for any `isa`
+/// (the `unsafe fn` form is for kernels that take raw pointers; its caller upholds their
+/// contract). `=> generic, scalar f` calls the separate function `f` on the scalar path (for
+/// kernels needing [`PairOps`]).
 macro_rules! simd_entry {
     ($(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $(-> $ret:ty)? => $generic:ident) => {
-        $(#[$meta])*
-        #[allow(clippy::too_many_arguments)]
-        $vis fn $name(isa: $crate::Isa, $($arg: $ty),*) $(-> $ret)? {
-            let isa = $crate::simd::usable(isa);
-            match isa {
-                #[cfg(target_arch = "x86_64")]
-                $crate::Isa::Avx512 => {
-                    #[target_feature(enable = "avx512f,avx2,fma")]
-                    #[allow(clippy::too_many_arguments)]
-                    unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
-                        // SAFETY: forwarded from the caller (features checked by `usable`).
-                        unsafe { $generic::<$crate::simd::x86::F32x16>($($arg),*) }
-                    }
-                    // SAFETY: `usable` returned Avx512 only after detecting avx512f, avx2, fma.
-                    unsafe { avx512($($arg),*) }
-                }
-                #[cfg(target_arch = "x86_64")]
-                $crate::Isa::Avx2 => {
-                    #[target_feature(enable = "avx2,fma")]
-                    #[allow(clippy::too_many_arguments)]
-                    unsafe fn avx2($($arg: $ty),*) $(-> $ret)? {
-                        // SAFETY: forwarded from the caller (features checked by `usable`).
-                        unsafe { $generic::<$crate::simd::x86::F32x8>($($arg),*) }
-                    }
-                    // SAFETY: `usable` returned Avx2 only after detecting avx2 and fma.
-                    unsafe { avx2($($arg),*) }
-                }
-                // SAFETY: the scalar "vector" needs no CPU feature.
-                _ => unsafe { $generic::<$crate::simd::Scalar>($($arg),*) },
-            }
-        }
+        $crate::simd::simd_entry!(@emit [] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
+            // SAFETY: the scalar "vector" needs no CPU feature; other contracts are the caller's.
+            scalar_body unsafe { $generic::<$crate::simd::Scalar>($($arg),*) });
     };
-    // Variant for kernels whose vector code needs `PairOps` (2+ lanes): the scalar path calls
-    // the separate safe function `$scalar`.
+    ($(#[$meta:meta])* $vis:vis unsafe fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $(-> $ret:ty)? => $generic:ident) => {
+        $crate::simd::simd_entry!(@emit [unsafe] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
+            // SAFETY: the scalar "vector" needs no CPU feature; other contracts are the caller's.
+            scalar_body unsafe { $generic::<$crate::simd::Scalar>($($arg),*) });
+    };
     ($(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $(-> $ret:ty)? => $generic:ident, scalar $scalar:ident) => {
+        $crate::simd::simd_entry!(@emit [] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
+            scalar_body $scalar($($arg),*));
+    };
+    (@emit [$($q:tt)*] $(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* ) $(-> $ret:ty)? => $generic:ident, scalar_body $scalar_body:expr) => {
         $(#[$meta])*
         #[allow(clippy::too_many_arguments)]
-        $vis fn $name(isa: $crate::Isa, $($arg: $ty),*) $(-> $ret)? {
+        $vis $($q)* fn $name(isa: $crate::Isa, $($arg: $ty),*) $(-> $ret)? {
             let isa = $crate::simd::usable(isa);
             match isa {
                 #[cfg(target_arch = "x86_64")]
@@ -219,7 +211,8 @@ macro_rules! simd_entry {
                         // SAFETY: forwarded from the caller (features checked by `usable`).
                         unsafe { $generic::<$crate::simd::x86::F32x16>($($arg),*) }
                     }
-                    // SAFETY: `usable` returned Avx512 only after detecting avx512f, avx2, fma.
+                    // SAFETY: `usable` returned Avx512 only after detecting avx512f, avx2, fma;
+                    // other contracts are forwarded from the caller.
                     unsafe { avx512($($arg),*) }
                 }
                 #[cfg(target_arch = "x86_64")]
@@ -230,10 +223,11 @@ macro_rules! simd_entry {
                         // SAFETY: forwarded from the caller (features checked by `usable`).
                         unsafe { $generic::<$crate::simd::x86::F32x8>($($arg),*) }
                     }
-                    // SAFETY: `usable` returned Avx2 only after detecting avx2 and fma.
+                    // SAFETY: `usable` returned Avx2 only after detecting avx2 and fma; other
+                    // contracts are forwarded from the caller.
                     unsafe { avx2($($arg),*) }
                 }
-                _ => $scalar($($arg),*),
+                _ => $scalar_body,
             }
         }
     };
@@ -303,21 +297,68 @@ pub(crate) unsafe fn exp<V: F32x>(x: V) -> V {
     }
 }
 
-/// Applies `f` to every element of `x` in place, `V::LANES` at a time; the tail goes through
-/// the same `f` on a partial vector, so each result depends only on its input value.
+/// An elementwise vector operation. A trait (not a closure) so that `#[inline(always)]`
+/// reaches the intrinsics: closures are compiled without the caller's target features.
+pub(crate) trait Map<V: F32x> {
+    /// The operation on one vector.
+    unsafe fn apply(&self, v: V) -> V;
+}
+
+/// Applies `op` to every element of `x` in place, `V::LANES` at a time; the tail goes through
+/// the same `op` on a partial vector, so each result depends only on its input value.
 #[inline(always)]
-pub(crate) unsafe fn map_inplace<V: F32x>(x: &mut [f32], f: impl Fn(V) -> V) {
+pub(crate) unsafe fn map_inplace<V: F32x, M: Map<V>>(x: &mut [f32], op: &M) {
     let n = x.len();
     let p = x.as_mut_ptr();
     let mut i = 0;
     // SAFETY: every access is within x: full vectors while i + LANES <= n, then n - i < LANES.
     unsafe {
         while i + V::LANES <= n {
-            f(V::load(p.add(i))).store(p.add(i));
+            op.apply(V::load(p.add(i))).store(p.add(i));
             i += V::LANES;
         }
         if i < n {
-            f(V::load_partial(p.add(i), n - i, 0.0)).store_partial(p.add(i), n - i);
+            op.apply(V::load_partial(p.add(i), n - i, 0.0))
+                .store_partial(p.add(i), n - i);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Isa;
+
+    #[inline(always)]
+    unsafe fn transpose_one<V: F32x>(src: &[f32], dst: &mut [f32]) {
+        let l = V::LANES;
+        let rows: Vec<*const f32> = (0..l).map(|r| src[r * l..].as_ptr()).collect();
+        // SAFETY: src holds l*l floats (rows of l), dst l*l.
+        unsafe { V::transpose_block(&rows, 0, dst.as_mut_ptr()) }
+    }
+
+    simd_entry!(fn transpose_isa(src: &[f32], dst: &mut [f32]) => transpose_one);
+
+    #[test]
+    fn transpose_block_is_a_transpose() {
+        for (isa, l) in [(Isa::Scalar, 1), (Isa::Avx2, 8), (Isa::Avx512, 16)] {
+            if !isa.is_supported() {
+                continue;
+            }
+            let src: Vec<f32> = (0..l * l).map(|i| i as f32).collect();
+            let mut dst = vec![-1.0; l * l];
+            transpose_isa(isa, &src, &mut dst);
+            for r in 0..l {
+                for x in 0..l {
+                    assert_eq!(dst[x * l + r], src[r * l + x], "{isa:?} ({r},{x})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn usable_falls_back() {
+        assert_eq!(usable(Isa::Scalar), Isa::Scalar);
+        assert!(usable(Isa::Avx512).is_supported());
     }
 }

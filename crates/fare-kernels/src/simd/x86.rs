@@ -92,6 +92,47 @@ impl F32x for F32x16 {
         F32x16(unsafe { _mm512_scalef_ps(self.0, n.0) })
     }
     #[inline(always)]
+    unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32) {
+        // SAFETY: 16 rows of 16 readable elements (from offset) and 256 writable elements at dst (trait
+        // contract); the rest is register shuffling. Stage 1 interleaves row pairs, stage 2
+        // row quads (b[4k+j] holds, per 128-bit lane l, column 4l+j of rows 4k..4k+3), stage 3
+        // gathers those 128-bit pieces into whole columns.
+        unsafe {
+            // Plain loops, not closures: closures would not inherit the target features.
+            let mut r = [_mm512_setzero_ps(); 16];
+            for i in 0..16 {
+                r[i] = _mm512_loadu_ps(rows[i].add(offset));
+            }
+            let mut a = [_mm512_setzero_ps(); 16];
+            for k in 0..8 {
+                a[2 * k] = _mm512_unpacklo_ps(r[2 * k], r[2 * k + 1]);
+                a[2 * k + 1] = _mm512_unpackhi_ps(r[2 * k], r[2 * k + 1]);
+            }
+            let mut b = [_mm512_setzero_ps(); 16];
+            for k in 0..4 {
+                let (a0, a1) = (_mm512_castps_pd(a[4 * k]), _mm512_castps_pd(a[4 * k + 1]));
+                let (a2, a3) = (
+                    _mm512_castps_pd(a[4 * k + 2]),
+                    _mm512_castps_pd(a[4 * k + 3]),
+                );
+                b[4 * k] = _mm512_castpd_ps(_mm512_unpacklo_pd(a0, a2));
+                b[4 * k + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a0, a2));
+                b[4 * k + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(a1, a3));
+                b[4 * k + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(a1, a3));
+            }
+            for j in 0..4 {
+                let p = _mm512_shuffle_f32x4::<0x44>(b[j], b[4 + j]);
+                let q = _mm512_shuffle_f32x4::<0xEE>(b[j], b[4 + j]);
+                let p2 = _mm512_shuffle_f32x4::<0x44>(b[8 + j], b[12 + j]);
+                let q2 = _mm512_shuffle_f32x4::<0xEE>(b[8 + j], b[12 + j]);
+                _mm512_storeu_ps(dst.add(j * 16), _mm512_shuffle_f32x4::<0x88>(p, p2));
+                _mm512_storeu_ps(dst.add((4 + j) * 16), _mm512_shuffle_f32x4::<0xDD>(p, p2));
+                _mm512_storeu_ps(dst.add((8 + j) * 16), _mm512_shuffle_f32x4::<0x88>(q, q2));
+                _mm512_storeu_ps(dst.add((12 + j) * 16), _mm512_shuffle_f32x4::<0xDD>(q, q2));
+            }
+        }
+    }
+    #[inline(always)]
     unsafe fn hsum_f64(self) -> f64 {
         // SAFETY: see `add`. Widen both halves to f64 and add them in a fixed order.
         unsafe {
@@ -205,6 +246,11 @@ impl F32x for F32x8 {
         F32x8(unsafe { _mm256_max_ps(self.0, o.0) })
     }
     #[inline(always)]
+    unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32) {
+        // SAFETY: forwarded trait contract.
+        unsafe { F32x8::transpose8(rows, offset, dst) }
+    }
+    #[inline(always)]
     unsafe fn round(self) -> Self {
         // SAFETY: see `add`.
         F32x8(unsafe { _mm256_round_ps::<ROUND_NEAREST>(self.0) })
@@ -225,6 +271,50 @@ impl F32x for F32x8 {
                 _mm256_add_epi32(n2, bias),
             ));
             F32x8(_mm256_mul_ps(_mm256_mul_ps(self.0, f1), f2))
+        }
+    }
+}
+
+impl F32x8 {
+    /// The 8x8 transpose behind [`F32x::transpose_block`].
+    #[inline(always)]
+    unsafe fn transpose8(rows: &[*const f32], offset: usize, dst: *mut f32) {
+        // SAFETY: 8 rows of 8 readable elements (from offset) and 64 writable elements at dst (trait
+        // contract); stage 1 interleaves row pairs, stage 2 row quads (b[4k+j] holds, per
+        // 128-bit lane l, column 4l+j of rows 4k..4k+3), stage 3 joins the two halves.
+        unsafe {
+            // Plain loops, not closures: closures would not inherit the target features.
+            let mut r = [_mm256_setzero_ps(); 8];
+            for i in 0..8 {
+                r[i] = _mm256_loadu_ps(rows[i].add(offset));
+            }
+            let mut a = [_mm256_setzero_ps(); 8];
+            for k in 0..4 {
+                a[2 * k] = _mm256_unpacklo_ps(r[2 * k], r[2 * k + 1]);
+                a[2 * k + 1] = _mm256_unpackhi_ps(r[2 * k], r[2 * k + 1]);
+            }
+            let mut b = [_mm256_setzero_ps(); 8];
+            for k in 0..2 {
+                let (a0, a1) = (_mm256_castps_pd(a[4 * k]), _mm256_castps_pd(a[4 * k + 1]));
+                let (a2, a3) = (
+                    _mm256_castps_pd(a[4 * k + 2]),
+                    _mm256_castps_pd(a[4 * k + 3]),
+                );
+                b[4 * k] = _mm256_castpd_ps(_mm256_unpacklo_pd(a0, a2));
+                b[4 * k + 1] = _mm256_castpd_ps(_mm256_unpackhi_pd(a0, a2));
+                b[4 * k + 2] = _mm256_castpd_ps(_mm256_unpacklo_pd(a1, a3));
+                b[4 * k + 3] = _mm256_castpd_ps(_mm256_unpackhi_pd(a1, a3));
+            }
+            for j in 0..4 {
+                _mm256_storeu_ps(
+                    dst.add(j * 8),
+                    _mm256_permute2f128_ps::<0x20>(b[j], b[4 + j]),
+                );
+                _mm256_storeu_ps(
+                    dst.add((4 + j) * 8),
+                    _mm256_permute2f128_ps::<0x31>(b[j], b[4 + j]),
+                );
+            }
         }
     }
 }
