@@ -1,5 +1,6 @@
 //! Exact softmax attention of queries over a list of key/value blocks (a segmented KV cache),
-//! flash-style: an online softmax over key tiles, `gemm` for both tile products.
+//! flash-style: an online softmax over key tiles, register-blocked SIMD micro-kernels (or
+//! `gemm`) for the two tile products.
 //!
 //! For each batch row, head `h` and query `i`:
 //! `out[i, h] = sum_j softmax_j(scale * q[i, h] . k[j, h]) v[j, h]` over the concatenation of
@@ -10,12 +11,16 @@
 //! Work split: tasks are (batch row, head, query tile of [`Tiling::q_tile`] rows); each task
 //! walks all keys in tiles of about [`Tiling::k_tile`] keys (balanced: the tile count is fixed
 //! by the total key count, then keys are spread evenly). A key tile may span several blocks;
-//! a block may span several tiles. Per tile: `S = scale * Q K^T` (one `gemm` per block piece,
-//! into a thread-local scratch), running max / sum per query row, `P = exp(S - max)`, the
-//! accumulator rescaled, then `O += P V` (one `gemm` per piece). Tasks never split a reduction
-//! and the tiling depends only on the shapes, so results are bitwise identical for any rayon
-//! thread count, and for a given query identical whether it is computed alone in a job or in
-//! a batch ([`attention_batched`]) with the same `q_len`.
+//! a block may span several tiles. Per tile, when `head_dim` is a multiple of the vector width
+//! (always for d = 128): gather the tile's key/value row pointers, pack `K^T` into panels of
+//! one vector of keys per depth (in-register transposes), `S = scale * Q K^T` by
+//! register-blocked micro-tiles (8 queries x 48 keys on AVX-512) that read the queries in place,
+//! the online softmax (running max and sum per query row, `P = exp(S - max)`), then
+//! `O = alpha O + P V` by micro-tiles (8 queries x 48 columns) that read the values in place.
+//! Other head dims use `gemm` for both products instead. Tasks never split a reduction and the
+//! tiling depends only on the shapes, so results are bitwise identical for any rayon thread
+//! count, and for a given query identical whether it is computed alone in a job or in a batch
+//! ([`attention_batched`]) with the same `q_len`.
 //!
 //! Accuracy: f32 throughout (scores from `gemm`, exp ~2 ulp, f64 row sums); tested against an
 //! f64 reference at `|err| <= 1e-5 * max|v|` for random data with scores of order 1-10.
@@ -1046,15 +1051,29 @@ mod tests {
     }
 
     #[test]
-    fn tiling_does_not_change_much_and_thread_count_changes_nothing() {
+    fn bitwise_identical_for_1_2_3_threads() {
         let mut rng = Rng::new(53);
         let case = Case::new(&mut rng, 240, &[240, 32, 240, 32, 240, 32, 240], 2, 128, 0);
-        let run = || bits(&case.run(Isa::active(), Tiling::default(), 256));
-        let one = in_pool(1, run);
-        assert_eq!(one, in_pool(2, run));
-        assert_eq!(one, in_pool(3, run));
-        // The same call twice gives the same bits.
-        assert_eq!(one, in_pool(2, run));
+        let small = Tiling {
+            q_tile: 48,
+            k_tile: 200,
+        };
+        for (tiling, path) in [
+            (Tiling::default(), Path::Auto),
+            (small, Path::Auto),
+            (small, Path::Gemm),
+        ] {
+            let run = || bits(&case.run_path(Isa::active(), tiling, 256, path));
+            let one = in_pool(1, run);
+            assert_eq!(one, in_pool(2, run), "{tiling:?} {path:?}");
+            assert_eq!(one, in_pool(3, run), "{tiling:?} {path:?}");
+            // The same call again gives the same bits.
+            assert_eq!(one, in_pool(2, run), "{tiling:?} {path:?}");
+        }
+        // Different tilings agree to rounding.
+        let a = case.run(Isa::active(), Tiling::default(), 256);
+        let b = case.run(Isa::active(), small, 256);
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-5));
     }
 
     #[test]

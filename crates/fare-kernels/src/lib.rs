@@ -8,8 +8,9 @@
 //!   `rms_norm`.
 //! - [`residual`] - `gated_residual_add`.
 //! - [`rope`] - `rope_interleaved_inplace`.
-//! - [`matmul`] - `linear` (PyTorch weight layout, bias folded in), `matmul`.
-//! - [`attention`] - `attention`, `attention_batched` over a list of [`KvBlock`]s.
+//! - [`matmul`](mod@matmul) - `linear` (PyTorch weight layout, bias folded in), `matmul`.
+//! - [`attention`](mod@attention) - `attention`, `attention_batched` over a list of [`KvBlock`]s
+//!   (flash-style, own register-blocked micro-kernels; `gemm` for unusual head dims).
 //! - [`isa`] - run-time instruction-set choice ([`Isa`]); `error`: [`KernelError`].
 //! - internal: `simd` (one vector trait for AVX-512, AVX2+FMA and scalar), `par` (fixed
 //!   work splitting).
@@ -25,12 +26,15 @@
 //!   is fixed per process; set `FARE_KERNELS_ISA` to force one).
 //! - **Accuracy** (each tested against an f64 reference on every supported instruction set):
 //!   exp/silu relative `<= 1e-6`; gelu `<= 1e-6 |ref| + 1e-7 |x|` (relative `<= 1e-6` for
-//!   `x >= -2`); norms `<= 1e-6 (|ref| + 1)`; RoPE `<= 2.5e-7` of the pair norm; gated
+//!   `x >= -2`); norms `<= 1e-6 (M + 1)` with `M` the magnitude of the output's terms; RoPE `<= 2.5e-7` of the pair norm; gated
 //!   residual one rounding; linear/matmul `<= 1e-5` of `sum |a||b|`; attention
 //!   `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
 //!   one); small inputs stay on the calling thread. `gemm` is always called single-threaded
 //!   inside our own tiles.
+//! - **Speed**: `gemm` is built with its `x86-v4` feature (AVX-512 micro-kernels, chosen at
+//!   run time). `cargo run --release -p fare-kernels --example bench` measures every kernel on
+//!   the small preset's shapes; `bench/torch_bench.py` gives PyTorch's numbers for the same.
 
 pub mod activation;
 pub mod attention;

@@ -5,8 +5,10 @@
 //!
 //! Accuracy: the row mean is computed in two steps (a first f32 mean `m0`, then the mean `c`
 //! of `x - m0`), so a large common offset costs no precision; lane sums are combined in f64.
-//! Against an f64 reference the error is `<= 1e-6 * (|ref| + 1)` for rows with
-//! `|mean| / std <= 100` (tested; PyTorch's own f32 kernel is no more accurate).
+//! Against an f64 reference the error is `<= 1e-6 * (M + 1)`, where `M` is the magnitude of
+//! the final terms (`|y * (1 + scale)| + |shift|`, `|y * w| + |b|`, `|y|` for RMSNorm; the
+//! output itself may cancel to near 0), for rows with `|mean| / std` up to 50 (tested; PyTorch's
+//! own f32 kernel is no more accurate).
 //!
 //! Determinism: a row's result depends only on that row (and its tables); rows are grouped into
 //! parallel tasks of fixed size, so any thread count gives identical bits.
