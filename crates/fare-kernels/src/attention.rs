@@ -521,7 +521,7 @@ unsafe fn task_tiled_p<V: F32x, const MR: usize, const NS: usize, const NP: usiz
     let l = V::LANES;
     let tiles = &job.tiles;
     let mq_pad = mq.div_ceil(MR) * MR;
-    let max_groups = tiles.max_width.div_ceil(l).div_ceil(NS) * NS;
+    let max_groups = tiles.max_width.div_ceil(l);
     let ld = max_groups * l;
     let (kp_len, s_len, o_len) = (max_groups * l * d, mq_pad * ld, mq_pad * d);
     let need = d + kp_len + s_len + o_len + 3 * mq_pad;
@@ -573,7 +573,7 @@ unsafe fn task_tiled_p<V: F32x, const MR: usize, const NS: usize, const NP: usiz
                 n += 1;
             }
         }
-        let groups = width.div_ceil(l).div_ceil(NS) * NS;
+        let groups = width.div_ceil(l);
         for p in &mut krow[width..groups * l] {
             *p = zp;
         }
@@ -590,8 +590,9 @@ unsafe fn task_tiled_p<V: F32x, const MR: usize, const NS: usize, const NP: usiz
             // Key panels outer, query rows inner: the NS panels (NS*L*d floats) stay in L1
             // while the query rows stream past.
             for g0 in (0..groups).step_by(NS) {
+                let ns = NS.min(groups - g0);
                 for i0 in (0..mq_pad).step_by(MR) {
-                    score_block::<V, MR, NS>(
+                    let args = (
                         &qrow[i0..i0 + MR],
                         kp.as_ptr().add(g0 * d * l),
                         d,
@@ -599,6 +600,20 @@ unsafe fn task_tiled_p<V: F32x, const MR: usize, const NS: usize, const NP: usiz
                         s.as_mut_ptr().add(i0 * ld + g0 * l),
                         ld,
                     );
+                    macro_rules! score {
+                        ($n:literal) => {
+                            score_block::<V, MR, $n>(args.0, args.1, args.2, args.3, args.4, args.5)
+                        };
+                    }
+                    // Fringe widths below NS (NS <= 4 for every instruction set).
+                    match ns {
+                        n if n == NS => {
+                            score_block::<V, MR, NS>(args.0, args.1, args.2, args.3, args.4, args.5)
+                        }
+                        3 => score!(3),
+                        2 => score!(2),
+                        _ => score!(1),
+                    }
                 }
             }
             softmax_tile_v::<V>(
