@@ -1,3 +1,12 @@
-//! Observation codec (Wan2.2 VAE, streaming) and text encoder (umT5 / precomputed) in candle (issue 3).
+//! Observation codec (Wan2.2 VAE, streaming) and text encoder (umT5 / precomputed) in candle.
 //!
-//! Not implemented yet: this crate is a placeholder in the workspace skeleton.
+//! # Layout
+//! - [`error`]: the crate's typed error.
+//! - [`weights`]: named-tensor sources (safetensors files or in-memory presets).
+//! - [`vae`]: the Wan2.2 VAE: config, layers, streaming encoder and decoder.
+mod config_util;
+pub mod error;
+pub mod vae;
+pub mod weights;
+
+pub use error::{EncoderError, Result};
