@@ -34,13 +34,6 @@ impl<'a> Fields<'a> {
         }
     }
 
-    pub fn usize_req(&self, field: &str) -> Result<usize> {
-        match self.present(field) {
-            None => Err(self.err(field, "missing")),
-            Some(v) => self.as_usize(field, v),
-        }
-    }
-
     pub fn opt_usize(&self, field: &str) -> Result<Option<usize>> {
         self.present(field)
             .map(|v| self.as_usize(field, v))

@@ -4,10 +4,14 @@
 //! - [`error`]: the crate's typed error.
 //! - [`weights`]: named-tensor sources (safetensors files or in-memory presets).
 //! - [`vae`]: the Wan2.2 VAE: config, layers, streaming encoder and decoder.
+//! - [`text`]: the [`TextEncoder`] trait: umT5 (+ tokenizer), precomputed embeddings, LRU cache.
+//! - [`presets`]: `tiny` / `small` random-weight checkpoints, in memory or written to disk.
 //! - [`observation`]: camera layouts, resizing, and the [`ObservationEncoder`] trait the server calls.
 mod config_util;
 pub mod error;
 pub mod observation;
+pub mod presets;
+pub mod text;
 pub mod vae;
 pub mod weights;
 
@@ -15,3 +19,5 @@ pub use error::{EncoderError, Result};
 pub use observation::{
     CameraLayout, CameraSpec, DecodeSeed, ObsStreamState, ObservationEncoder, VaeObservationEncoder,
 };
+pub use presets::Preset;
+pub use text::{CachedTextEncoder, PrecomputedTextEncoder, TextEncoder, Umt5TextEncoder};

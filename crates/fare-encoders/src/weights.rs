@@ -4,6 +4,10 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
@@ -16,6 +20,11 @@ pub const SHARD_INDEX_SUFFIX: &str = ".safetensors.index.json";
 enum Source {
     Files(MmapedSafetensors),
     Memory(HashMap<String, Tensor>),
+    /// Random tensors made on first request (presets); see [`TensorStore::generating`].
+    Generate {
+        seed: u64,
+        made: Mutex<HashMap<String, Tensor>>,
+    },
 }
 
 /// A read-only set of named tensors, all returned as f32 on `device`.
@@ -105,11 +114,35 @@ impl TensorStore {
         })
     }
 
-    /// Whether a tensor of that name exists.
+    /// A store that invents every tensor a model asks for, deterministically from `seed` and
+    /// the tensor's name (so the order of requests does not matter), with a scale chosen by its
+    /// role: norm gains near 1, small biases, weights of variance 1/fan_in. Building a model on
+    /// it and then calling [`TensorStore::generated`] yields a complete checkpoint.
+    pub fn generating(seed: u64, device: &Device) -> Self {
+        Self {
+            source: Source::Generate {
+                seed,
+                made: Mutex::new(HashMap::new()),
+            },
+            device: device.clone(),
+            origin: format!("<generated seed {seed}>"),
+        }
+    }
+
+    /// The tensors generated so far (empty for other sources).
+    pub fn generated(&self) -> HashMap<String, Tensor> {
+        match &self.source {
+            Source::Generate { made, .. } => made.lock().unwrap_or_else(|p| p.into_inner()).clone(),
+            _ => HashMap::new(),
+        }
+    }
+
+    /// Whether a tensor of that name exists (a generating store has every name).
     pub fn contains(&self, name: &str) -> bool {
         match &self.source {
             Source::Files(st) => st.get(name).is_ok(),
             Source::Memory(m) => m.contains_key(name),
+            Source::Generate { .. } => !name.ends_with(GENERATE_SKIP_SUFFIX),
         }
     }
 
@@ -138,6 +171,23 @@ impl TensorStore {
                     });
                 }
                 st.load(name, &self.device)?
+            }
+            Source::Generate { seed, made } => {
+                let mut made = made.lock().unwrap_or_else(|p| p.into_inner());
+                if let Some(t) = made.get(name) {
+                    if t.dims() != shape {
+                        return Err(EncoderError::TensorShape {
+                            name: name.to_string(),
+                            expected: shape.to_vec(),
+                            actual: t.dims().to_vec(),
+                        });
+                    }
+                    t.clone()
+                } else {
+                    let t = generate_tensor(*seed, name, shape, &self.device)?;
+                    made.insert(name.to_string(), t.clone());
+                    t
+                }
             }
             Source::Memory(m) => {
                 let t = m.get(name).ok_or_else(|| EncoderError::MissingTensor {
@@ -216,4 +266,50 @@ impl<'a> Scope<'a> {
     pub fn device(&self) -> &Device {
         self.store.device()
     }
+}
+
+/// Names a generating store reports as absent: umT5 checkpoints store the embedding once, as
+/// `shared.weight`, so `encoder.embed_tokens.weight` is not invented.
+const GENERATE_SKIP_SUFFIX: &str = "embed_tokens.weight";
+
+/// 64-bit FNV-1a, to derive a per-tensor seed from its name.
+fn fnv1a(s: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in s.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// Scale of the perturbation of norm gains around 1.
+const GEN_GAIN_SPREAD: f32 = 0.1;
+/// Scale of generated biases.
+const GEN_BIAS_SCALE: f32 = 0.02;
+/// Scale of generated relative-position biases.
+const GEN_REL_BIAS_SCALE: f32 = 0.5;
+
+fn generate_tensor(seed: u64, name: &str, shape: &[usize], device: &Device) -> Result<Tensor> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ fnv1a(name));
+    let n: usize = shape.iter().product();
+    let mut uni = |scale: f32, offset: f32| -> Vec<f32> {
+        (0..n)
+            .map(|_| offset + scale * rng.random_range(-1.0f32..1.0))
+            .collect()
+    };
+    let data = if name.ends_with("gamma") || name.ends_with("layer_norm.weight") {
+        uni(GEN_GAIN_SPREAD, 1.0)
+    } else if name.ends_with("bias") {
+        uni(GEN_BIAS_SCALE, 0.0)
+    } else if name.ends_with("relative_attention_bias.weight") {
+        uni(GEN_REL_BIAS_SCALE, 0.0)
+    } else if name == "shared.weight" {
+        // Embedding rows of unit variance, as T5's init.
+        uni(3f32.sqrt(), 0.0)
+    } else {
+        let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+        // Uniform with variance 1/fan_in.
+        uni((3.0 / fan_in as f32).sqrt(), 0.0)
+    };
+    Ok(Tensor::from_vec(data, shape, device)?)
 }
