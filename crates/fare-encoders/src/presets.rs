@@ -5,12 +5,13 @@
 //! | preset | VAE (enc/dec base, res blocks) | camera layout | umT5 (width, layers, heads x d_kv, ff) | text_len |
 //! |---|---|---|---|---|
 //! | `tiny` | 4 / 4, 1 | T-shape 64x64 (+2x 32x32), latent 6x4 | 32, 2, 4x8, 64 | 8 |
-//! | `small` | 8 / 8, 2 | RoboTwin 256x320 (+2x 128x160), latent 24x20 | 256, 2, 4x64, 512 | 64 |
+//! | `small` | 4 / 4, 2 | RoboTwin 256x320 (+2x 128x160), latent 24x20 | 256, 2, 4x64, 512 | 64 |
 //!
 //! Both keep z_dim 48, patch 2, dim_mult [1,2,4,4], temporal downsampling [false,true,true]
-//! (16x spatial, 4x temporal), so the model sees exactly the real latent geometry. Widths of
-//! `small` were chosen so encode + decode of a chunk stay well under a second on two cores
-//! (see the crate README for measurements). `tiny` text widths match fare-wam's tiny
+//! (16x spatial, 4x temporal), so the model sees exactly the real latent geometry. `small`
+//! uses the narrowest widths the architecture allows cheaply (4): at RoboTwin resolution
+//! the cost is dominated by the full-resolution levels, so wider levels cost seconds per
+//! chunk on two cores (see the crate README for measurements). `tiny` text widths match fare-wam's tiny
 //! transformer (text_dim 32, 8 tokens), `small`'s its small transformer (text_dim 256).
 
 use std::collections::HashMap;
@@ -60,7 +61,7 @@ impl Preset {
     pub fn vae_config(self) -> VaeConfig {
         let (base, dec, res) = match self {
             Self::Tiny => (4, 4, 1),
-            Self::Small => (8, 8, 2),
+            Self::Small => (4, 4, 2),
         };
         // Deterministic, non-trivial latent statistics so normalisation is exercised.
         let latents_mean = (0..PRESET_Z_DIM)

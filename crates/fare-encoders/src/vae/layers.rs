@@ -6,10 +6,47 @@
 //! Streaming: every causal temporal convolution owns one [`Slot`] of the stream state
 //! (the reference's `feat_cache[idx]`), assigned at construction in call order.
 
+use std::sync::atomic::{AtomicU8, Ordering};
+
 use candle_core::{DType, Tensor, D};
 
+use super::direct::DirectConv;
 use crate::error::Result;
 use crate::weights::Scope;
+
+/// Which kernel computes the VAE's spatial convolutions on the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvImpl {
+    /// The direct kernel of [`super::direct`] (default on CPU).
+    Direct,
+    /// candle's `conv2d`, one call per temporal tap, summed (always used on other devices).
+    Conv2dTaps,
+}
+
+static CONV_IMPL: AtomicU8 = AtomicU8::new(0);
+
+/// Selects the CPU convolution kernel process-wide (for benchmarks and cross-checks; both give
+/// the same results up to float rounding).
+pub fn set_conv_impl(imp: ConvImpl) {
+    CONV_IMPL.store(imp as u8, Ordering::Relaxed);
+}
+
+/// The CPU convolution kernel in use.
+pub fn conv_impl() -> ConvImpl {
+    if CONV_IMPL.load(Ordering::Relaxed) == ConvImpl::Conv2dTaps as u8 {
+        ConvImpl::Conv2dTaps
+    } else {
+        ConvImpl::Direct
+    }
+}
+
+fn use_direct(x: &Tensor, k: usize) -> bool {
+    k > 1 && x.device().is_cpu() && conv_impl() == ConvImpl::Direct
+}
+
+fn to_vec(x: &Tensor) -> Result<Vec<f32>> {
+    Ok(x.flatten_all()?.to_vec1::<f32>()?)
+}
 
 /// Frames of history the causal convolutions keep (the reference's `CACHE_T`).
 pub const CACHE_T: usize = 2;
@@ -82,6 +119,10 @@ pub struct CausalConv3d {
     spatial_pad: usize,
     stride_t: usize,
     out_channels: usize,
+    /// The weight `[O, I, kt, k, k]` and bias, flattened, for the direct CPU kernel.
+    flat_weight: Vec<f32>,
+    flat_bias: Vec<f32>,
+    geometry: DirectConv,
 }
 
 impl CausalConv3d {
@@ -100,13 +141,27 @@ impl CausalConv3d {
         let taps = (0..kt)
             .map(|k| Ok(weight.narrow(2, k, 1)?.squeeze(2)?.contiguous()?))
             .collect::<Result<Vec<_>>>()?;
+        let geometry = DirectConv {
+            ci: in_c,
+            co: out_c,
+            kt,
+            k: ks,
+            stride: 1,
+            pad_top: padding.1,
+            pad_left: padding.1,
+            pad_bottom: padding.1,
+            pad_right: padding.1,
+        };
         Ok(Self {
             taps,
+            flat_weight: to_vec(&weight)?,
+            flat_bias: to_vec(&bias)?,
             bias: bias.reshape((1, out_c, 1, 1))?,
             time_pad: 2 * padding.0,
             spatial_pad: padding.1,
             stride_t,
             out_channels: out_c,
+            geometry,
         })
     }
 
@@ -131,6 +186,33 @@ impl CausalConv3d {
             .into());
         }
         let t_out = (t_total - kt) / self.stride_t + 1;
+        if use_direct(&x, self.geometry.k) {
+            let (_, _, _, h, w) = x.dims5()?;
+            let windows: Vec<Vec<Option<usize>>> = (0..t_out)
+                .map(|j| {
+                    (0..kt)
+                        .map(|k| (j * self.stride_t + k).checked_sub(pad))
+                        .collect()
+                })
+                .collect();
+            let data = to_vec(&x)?;
+            let out = self.geometry.run(
+                &data,
+                b,
+                t_in,
+                h,
+                w,
+                &windows,
+                &self.flat_weight,
+                &self.flat_bias,
+            );
+            let (ho, wo) = self.geometry.out_size(h, w);
+            return Ok(Tensor::from_vec(
+                out,
+                (b, t_out, self.out_channels, ho, wo),
+                x.device(),
+            )?);
+        }
         let mut acc: Option<Tensor> = None;
         for (k, tap) in self.taps.iter().enumerate() {
             // Output j reads padded frame j*s + k, i.e. real frame j*s + k - pad.
@@ -174,13 +256,17 @@ impl CausalConv3d {
     }
 }
 
-/// A plain 2-D convolution with bias applied to every frame.
+/// A plain 2-D convolution with bias applied to every frame, with possibly asymmetric zero
+/// padding `(top, left, bottom, right)`.
 #[derive(Debug)]
 pub struct FrameConv2d {
     weight: Tensor,
     bias: Tensor,
-    padding: usize,
+    padding: (usize, usize, usize, usize),
     stride: usize,
+    flat_weight: Vec<f32>,
+    flat_bias: Vec<f32>,
+    geometry: DirectConv,
 }
 
 impl FrameConv2d {
@@ -190,12 +276,27 @@ impl FrameConv2d {
         in_c: usize,
         out_c: usize,
         k: usize,
-        padding: usize,
+        padding: (usize, usize, usize, usize),
         stride: usize,
     ) -> Result<Self> {
+        let weight = vb.get("weight", &[out_c, in_c, k, k])?;
+        let bias = vb.get("bias", &[out_c])?;
         Ok(Self {
-            weight: vb.get("weight", &[out_c, in_c, k, k])?,
-            bias: vb.get("bias", &[out_c])?.reshape((1, out_c, 1, 1))?,
+            flat_weight: to_vec(&weight)?,
+            flat_bias: to_vec(&bias)?,
+            geometry: DirectConv {
+                ci: in_c,
+                co: out_c,
+                kt: 1,
+                k,
+                stride,
+                pad_top: padding.0,
+                pad_left: padding.1,
+                pad_bottom: padding.2,
+                pad_right: padding.3,
+            },
+            weight,
+            bias: bias.reshape((1, out_c, 1, 1))?,
             padding,
             stride,
         })
@@ -203,7 +304,36 @@ impl FrameConv2d {
 
     /// Applies to images `[N, I, H, W]`.
     pub fn forward_images(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
+        let (n, _, h, w) = x.dims4()?;
+        if use_direct(x, self.geometry.k) {
+            let windows: Vec<Vec<Option<usize>>> = (0..n).map(|i| vec![Some(i)]).collect();
+            let out = self.geometry.run(
+                &to_vec(x)?,
+                1,
+                n,
+                h,
+                w,
+                &windows,
+                &self.flat_weight,
+                &self.flat_bias,
+            );
+            let (ho, wo) = self.geometry.out_size(h, w);
+            return Ok(Tensor::from_vec(
+                out,
+                (n, self.geometry.co, ho, wo),
+                x.device(),
+            )?);
+        }
+        let (t, l, b, r) = self.padding;
+        let (x, pad) = if t == l && l == b && b == r {
+            (x.clone(), t)
+        } else {
+            (
+                x.pad_with_zeros(2, t, b)?.pad_with_zeros(D::Minus1, l, r)?,
+                0,
+            )
+        };
+        Ok(x.conv2d(&self.weight, pad, self.stride, 1, 1)?
             .broadcast_add(&self.bias)?)
     }
 }
@@ -425,7 +555,7 @@ impl Downsample {
     /// `resample.1` (3x3 stride 2 after a right/bottom zero pad) and, in 3-D mode, `time_conv`
     /// (3x1x1, stride 2 in time, no padding).
     pub fn new(vb: &Scope, dim: usize, temporal: bool, slots: &mut SlotCounter) -> Result<Self> {
-        let conv = FrameConv2d::new(&vb.pp("resample.1"), dim, dim, 3, 0, 2)?;
+        let conv = FrameConv2d::new(&vb.pp("resample.1"), dim, dim, 3, (0, 0, 1, 1), 2)?;
         let time = if temporal {
             let tc = CausalConv3d::new(&vb.pp("time_conv"), dim, dim, (3, 1), (0, 0), 2)?;
             Some((tc, slots.next()))
@@ -483,7 +613,7 @@ impl Upsample {
         temporal: bool,
         slots: &mut SlotCounter,
     ) -> Result<Self> {
-        let conv = FrameConv2d::new(&vb.pp("resample.1"), dim, out_dim, 3, 1, 1)?;
+        let conv = FrameConv2d::new(&vb.pp("resample.1"), dim, out_dim, 3, (1, 1, 1, 1), 1)?;
         let time = if temporal {
             let tc = CausalConv3d::new(&vb.pp("time_conv"), dim, 2 * dim, (3, 1), (1, 0), 1)?;
             Some((tc, slots.next()))
