@@ -15,9 +15,24 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// CPU time of the whole process (all threads) in ms, from /proc/self/stat (Linux; 0 elsewhere).
+/// Less sensitive than wall time to other processes competing for the two cores.
+fn cpu_ms() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f.get(11).and_then(|u| u.parse().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|s| s.parse().ok()).unwrap_or(0.0);
+    ticks * 10.0 // USER_HZ = 100
+}
+
+/// Median wall time (ms) of `reps` runs after a warm-up; also prints the mean CPU time per run.
 fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> f64 {
     let _ = f(); // warm-up
-    median(
+    let c0 = cpu_ms();
+    let wall = median(
         (0..reps)
             .map(|_| {
                 let t = Instant::now();
@@ -25,7 +40,12 @@ fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> f64 {
                 t.elapsed().as_secs_f64() * 1e3
             })
             .collect(),
-    )
+    );
+    println!(
+        "    (wall median {wall:.1} ms, CPU {:.1} ms per run over all threads)",
+        (cpu_ms() - c0) / reps as f64
+    );
+    wall
 }
 
 /// Multiply-accumulates of the VAE encoder for `t` frames of `h`x`w` pixels after the first

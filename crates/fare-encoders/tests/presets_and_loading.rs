@@ -230,3 +230,17 @@ fn sharded_checkpoint_loads() {
     assert_eq!(rel_err(&ya, &yb), 0.0);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn server_facing_types_are_shareable() {
+    fn shareable<T: Send + Sync + ?Sized>() {}
+    shareable::<dyn ObservationEncoder>();
+    shareable::<dyn TextEncoder>();
+    shareable::<fare_encoders::ObsStreamState>();
+    shareable::<VaeObservationEncoder>();
+    shareable::<fare_encoders::CachedTextEncoder<Umt5TextEncoder>>();
+    shareable::<fare_encoders::PrecomputedTextEncoder>();
+    let enc: std::sync::Arc<dyn ObservationEncoder> =
+        std::sync::Arc::new(presets::observation_encoder(Preset::Tiny, 1, &Device::Cpu).unwrap());
+    assert_eq!(enc.latent_size(), (6, 4));
+}

@@ -69,6 +69,14 @@ impl DirectConv {
         let mut out = vec![0f32; b * t_out * self.co * plane];
         let s = self.stride;
         let (pt, pl) = (self.pad_top as isize, self.pad_left as isize);
+        let same3 = self.k == 3
+            && s == 1
+            && self.pad_top == 1
+            && self.pad_left == 1
+            && self.pad_bottom == 1
+            && self.pad_right == 1
+            && w >= 2
+            && h >= 2;
         out.par_chunks_mut(plane)
             .enumerate()
             .for_each(|(task, dst)| {
@@ -77,6 +85,26 @@ impl DirectConv {
                 let bi = task / (self.co * t_out);
                 dst.fill(bias[co]);
                 for y in 0..ho {
+                    if same3 && y > 0 && y + 1 < ho {
+                        // Interior row of a 3x3 "same" conv: all nine taps in one sweep per
+                        // input channel, so the output row is loaded and stored once per 9 FMAs.
+                        let row = &mut dst[y * wo..(y + 1) * wo];
+                        for (kt, src) in windows[to].iter().enumerate() {
+                            let Some(src) = *src else { continue };
+                            let f0 = (bi * t_in + src) * in_frame;
+                            let frame = &x[f0..f0 + in_frame];
+                            for c in 0..self.ci {
+                                let chan = &frame[c * h * w..(c + 1) * h * w];
+                                let wb = ((co * self.ci + c) * self.kt + kt) * 9;
+                                let wk: &[f32; 9] = weight[wb..wb + 9].try_into().expect("9 taps");
+                                let r0 = &chan[(y - 1) * w..y * w];
+                                let r1 = &chan[y * w..(y + 1) * w];
+                                let r2 = &chan[(y + 1) * w..(y + 2) * w];
+                                accumulate_3x3_row(row, [r0, r1, r2], wk);
+                            }
+                        }
+                        continue;
+                    }
                     let row = &mut dst[y * wo..(y + 1) * wo];
                     for (kt, src) in windows[to].iter().enumerate() {
                         let Some(src) = *src else { continue };
@@ -130,4 +158,32 @@ impl DirectConv {
             });
         out
     }
+}
+
+/// `out[x] += sum_{dy,dx} w[dy*3+dx] * rows[dy][x + dx - 1]` with zero padding at both ends.
+#[inline]
+fn accumulate_3x3_row(out: &mut [f32], rows: [&[f32]; 3], w: &[f32; 9]) {
+    let n = out.len();
+    // Interior columns 1..n-1.
+    let (a, b, c) = (rows[0], rows[1], rows[2]);
+    for (i, o) in out[1..n - 1].iter_mut().enumerate() {
+        *o += w[0] * a[i]
+            + w[1] * a[i + 1]
+            + w[2] * a[i + 2]
+            + w[3] * b[i]
+            + w[4] * b[i + 1]
+            + w[5] * b[i + 2]
+            + w[6] * c[i]
+            + w[7] * c[i + 1]
+            + w[8] * c[i + 2];
+    }
+    // Column 0 (left tap is padding) and column n-1 (right tap is padding).
+    out[0] += w[1] * a[0] + w[2] * a[1] + w[4] * b[0] + w[5] * b[1] + w[7] * c[0] + w[8] * c[1];
+    let l = n - 1;
+    out[l] += w[0] * a[l - 1]
+        + w[1] * a[l]
+        + w[3] * b[l - 1]
+        + w[4] * b[l]
+        + w[6] * c[l - 1]
+        + w[7] * c[l];
 }
