@@ -244,3 +244,26 @@ fn server_facing_types_are_shareable() {
         std::sync::Arc::new(presets::observation_encoder(Preset::Tiny, 1, &Device::Cpu).unwrap());
     assert_eq!(enc.latent_size(), (6, 4));
 }
+
+#[test]
+fn f16_weights_load_and_compute_in_f32() {
+    let (cfg, t) = fixture_vae_tensors();
+    let t16: HashMap<String, Tensor> = t
+        .iter()
+        .map(|(k, v)| (k.clone(), v.to_dtype(DType::F16).unwrap()))
+        .collect();
+    let dir = temp_dir("f16");
+    candle_core::safetensors::save(&t16, dir.join("diffusion_pytorch_model.safetensors")).unwrap();
+    std::fs::write(dir.join("config.json"), cfg.to_json().to_string()).unwrap();
+    let vae = WanVae::from_dir(&dir, &Device::Cpu).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    let cases = common::load_cases("vae_cases.safetensors");
+    let mut st = vae.new_encode_state();
+    let out = vae
+        .encode(&mut st, &cases["clip"].narrow(2, 0, 1).unwrap())
+        .unwrap();
+    assert_eq!(out.dtype(), DType::F32);
+    // bf16 weights re-rounded to f16 differ slightly from the reference weights.
+    let e = rel_err(&out, &cases["encode_whole"].narrow(2, 0, 1).unwrap());
+    assert!(e < 2e-2, "rel err {e}");
+}

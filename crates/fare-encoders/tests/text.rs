@@ -172,3 +172,23 @@ fn prompt_clean_follows_diffusers() {
     assert_eq!(prompt_clean("a &lt;b&gt; &#39;c&#x27;"), "a <b> 'c'");
     assert_eq!(prompt_clean("R&D &unknown; x"), "R&D &unknown; x");
 }
+
+#[test]
+fn padding_and_truncation_stored_in_tokenizer_json_are_ignored() {
+    let mut json = preset_tokenizer_json();
+    json["padding"] = serde_json::json!({"strategy": {"Fixed": 16}, "direction": "Right",
+        "pad_to_multiple_of": null, "pad_id": 0, "pad_type_id": 0, "pad_token": "<pad>"});
+    json["truncation"] = serde_json::json!({"direction": "Right", "max_length": 2,
+        "strategy": "LongestFirst", "stride": 0});
+    let tok = Umt5Tokenizer::from_json(&json.to_string()).unwrap();
+    let plain = Umt5Tokenizer::preset().unwrap();
+    let ids = tok.encode("pick up the red block", 64).unwrap();
+    assert_eq!(ids, plain.encode("pick up the red block", 64).unwrap());
+    assert_eq!(ids.last(), Some(&1));
+    assert_eq!(ids.len(), 6);
+    // Our own truncation keeps the final </s>.
+    assert_eq!(
+        tok.encode("pick up the red block", 3).unwrap(),
+        vec![ids[0], ids[1], 1]
+    );
+}

@@ -179,11 +179,20 @@ impl std::fmt::Debug for Umt5Tokenizer {
 }
 
 impl Umt5Tokenizer {
-    /// Loads `tokenizer.json`.
+    /// Loads `tokenizer.json`. Padding and truncation settings stored in the file are
+    /// dropped: [`Umt5Tokenizer::encode`] truncates itself and the output is padded after the
+    /// model, as the reference does.
     pub fn from_file(path: &Path) -> Result<Self> {
         let inner = Tokenizer::from_file(path)
             .map_err(|e| EncoderError::Tokenizer(format!("{}: {e}", path.display())))?;
-        Ok(Self { inner })
+        Ok(Self::plain(inner))
+    }
+
+    fn plain(mut inner: Tokenizer) -> Self {
+        inner.with_padding(None);
+        // Clearing truncation cannot fail (only setting a too-small max length can).
+        let _ = inner.with_truncation(None);
+        Self { inner }
     }
 
     /// Parses a `tokenizer.json` held in memory.
@@ -191,7 +200,7 @@ impl Umt5Tokenizer {
         let inner = json
             .parse::<Tokenizer>()
             .map_err(|e| EncoderError::Tokenizer(e.to_string()))?;
-        Ok(Self { inner })
+        Ok(Self::plain(inner))
     }
 
     /// The generated preset tokenizer, without touching the file system.
