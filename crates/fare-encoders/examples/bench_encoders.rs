@@ -160,15 +160,18 @@ fn main() -> anyhow::Result<()> {
         enc.encode(&mut s, &chunk).unwrap()
     });
     let lat = enc.encode(&mut s0.clone(), &chunk)?;
-    fare_encoders::vae::set_conv_impl(fare_encoders::vae::ConvImpl::Conv2dTaps);
-    let ms_chunk_taps = time(1, || {
-        let mut s = s0.clone();
-        enc.encode(&mut s, &chunk).unwrap()
-    });
-    fare_encoders::vae::set_conv_impl(fare_encoders::vae::ConvImpl::Direct);
-    println!(
-        "small encode chunk with candle conv2d summed over taps (1 run): {ms_chunk_taps:.1} ms"
-    );
+    // Set FARE_BENCH_SKIP_TAPS to skip the (slow) comparison with candle's conv2d path.
+    if std::env::var_os("FARE_BENCH_SKIP_TAPS").is_none() {
+        fare_encoders::vae::set_conv_impl(fare_encoders::vae::ConvImpl::Conv2dTaps);
+        let ms_chunk_taps = time(1, || {
+            let mut s = s0.clone();
+            enc.encode(&mut s, &chunk).unwrap()
+        });
+        fare_encoders::vae::set_conv_impl(fare_encoders::vae::ConvImpl::Direct);
+        println!(
+            "small encode chunk with candle conv2d summed over taps (1 run): {ms_chunk_taps:.1} ms"
+        );
+    }
     println!("small encode: first observation {ms_first:.1} ms; chunk of 8 keyframes (2 latent frames) {ms_chunk:.1} ms");
     let ms_dec_fresh = time(reps, || enc.decode(&lat, DecodeSeed::Fresh).unwrap());
     let ms_dec_ctx = time(reps, || {

@@ -161,23 +161,56 @@ impl DirectConv {
 }
 
 /// `out[x] += sum_{dy,dx} w[dy*3+dx] * rows[dy][x + dx - 1]` with zero padding at both ends.
+/// Dispatches at run time to an AVX2 build of the same loop where the CPU has it (the
+/// workspace compiles for baseline x86-64, i.e. SSE2 only).
 #[inline]
 fn accumulate_3x3_row(out: &mut [f32], rows: [&[f32]; 3], w: &[f32; 9]) {
-    let n = out.len();
-    // Interior columns 1..n-1.
-    let (a, b, c) = (rows[0], rows[1], rows[2]);
-    for (i, o) in out[1..n - 1].iter_mut().enumerate() {
-        *o += w[0] * a[i]
-            + w[1] * a[i + 1]
-            + w[2] * a[i + 2]
-            + w[3] * b[i]
-            + w[4] * b[i + 1]
-            + w[5] * b[i + 2]
-            + w[6] * c[i]
-            + w[7] * c[i + 1]
-            + w[8] * c[i + 2];
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the features the function is compiled for were just detected.
+            unsafe { row3x3_avx2(out, rows, w) };
+            return;
+        }
     }
-    // Column 0 (left tap is padding) and column n-1 (right tap is padding).
+    row3x3_body(out, rows, w);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn row3x3_avx2(out: &mut [f32], rows: [&[f32]; 3], w: &[f32; 9]) {
+    row3x3_body(out, rows, w);
+}
+
+#[inline(always)]
+fn row3x3_body(out: &mut [f32], rows: [&[f32]; 3], w: &[f32; 9]) {
+    let n = out.len();
+    let m = n - 2;
+    // Plain multiply-add (no `mul_add`: without hardware FMA it is a slow library call, and
+    // keeping one rounding scheme keeps both builds bit-identical).
+    let madd = |acc: f32, a: f32, b: f32| acc + a * b;
+    {
+        // Interior columns 1..n-1; equal-length slices let the loop vectorise without bounds checks.
+        let o = &mut out[1..m + 1];
+        let (a0, a1, a2) = (&rows[0][..m], &rows[0][1..m + 1], &rows[0][2..m + 2]);
+        let (b0, b1, b2) = (&rows[1][..m], &rows[1][1..m + 1], &rows[1][2..m + 2]);
+        let (c0, c1, c2) = (&rows[2][..m], &rows[2][1..m + 1], &rows[2][2..m + 2]);
+        for i in 0..m {
+            let mut acc = o[i];
+            acc = madd(acc, w[0], a0[i]);
+            acc = madd(acc, w[1], a1[i]);
+            acc = madd(acc, w[2], a2[i]);
+            acc = madd(acc, w[3], b0[i]);
+            acc = madd(acc, w[4], b1[i]);
+            acc = madd(acc, w[5], b2[i]);
+            acc = madd(acc, w[6], c0[i]);
+            acc = madd(acc, w[7], c1[i]);
+            acc = madd(acc, w[8], c2[i]);
+            o[i] = acc;
+        }
+    }
+    let (a, b, c) = (rows[0], rows[1], rows[2]);
+    // Column 0 (its left tap is padding) and column n-1 (its right tap is padding).
     out[0] += w[1] * a[0] + w[2] * a[1] + w[4] * b[0] + w[5] * b[1] + w[7] * c[0] + w[8] * c[1];
     let l = n - 1;
     out[l] += w[0] * a[l - 1]
