@@ -1,0 +1,246 @@
+//! Benchmarks of fare-wam on this machine (numbers for the closing note, not a test):
+//!
+//! ```text
+//! cargo run --release -p fare-wam --example bench -- [--chunks N] [--preset small|tiny]
+//! ```
+//! Prints, for the preset: per-chunk latency (generation and cache construction), the
+//! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
+//! 30 chunks, truncate vs replay at a 20-chunk history, and KV bytes per chunk against
+//! layers × 2 × tokens × width × 4 B × batch.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use fare_wam::{ActionChunk, ChunkRequest, KvCache, NoiseRng, Preset, TextCond, WorldActionModel};
+
+struct Episode {
+    model: WorldActionModel,
+    text: TextCond,
+    rng: NoiseRng,
+    data: NoiseRng,
+    first: Tensor,
+}
+
+impl Episode {
+    fn new(preset: Preset) -> Result<Self> {
+        let dev = Device::Cpu;
+        let model = WorldActionModel::from_preset(preset, 0, &dev)?;
+        let mut data = NoiseRng::new(1);
+        let td = model.config().text_dim;
+        let tl = preset.text_len();
+        let cond = data.tensor(&[1, tl, td], &dev)?;
+        let uncond = data.tensor(&[1, tl, td], &dev)?;
+        let text = model.prepare_text(&cond, Some(&uncond))?;
+        let run = model.run_config().clone();
+        let first = data.tensor(&[1, 48, 1, run.lat_h, run.lat_w], &dev)?;
+        Ok(Episode {
+            model,
+            text,
+            rng: NoiseRng::new(2),
+            data,
+            first,
+        })
+    }
+
+    /// One closed-loop chunk; returns (generate s, construct s).
+    fn chunk(&mut self, cache: &mut KvCache) -> Result<(f64, f64)> {
+        let run = self.model.run_config().clone();
+        let noise = self.model.sample_noise(&mut self.rng)?;
+        let first = (cache.frame_st_id() == 0).then_some(&self.first);
+        let t0 = Instant::now();
+        let out = self.model.generate_chunk(
+            cache,
+            &self.text,
+            ChunkRequest {
+                first_frame: first,
+                noise: &noise,
+            },
+        )?;
+        let t1 = Instant::now();
+        let frames = if first.is_some() {
+            run.frame_chunk_size - 1
+        } else {
+            run.frame_chunk_size
+        };
+        let real = self
+            .data
+            .tensor(&[1, 48, frames, run.lat_h, run.lat_w], &Device::Cpu)?;
+        let executed = ActionChunk::new(
+            out.actions.data.iter().map(|v| v * 0.5).collect(),
+            out.actions.steps,
+            out.actions.channels,
+        )?;
+        self.model
+            .construct_cache(cache, &self.text, &real, &executed)?;
+        Ok((
+            t1.duration_since(t0).as_secs_f64(),
+            t1.elapsed().as_secs_f64(),
+        ))
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Plain f32 matmul throughput for an (m × k) · (k × n) product, best of `reps`.
+fn matmul_gflops(m: usize, k: usize, n: usize, reps: usize) -> Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
+    let bt = b.t()?;
+    let mut best = f64::MAX;
+    for _ in 0..reps {
+        let t = Instant::now();
+        let c = a.matmul(&bt)?;
+        c.sum_all()?.to_scalar::<f32>()?;
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (m * k * n) as f64 / best / 1e9)
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let chunks: usize = arg("--chunks").map_or(Ok(4), |s| s.parse())?;
+    let preset: Preset = arg("--preset").map_or(Ok(Preset::Small), |s| s.parse())?;
+    println!(
+        "preset {preset:?}, {chunks} chunks, threads {}",
+        candle_core::utils::get_num_threads()
+    );
+
+    // 1. per-chunk latency
+    let mut ep = Episode::new(preset)?;
+    let mut cache = ep.model.new_cache();
+    let mut gens = vec![];
+    let mut cons = vec![];
+    for c in 0..chunks {
+        let (g, k) = ep.chunk(&mut cache)?;
+        println!(
+            "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens",
+            g * 1e3,
+            k * 1e3,
+            cache.len()
+        );
+        if c > 0 || chunks == 1 {
+            gens.push(g);
+            cons.push(k);
+        }
+    }
+    let gen = median(gens);
+    println!(
+        "median generate {:.1} ms, median construction {:.1} ms",
+        gen * 1e3,
+        median(cons) * 1e3
+    );
+
+    // 2. FLOPs of one steady-state chunk against plain matmul throughput
+    let cfg = ep.model.config().clone();
+    let run = ep.model.run_config().clone();
+    let dim = cfg.dim() as f64;
+    let ffn = cfg.ffn_dim as f64;
+    let lv = run.video_tokens_per_chunk(&cfg) as f64;
+    let la = run.action_tokens_per_chunk() as f64;
+    let text_len = preset.text_len() as f64;
+    let layers = cfg.num_layers as f64;
+    // per token per layer: q,k,v,o + cross q,o + ffn (2 flops per multiply-add)
+    let lin_tok = 2.0 * (6.0 * dim * dim + 2.0 * dim * ffn);
+    let attn = |keys: f64| 4.0 * keys * dim; // QK^T and PV
+    let cache_keys = (cache.len() as f64).min(run.cache_capacity_tokens(&cfg) as f64);
+    let video_pass =
+        |rows: f64| rows * lv * layers * (lin_tok + attn(cache_keys + lv) + attn(text_len));
+    let action_pass =
+        |rows: f64| rows * la * layers * (lin_tok + attn(cache_keys + lv + la) + attn(text_len));
+    let flops = run.video_steps as f64 * video_pass(2.0)
+        + video_pass(1.0)
+        + run.action_steps as f64 * action_pass(1.0);
+    let gflops = flops / gen / 1e9;
+    let rows_v = 2 * run.video_tokens_per_chunk(&cfg);
+    let shapes = [
+        (rows_v, cfg.dim(), cfg.dim()),
+        (rows_v, cfg.dim(), cfg.ffn_dim),
+        (rows_v, cfg.ffn_dim, cfg.dim()),
+    ];
+    let mut best = 0f64;
+    for (m, k, n) in shapes {
+        let g = matmul_gflops(m, k, n, 20)?;
+        println!("plain matmul {m}x{k} · {k}x{n}: {g:.1} GFLOP/s");
+        best = best.max(g);
+    }
+    println!(
+        "generation: {:.1} GFLOP per chunk, {gflops:.1} GFLOP/s = {:.0}% of the best plain matmul ({best:.1} GFLOP/s)",
+        flops / 1e9,
+        100.0 * gflops / best
+    );
+
+    // 3. snapshot and truncate/replay on a history built by cache construction alone
+    let mut hist = ep.model.new_cache();
+    let mut snap_at = vec![];
+    let mut at20 = None;
+    for c in 0..30 {
+        let frames = run.frame_chunk_size;
+        let real = ep
+            .data
+            .tensor(&[1, 48, frames, run.lat_h, run.lat_w], &Device::Cpu)?;
+        let steps = frames * run.action_per_frame;
+        let ch = ep.model.codec().channels();
+        let executed = ActionChunk::new(
+            ep.data.normal(steps * ch).iter().map(|v| v * 0.1).collect(),
+            steps,
+            ch,
+        )?;
+        ep.model
+            .construct_cache(&mut hist, &ep.text, &real, &executed)?;
+        if c == 0 || c == 29 {
+            snap_at.push(hist.clone());
+        }
+        if c == 19 {
+            at20 = Some(hist.clone());
+        }
+    }
+    for c in &snap_at {
+        let n = 100_000;
+        let t = Instant::now();
+        for _ in 0..n {
+            std::hint::black_box(c.snapshot());
+        }
+        println!(
+            "snapshot at {} chunks ({} segments): {:.3} µs",
+            c.num_chunks(),
+            c.segments().len(),
+            t.elapsed().as_secs_f64() / n as f64 * 1e6
+        );
+    }
+    let h20 = at20.expect("built");
+    let keep = 10;
+    let t = Instant::now();
+    let mut tr = h20.snapshot();
+    tr.keep_chunks(keep)?;
+    let t_trunc = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let re = ep.model.replay(&ep.text, &h20.records()[..keep])?;
+    let t_replay = t.elapsed().as_secs_f64();
+    println!(
+        "20-chunk history, keep {keep}: truncate {:.1} µs, replay {:.1} ms ({} vs {} tokens)",
+        t_trunc * 1e6,
+        t_replay * 1e3,
+        tr.len(),
+        re.len()
+    );
+
+    // 4. KV bytes per chunk
+    let per = h20.bytes() as f64 / h20.num_chunks() as f64;
+    let formula = ep.model.kv_bytes_per_chunk() as f64;
+    println!(
+        "KV bytes per chunk: {:.0} measured, {:.0} formula ({:+.2}%)",
+        per,
+        formula,
+        100.0 * (per / formula - 1.0)
+    );
+    Ok(())
+}
