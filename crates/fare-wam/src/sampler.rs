@@ -361,7 +361,9 @@ impl WorldActionModel {
             act = (act + (v * (next - sig[i]))?)?;
         }
         // The reference's final timestep-0 action pass writes predicted action K/V that the next
-        // cache construction drops before anything attends to it: only its eviction matters.
+        // cache construction drops before anything attends to it: only its eviction could
+        // matter, and the action steps before it already made room for as many tokens, so it
+        // evicts nothing. Kept so the accounting stays right if that ever changes.
         cache.reserve_unread(run.action_tokens_per_chunk())?;
         let act = pin_act(act)?.broadcast_mul(&mask)?;
         let actions = self.codec.denormalize(&act)?;

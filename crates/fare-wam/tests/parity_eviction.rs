@@ -1,0 +1,41 @@
+//! Parity on a fixture that evicts (see tests/fixtures/lingbot-va-tiny-evict/README.md).
+
+use std::path::PathBuf;
+
+fn shared() -> PathBuf {
+    std::env::var_os("FARE_SHARED_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")))
+}
+
+#[test]
+fn eviction_fixture_matches_reference() {
+    let weights = shared().join("fixtures/lingbot-va-tiny/transformer");
+    assert!(
+        weights.join("config.json").is_file(),
+        "{} not found: the shared/ folder must sit beside the repository (or set FARE_SHARED_DIR)",
+        weights.display()
+    );
+    let own = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/lingbot-va-tiny-evict"
+    ));
+    let tmp = tempfile::tempdir().unwrap();
+    for f in ["case_config.json", "cases.safetensors"] {
+        std::fs::copy(own.join(f), tmp.path().join(f)).unwrap();
+    }
+    std::os::unix::fs::symlink(&weights, tmp.path().join("transformer")).unwrap();
+    let report = fare_wam::check_parity(tmp.path()).unwrap();
+    for t in &report.tensors {
+        println!(
+            "{:<24} max_abs {:.3e} max_rel {:.3e}",
+            t.name, t.max_abs, t.max_rel
+        );
+    }
+    assert_eq!(report.tensors.len(), 12, "6 chunks × (latents, actions)");
+    assert!(
+        report.passed(),
+        "worst relative error {:.3e}",
+        report.worst_rel()
+    );
+}
