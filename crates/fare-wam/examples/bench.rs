@@ -2,6 +2,7 @@
 //!
 //! ```text
 //! cargo run --release -p fare-wam --example bench -- [--chunks N] [--preset small|tiny]
+//! cargo run --release -p fare-wam --example bench -- --write-checkpoint DIR   # for torch_baseline.py
 //! ```
 //! Prints, for the preset: per-chunk latency (generation and cache construction), the
 //! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
@@ -109,6 +110,12 @@ fn main() -> Result<()> {
     };
     let chunks: usize = arg("--chunks").map_or(Ok(4), |s| s.parse())?;
     let preset: Preset = arg("--preset").map_or(Ok(Preset::Small), |s| s.parse())?;
+    if let Some(dir) = arg("--write-checkpoint") {
+        // the same weights (seed 0) for shared/tools/torch_baseline.py --ckpt DIR
+        fare_wam::write_preset_checkpoint(preset, 0, std::path::Path::new(&dir))?;
+        println!("wrote {dir}/transformer");
+        return Ok(());
+    }
     println!(
         "preset {preset:?}, {chunks} chunks, threads {}",
         candle_core::utils::get_num_threads()
@@ -133,6 +140,21 @@ fn main() -> Result<()> {
         }
     }
     let gen = median(gens);
+    let prof = fare_wam::cpu::profile::take();
+    if prof.iter().any(|(_, t)| *t > 0.0) {
+        let total: f64 = prof.iter().map(|(_, t)| t).sum();
+        let line: Vec<String> = prof
+            .iter()
+            .map(|(k, t)| {
+                format!(
+                    "{k} {:.0} ms ({:.0}%)",
+                    t * 1e3 / chunks as f64,
+                    100.0 * t / total
+                )
+            })
+            .collect();
+        println!("per chunk (FARE_WAM_PROFILE): {}", line.join(", "));
+    }
     println!(
         "median generate {:.1} ms, median construction {:.1} ms",
         gen * 1e3,

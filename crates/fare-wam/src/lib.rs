@@ -11,7 +11,9 @@
 //!   layout, sampler, guidance, window, action statistics).
 //! - [`weights`]: safetensors loading by reference name (single file or sharded; bf16/f16/f32).
 //! - [`model`]: the transformer and its forward pass; patchify / token layouts.
-//! - [`ops`]: the forward pass's primitives (fast CPU kernels or candle's generic ops).
+//! - [`ops`]: the forward pass's primitives in candle ops (any device).
+//! - `cpu`: the same forward pass on the CPU over f32 buffers with fare-kernels (the default
+//!   on CPU: vectorised, no concatenation of the cache, no per-token gathers).
 //! - [`rope`]: 3D interleaved RoPE tables and token positions.
 //! - [`cache`]: the KV cache of immutable reference-counted segments, eviction, truncation.
 //! - [`sampler`]: flow-matching schedule, guidance, the chunk procedure, cache construction,
@@ -24,6 +26,7 @@
 pub mod actions;
 pub mod cache;
 pub mod config;
+pub mod cpu;
 pub mod error;
 pub mod model;
 pub mod noise;
@@ -114,6 +117,11 @@ impl WorldActionModel {
     /// The transformer.
     pub fn transformer(&self) -> &Transformer {
         &self.transformer
+    }
+
+    /// Runs on candle's generic ops instead of the CPU kernels (for cross-checks).
+    pub fn set_generic_ops(&mut self, generic: bool) {
+        self.transformer.set_generic_ops(generic);
     }
 
     /// The action codec (normalisation, channel map).

@@ -46,11 +46,11 @@ impl Linear {
 
 /// `condition_embedder` / `condition_embedder_action`: timestep → (temb, 6·width projection).
 #[derive(Debug, Clone)]
-struct TimeEmbedder {
-    linear_1: Linear,
-    linear_2: Linear,
-    time_proj: Linear,
-    freq_dim: usize,
+pub(crate) struct TimeEmbedder {
+    pub(crate) linear_1: Linear,
+    pub(crate) linear_2: Linear,
+    pub(crate) time_proj: Linear,
+    pub(crate) freq_dim: usize,
 }
 
 impl TimeEmbedder {
@@ -110,13 +110,13 @@ pub fn sinusoidal_embedding(timesteps: &[f32], dim: usize) -> Vec<f32> {
 
 /// Self- or cross-attention projections with full-width QK RMSNorm.
 #[derive(Debug, Clone)]
-struct Attention {
-    to_q: Linear,
-    to_k: Linear,
-    to_v: Linear,
-    to_out: Linear,
-    norm_q: Tensor,
-    norm_k: Tensor,
+pub(crate) struct Attention {
+    pub(crate) to_q: Linear,
+    pub(crate) to_k: Linear,
+    pub(crate) to_v: Linear,
+    pub(crate) to_out: Linear,
+    pub(crate) norm_q: Tensor,
+    pub(crate) norm_k: Tensor,
 }
 
 impl Attention {
@@ -133,14 +133,14 @@ impl Attention {
 }
 
 #[derive(Debug, Clone)]
-struct Block {
-    attn1: Attention,
-    attn2: Attention,
-    norm2: Option<(Tensor, Tensor)>,
-    ffn_in: Linear,
-    ffn_out: Linear,
+pub(crate) struct Block {
+    pub(crate) attn1: Attention,
+    pub(crate) attn2: Attention,
+    pub(crate) norm2: Option<(Tensor, Tensor)>,
+    pub(crate) ffn_in: Linear,
+    pub(crate) ffn_out: Linear,
     /// `scale_shift_table` as `[6, dim]`.
-    modulation: Tensor,
+    pub(crate) modulation: Tensor,
 }
 
 impl Block {
@@ -172,11 +172,11 @@ impl Block {
 /// (row 0 = the instruction, row 1 = the negative prompt when guidance is on).
 #[derive(Debug, Clone)]
 pub struct TextCond {
-    rows: usize,
+    pub(crate) rows: usize,
     /// Per layer `[rows, text_len, dim]`, after `norm_k`.
-    k: Vec<Tensor>,
+    pub(crate) k: Vec<Tensor>,
     /// Per layer `[rows, text_len, dim]`.
-    v: Vec<Tensor>,
+    pub(crate) v: Vec<Tensor>,
 }
 
 impl TextCond {
@@ -209,19 +209,21 @@ pub(crate) struct Pass {
 /// The LingBot-VA transformer's weights.
 #[derive(Debug, Clone)]
 pub struct Transformer {
-    cfg: WanConfig,
-    device: Device,
-    patch_embedding: Linear,
-    action_embedder: Linear,
-    text_linear_1: Linear,
-    text_linear_2: Linear,
-    time_video: TimeEmbedder,
-    time_action: TimeEmbedder,
-    blocks: Vec<Block>,
-    proj_out: Linear,
-    action_proj_out: Linear,
+    pub(crate) cfg: WanConfig,
+    pub(crate) device: Device,
+    pub(crate) patch_embedding: Linear,
+    pub(crate) action_embedder: Linear,
+    pub(crate) text_linear_1: Linear,
+    pub(crate) text_linear_2: Linear,
+    pub(crate) time_video: TimeEmbedder,
+    pub(crate) time_action: TimeEmbedder,
+    pub(crate) blocks: Vec<Block>,
+    pub(crate) proj_out: Linear,
+    pub(crate) action_proj_out: Linear,
     /// `scale_shift_table` of the output head as `[2, dim]`.
-    out_modulation: Tensor,
+    pub(crate) out_modulation: Tensor,
+    /// Run passes with the CPU kernels (the default on CPU) or with candle's generic ops.
+    pub(crate) cpu_kernels: bool,
 }
 
 impl Transformer {
@@ -264,6 +266,7 @@ impl Transformer {
             out_modulation: src
                 .get("scale_shift_table", &[1, 2, dim], dev)?
                 .reshape((2, dim))?,
+            cpu_kernels: dev.is_cpu(),
         })
     }
 
@@ -330,10 +333,44 @@ impl Transformer {
         })
     }
 
+    /// Chooses candle's generic ops instead of the CPU kernels (on CPU; other devices always
+    /// use the generic ops). Both compute the same function; tests compare them.
+    pub fn set_generic_ops(&mut self, generic: bool) {
+        self.cpu_kernels = !generic && self.device.is_cpu();
+    }
+
+    /// Whether passes run on the CPU kernels.
+    pub fn uses_cpu_kernels(&self) -> bool {
+        self.cpu_kernels
+    }
+
     /// Runs one forward pass over `cache`, evicting first as the reference does, and writing
     /// the pass's K/V as a new entry when asked. Returns the output `[rows, L, out_features]`
     /// when `need_output`.
     pub(crate) fn run_pass(
+        &self,
+        cache: &mut KvCache,
+        text: &TextCond,
+        pass: Pass,
+    ) -> Result<Option<Tensor>> {
+        if pass.rows > text.rows {
+            return Err(WamError::invalid(
+                "rows",
+                format!(
+                    "pass needs {} batch rows but the text conditioning has {}",
+                    pass.rows, text.rows
+                ),
+            ));
+        }
+        if self.cpu_kernels {
+            self.run_pass_cpu(cache, text, pass)
+        } else {
+            self.run_pass_generic(cache, text, pass)
+        }
+    }
+
+    /// The forward pass with candle's ops (any device).
+    pub(crate) fn run_pass_generic(
         &self,
         cache: &mut KvCache,
         text: &TextCond,
@@ -345,15 +382,6 @@ impl Transformer {
         let eps = cfg.eps as f32;
         let (_, seq, _) = pass.tokens.dims3()?;
         let rows = pass.rows;
-        if rows > text.rows {
-            return Err(WamError::invalid(
-                "rows",
-                format!(
-                    "pass needs {rows} batch rows but the text conditioning has {}",
-                    text.rows
-                ),
-            ));
-        }
         cache.make_room(seq)?;
 
         let (embed, time) = match pass.mode {

@@ -1,5 +1,5 @@
-//! The primitives of the forward pass, in one place so that each can be dispatched to a fast
-//! CPU kernel while every other device uses candle's generic ops.
+//! The primitives of the generic (candle ops, any device) forward pass. The CPU fast path
+//! (`cpu.rs`) computes the same with fare-kernels.
 //!
 //! Shapes: activations are `[rows, tokens, width]` (or any leading dims for elementwise ops);
 //! per-token modulation tensors are `[tokens, width]` and broadcast over rows.

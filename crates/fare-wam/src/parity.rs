@@ -145,6 +145,11 @@ pub fn compare(name: &str, ours: &Tensor, reference: &Tensor) -> Result<TensorEr
 
 /// Runs every case of the fixture folder `dir` and reports the error of every output tensor.
 pub fn check_parity(dir: &Path) -> Result<ParityReport> {
+    check_parity_with(dir, false)
+}
+
+/// [`check_parity`] with a choice of candle's generic ops instead of the CPU kernels.
+pub fn check_parity_with(dir: &Path, generic_ops: bool) -> Result<ParityReport> {
     let dev = Device::Cpu;
     let case_path = dir.join("case_config.json");
     let text = std::fs::read_to_string(&case_path).map_err(|e| WamError::Checkpoint {
@@ -158,7 +163,8 @@ pub fn check_parity(dir: &Path) -> Result<ParityReport> {
             e.to_string(),
         )
     })?;
-    let model = WorldActionModel::load(&dir.join("transformer"), case.run_config(), &dev)?;
+    let mut model = WorldActionModel::load(&dir.join("transformer"), case.run_config(), &dev)?;
+    model.set_generic_ops(generic_ops);
     if let Some(cap) = case.cache_capacity_tokens {
         let ours = model.new_cache().capacity();
         if cap != ours {

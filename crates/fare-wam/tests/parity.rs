@@ -17,7 +17,16 @@ fn fixture(name: &str) -> PathBuf {
 
 #[test]
 fn lingbot_va_tiny_matches_reference() {
-    let report = fare_wam::check_parity(&fixture("lingbot-va-tiny")).unwrap();
+    check(false);
+}
+
+#[test]
+fn lingbot_va_tiny_matches_reference_with_generic_ops() {
+    check(true);
+}
+
+fn check(generic: bool) {
+    let report = fare_wam::parity::check_parity_with(&fixture("lingbot-va-tiny"), generic).unwrap();
     for t in &report.tensors {
         println!(
             "{:<24} max_abs {:.3e} max_rel {:.3e}",
