@@ -1,0 +1,866 @@
+//! Conversions between wire messages (`crate::v1`) and domain types (`crate::domain`).
+//!
+//! Wire -> domain validates everything and names the offending field in the error; it never
+//! panics on any input. Domain -> wire is infallible.
+
+use std::io::Cursor;
+use std::sync::Arc;
+
+use image::{ImageFormat, ImageReader, RgbImage};
+
+use crate::domain::{
+    ActionChunk, AnchorCandidate, ArmMotion, CameraSpec, DecisionRecord, FareOverrides, FieldError,
+    HypothesisKind, HypothesisScore, Keyframe, Observation, ObservationKind, ObservationSpec,
+    SessionRequest, SkipReason, StepOutput, Timing, TriggerReason,
+};
+use crate::v1;
+
+/// Bytes per pixel of raw RGB8.
+const RGB8_CHANNELS: usize = 3;
+/// Longest instruction accepted, in bytes (the real text encoder truncates at 512 tokens;
+/// this only guards against absurd payloads).
+pub const MAX_INSTRUCTION_BYTES: usize = 16 * 1024;
+
+type Result<T> = std::result::Result<T, FieldError>;
+
+/// Decodes and checks one image against the camera it must come from.
+pub fn decode_image(img: &v1::Image, cam: &CameraSpec, field: &str) -> Result<RgbImage> {
+    if img.height != cam.height {
+        return Err(FieldError::new(
+            format!("{field}.height"),
+            format!("expected {}, got {}", cam.height, img.height),
+        ));
+    }
+    if img.width != cam.width {
+        return Err(FieldError::new(
+            format!("{field}.width"),
+            format!("expected {}, got {}", cam.width, img.width),
+        ));
+    }
+    let encoding = v1::ImageEncoding::try_from(img.encoding).map_err(|_| {
+        FieldError::new(
+            format!("{field}.encoding"),
+            format!("unknown image encoding {}", img.encoding),
+        )
+    })?;
+    let (w, h) = (img.width, img.height);
+    match encoding {
+        v1::ImageEncoding::Unspecified => Err(FieldError::new(
+            format!("{field}.encoding"),
+            "must be set (RGB8, JPEG or PNG)",
+        )),
+        v1::ImageEncoding::Rgb8 => {
+            let expected = w as usize * h as usize * RGB8_CHANNELS;
+            if img.data.len() != expected {
+                return Err(FieldError::new(
+                    format!("{field}.data"),
+                    format!(
+                        "RGB8 {h}x{w} needs {expected} bytes (height * width * 3), got {}",
+                        img.data.len()
+                    ),
+                ));
+            }
+            RgbImage::from_raw(w, h, img.data.clone())
+                .ok_or_else(|| FieldError::new(format!("{field}.data"), "not a valid RGB8 buffer"))
+        }
+        v1::ImageEncoding::Jpeg => decode_compressed(img, ImageFormat::Jpeg, field),
+        v1::ImageEncoding::Png => decode_compressed(img, ImageFormat::Png, field),
+    }
+}
+
+fn decode_compressed(img: &v1::Image, format: ImageFormat, field: &str) -> Result<RgbImage> {
+    let name = if format == ImageFormat::Jpeg {
+        "JPEG"
+    } else {
+        "PNG"
+    };
+    let bad = |e: image::ImageError| {
+        FieldError::new(format!("{field}.data"), format!("invalid {name}: {e}"))
+    };
+    // Read the header first so a mismatched or huge image is refused before decoding.
+    let (dw, dh) = ImageReader::with_format(Cursor::new(&img.data), format)
+        .into_dimensions()
+        .map_err(bad)?;
+    if (dw, dh) != (img.width, img.height) {
+        return Err(FieldError::new(
+            format!("{field}.data"),
+            format!(
+                "{name} is {dh}x{dw} (height x width) but the message says {}x{}",
+                img.height, img.width
+            ),
+        ));
+    }
+    let decoded = ImageReader::with_format(Cursor::new(&img.data), format)
+        .decode()
+        .map_err(bad)?;
+    Ok(decoded.into_rgb8())
+}
+
+/// Decodes and checks one keyframe: one view per camera, in camera order.
+pub fn keyframe_from_proto(
+    kf: &v1::Keyframe,
+    cameras: &[CameraSpec],
+    field: &str,
+) -> Result<Keyframe> {
+    if kf.views.len() != cameras.len() {
+        let names: Vec<&str> = cameras.iter().map(|c| c.name.as_str()).collect();
+        return Err(FieldError::new(
+            format!("{field}.views"),
+            format!(
+                "expected {} views ({}), got {}",
+                cameras.len(),
+                names.join(", "),
+                kf.views.len()
+            ),
+        ));
+    }
+    if !kf.capture_time_s.is_finite() {
+        return Err(FieldError::new(
+            format!("{field}.capture_time_s"),
+            format!("must be finite, got {}", kf.capture_time_s),
+        ));
+    }
+    let views = kf
+        .views
+        .iter()
+        .zip(cameras)
+        .enumerate()
+        .map(|(i, (img, cam))| decode_image(img, cam, &format!("{field}.views[{i}]")))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Keyframe {
+        views,
+        capture_time_s: kf.capture_time_s,
+    })
+}
+
+/// Checks an action chunk's shape and values.
+pub fn actions_from_proto(
+    a: &v1::ActionChunk,
+    steps: usize,
+    channels: usize,
+    field: &str,
+) -> Result<ActionChunk> {
+    if a.steps as usize != steps {
+        return Err(FieldError::new(
+            format!("{field}.steps"),
+            format!("expected {steps}, got {}", a.steps),
+        ));
+    }
+    if a.channels as usize != channels {
+        return Err(FieldError::new(
+            format!("{field}.channels"),
+            format!("expected {channels}, got {}", a.channels),
+        ));
+    }
+    if a.data.len() != steps * channels {
+        return Err(FieldError::new(
+            format!("{field}.data"),
+            format!(
+                "expected {} values (steps {steps} * channels {channels}), got {}",
+                steps * channels,
+                a.data.len()
+            ),
+        ));
+    }
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        return Err(FieldError::new(
+            format!("{field}.data[{i}]"),
+            format!("must be finite, got {}", a.data[i]),
+        ));
+    }
+    Ok(ActionChunk {
+        data: a.data.clone(),
+        steps,
+        channels,
+    })
+}
+
+/// Validates and decodes an observation of the given kind against the server's spec.
+/// `field` is the path of the observation in the request (usually `observation`).
+pub fn observation_from_proto(
+    obs: &v1::Observation,
+    spec: &ObservationSpec,
+    kind: ObservationKind,
+    field: &str,
+) -> Result<Observation> {
+    let expected_keyframes = match kind {
+        ObservationKind::Initial => 1,
+        ObservationKind::ChunkBoundary => spec.keyframes_per_chunk,
+    };
+    if obs.keyframes.len() != expected_keyframes {
+        let why = match kind {
+            ObservationKind::Initial => "the first observation of a session is the initial frame",
+            ObservationKind::ChunkBoundary => "keyframes_per_chunk of the server",
+        };
+        return Err(FieldError::new(
+            format!("{field}.keyframes"),
+            format!(
+                "expected {expected_keyframes} keyframes ({why}), got {}",
+                obs.keyframes.len()
+            ),
+        ));
+    }
+    let executed_actions = match (kind, &obs.executed_actions) {
+        (ObservationKind::Initial, Some(_)) => {
+            return Err(FieldError::new(
+                format!("{field}.executed_actions"),
+                "must be absent on the first observation (nothing was executed yet)",
+            ))
+        }
+        (ObservationKind::Initial, None) => None,
+        (ObservationKind::ChunkBoundary, None) => {
+            return Err(FieldError::new(
+                format!("{field}.executed_actions"),
+                "required after the first observation",
+            ))
+        }
+        (ObservationKind::ChunkBoundary, Some(a)) => Some(actions_from_proto(
+            a,
+            spec.actions_per_chunk,
+            spec.action_channels,
+            &format!("{field}.executed_actions"),
+        )?),
+    };
+    if let Some(p) = obs.client_progress {
+        if kind == ObservationKind::Initial {
+            return Err(FieldError::new(
+                format!("{field}.client_progress"),
+                "must be absent on the first observation (no transition was executed yet)",
+            ));
+        }
+        if !(-1.0..=1.0).contains(&p) {
+            return Err(FieldError::new(
+                format!("{field}.client_progress"),
+                format!("must be in [-1, 1], got {p}"),
+            ));
+        }
+    }
+    let mut prev_time = f64::NEG_INFINITY;
+    let mut keyframes = Vec::with_capacity(obs.keyframes.len());
+    for (i, kf) in obs.keyframes.iter().enumerate() {
+        let kf_field = format!("{field}.keyframes[{i}]");
+        let k = keyframe_from_proto(kf, &spec.cameras, &kf_field)?;
+        if k.capture_time_s < prev_time {
+            return Err(FieldError::new(
+                format!("{kf_field}.capture_time_s"),
+                format!(
+                    "keyframes must be in capture order: {} is before the previous {}",
+                    k.capture_time_s, prev_time
+                ),
+            ));
+        }
+        prev_time = k.capture_time_s;
+        keyframes.push(k);
+    }
+    Ok(Observation {
+        keyframes: Arc::new(keyframes),
+        executed_actions,
+        client_progress: obs.client_progress,
+        expected_chunk_index: obs.expected_chunk_index,
+    })
+}
+
+/// Converts a wire hypothesis to the domain enum.
+pub fn hypothesis_from_proto(h: i32, field: &str) -> Result<HypothesisKind> {
+    match v1::Hypothesis::try_from(h) {
+        Ok(v1::Hypothesis::Continue) => Ok(HypothesisKind::Continue),
+        Ok(v1::Hypothesis::Prefix) => Ok(HypothesisKind::Prefix),
+        Ok(v1::Hypothesis::Reset) => Ok(HypothesisKind::Reset),
+        Ok(v1::Hypothesis::Unspecified) => Err(FieldError::new(field, "must not be UNSPECIFIED")),
+        Err(_) => Err(FieldError::new(field, format!("unknown hypothesis {h}"))),
+    }
+}
+
+fn check_unit(v: Option<f32>, field: &str) -> Result<Option<f32>> {
+    match v {
+        Some(x) if !(0.0..=1.0).contains(&x) => Err(FieldError::new(
+            field,
+            format!("must be in [0, 1], got {x}"),
+        )),
+        other => Ok(other),
+    }
+}
+
+fn check_non_negative(v: Option<f32>, field: &str) -> Result<Option<f32>> {
+    match v {
+        Some(x) if !(x.is_finite() && x >= 0.0) => Err(FieldError::new(
+            field,
+            format!("must be finite and >= 0, got {x}"),
+        )),
+        other => Ok(other),
+    }
+}
+
+fn check_positive_f(v: Option<f32>, field: &str) -> Result<Option<f32>> {
+    match v {
+        Some(x) if !(x.is_finite() && x > 0.0) => Err(FieldError::new(
+            field,
+            format!("must be finite and > 0, got {x}"),
+        )),
+        other => Ok(other),
+    }
+}
+
+fn check_positive_u(v: Option<u32>, field: &str) -> Result<Option<u32>> {
+    match v {
+        Some(0) => Err(FieldError::new(field, "must be >= 1, got 0")),
+        other => Ok(other),
+    }
+}
+
+/// Validates FaRe overrides. Ranges: epsilon_p, tau_v in [0, 1]; tau_a, tau_g, lambda_c,
+/// lambda_m >= 0; tau_m > 0; N_s, N_k, r_min >= 1; hypotheses contain Continue once.
+pub fn fare_from_proto(s: &v1::FareSettings, field: &str) -> Result<FareOverrides> {
+    let f = |name: &str| format!("{field}.{name}");
+    let hypotheses = if s.hypotheses.is_empty() {
+        None
+    } else {
+        let mut set = Vec::with_capacity(s.hypotheses.len());
+        for (i, h) in s.hypotheses.iter().enumerate() {
+            let k = hypothesis_from_proto(*h, &format!("{field}.hypotheses[{i}]"))?;
+            if set.contains(&k) {
+                return Err(FieldError::new(
+                    format!("{field}.hypotheses[{i}]"),
+                    format!("duplicate hypothesis {k}"),
+                ));
+            }
+            set.push(k);
+        }
+        if !set.contains(&HypothesisKind::Continue) {
+            return Err(FieldError::new(
+                f("hypotheses"),
+                "must contain HYPOTHESIS_CONTINUE (the no-revision hypothesis)",
+            ));
+        }
+        Some(set)
+    };
+    Ok(FareOverrides {
+        trigger: s.trigger,
+        prefix: s.prefix,
+        verification: s.verification,
+        hypotheses,
+        score_progress: s.score_progress,
+        score_visual: s.score_visual,
+        score_motion: s.score_motion,
+        epsilon_p: check_unit(s.epsilon_p, &f("epsilon_p"))?,
+        n_s: check_positive_u(s.n_s, &f("n_s"))?,
+        n_k: check_positive_u(s.n_k, &f("n_k"))?,
+        tau_a: check_non_negative(s.tau_a, &f("tau_a"))?,
+        tau_g: check_non_negative(s.tau_g, &f("tau_g"))?,
+        r_min: check_positive_u(s.r_min, &f("r_min"))?,
+        tau_v: check_unit(s.tau_v, &f("tau_v"))?,
+        lambda_c: check_non_negative(s.lambda_c, &f("lambda_c"))?,
+        lambda_m: check_non_negative(s.lambda_m, &f("lambda_m"))?,
+        tau_m: check_positive_f(s.tau_m, &f("tau_m"))?,
+        max_interventions: s.max_interventions,
+    })
+}
+
+/// Domain overrides back to the wire (used for ServerInfo and SessionInfo).
+pub fn fare_to_proto(o: &FareOverrides) -> v1::FareSettings {
+    v1::FareSettings {
+        trigger: o.trigger,
+        prefix: o.prefix,
+        verification: o.verification,
+        hypotheses: o
+            .hypotheses
+            .as_deref()
+            .unwrap_or_default()
+            .iter()
+            .map(|h| hypothesis_to_proto(*h) as i32)
+            .collect(),
+        score_progress: o.score_progress,
+        score_visual: o.score_visual,
+        score_motion: o.score_motion,
+        epsilon_p: o.epsilon_p,
+        n_s: o.n_s,
+        n_k: o.n_k,
+        tau_a: o.tau_a,
+        tau_g: o.tau_g,
+        r_min: o.r_min,
+        tau_v: o.tau_v,
+        lambda_c: o.lambda_c,
+        lambda_m: o.lambda_m,
+        tau_m: o.tau_m,
+        max_interventions: o.max_interventions,
+    }
+}
+
+/// Validates a CreateSession request. The goal, when present, must have every camera.
+pub fn session_from_proto(
+    req: &v1::CreateSessionRequest,
+    cameras: &[CameraSpec],
+) -> Result<SessionRequest> {
+    let instruction = req.instruction.trim();
+    if instruction.is_empty() {
+        return Err(FieldError::new("instruction", "must not be empty"));
+    }
+    if instruction.len() > MAX_INSTRUCTION_BYTES {
+        return Err(FieldError::new(
+            "instruction",
+            format!(
+                "too long: {} bytes, at most {MAX_INSTRUCTION_BYTES}",
+                instruction.len()
+            ),
+        ));
+    }
+    let goal = req
+        .goal
+        .as_ref()
+        .map(|g| keyframe_from_proto(g, cameras, "goal"))
+        .transpose()?;
+    let fare = req
+        .fare
+        .as_ref()
+        .map(|s| fare_from_proto(s, "fare"))
+        .transpose()?
+        .unwrap_or_default();
+    Ok(SessionRequest {
+        instruction: instruction.to_owned(),
+        seed: req.seed,
+        goal,
+        fare,
+        fare_enabled: req.fare_enabled,
+    })
+}
+
+/// Domain hypothesis to wire.
+pub fn hypothesis_to_proto(h: HypothesisKind) -> v1::Hypothesis {
+    match h {
+        HypothesisKind::Continue => v1::Hypothesis::Continue,
+        HypothesisKind::Prefix => v1::Hypothesis::Prefix,
+        HypothesisKind::Reset => v1::Hypothesis::Reset,
+    }
+}
+
+impl From<&ActionChunk> for v1::ActionChunk {
+    fn from(a: &ActionChunk) -> Self {
+        Self {
+            data: a.data.clone(),
+            steps: a.steps as u32,
+            channels: a.channels as u32,
+        }
+    }
+}
+
+impl From<TriggerReason> for v1::TriggerReason {
+    fn from(r: TriggerReason) -> Self {
+        match r {
+            TriggerReason::None => Self::None,
+            TriggerReason::Stagnation => Self::Stagnation,
+            TriggerReason::PeakStall => Self::PeakStall,
+            TriggerReason::Both => Self::Both,
+            TriggerReason::Always => Self::Always,
+        }
+    }
+}
+
+impl From<SkipReason> for v1::SkipReason {
+    fn from(r: SkipReason) -> Self {
+        match r {
+            SkipReason::NoValidProgress => Self::NoValidProgress,
+            SkipReason::BudgetSpent => Self::BudgetSpent,
+            SkipReason::Inadmissible => Self::Inadmissible,
+            SkipReason::Disabled => Self::Disabled,
+            SkipReason::FirstObservation => Self::FirstObservation,
+            SkipReason::Cooldown => Self::Cooldown,
+        }
+    }
+}
+
+impl From<&ArmMotion> for v1::ArmMotion {
+    fn from(a: &ArmMotion) -> Self {
+        Self {
+            arm: a.arm.clone(),
+            displacement: a.displacement,
+            gripper_variation: a.gripper_variation,
+            blocks: a.blocks,
+        }
+    }
+}
+
+impl From<&AnchorCandidate> for v1::AnchorCandidate {
+    fn from(a: &AnchorCandidate) -> Self {
+        Self {
+            index: a.index,
+            distance: a.distance,
+            within_threshold: a.within_threshold,
+        }
+    }
+}
+
+impl From<&HypothesisScore> for v1::HypothesisScore {
+    fn from(h: &HypothesisScore) -> Self {
+        Self {
+            hypothesis: hypothesis_to_proto(h.hypothesis) as i32,
+            predicted_progress: h.predicted_progress,
+            visual_discrepancy: h.visual_discrepancy,
+            motion: h.motion,
+            score: h.score,
+            kept_chunks: h.kept_chunks,
+        }
+    }
+}
+
+impl From<&DecisionRecord> for v1::DecisionRecord {
+    fn from(d: &DecisionRecord) -> Self {
+        Self {
+            progress: d.progress,
+            progress_backend: d.progress_backend.clone(),
+            accumulated_progress: d.accumulated_progress,
+            peak_progress: d.peak_progress,
+            stagnation_steps: d.stagnation_steps,
+            peak_stall_steps: d.peak_stall_steps,
+            stagnating: d.stagnating,
+            admissible: d.admissible,
+            arms: d.arms.iter().map(Into::into).collect(),
+            triggered: d.triggered,
+            trigger_reason: v1::TriggerReason::from(d.trigger_reason) as i32,
+            skip_reasons: d
+                .skip_reasons
+                .iter()
+                .map(|r| v1::SkipReason::from(*r) as i32)
+                .collect(),
+            beta: d.beta,
+            anchor_candidates: d.anchor_candidates.iter().map(Into::into).collect(),
+            anchor: d.anchor,
+            hypotheses: d.hypotheses.iter().map(Into::into).collect(),
+            choice: hypothesis_to_proto(d.choice) as i32,
+            interventions: d.interventions,
+            notes: d.notes.clone(),
+        }
+    }
+}
+
+impl From<&Timing> for v1::Timing {
+    fn from(t: &Timing) -> Self {
+        Self {
+            encode_ms: t.encode_ms,
+            model_ms: t.model_ms,
+            progress_ms: t.progress_ms,
+            queue_ms: t.queue_ms,
+            total_ms: t.total_ms,
+        }
+    }
+}
+
+impl From<&StepOutput> for v1::StepResponse {
+    fn from(s: &StepOutput) -> Self {
+        Self {
+            session_id: s.session_id.clone(),
+            chunk_index: s.chunk_index,
+            actions: Some((&s.actions).into()),
+            decision: Some((&s.decision).into()),
+            timing: Some((&s.timing).into()),
+            cache_chunks: s.cache_chunks,
+            cache_bytes: s.cache_bytes,
+        }
+    }
+}
+
+/// Encodes a decoded keyframe back to raw RGB8 wire images (used by clients and tests).
+pub fn keyframe_to_proto(k: &Keyframe) -> v1::Keyframe {
+    v1::Keyframe {
+        views: k.views.iter().map(rgb8_to_proto).collect(),
+        capture_time_s: k.capture_time_s,
+    }
+}
+
+/// One decoded image as a raw RGB8 wire image.
+pub fn rgb8_to_proto(img: &RgbImage) -> v1::Image {
+    v1::Image {
+        width: img.width(),
+        height: img.height(),
+        encoding: v1::ImageEncoding::Rgb8 as i32,
+        data: img.as_raw().clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> ObservationSpec {
+        ObservationSpec {
+            cameras: vec![
+                CameraSpec {
+                    name: "cam_high".into(),
+                    height: 8,
+                    width: 10,
+                },
+                CameraSpec {
+                    name: "cam_left_wrist".into(),
+                    height: 4,
+                    width: 5,
+                },
+            ],
+            keyframes_per_chunk: 3,
+            actions_per_chunk: 4,
+            action_channels: 2,
+        }
+    }
+
+    fn rgb(h: u32, w: u32, v: u8) -> v1::Image {
+        v1::Image {
+            width: w,
+            height: h,
+            encoding: v1::ImageEncoding::Rgb8 as i32,
+            data: vec![v; (h * w * 3) as usize],
+        }
+    }
+
+    fn keyframe(t: f64) -> v1::Keyframe {
+        v1::Keyframe {
+            views: vec![rgb(8, 10, 1), rgb(4, 5, 2)],
+            capture_time_s: t,
+        }
+    }
+
+    fn chunk_obs() -> v1::Observation {
+        v1::Observation {
+            keyframes: vec![keyframe(0.0), keyframe(0.1), keyframe(0.2)],
+            executed_actions: Some(v1::ActionChunk {
+                data: vec![0.0; 8],
+                steps: 4,
+                channels: 2,
+            }),
+            client_progress: Some(0.5),
+            expected_chunk_index: None,
+        }
+    }
+
+    fn err(obs: &v1::Observation, kind: ObservationKind) -> String {
+        observation_from_proto(obs, &spec(), kind, "observation")
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn valid_chunk_observation_decodes() {
+        let o = observation_from_proto(
+            &chunk_obs(),
+            &spec(),
+            ObservationKind::ChunkBoundary,
+            "observation",
+        )
+        .unwrap();
+        assert_eq!(o.keyframes.len(), 3);
+        assert_eq!(o.current().views[1].dimensions(), (5, 4));
+        assert_eq!(o.current().views[1].get_pixel(0, 0).0, [2, 2, 2]);
+        assert_eq!(o.executed_actions.unwrap().steps, 4);
+    }
+
+    #[test]
+    fn wrong_height_names_the_field() {
+        let mut o = chunk_obs();
+        o.keyframes[2].views[1] = rgb(3, 5, 0);
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.keyframes[2].views[1].height: expected 4, got 3"
+        );
+    }
+
+    #[test]
+    fn rgb8_length_and_encoding_are_checked() {
+        let mut o = chunk_obs();
+        o.keyframes[0].views[0].data.pop();
+        assert!(err(&o, ObservationKind::ChunkBoundary)
+            .starts_with("observation.keyframes[0].views[0].data: RGB8 8x10 needs 240 bytes"));
+        let mut o = chunk_obs();
+        o.keyframes[1].views[0].encoding = 0;
+        assert!(err(&o, ObservationKind::ChunkBoundary)
+            .starts_with("observation.keyframes[1].views[0].encoding: must be set"));
+        o.keyframes[1].views[0].encoding = 42;
+        assert!(err(&o, ObservationKind::ChunkBoundary)
+            .starts_with("observation.keyframes[1].views[0].encoding: unknown"));
+    }
+
+    #[test]
+    fn png_and_jpeg_decode_and_sizes_must_match() {
+        let img = RgbImage::from_fn(10, 8, |x, y| image::Rgb([x as u8 * 20, y as u8 * 30, 7]));
+        let mut png = Vec::new();
+        img.write_to(&mut Cursor::new(&mut png), ImageFormat::Png)
+            .unwrap();
+        let mut jpg = Vec::new();
+        img.write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg)
+            .unwrap();
+        let cam = &spec().cameras[0];
+        let wire = |data: Vec<u8>, enc: v1::ImageEncoding, w: u32| v1::Image {
+            width: w,
+            height: 8,
+            encoding: enc as i32,
+            data,
+        };
+        let back = decode_image(&wire(png.clone(), v1::ImageEncoding::Png, 10), cam, "x").unwrap();
+        assert_eq!(back, img);
+        let j = decode_image(&wire(jpg, v1::ImageEncoding::Jpeg, 10), cam, "x").unwrap();
+        assert_eq!(j.dimensions(), (10, 8));
+        // Declared size fine but the PNG itself is another size.
+        let small = RgbImage::new(5, 8);
+        let mut png2 = Vec::new();
+        small
+            .write_to(&mut Cursor::new(&mut png2), ImageFormat::Png)
+            .unwrap();
+        let e = decode_image(&wire(png2, v1::ImageEncoding::Png, 10), cam, "x").unwrap_err();
+        assert_eq!(e.field, "x.data");
+        assert!(e.message.contains("PNG is 8x5"), "{e}");
+        let e = decode_image(
+            &wire(b"not a png".to_vec(), v1::ImageEncoding::Png, 10),
+            cam,
+            "x",
+        )
+        .unwrap_err();
+        assert!(e.to_string().starts_with("x.data: invalid PNG"), "{e}");
+    }
+
+    #[test]
+    fn initial_observation_rules() {
+        let first = v1::Observation {
+            keyframes: vec![keyframe(0.0)],
+            ..Default::default()
+        };
+        assert!(
+            observation_from_proto(&first, &spec(), ObservationKind::Initial, "observation")
+                .is_ok()
+        );
+        assert!(err(&chunk_obs(), ObservationKind::Initial)
+            .starts_with("observation.keyframes: expected 1 keyframes"));
+        let mut with_actions = first.clone();
+        with_actions.executed_actions = chunk_obs().executed_actions;
+        assert!(err(&with_actions, ObservationKind::Initial)
+            .starts_with("observation.executed_actions: must be absent"));
+        let mut with_progress = first;
+        with_progress.client_progress = Some(0.1);
+        assert!(err(&with_progress, ObservationKind::Initial)
+            .starts_with("observation.client_progress: must be absent"));
+    }
+
+    #[test]
+    fn actions_and_progress_are_checked() {
+        let mut o = chunk_obs();
+        o.executed_actions = None;
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.executed_actions: required after the first observation"
+        );
+        let mut o = chunk_obs();
+        o.executed_actions.as_mut().unwrap().steps = 3;
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.executed_actions.steps: expected 4, got 3"
+        );
+        let mut o = chunk_obs();
+        o.executed_actions.as_mut().unwrap().data[5] = f32::NAN;
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.executed_actions.data[5]: must be finite, got NaN"
+        );
+        let mut o = chunk_obs();
+        o.client_progress = Some(1.5);
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.client_progress: must be in [-1, 1], got 1.5"
+        );
+        let mut o = chunk_obs();
+        o.keyframes[2].capture_time_s = 0.05;
+        assert!(err(&o, ObservationKind::ChunkBoundary).starts_with(
+            "observation.keyframes[2].capture_time_s: keyframes must be in capture order"
+        ));
+        let mut o = chunk_obs();
+        o.keyframes[1].views.pop();
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.keyframes[1].views: expected 2 views (cam_high, cam_left_wrist), got 1"
+        );
+    }
+
+    #[test]
+    fn session_validation() {
+        let cams = spec().cameras;
+        let mut req = v1::CreateSessionRequest {
+            instruction: "  ".into(),
+            ..Default::default()
+        };
+        assert_eq!(
+            session_from_proto(&req, &cams).unwrap_err().to_string(),
+            "instruction: must not be empty"
+        );
+        req.instruction = "stack the blocks".into();
+        req.fare = Some(v1::FareSettings {
+            hypotheses: vec![v1::Hypothesis::Prefix as i32],
+            ..Default::default()
+        });
+        assert!(session_from_proto(&req, &cams)
+            .unwrap_err()
+            .to_string()
+            .starts_with("fare.hypotheses: must contain HYPOTHESIS_CONTINUE"));
+        req.fare = Some(v1::FareSettings {
+            hypotheses: vec![1, 3, 3],
+            ..Default::default()
+        });
+        assert_eq!(
+            session_from_proto(&req, &cams).unwrap_err().to_string(),
+            "fare.hypotheses[2]: duplicate hypothesis reset"
+        );
+        req.fare = Some(v1::FareSettings {
+            epsilon_p: Some(-0.1),
+            ..Default::default()
+        });
+        assert_eq!(
+            session_from_proto(&req, &cams).unwrap_err().to_string(),
+            "fare.epsilon_p: must be in [0, 1], got -0.1"
+        );
+        req.fare = Some(v1::FareSettings {
+            tau_m: Some(0.0),
+            n_k: Some(0),
+            ..Default::default()
+        });
+        assert_eq!(
+            session_from_proto(&req, &cams).unwrap_err().to_string(),
+            "fare.n_k: must be >= 1, got 0"
+        );
+        req.fare = None;
+        req.goal = Some(v1::Keyframe {
+            views: vec![rgb(8, 10, 0), rgb(4, 6, 0)],
+            capture_time_s: 0.0,
+        });
+        assert_eq!(
+            session_from_proto(&req, &cams).unwrap_err().to_string(),
+            "goal.views[1].width: expected 5, got 6"
+        );
+        req.goal = Some(keyframe(0.0));
+        req.fare = Some(v1::FareSettings {
+            hypotheses: vec![1, 3],
+            lambda_c: Some(1.0),
+            ..Default::default()
+        });
+        let s = session_from_proto(&req, &cams).unwrap();
+        assert_eq!(s.instruction, "stack the blocks");
+        assert!(s.goal.is_some());
+        assert_eq!(
+            s.fare.hypotheses,
+            Some(vec![HypothesisKind::Continue, HypothesisKind::Reset])
+        );
+        assert_eq!(fare_to_proto(&s.fare).hypotheses, vec![1, 3]);
+    }
+
+    #[test]
+    fn decision_record_round_trips_to_wire() {
+        let mut d = DecisionRecord::continue_only("client", vec![SkipReason::BudgetSpent]);
+        d.progress = Some(0.25);
+        d.choice = HypothesisKind::Prefix;
+        d.hypotheses.push(HypothesisScore {
+            hypothesis: HypothesisKind::Prefix,
+            predicted_progress: None,
+            visual_discrepancy: 0.1,
+            motion: 0.2,
+            score: -0.2,
+            kept_chunks: 3,
+        });
+        let w = v1::DecisionRecord::from(&d);
+        assert_eq!(w.choice, v1::Hypothesis::Prefix as i32);
+        assert_eq!(w.skip_reasons, vec![v1::SkipReason::BudgetSpent as i32]);
+        assert_eq!(w.hypotheses[0].kept_chunks, 3);
+        assert_eq!(w.progress, Some(0.25));
+    }
+}

@@ -1,0 +1,387 @@
+//! Validated domain types: what the server works with after a request passed validation,
+//! and what it produces before it is turned back into wire messages.
+//!
+//! These types carry no tensors and depend on no model crate, so the engine crates and the
+//! server can share them without pulling in candle. Images are decoded `image::RgbImage`s.
+
+use std::fmt;
+use std::sync::Arc;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+/// An error naming the offending request field, e.g.
+/// `observation.keyframes[2].views[1].height: expected 128, got 120`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct FieldError {
+    /// The field path, in the request's proto field names with indices.
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+impl FieldError {
+    /// Builds an error for `field`.
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// One camera the server expects, in camera order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CameraSpec {
+    /// Camera name, e.g. `cam_high`.
+    pub name: String,
+    /// Expected height in pixels.
+    pub height: u32,
+    /// Expected width in pixels.
+    pub width: u32,
+}
+
+/// What a valid observation must look like: the cameras and the chunk shape.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObservationSpec {
+    /// Cameras in order; every keyframe has one view per camera.
+    pub cameras: Vec<CameraSpec>,
+    /// Keyframes in each observation after the first.
+    pub keyframes_per_chunk: usize,
+    /// T of every executed action chunk.
+    pub actions_per_chunk: usize,
+    /// C of every action chunk.
+    pub action_channels: usize,
+}
+
+/// Which observation of an episode is being validated: the initial frame has one keyframe
+/// and no actions, later ones a full chunk of keyframes and the executed actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObservationKind {
+    /// The first observation of a session (or the first after a server-side reset).
+    Initial,
+    /// An observation at a chunk boundary after at least one chunk was sent.
+    ChunkBoundary,
+}
+
+/// The decoded views of all cameras at one instant, in camera order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Keyframe {
+    /// One RGB image per camera.
+    pub views: Vec<RgbImage>,
+    /// Capture time in seconds on the client's clock.
+    pub capture_time_s: f64,
+}
+
+/// Actions as a flat time-major array with its shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionChunk {
+    /// Values, element (t, c) at `t * channels + c`, robot units.
+    pub data: Vec<f32>,
+    /// T.
+    pub steps: usize,
+    /// C.
+    pub channels: usize,
+}
+
+impl ActionChunk {
+    /// The actions of step `t` (all channels). Panics only on an out-of-range `t`,
+    /// which callers avoid by iterating `0..steps`.
+    pub fn step(&self, t: usize) -> &[f32] {
+        &self.data[t * self.channels..(t + 1) * self.channels]
+    }
+}
+
+/// A validated observation at a chunk boundary.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Keyframes, oldest first; the last is the current observation o_t. Shared because the
+    /// progress estimator, the engine, the controller and the trace all read them.
+    pub keyframes: Arc<Vec<Keyframe>>,
+    /// What the robot executed for the previous chunk (None on the initial frame).
+    pub executed_actions: Option<ActionChunk>,
+    /// Client-reported progress p_t in [-1, 1], if any.
+    pub client_progress: Option<f32>,
+    /// The chunk index the client expects the response to carry, if it said.
+    pub expected_chunk_index: Option<u64>,
+}
+
+impl Observation {
+    /// The current observation o_t: the last keyframe (validation guarantees one exists).
+    pub fn current(&self) -> &Keyframe {
+        self.keyframes
+            .last()
+            .expect("a validated observation has at least one keyframe")
+    }
+}
+
+/// The three history-cache hypotheses of FaRe.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HypothesisKind {
+    /// Keep the full cache.
+    Continue,
+    /// Keep the history through the anchor.
+    Prefix,
+    /// Drop the history.
+    Reset,
+}
+
+impl HypothesisKind {
+    /// All three, in the paper's order.
+    pub const ALL: [HypothesisKind; 3] = [Self::Continue, Self::Prefix, Self::Reset];
+
+    /// Lower-case name, as used in config files and traces.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Continue => "continue",
+            Self::Prefix => "prefix",
+            Self::Reset => "reset",
+        }
+    }
+}
+
+impl fmt::Display for HypothesisKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// FaRe ablation switches and thresholds, every field optional: a session's overrides on
+/// top of the server's settings. The server's own settings have every field set.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FareOverrides {
+    /// Trigger on (false: recover every step).
+    pub trigger: Option<bool>,
+    /// Prefix hypothesis on.
+    pub prefix: Option<bool>,
+    /// Verification on.
+    pub verification: Option<bool>,
+    /// The hypothesis set (contains Continue, no duplicates).
+    pub hypotheses: Option<Vec<HypothesisKind>>,
+    /// Score term p^ on.
+    pub score_progress: Option<bool>,
+    /// Score term lambda_c e on.
+    pub score_visual: Option<bool>,
+    /// Score term lambda_m [tau_m - m]_+ / tau_m on.
+    pub score_motion: Option<bool>,
+    /// epsilon_p.
+    pub epsilon_p: Option<f32>,
+    /// N_s.
+    pub n_s: Option<u32>,
+    /// N_k.
+    pub n_k: Option<u32>,
+    /// tau_a.
+    pub tau_a: Option<f32>,
+    /// tau_g.
+    pub tau_g: Option<f32>,
+    /// r_min.
+    pub r_min: Option<u32>,
+    /// tau_v.
+    pub tau_v: Option<f32>,
+    /// lambda_c.
+    pub lambda_c: Option<f32>,
+    /// lambda_m.
+    pub lambda_m: Option<f32>,
+    /// tau_m.
+    pub tau_m: Option<f32>,
+    /// Intervention budget per episode.
+    pub max_interventions: Option<u32>,
+}
+
+/// A validated CreateSession request.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionRequest {
+    /// The instruction (non-empty, trimmed).
+    pub instruction: String,
+    /// The session's seed.
+    pub seed: u64,
+    /// Goal observation for the `goal` progress backend, if given.
+    pub goal: Option<Keyframe>,
+    /// FaRe overrides for this session.
+    pub fare: FareOverrides,
+    /// Per-session master switch (None: the server's setting).
+    pub fare_enabled: Option<bool>,
+}
+
+/// Why the trigger fired.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TriggerReason {
+    /// Not triggered.
+    #[default]
+    None,
+    /// s_t >= N_s.
+    Stagnation,
+    /// k_t >= N_k.
+    PeakStall,
+    /// Both.
+    Both,
+    /// Trigger ablated: recovery considered every step.
+    Always,
+}
+
+/// Why recovery was skipped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkipReason {
+    /// No valid progress estimate.
+    NoValidProgress,
+    /// Intervention budget spent.
+    BudgetSpent,
+    /// Deferred: an arm is mid-grasp.
+    Inadmissible,
+    /// FaRe disabled for the session.
+    Disabled,
+    /// First observation of the episode.
+    FirstObservation,
+    /// In the cool-down after a recovery.
+    Cooldown,
+}
+
+/// Admissibility inputs of one arm over the executed chunk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ArmMotion {
+    /// Arm name.
+    pub arm: String,
+    /// M: end-effector displacement (metres).
+    pub displacement: f32,
+    /// G: gripper variation.
+    pub gripper_variation: f32,
+    /// M > tau_a and G > tau_g.
+    pub blocks: bool,
+}
+
+/// One anchor candidate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnchorCandidate {
+    /// Candidate chunk index i.
+    pub index: u64,
+    /// d_i.
+    pub distance: f32,
+    /// d_i <= tau_v.
+    pub within_threshold: bool,
+}
+
+/// One scored hypothesis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HypothesisScore {
+    /// Which hypothesis.
+    pub hypothesis: HypothesisKind,
+    /// p^ (None: no imagined progress).
+    pub predicted_progress: Option<f32>,
+    /// e.
+    pub visual_discrepancy: f32,
+    /// m.
+    pub motion: f32,
+    /// J.
+    pub score: f32,
+    /// Chunks kept in its cache before o_t is added.
+    pub kept_chunks: u64,
+}
+
+/// The controller's decision record for one step (mirrors `fare.v1.DecisionRecord`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionRecord {
+    /// p_t (None: no valid estimate).
+    pub progress: Option<f32>,
+    /// Backend that gave p_t.
+    pub progress_backend: String,
+    /// P_t.
+    pub accumulated_progress: f32,
+    /// P*.
+    pub peak_progress: f32,
+    /// s_t.
+    pub stagnation_steps: u32,
+    /// k_t.
+    pub peak_stall_steps: u32,
+    /// z_t.
+    pub stagnating: bool,
+    /// g_t.
+    pub admissible: bool,
+    /// Per-arm admissibility inputs.
+    pub arms: Vec<ArmMotion>,
+    /// Whether recovery was attempted.
+    pub triggered: bool,
+    /// Why.
+    pub trigger_reason: TriggerReason,
+    /// Why recovery was skipped.
+    pub skip_reasons: Vec<SkipReason>,
+    /// beta_t.
+    pub beta: Option<u64>,
+    /// Anchor candidates with d_i.
+    pub anchor_candidates: Vec<AnchorCandidate>,
+    /// i*.
+    pub anchor: Option<u64>,
+    /// Scored hypotheses.
+    pub hypotheses: Vec<HypothesisScore>,
+    /// The committed hypothesis.
+    pub choice: HypothesisKind,
+    /// Interventions so far, including this step.
+    pub interventions: u32,
+    /// Free-text notes.
+    pub notes: Vec<String>,
+}
+
+impl DecisionRecord {
+    /// The record of a step where recovery was not considered at all (no progress yet, or
+    /// FaRe disabled): Continue, with the given skip reasons.
+    pub fn continue_only(progress_backend: &str, skip_reasons: Vec<SkipReason>) -> Self {
+        Self {
+            progress: None,
+            progress_backend: progress_backend.to_owned(),
+            accumulated_progress: 0.0,
+            peak_progress: 0.0,
+            stagnation_steps: 0,
+            peak_stall_steps: 0,
+            stagnating: false,
+            admissible: true,
+            arms: Vec::new(),
+            triggered: false,
+            trigger_reason: TriggerReason::None,
+            skip_reasons,
+            beta: None,
+            anchor_candidates: Vec::new(),
+            anchor: None,
+            hypotheses: Vec::new(),
+            choice: HypothesisKind::Continue,
+            interventions: 0,
+            notes: Vec::new(),
+        }
+    }
+}
+
+/// Where the time of a step went, in milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timing {
+    /// Decode, validation, VAE encode and cache construction.
+    pub encode_ms: f64,
+    /// Generation and commit.
+    pub model_ms: f64,
+    /// Progress wait beyond the overlap with generation.
+    pub progress_ms: f64,
+    /// Queue waits.
+    pub queue_ms: f64,
+    /// Arrival to response.
+    pub total_ms: f64,
+}
+
+/// The result of one step, before it becomes a `fare.v1.StepResponse`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepOutput {
+    /// Session id.
+    pub session_id: String,
+    /// Chunk index.
+    pub chunk_index: u64,
+    /// The action chunk.
+    pub actions: ActionChunk,
+    /// The decision record.
+    pub decision: DecisionRecord,
+    /// Timing.
+    pub timing: Timing,
+    /// Chunk segments in the committed cache after the step.
+    pub cache_chunks: u64,
+    /// Bytes of the committed cache after the step.
+    pub cache_bytes: u64,
+}
