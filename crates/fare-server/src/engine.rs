@@ -1,0 +1,472 @@
+//! The engine boundary: what the session loop asks of the model, the controller and the
+//! progress estimator. The gRPC layer never sees tensors; it holds session ids and talks to
+//! a session actor (`session.rs`), which drives these traits.
+//!
+//! # The step, and who does what
+//! For each observation the session actor runs (see `session::SessionActor::step`):
+//! 1. validate + decode the images (server, on the blocking pool);
+//! 2. [`Engine::ingest`]: VAE-encode the keyframes and run cache construction for the executed
+//!    chunk **on a branch** (the committed session is untouched until step 6);
+//! 3. [`ProgressSource::executed`] (async) for p_t, while, when `speculative_continue` is
+//!    on, [`Engine::generate`] already produces the Continue hypothesis from the branch;
+//! 4. [`Controller::decide`] on a clone of the controller: Continue, commit one hypothesis
+//!    directly (no verification), or verify a set of hypotheses;
+//! 5. generate the remaining hypotheses from the same branch (concurrently), decode their
+//!    imagined first and last frames ([`Engine::imagined_views`]), ask
+//!    [`ProgressSource::imagined`] for p^, and let [`Controller::choose`] pick one;
+//! 6. [`Engine::commit`] installs the branch plus the chosen candidate; the controller clone
+//!    replaces the session's controller. Any failure before this point leaves the session
+//!    exactly as it was;
+//! 7. respond with the actions and [`Controller::record`].
+//!
+//! # Determinism
+//! Noise must be a function of the session seed and a [`NoiseKey`] (chunk index, hypothesis),
+//! never of a shared sequential RNG: then speculation, concurrency between sessions and the
+//! order in which hypotheses are generated cannot change any output.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use fare_proto::domain::{
+    ActionChunk, CameraSpec, DecisionRecord, HypothesisKind, Keyframe, Observation, ObservationSpec,
+};
+use image::RgbImage;
+
+use crate::config::{ArmLayout, FareSettings};
+use crate::error::EngineError;
+
+/// A boxed, sendable future (the async parts of the boundary are object-safe).
+pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
+
+/// One action channel's meaning.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActionChannelInfo {
+    /// Name, e.g. `left_x`.
+    pub name: String,
+    /// Arm.
+    pub arm: String,
+    /// `position`, `quaternion` or `gripper`.
+    pub kind: String,
+}
+
+/// The model as GetServerInfo describes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelDescription {
+    /// `preset:small`, `dir:/models/x`.
+    pub source: String,
+    /// Architecture family.
+    pub family: String,
+    /// Layers (0 when unknown because the engine is not built).
+    pub layers: u32,
+    /// Width.
+    pub width: u32,
+    /// Heads.
+    pub heads: u32,
+    /// Video steps.
+    pub video_steps: u32,
+    /// Action steps.
+    pub action_steps: u32,
+    /// Video guidance.
+    pub guidance: f32,
+    /// Device.
+    pub device: String,
+}
+
+/// What the engine expects and produces: cameras, action layout, chunk shape, model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineInfo {
+    /// Cameras in order.
+    pub cameras: Vec<CameraSpec>,
+    /// The arms (channel indices into an action step).
+    pub arms: Vec<ArmLayout>,
+    /// Every channel of an action step, in order.
+    pub channels: Vec<ActionChannelInfo>,
+    /// Latent frames per chunk.
+    pub frame_chunk_size: u32,
+    /// Actions per latent frame.
+    pub action_per_frame: u32,
+    /// Keyframes per observation after the first.
+    pub keyframes_per_chunk: u32,
+    /// The model.
+    pub model: ModelDescription,
+}
+
+impl EngineInfo {
+    /// Actions per chunk (T).
+    pub fn actions_per_chunk(&self) -> usize {
+        self.frame_chunk_size as usize * self.action_per_frame as usize
+    }
+
+    /// What a valid observation looks like.
+    pub fn observation_spec(&self) -> ObservationSpec {
+        ObservationSpec {
+            cameras: self.cameras.clone(),
+            keyframes_per_chunk: self.keyframes_per_chunk as usize,
+            actions_per_chunk: self.actions_per_chunk(),
+            action_channels: self.channels.len(),
+        }
+    }
+
+    /// Channel descriptions for an arm layout: `<arm>_x|y|z`, `<arm>_qw|qx|qy|qz`, `<arm>_gripper`.
+    /// Channels not covered by an arm are named `channel_<i>` with kind `other`.
+    pub fn channels_from_arms(arms: &[ArmLayout], channels: usize) -> Vec<ActionChannelInfo> {
+        let mut out: Vec<ActionChannelInfo> = (0..channels)
+            .map(|i| ActionChannelInfo {
+                name: format!("channel_{i}"),
+                arm: String::new(),
+                kind: "other".into(),
+            })
+            .collect();
+        for arm in arms {
+            let mut set = |ch: usize, suffix: &str, kind: &str| {
+                if let Some(c) = out.get_mut(ch) {
+                    *c = ActionChannelInfo {
+                        name: format!("{}_{suffix}", arm.name),
+                        arm: arm.name.clone(),
+                        kind: kind.into(),
+                    };
+                }
+            };
+            for (ch, s) in arm.position.iter().zip(["x", "y", "z"]) {
+                set(*ch, s, "position");
+            }
+            // RoboTwin (SAPIEN) poses store quaternions as w, x, y, z.
+            for (ch, s) in arm.quaternion.iter().zip(["qw", "qx", "qy", "qz"]) {
+                set(*ch, s, "quaternion");
+            }
+            set(arm.gripper, "gripper", "gripper");
+        }
+        out
+    }
+}
+
+/// Everything the engine needs to open a session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSpec {
+    /// Server-assigned id.
+    pub id: String,
+    /// Instruction.
+    pub instruction: String,
+    /// Seed of the session's noise.
+    pub seed: u64,
+    /// Goal observation, if given.
+    pub goal: Option<Arc<Keyframe>>,
+    /// FaRe settings in effect (server settings plus overrides; `enabled` included).
+    pub fare: FareSettings,
+}
+
+/// Identifies the noise of one generation: same seed and key, same noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct NoiseKey {
+    /// The chunk being generated.
+    pub chunk_index: u64,
+    /// The hypothesis being generated.
+    pub hypothesis: HypothesisKind,
+}
+
+/// Which cache a hypothesis generates from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HypothesisPlan {
+    /// The full cache after cache construction with the latest observation.
+    Continue,
+    /// The history through o_{anchor+1} and a_anchor, then o_t pinned as the first frame of
+    /// the next chunk at the position right after the kept prefix.
+    Prefix {
+        /// i*: the anchor chunk index.
+        anchor: u64,
+    },
+    /// An empty cache with o_t as the first frame (the chunk-0 path, VAE stream restarted).
+    Reset,
+}
+
+impl HypothesisPlan {
+    /// The hypothesis kind.
+    pub fn kind(&self) -> HypothesisKind {
+        match self {
+            Self::Continue => HypothesisKind::Continue,
+            Self::Prefix { .. } => HypothesisKind::Prefix,
+            Self::Reset => HypothesisKind::Reset,
+        }
+    }
+}
+
+/// What the controller decided for this step.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Plan {
+    /// No recovery: commit Continue.
+    Continue,
+    /// Commit this hypothesis without verification (the "w/o verification" ablation).
+    Commit(HypothesisPlan),
+    /// Generate every listed hypothesis from the same branch, score them, commit the best.
+    /// Always lists Continue first.
+    Verify(Vec<HypothesisPlan>),
+}
+
+/// What a generated hypothesis looks like to the controller and the client.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateSummary {
+    /// Which hypothesis.
+    pub plan: HypothesisPlan,
+    /// The action chunk, [actions_per_chunk, channels], robot units.
+    pub actions: ActionChunk,
+    /// Chunk segments its cache keeps before this chunk's writes.
+    pub kept_chunks: u64,
+}
+
+/// Decoded imagined frames of a candidate, for verification.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImaginedViews {
+    /// ô_{t,1}: the first imagined frame, one image per camera (for e_q).
+    pub first: Vec<RgbImage>,
+    /// ô_{t,H}: the last imagined frame, one image per camera (for p^_q).
+    pub last: Vec<RgbImage>,
+}
+
+/// The committed cache after a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CacheStats {
+    /// Chunk segments in the cache.
+    pub chunks: u64,
+    /// Bytes held.
+    pub bytes: u64,
+}
+
+/// The model side of the boundary: owns the weights; per-session state is passed in.
+///
+/// All methods are blocking (tensor work) and are only called from the engine pool, never
+/// on the async runtime. `&self` is shared by every session.
+pub trait Engine: Send + Sync + 'static {
+    /// The committed per-session state: KV cache, VAE stream, text embedding, history.
+    type Session: Send + 'static;
+    /// The session plus one ingested observation, immutable; hypotheses generate from it
+    /// concurrently (snapshot semantics: O(1) to make, no tensor copies).
+    type Branch: Send + Sync + 'static;
+    /// One generated hypothesis with its cache writes (not yet visible to the session).
+    type Candidate: Send + 'static;
+    /// The per-session FaRe controller (sans-I/O; cloned before each decision so a failed
+    /// step leaves it unchanged).
+    type Controller: Controller;
+
+    /// Cameras, layouts, model description.
+    fn info(&self) -> &EngineInfo;
+    /// Loads or generates weights and runs a warm-up pass. Health says SERVING after it.
+    fn warm_up(&self) -> Result<(), EngineError>;
+    /// Opens a session (encodes the instruction, prepares the goal).
+    fn open_session(&self, spec: &SessionSpec) -> Result<Self::Session, EngineError>;
+    /// A fresh controller for a session.
+    fn controller(&self, spec: &SessionSpec) -> Result<Self::Controller, EngineError>;
+    /// Encodes the observation and runs cache construction with its executed chunk on a
+    /// branch; `session` is not modified.
+    fn ingest(
+        &self,
+        session: &Self::Session,
+        obs: &Observation,
+    ) -> Result<Self::Branch, EngineError>;
+    /// Generates one hypothesis from the branch with the noise of `noise`.
+    fn generate(
+        &self,
+        branch: &Self::Branch,
+        plan: HypothesisPlan,
+        noise: NoiseKey,
+    ) -> Result<Self::Candidate, EngineError>;
+    /// The candidate's actions and cache shape.
+    fn summary<'c>(&self, candidate: &'c Self::Candidate) -> &'c CandidateSummary;
+    /// Decodes the candidate's first and last imagined frames (VAE decode), for verification.
+    fn imagined_views(&self, candidate: &Self::Candidate) -> Result<ImaginedViews, EngineError>;
+    /// Makes the branch and the chosen candidate the session's committed state.
+    fn commit(
+        &self,
+        session: &mut Self::Session,
+        branch: Arc<Self::Branch>,
+        candidate: Self::Candidate,
+    ) -> Result<CacheStats, EngineError>;
+    /// The committed cache's size.
+    fn cache_stats(&self, session: &Self::Session) -> CacheStats;
+}
+
+/// A progress estimate: valid with a value in [-1, 1], or invalid with the reason. A progress
+/// failure never fails a step; the controller treats it as "no valid progress".
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum ProgressEstimate {
+    /// A value.
+    Valid {
+        /// p in [-1, 1].
+        value: f32,
+        /// Backend name.
+        backend: String,
+    },
+    /// No value.
+    Invalid {
+        /// Backend name.
+        backend: String,
+        /// Why (timeout, unparsable answer, no goal, backend none, ...).
+        reason: String,
+    },
+}
+
+impl ProgressEstimate {
+    /// The value when valid.
+    pub fn value(&self) -> Option<f32> {
+        match self {
+            Self::Valid { value, .. } => Some(*value),
+            Self::Invalid { .. } => None,
+        }
+    }
+
+    /// The backend name.
+    pub fn backend(&self) -> &str {
+        match self {
+            Self::Valid { backend, .. } | Self::Invalid { backend, .. } => backend,
+        }
+    }
+
+    /// An invalid estimate.
+    pub fn invalid(backend: &str, reason: impl Into<String>) -> Self {
+        Self::Invalid {
+            backend: backend.to_owned(),
+            reason: reason.into(),
+        }
+    }
+}
+
+/// The inputs of p_t = R(o_t, o_{t+1}, l) for the executed chunk.
+#[derive(Debug, Clone)]
+pub struct ExecutedQuery {
+    /// The chunk just executed.
+    pub chunk_index: u64,
+    /// The observation before the chunk ran (the previous o_t).
+    pub before: Arc<Keyframe>,
+    /// The observation after it (the new o_t).
+    pub after: Arc<Keyframe>,
+    /// The client-reported value, if any.
+    pub client_progress: Option<f32>,
+}
+
+/// The inputs of p^_q = R(o_t, ô_{t,H}, l) for one hypothesis.
+#[derive(Debug, Clone)]
+pub struct ImaginedQuery {
+    /// Which hypothesis.
+    pub hypothesis: HypothesisKind,
+    /// o_t.
+    pub current: Arc<Keyframe>,
+    /// The last imagined frame, one image per camera.
+    pub imagined: Arc<Vec<RgbImage>>,
+}
+
+/// A session's progress estimator (both roles). Async: it may call a remote model.
+pub trait ProgressSource: Send + Sync {
+    /// Backend name of the executed role.
+    fn executed_backend(&self) -> &str;
+    /// Backend name of the imagined role.
+    fn imagined_backend(&self) -> &str;
+    /// p_t for the executed chunk.
+    fn executed(&self, query: ExecutedQuery) -> BoxFuture<'_, ProgressEstimate>;
+    /// p^ for several hypotheses at once (one deadline for the batch), in query order.
+    fn imagined(&self, queries: Vec<ImaginedQuery>) -> BoxFuture<'_, Vec<ProgressEstimate>>;
+}
+
+/// Makes a session's progress estimator (the `goal` backend needs the session's goal).
+pub trait ProgressFactory: Send + Sync + 'static {
+    /// Backend names per role, as configured.
+    fn backends(&self) -> (String, String);
+    /// The estimator for one session.
+    fn for_session(&self, spec: &SessionSpec) -> Result<Arc<dyn ProgressSource>, EngineError>;
+}
+
+/// The `none` backend for both roles: every estimate is invalid, so recovery never triggers.
+/// (This is the real `none` semantics, not a stand-in.)
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoProgress;
+
+/// The name of the `none` backend.
+const NONE_BACKEND: &str = "none";
+
+impl ProgressSource for NoProgress {
+    fn executed_backend(&self) -> &str {
+        NONE_BACKEND
+    }
+    fn imagined_backend(&self) -> &str {
+        NONE_BACKEND
+    }
+    fn executed(&self, _query: ExecutedQuery) -> BoxFuture<'_, ProgressEstimate> {
+        Box::pin(async { ProgressEstimate::invalid(NONE_BACKEND, "progress backend is none") })
+    }
+    fn imagined(&self, queries: Vec<ImaginedQuery>) -> BoxFuture<'_, Vec<ProgressEstimate>> {
+        Box::pin(async move {
+            queries
+                .iter()
+                .map(|_| ProgressEstimate::invalid(NONE_BACKEND, "progress backend is none"))
+                .collect()
+        })
+    }
+}
+
+impl ProgressFactory for NoProgress {
+    fn backends(&self) -> (String, String) {
+        (NONE_BACKEND.into(), NONE_BACKEND.into())
+    }
+    fn for_session(&self, _spec: &SessionSpec) -> Result<Arc<dyn ProgressSource>, EngineError> {
+        Ok(Arc::new(NoProgress))
+    }
+}
+
+/// The inputs of one decision.
+#[derive(Debug)]
+pub struct StepInput<'a> {
+    /// The chunk this step produces (0 for the initial frame).
+    pub chunk_index: u64,
+    /// The validated observation (keyframes, executed actions).
+    pub observation: &'a Observation,
+    /// p_t (invalid on the initial frame).
+    pub progress: &'a ProgressEstimate,
+    /// Chunk segments of the committed cache before this step.
+    pub cache_chunks: u64,
+}
+
+/// One generated hypothesis as the controller scores it.
+#[derive(Debug)]
+pub struct HypothesisOutcome<'a> {
+    /// The candidate's summary (plan, actions, kept chunks).
+    pub summary: &'a CandidateSummary,
+    /// Its imagined first and last frames.
+    pub imagined: &'a ImaginedViews,
+    /// p^ for it.
+    pub predicted_progress: &'a ProgressEstimate,
+}
+
+/// The FaRe controller of one session, sans-I/O: it is told what happened and answers with
+/// what to do; it never blocks and never does I/O.
+pub trait Controller: Clone + Send + 'static {
+    /// Takes the step's inputs (progress, executed actions, views) and plans the step.
+    fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError>;
+    /// Scores verified hypotheses against o_t and returns the index of the one to commit.
+    fn choose(
+        &mut self,
+        current: &Keyframe,
+        outcomes: &[HypothesisOutcome<'_>],
+    ) -> Result<usize, EngineError>;
+    /// The decision record of the latest step.
+    fn record(&self) -> DecisionRecord;
+    /// Recoveries committed so far.
+    fn interventions(&self) -> u32;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robotwin_channel_names() {
+        let cfg = crate::config::Config::embedded().unwrap();
+        let ch = EngineInfo::channels_from_arms(&cfg.actions.arms, cfg.actions.channels);
+        assert_eq!(ch.len(), 16);
+        assert_eq!(ch[0].name, "left_x");
+        assert_eq!(ch[3].name, "left_qw");
+        assert_eq!(ch[6].name, "left_qz");
+        assert_eq!(ch[7].kind, "gripper");
+        assert_eq!(ch[15].name, "right_gripper");
+        assert_eq!(ch[11].arm, "right");
+    }
+}

@@ -1,0 +1,426 @@
+//! The session manager: creates sessions (within `max_sessions`), routes requests to their
+//! actors through bounded queues, closes them, and expires idle ones.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use fare_proto::domain::{Keyframe, SessionRequest, StepOutput};
+use fare_proto::v1;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::time::Instant;
+
+use crate::config::{Config, FareSettings};
+use crate::engine::{Engine, ProgressFactory, SessionSpec};
+use crate::error::{EngineError, ServerError};
+use crate::pool::EnginePool;
+use crate::session::{Command, SessionActor, SessionShared, SessionStatus, StepSettings};
+use crate::trace::{SessionHeader, TraceHandle, TraceSink};
+
+/// Random bytes in a session id (128 bits: unguessable, so ids double as capabilities).
+const SESSION_ID_BYTES: usize = 16;
+
+/// Whether the engine can serve.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Readiness {
+    /// Warm-up still running.
+    WarmingUp,
+    /// Serving.
+    Ready,
+    /// Warm-up failed; the message says why.
+    Failed(String),
+}
+
+/// Limits and settings the manager applies.
+#[derive(Debug, Clone)]
+pub struct ManagerSettings {
+    /// Most sessions.
+    pub max_sessions: usize,
+    /// Requests queued per session.
+    pub session_queue_depth: usize,
+    /// Idle expiry (None: never).
+    pub idle_timeout: Option<Duration>,
+    /// Speculative Continue.
+    pub speculative_continue: bool,
+    /// Progress deadline.
+    pub progress_timeout: Duration,
+    /// Trace queue depth per session.
+    pub trace_queue_depth: usize,
+    /// FaRe settings sessions start from.
+    pub fare: FareSettings,
+}
+
+impl ManagerSettings {
+    /// From the config file sections.
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            max_sessions: cfg.server.max_sessions,
+            session_queue_depth: cfg.server.session_queue_depth,
+            idle_timeout: (cfg.server.session_idle_timeout_s > 0)
+                .then(|| Duration::from_secs(cfg.server.session_idle_timeout_s)),
+            speculative_continue: cfg.server.speculative_continue,
+            progress_timeout: Duration::from_millis(cfg.server.progress_timeout_ms),
+            trace_queue_depth: cfg.trace.queue_depth,
+            fare: cfg.fare.clone(),
+        }
+    }
+}
+
+struct Handle {
+    tx: mpsc::Sender<Command>,
+    shared: Arc<SessionShared>,
+}
+
+#[derive(Default)]
+struct Table {
+    sessions: HashMap<String, Handle>,
+    /// Slots reserved by CreateSession calls still opening their session.
+    opening: usize,
+}
+
+/// Owns every session of the server.
+pub struct SessionManager<E: Engine> {
+    engine: Arc<E>,
+    pool: Arc<EnginePool>,
+    progress: Arc<dyn ProgressFactory>,
+    trace: Option<Arc<dyn TraceSink>>,
+    settings: ManagerSettings,
+    table: Mutex<Table>,
+    ready: watch::Sender<Readiness>,
+}
+
+impl<E: Engine> std::fmt::Debug for SessionManager<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionManager")
+            .field("settings", &self.settings)
+            .field("sessions", &self.len())
+            .finish_non_exhaustive()
+    }
+}
+
+fn new_session_id() -> String {
+    let bytes: [u8; SESSION_ID_BYTES] = rand::random();
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl<E: Engine> SessionManager<E> {
+    /// A manager over `engine`; sessions run their blocking work on `pool`.
+    pub fn new(
+        engine: Arc<E>,
+        pool: Arc<EnginePool>,
+        progress: Arc<dyn ProgressFactory>,
+        trace: Option<Arc<dyn TraceSink>>,
+        settings: ManagerSettings,
+    ) -> Self {
+        let (ready, _) = watch::channel(Readiness::WarmingUp);
+        Self {
+            engine,
+            pool,
+            progress,
+            trace,
+            settings,
+            table: Mutex::new(Table::default()),
+            ready,
+        }
+    }
+
+    fn table(&self) -> std::sync::MutexGuard<'_, Table> {
+        self.table
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The engine.
+    pub fn engine(&self) -> &Arc<E> {
+        &self.engine
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &ManagerSettings {
+        &self.settings
+    }
+
+    /// The progress factory.
+    pub fn progress(&self) -> &Arc<dyn ProgressFactory> {
+        &self.progress
+    }
+
+    /// Marks the engine ready or failed (called after warm-up).
+    pub fn set_readiness(&self, r: Readiness) {
+        self.ready.send_replace(r);
+    }
+
+    /// Current readiness.
+    pub fn readiness(&self) -> Readiness {
+        self.ready.borrow().clone()
+    }
+
+    /// Waits until the readiness is no longer WarmingUp.
+    pub async fn wait_ready(&self) -> Readiness {
+        let mut rx = self.ready.subscribe();
+        let r = rx
+            .wait_for(|r| *r != Readiness::WarmingUp)
+            .await
+            .map(|r| r.clone());
+        r.unwrap_or_else(|_| self.readiness())
+    }
+
+    fn check_ready(&self) -> Result<(), ServerError> {
+        match self.readiness() {
+            Readiness::Ready => Ok(()),
+            Readiness::WarmingUp => Err(ServerError::Unavailable(
+                "the model is still warming up; retry when health says SERVING".into(),
+            )),
+            Readiness::Failed(why) => Err(ServerError::Unavailable(format!(
+                "the model engine is not available: {why}"
+            ))),
+        }
+    }
+
+    /// Sessions held.
+    pub fn len(&self) -> usize {
+        self.table().sessions.len()
+    }
+
+    /// No sessions held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Opens a session: reserves a slot, opens the engine state on the pool, starts its actor.
+    pub async fn create(&self, req: SessionRequest) -> Result<Arc<SessionShared>, ServerError> {
+        self.check_ready()?;
+        {
+            let mut t = self.table();
+            if t.sessions.len() + t.opening >= self.settings.max_sessions {
+                metrics::counter!("fare_rejected_total", "reason" => "max_sessions").increment(1);
+                return Err(ServerError::ResourceExhausted(format!(
+                    "the server holds its maximum of {} sessions (server.max_sessions); close one first",
+                    self.settings.max_sessions
+                )));
+            }
+            t.opening += 1;
+        }
+        let result = self.open(req).await;
+        let mut t = self.table();
+        t.opening -= 1;
+        let (handle, shared) = result?;
+        t.sessions.insert(shared.id().to_owned(), handle);
+        metrics::counter!("fare_sessions_created_total").increment(1);
+        metrics::gauge!("fare_sessions_active").set(t.sessions.len() as f64);
+        Ok(shared)
+    }
+
+    async fn open(&self, req: SessionRequest) -> Result<(Handle, Arc<SessionShared>), ServerError> {
+        let fare = self
+            .settings
+            .fare
+            .with_overrides(&req.fare, req.fare_enabled);
+        let spec = SessionSpec {
+            id: new_session_id(),
+            instruction: req.instruction,
+            seed: req.seed,
+            goal: req.goal.map(Arc::new),
+            fare,
+        };
+        let progress = self.progress.for_session(&spec)?;
+        let (engine, spec2) = (self.engine.clone(), spec.clone());
+        let (_, opened) = self
+            .pool
+            .run(move || -> Result<_, EngineError> {
+                let session = engine.open_session(&spec2)?;
+                let controller = engine.controller(&spec2)?;
+                let stats = engine.cache_stats(&session);
+                Ok((session, controller, stats))
+            })
+            .await?;
+        let (session, controller, stats) = opened?;
+        let trace = match &self.trace {
+            None => None,
+            Some(sink) => {
+                let header = SessionHeader {
+                    session_id: spec.id.clone(),
+                    instruction: spec.instruction.clone(),
+                    seed: spec.seed,
+                    cameras: self
+                        .engine
+                        .info()
+                        .cameras
+                        .iter()
+                        .map(|c| c.name.clone())
+                        .collect(),
+                    fare: spec.fare.clone(),
+                    goal: spec.goal.clone(),
+                };
+                let sink = sink.clone();
+                let opened = tokio::task::spawn_blocking(move || sink.open(&header))
+                    .await
+                    .map_err(|e| ServerError::Internal(format!("trace open task failed: {e}")))?;
+                match opened {
+                    Ok(t) => Some(TraceHandle::spawn(
+                        t,
+                        self.settings.trace_queue_depth,
+                        &spec.id,
+                    )),
+                    Err(e) => {
+                        return Err(ServerError::Internal(format!(
+                            "cannot open the trace of session {}: {e}",
+                            spec.id
+                        )))
+                    }
+                }
+            }
+        };
+        let shared = Arc::new(SessionShared::new(
+            spec,
+            SessionStatus {
+                next_chunk_index: 0,
+                cache: stats,
+                interventions: 0,
+            },
+        ));
+        let (tx, rx) = mpsc::channel(self.settings.session_queue_depth);
+        let actor = SessionActor::<E> {
+            engine: self.engine.clone(),
+            pool: self.pool.clone(),
+            progress,
+            session: Arc::new(Mutex::new(session)),
+            controller,
+            shared: shared.clone(),
+            obs_spec: self.engine.info().observation_spec(),
+            settings: StepSettings {
+                speculative_continue: self.settings.speculative_continue,
+                progress_timeout: self.settings.progress_timeout,
+            },
+            trace,
+            prev_current: None,
+        };
+        tokio::spawn(actor.run(rx));
+        Ok((
+            Handle {
+                tx,
+                shared: shared.clone(),
+            },
+            shared,
+        ))
+    }
+
+    /// The shared state of a session.
+    pub fn get(&self, id: &str) -> Result<Arc<SessionShared>, ServerError> {
+        self.table()
+            .sessions
+            .get(id)
+            .map(|h| h.shared.clone())
+            .ok_or_else(|| ServerError::SessionNotFound(id.to_owned()))
+    }
+
+    /// Queues one observation on a session and waits for its response.
+    /// A full session queue is RESOURCE_EXHAUSTED; nothing is queued then.
+    pub async fn step(
+        &self,
+        id: &str,
+        observation: v1::Observation,
+        arrived: Instant,
+    ) -> Result<StepOutput, ServerError> {
+        let (tx, shared) = {
+            let t = self.table();
+            let h = t
+                .sessions
+                .get(id)
+                .ok_or_else(|| ServerError::SessionNotFound(id.to_owned()))?;
+            (h.tx.clone(), h.shared.clone())
+        };
+        let (reply, rx) = oneshot::channel();
+        shared.begin();
+        let sent = tx.try_send(Command::Step {
+            observation,
+            arrived,
+            reply,
+        });
+        if let Err(e) = sent {
+            // Not queued: undo the in-flight mark.
+            shared.end();
+            return Err(match e {
+                mpsc::error::TrySendError::Full(_) => {
+                    metrics::counter!("fare_rejected_total", "reason" => "session_queue_full")
+                        .increment(1);
+                    ServerError::ResourceExhausted(format!(
+                        "session {id} already has {} requests queued (server.session_queue_depth)",
+                        self.settings.session_queue_depth
+                    ))
+                }
+                mpsc::error::TrySendError::Closed(_) => ServerError::SessionNotFound(id.to_owned()),
+            });
+        }
+        rx.await
+            .map_err(|_| ServerError::SessionNotFound(id.to_owned()))?
+    }
+
+    /// Closes a session: it leaves the table at once; requests already queued still finish.
+    pub fn close(&self, id: &str, reason: &str) -> Result<Arc<SessionShared>, ServerError> {
+        let h = {
+            let mut t = self.table();
+            let h = t
+                .sessions
+                .remove(id)
+                .ok_or_else(|| ServerError::SessionNotFound(id.to_owned()))?;
+            metrics::gauge!("fare_sessions_active").set(t.sessions.len() as f64);
+            h
+        };
+        metrics::counter!("fare_sessions_closed_total", "reason" => reason.to_owned()).increment(1);
+        let tx = h.tx.clone();
+        let reason = reason.to_owned();
+        // The close command waits behind queued steps; do not block the caller on it.
+        tokio::spawn(async move {
+            let _ = tx.send(Command::Close { reason }).await;
+        });
+        Ok(h.shared)
+    }
+
+    /// Closes every session idle for at least the idle timeout with nothing in flight.
+    /// Returns the ids closed.
+    pub fn reap_idle(&self) -> Vec<String> {
+        let Some(limit) = self.settings.idle_timeout else {
+            return Vec::new();
+        };
+        let idle: Vec<String> = self
+            .table()
+            .sessions
+            .values()
+            .filter(|h| h.shared.in_flight() == 0 && h.shared.idle() >= limit)
+            .map(|h| h.shared.id().to_owned())
+            .collect();
+        for id in &idle {
+            if self.close(id, "idle").is_ok() {
+                tracing::info!(session = %id, "session closed after idle timeout");
+            }
+        }
+        idle
+    }
+
+    /// Runs [`Self::reap_idle`] periodically until the manager is dropped.
+    pub fn spawn_reaper(self: &Arc<Self>) -> Option<tokio::task::JoinHandle<()>> {
+        let limit = self.settings.idle_timeout?;
+        // Check four times per timeout, so a session lives at most 1.25x the limit.
+        let every = (limit / 4).max(Duration::from_millis(100));
+        let weak = Arc::downgrade(self);
+        Some(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                let Some(m) = weak.upgrade() else { break };
+                m.reap_idle();
+            }
+        }))
+    }
+
+    /// A goal keyframe's presence, for SessionInfo.
+    pub fn has_goal(shared: &SessionShared) -> bool {
+        shared
+            .spec
+            .goal
+            .as_ref()
+            .is_some_and(|g: &Arc<Keyframe>| !g.views.is_empty())
+    }
+}

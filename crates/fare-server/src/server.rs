@@ -1,0 +1,294 @@
+//! Assembling and running the gRPC server: the fare service (behind optional API-key auth),
+//! `grpc.health.v1.Health` (NOT_SERVING until the engine is warm, then SERVING), server
+//! reflection (v1, plus v1alpha for older clients), warm-up, idle-session reaping and
+//! graceful shutdown with a grace period.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use fare_proto::v1::world_action_service_server::WorldActionServiceServer;
+use tokio::net::TcpListener;
+use tokio::sync::{oneshot, watch};
+use tokio::task::JoinHandle;
+use tonic::service::interceptor::InterceptedService;
+use tonic_health::ServingStatus;
+
+use crate::auth::ApiKeyAuth;
+use crate::config::{Config, ProgressBackend};
+use crate::engine::{Engine, ProgressFactory};
+use crate::error::ServerError;
+use crate::manager::{ManagerSettings, Readiness, SessionManager};
+use crate::pool::EnginePool;
+use crate::service::{FareService, ServiceInfo};
+use crate::trace::{JsonlTraceSink, TraceSink};
+
+/// The health-check name of the whole server (the empty service name).
+const OVERALL: &str = "";
+
+/// Everything a server needs besides its engine.
+pub struct ServerParts {
+    /// The configuration.
+    pub config: Config,
+    /// Progress estimators for sessions.
+    pub progress: Arc<dyn ProgressFactory>,
+    /// API-key check.
+    pub auth: ApiKeyAuth,
+    /// Trace sink (None: from `config.trace`).
+    pub trace: Option<Arc<dyn TraceSink>>,
+}
+
+impl std::fmt::Debug for ServerParts {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServerParts")
+            .field("auth", &self.auth)
+            .finish_non_exhaustive()
+    }
+}
+
+/// A running server.
+pub struct RunningServer<E: Engine> {
+    /// The address it listens on (the real port when bound to port 0).
+    pub addr: SocketAddr,
+    /// Its session manager (tests inspect sessions through it).
+    pub manager: Arc<SessionManager<E>>,
+    shutdown: Option<oneshot::Sender<()>>,
+    join: JoinHandle<Result<(), ServerError>>,
+}
+
+impl<E: Engine> std::fmt::Debug for RunningServer<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunningServer")
+            .field("addr", &self.addr)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<E: Engine> RunningServer<E> {
+    /// Starts a graceful shutdown and waits for the server to stop.
+    pub async fn shutdown(mut self) -> Result<(), ServerError> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        self.join
+            .await
+            .map_err(|e| ServerError::Internal(format!("server task failed: {e}")))?
+    }
+
+    /// Waits for the server to stop on its own (it only does on an I/O error).
+    pub async fn wait(self) -> Result<(), ServerError> {
+        self.join
+            .await
+            .map_err(|e| ServerError::Internal(format!("server task failed: {e}")))?
+    }
+}
+
+fn progress_info(cfg: &Config) -> fare_proto::v1::ProgressInfo {
+    let p = &cfg.progress;
+    let uses_openai =
+        p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai;
+    fare_proto::v1::ProgressInfo {
+        executed: p.executed.as_str().to_owned(),
+        imagined: p.imagined.as_str().to_owned(),
+        openai_base_url: if uses_openai {
+            p.openai.base_url.clone()
+        } else {
+            String::new()
+        },
+        openai_model: if uses_openai {
+            p.openai.model.clone()
+        } else {
+            String::new()
+        },
+    }
+}
+
+/// Binds `config.server.bind` and starts the server (see [`start_on`]).
+pub async fn start<E: Engine>(
+    engine: Arc<E>,
+    parts: ServerParts,
+) -> Result<RunningServer<E>, ServerError> {
+    let bind = parts.config.server.bind;
+    let listener = TcpListener::bind(bind)
+        .await
+        .map_err(|e| ServerError::Unavailable(format!("cannot listen on {bind}: {e}")))?;
+    start_on(engine, parts, listener).await
+}
+
+/// Starts the server on `listener`: serves at once (health NOT_SERVING), warms the engine
+/// up on a blocking thread, then flips health to SERVING.
+pub async fn start_on<E: Engine>(
+    engine: Arc<E>,
+    parts: ServerParts,
+    listener: TcpListener,
+) -> Result<RunningServer<E>, ServerError> {
+    let cfg = parts.config;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| ServerError::Internal(format!("listener has no address: {e}")))?;
+    let trace = match parts.trace {
+        Some(t) => Some(t),
+        None => match cfg.trace.dir() {
+            None => None,
+            Some(dir) => Some(
+                Arc::new(JsonlTraceSink::new(dir, cfg.trace.images).map_err(|e| {
+                    ServerError::Unavailable(format!(
+                        "cannot create trace dir {}: {e}",
+                        dir.display()
+                    ))
+                })?) as Arc<dyn TraceSink>,
+            ),
+        },
+    };
+    let pool = Arc::new(EnginePool::new(
+        cfg.server.engine_workers,
+        cfg.server.engine_queue_depth,
+    ));
+    let manager = Arc::new(SessionManager::new(
+        engine.clone(),
+        pool,
+        parts.progress,
+        trace,
+        ManagerSettings::from_config(&cfg),
+    ));
+    let info = ServiceInfo {
+        progress: progress_info(&cfg),
+        auth_required: parts.auth.enabled(),
+        session_idle_timeout_s: cfg.server.session_idle_timeout_s,
+    };
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    for name in [OVERALL, fare_proto::SERVICE_NAME] {
+        health
+            .set_service_status(name, ServingStatus::NotServing)
+            .await;
+    }
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fare_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServerError::Internal(format!("reflection: {e}")))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fare_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| ServerError::Internal(format!("reflection: {e}")))?;
+
+    let max = cfg.server.max_message_bytes;
+    let service = WorldActionServiceServer::new(FareService::new(manager.clone(), info))
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    let auth = parts.auth.clone();
+    let service = InterceptedService::new(service, move |req| auth.intercept(req));
+
+    // Warm-up off the runtime; health follows it.
+    {
+        let (engine, manager, health) = (engine.clone(), manager.clone(), health.clone());
+        tokio::spawn(async move {
+            let r = tokio::task::spawn_blocking(move || engine.warm_up()).await;
+            match r {
+                Ok(Ok(())) => {
+                    manager.set_readiness(Readiness::Ready);
+                    for name in [OVERALL, fare_proto::SERVICE_NAME] {
+                        health
+                            .set_service_status(name, ServingStatus::Serving)
+                            .await;
+                    }
+                    tracing::info!("engine warm: serving");
+                }
+                Ok(Err(e)) => {
+                    tracing::error!(error = %e, "engine warm-up failed: health stays NOT_SERVING");
+                    manager.set_readiness(Readiness::Failed(e.to_string()));
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "engine warm-up panicked: health stays NOT_SERVING");
+                    manager.set_readiness(Readiness::Failed(format!("warm-up panicked: {e}")));
+                }
+            }
+        });
+    }
+    let reaper = manager.spawn_reaper();
+
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let (stopping_tx, mut stopping_rx) = watch::channel(false);
+    let grace = Duration::from_secs(cfg.server.shutdown_grace_s);
+    let health_on_stop = health.clone();
+    let signal = async move {
+        let _ = shutdown_rx.await;
+        for name in [OVERALL, fare_proto::SERVICE_NAME] {
+            health_on_stop
+                .set_service_status(name, ServingStatus::NotServing)
+                .await;
+        }
+        let _ = stopping_tx.send(true);
+        tracing::info!("shutting down: finishing in-flight calls");
+    };
+    let serve = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(service)
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            signal,
+        );
+    let join = tokio::spawn(async move {
+        tokio::pin!(serve);
+        let grace_over = async {
+            let _ = stopping_rx.wait_for(|s| *s).await;
+            tokio::time::sleep(grace).await;
+        };
+        let result = tokio::select! {
+            r = &mut serve => r.map_err(|e| ServerError::Unavailable(format!("server error: {e}"))),
+            () = grace_over => {
+                tracing::warn!("grace period over: dropping the remaining calls and streams");
+                Ok(())
+            }
+        };
+        if let Some(r) = reaper {
+            r.abort();
+        }
+        result
+    });
+    tracing::info!(%addr, "fare listening");
+    Ok(RunningServer {
+        addr,
+        manager,
+        shutdown: Some(shutdown_tx),
+        join,
+    })
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => tracing::info!("SIGINT received"),
+        () = term => tracing::info!("SIGTERM received"),
+    }
+}
+
+/// Runs a server until `until` resolves, then shuts it down gracefully.
+pub async fn run_until<E: Engine>(
+    engine: Arc<E>,
+    parts: ServerParts,
+    until: impl Future<Output = ()>,
+) -> Result<(), ServerError> {
+    let server = start(engine, parts).await?;
+    until.await;
+    server.shutdown().await
+}

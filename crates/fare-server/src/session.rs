@@ -1,0 +1,493 @@
+//! The session actor: one task per session that owns its state and runs the step loop.
+//!
+//! Requests reach the actor through a bounded queue (`server.session_queue_depth`); it
+//! handles them one at a time, in order. The actor, not the gRPC stream, owns the session,
+//! so the session outlives a dropped stream and a new stream can resume it.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use fare_proto::convert::observation_from_proto;
+use fare_proto::domain::{
+    HypothesisKind, Keyframe, ObservationKind, ObservationSpec, StepOutput, Timing,
+};
+use fare_proto::v1;
+use tokio::sync::{mpsc, oneshot};
+use tokio::time::Instant;
+use tracing::Instrument;
+
+use crate::engine::{
+    CacheStats, Controller, Engine, ExecutedQuery, HypothesisOutcome, HypothesisPlan,
+    ImaginedQuery, ImaginedViews, NoiseKey, Plan, ProgressEstimate, ProgressSource, SessionSpec,
+    StepInput,
+};
+use crate::error::{EngineError, ServerError};
+use crate::pool::EnginePool;
+use crate::trace::{ChunkTrace, TraceHandle, TraceMsg};
+
+/// Where a session stands (readable without asking the actor).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SessionStatus {
+    /// Chunk index of the next response.
+    pub next_chunk_index: u64,
+    /// Committed cache.
+    pub cache: CacheStats,
+    /// Recoveries committed.
+    pub interventions: u32,
+}
+
+/// The part of a session shared between its actor, the manager and the gRPC handlers.
+#[derive(Debug)]
+pub struct SessionShared {
+    /// What the session was opened with.
+    pub spec: SessionSpec,
+    status: Mutex<SessionStatus>,
+    last_active: Mutex<Instant>,
+    in_flight: AtomicUsize,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A poisoned lock only means a panic elsewhere while holding plain data; the data
+    // (counters, an instant) is still consistent.
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl SessionShared {
+    pub(crate) fn new(spec: SessionSpec, status: SessionStatus) -> Self {
+        Self {
+            spec,
+            status: Mutex::new(status),
+            last_active: Mutex::new(Instant::now()),
+            in_flight: AtomicUsize::new(0),
+        }
+    }
+
+    /// Session id.
+    pub fn id(&self) -> &str {
+        &self.spec.id
+    }
+
+    /// Current status.
+    pub fn status(&self) -> SessionStatus {
+        *lock(&self.status)
+    }
+
+    /// Time since the last request started or finished.
+    pub fn idle(&self) -> Duration {
+        lock(&self.last_active).elapsed()
+    }
+
+    /// Requests queued or running.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn touch(&self) {
+        *lock(&self.last_active) = Instant::now();
+    }
+
+    pub(crate) fn begin(&self) {
+        self.in_flight.fetch_add(1, Ordering::SeqCst);
+        self.touch();
+    }
+
+    pub(crate) fn end(&self) {
+        self.in_flight.fetch_sub(1, Ordering::SeqCst);
+        self.touch();
+    }
+}
+
+/// A request to the actor.
+#[derive(Debug)]
+pub(crate) enum Command {
+    Step {
+        observation: v1::Observation,
+        arrived: Instant,
+        reply: oneshot::Sender<Result<StepOutput, ServerError>>,
+    },
+    Close {
+        reason: String,
+    },
+}
+
+/// Step-loop settings from `[server]`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StepSettings {
+    pub speculative_continue: bool,
+    pub progress_timeout: Duration,
+}
+
+/// One session's actor.
+pub(crate) struct SessionActor<E: Engine> {
+    pub engine: Arc<E>,
+    pub pool: Arc<EnginePool>,
+    pub progress: Arc<dyn ProgressSource>,
+    pub session: Arc<Mutex<E::Session>>,
+    pub controller: E::Controller,
+    pub shared: Arc<SessionShared>,
+    pub obs_spec: ObservationSpec,
+    pub settings: StepSettings,
+    pub trace: Option<TraceHandle>,
+    /// o_t of the previous step (the "before" of the next p_t).
+    pub prev_current: Option<Arc<Keyframe>>,
+}
+
+type GenResult<C> = Result<(C, Option<ImaginedViews>), ServerError>;
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl<E: Engine> SessionActor<E> {
+    /// Serves commands until Close or until every sender is gone.
+    pub(crate) async fn run(mut self, mut rx: mpsc::Receiver<Command>) {
+        let mut close_reason = "dropped".to_owned();
+        while let Some(cmd) = rx.recv().await {
+            match cmd {
+                Command::Step {
+                    observation,
+                    arrived,
+                    reply,
+                } => {
+                    let chunk = self.shared.status().next_chunk_index;
+                    let span = tracing::info_span!("step", session = %self.shared.id(), chunk);
+                    let result = self.step(observation, arrived).instrument(span).await;
+                    self.shared.end();
+                    let trace = match result {
+                        Ok((out, trace)) => {
+                            metrics::counter!("fare_steps_total", "outcome" => "ok").increment(1);
+                            metrics::histogram!("fare_step_duration_seconds")
+                                .record(out.timing.total_ms / 1e3);
+                            // A failed send means the client left; the step stays committed
+                            // and GetSession reports it, so a resumed client can see where it is.
+                            let _ = reply.send(Ok(out));
+                            trace
+                        }
+                        Err(e) => {
+                            metrics::counter!("fare_steps_total", "outcome" => e.label())
+                                .increment(1);
+                            tracing::debug!(session = %self.shared.id(), error = %e, "step failed");
+                            let _ = reply.send(Err(e));
+                            None
+                        }
+                    };
+                    if let (Some(t), Some(rec)) = (&self.trace, trace) {
+                        t.send(TraceMsg::Chunk(Box::new(rec))).await;
+                    }
+                }
+                Command::Close { reason } => {
+                    close_reason = reason;
+                    break;
+                }
+            }
+        }
+        if let Some(t) = &self.trace {
+            t.send(TraceMsg::Close(close_reason)).await;
+        }
+    }
+
+    fn spawn_generate(
+        &self,
+        branch: &Arc<E::Branch>,
+        plan: HypothesisPlan,
+        noise: NoiseKey,
+        decode: bool,
+    ) -> tokio::task::JoinHandle<GenResult<E::Candidate>> {
+        let (engine, pool, branch) = (self.engine.clone(), self.pool.clone(), branch.clone());
+        tokio::spawn(async move {
+            let (_, out) = pool
+                .run(move || -> Result<_, EngineError> {
+                    let c = engine.generate(&branch, plan, noise)?;
+                    let views = if decode {
+                        Some(engine.imagined_views(&c)?)
+                    } else {
+                        None
+                    };
+                    Ok((c, views))
+                })
+                .await?;
+            Ok(out?)
+        })
+    }
+
+    async fn join(h: tokio::task::JoinHandle<GenResult<E::Candidate>>) -> GenResult<E::Candidate> {
+        h.await
+            .map_err(|e| ServerError::Internal(format!("generation task failed: {e}")))?
+    }
+
+    /// One step. Nothing of the session changes unless it returns Ok.
+    async fn step(
+        &mut self,
+        raw: v1::Observation,
+        arrived: Instant,
+    ) -> Result<(StepOutput, Option<ChunkTrace>), ServerError> {
+        let started = Instant::now();
+        let mut queue = started - arrived;
+        let status = self.shared.status();
+        let chunk_index = status.next_chunk_index;
+        if let Some(expected) = raw.expected_chunk_index {
+            if expected != chunk_index {
+                return Err(ServerError::FailedPrecondition(format!(
+                    "observation.expected_chunk_index is {expected} but session {} is at chunk {chunk_index}",
+                    self.shared.id()
+                )));
+            }
+        }
+        let kind = if chunk_index == 0 {
+            ObservationKind::Initial
+        } else {
+            ObservationKind::ChunkBoundary
+        };
+
+        // 1. Validate and decode (CPU work: a blocking thread, not the engine pool).
+        let spec = self.obs_spec.clone();
+        let obs = tokio::task::spawn_blocking(move || {
+            observation_from_proto(&raw, &spec, kind, "observation")
+        })
+        .await
+        .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))??;
+        let obs = Arc::new(obs);
+        let _admission = self.pool.admit()?;
+
+        // 2. Encode and cache construction, on a branch.
+        let (wait, branch) = {
+            let (engine, session, obs) = (self.engine.clone(), self.session.clone(), obs.clone());
+            self.pool
+                .run(move || {
+                    let s = session.lock().map_err(|_| {
+                        EngineError::Internal("session state poisoned by an earlier panic".into())
+                    })?;
+                    engine.ingest(&s, &obs)
+                })
+                .await?
+        };
+        let branch = Arc::new(branch?);
+        queue += wait;
+        // Decode plus the ingest job, without the wait for a worker.
+        let encode = started.elapsed().saturating_sub(wait);
+
+        // 3. p_t, with Continue generated speculatively meanwhile.
+        let current = Arc::new(obs.current().clone());
+        let noise = |h: HypothesisKind| NoiseKey {
+            chunk_index,
+            hypothesis: h,
+        };
+        let mut speculative = self.settings.speculative_continue.then(|| {
+            self.spawn_generate(
+                &branch,
+                HypothesisPlan::Continue,
+                noise(HypothesisKind::Continue),
+                false,
+            )
+        });
+        let t_progress = Instant::now();
+        let progress = match &self.prev_current {
+            None => ProgressEstimate::invalid(
+                self.progress.executed_backend(),
+                "first observation: nothing was executed yet",
+            ),
+            Some(before) => {
+                let q = ExecutedQuery {
+                    chunk_index: chunk_index - 1,
+                    before: before.clone(),
+                    after: current.clone(),
+                    client_progress: obs.client_progress,
+                };
+                let timeout = self.settings.progress_timeout;
+                match tokio::time::timeout(timeout, self.progress.executed(q)).await {
+                    Ok(p) => p,
+                    Err(_) => ProgressEstimate::invalid(
+                        self.progress.executed_backend(),
+                        format!("timed out after {} ms", timeout.as_millis()),
+                    ),
+                }
+            }
+        };
+        let mut progress_wait = t_progress.elapsed();
+
+        // 4. Decide on a clone of the controller.
+        let mut ctrl = self.controller.clone();
+        let plan = ctrl.decide(&StepInput {
+            chunk_index,
+            observation: &obs,
+            progress: &progress,
+            cache_chunks: status.cache.chunks,
+        })?;
+
+        // 5. Generate what the plan needs.
+        let candidate = match plan {
+            Plan::Continue | Plan::Commit(HypothesisPlan::Continue) => match speculative.take() {
+                Some(h) => Self::join(h).await?.0,
+                None => {
+                    let h = self.spawn_generate(
+                        &branch,
+                        HypothesisPlan::Continue,
+                        noise(HypothesisKind::Continue),
+                        false,
+                    );
+                    Self::join(h).await?.0
+                }
+            },
+            Plan::Commit(p) => {
+                let h = self.spawn_generate(&branch, p, noise(p.kind()), false);
+                Self::join(h).await?.0
+            }
+            Plan::Verify(plans) => {
+                if plans.is_empty() {
+                    return Err(EngineError::Internal(
+                        "controller asked to verify no hypothesis".into(),
+                    )
+                    .into());
+                }
+                // Every hypothesis from the same branch, concurrently. The speculative
+                // Continue is reused; it only lacks its decoded frames.
+                let mut jobs = Vec::with_capacity(plans.len());
+                for p in &plans {
+                    let reused = if *p == HypothesisPlan::Continue {
+                        speculative.take()
+                    } else {
+                        None
+                    };
+                    let h = reused
+                        .unwrap_or_else(|| self.spawn_generate(&branch, *p, noise(p.kind()), true));
+                    jobs.push((*p, h));
+                }
+                let mut cands = Vec::with_capacity(jobs.len());
+                for (p, h) in jobs {
+                    let (c, views) = match Self::join(h).await? {
+                        (c, Some(v)) => (c, v),
+                        (c, None) => {
+                            let engine = self.engine.clone();
+                            let (_, (c, v)) = self
+                                .pool
+                                .run(move || {
+                                    let v = engine.imagined_views(&c);
+                                    (c, v)
+                                })
+                                .await?;
+                            (c, v?)
+                        }
+                    };
+                    cands.push((p, c, views));
+                }
+                let queries = cands
+                    .iter()
+                    .map(|(p, _, v)| ImaginedQuery {
+                        hypothesis: p.kind(),
+                        current: current.clone(),
+                        imagined: Arc::new(v.last.clone()),
+                    })
+                    .collect::<Vec<_>>();
+                let n = queries.len();
+                let t_imagined = Instant::now();
+                let timeout = self.settings.progress_timeout;
+                let mut predicted = tokio::time::timeout(timeout, self.progress.imagined(queries))
+                    .await
+                    .unwrap_or_default();
+                progress_wait += t_imagined.elapsed();
+                if predicted.len() != n {
+                    let reason = if predicted.is_empty() {
+                        format!("timed out after {} ms", timeout.as_millis())
+                    } else {
+                        format!(
+                            "backend answered {} estimates for {n} hypotheses",
+                            predicted.len()
+                        )
+                    };
+                    predicted =
+                        vec![
+                            ProgressEstimate::invalid(self.progress.imagined_backend(), reason);
+                            n
+                        ];
+                }
+                let outcomes = cands
+                    .iter()
+                    .zip(&predicted)
+                    .map(|((_, c, v), p)| HypothesisOutcome {
+                        summary: self.engine.summary(c),
+                        imagined: v,
+                        predicted_progress: p,
+                    })
+                    .collect::<Vec<_>>();
+                let idx = ctrl.choose(&current, &outcomes)?;
+                if idx >= cands.len() {
+                    return Err(EngineError::Internal(format!(
+                        "controller chose hypothesis {idx} of {}",
+                        cands.len()
+                    ))
+                    .into());
+                }
+                cands.swap_remove(idx).1
+            }
+        };
+        let actions = self.engine.summary(&candidate).actions.clone();
+
+        // 6. Commit.
+        let stats = {
+            let (engine, session, branch) =
+                (self.engine.clone(), self.session.clone(), branch.clone());
+            let (wait, stats) = self
+                .pool
+                .run(move || {
+                    let mut s = session.lock().map_err(|_| {
+                        EngineError::Internal("session state poisoned by an earlier panic".into())
+                    })?;
+                    engine.commit(&mut s, branch, candidate)
+                })
+                .await?;
+            queue += wait;
+            stats?
+        };
+        // Installed: from here on nothing fails.
+        self.controller = ctrl;
+        self.prev_current = Some(current);
+        let interventions = self.controller.interventions();
+        *lock(&self.shared.status) = SessionStatus {
+            next_chunk_index: chunk_index + 1,
+            cache: stats,
+            interventions,
+        };
+        let decision = self.controller.record();
+        if decision.triggered {
+            metrics::counter!("fare_triggers_total").increment(1);
+            if decision.choice != HypothesisKind::Continue {
+                metrics::counter!("fare_recoveries_total", "choice" => decision.choice.as_str())
+                    .increment(1);
+            }
+        }
+
+        // 7. Respond.
+        let total = arrived.elapsed();
+        let model = total.saturating_sub(queue + encode + progress_wait);
+        let timing = Timing {
+            encode_ms: ms(encode),
+            model_ms: ms(model),
+            progress_ms: ms(progress_wait),
+            queue_ms: ms(queue),
+            total_ms: ms(total),
+        };
+        let out = StepOutput {
+            session_id: self.shared.id().to_owned(),
+            chunk_index,
+            actions: actions.clone(),
+            decision: decision.clone(),
+            timing,
+            cache_chunks: stats.chunks,
+            cache_bytes: stats.bytes,
+        };
+        let trace = self.trace.as_ref().map(|_| ChunkTrace {
+            chunk_index,
+            keyframes: obs.keyframes.clone(),
+            executed_actions: obs.executed_actions.clone(),
+            client_progress: obs.client_progress,
+            progress,
+            decision,
+            actions,
+            timing,
+            cache_chunks: stats.chunks,
+            cache_bytes: stats.bytes,
+        });
+        Ok((out, trace))
+    }
+}

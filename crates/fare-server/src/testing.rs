@@ -1,0 +1,572 @@
+//! **Test doubles** of the engine boundary, for exercising the server (session manager,
+//! actors, streams, validation, traces) before the model crates exist. Nothing here is a
+//! model or the FaRe controller, and nothing here is used by the `fare` binary:
+//!
+//! - [`ScriptedEngine`]: "generates" deterministic pseudo-random actions from the seed, the
+//!   noise key, the observation's mean pixel and the kept history, and keeps a fake cache as
+//!   a list of chunk records so tests can check cache lengths, snapshot isolation and commit
+//!   atomicity. It logs every call, can hold its warm-up until released, and can fail a
+//!   chosen generation.
+//! - [`ScriptedController`]: a tiny rule (NOT FaRe): after `stall_steps` consecutive valid
+//!   p_t <= `epsilon`, verify every configured hypothesis; choose by
+//!   p^ - (mean |first imagined - o_t|) / 255.
+//! - [`ScriptedProgress`]: executed p_t = the client's value (like the `client` backend);
+//!   imagined p^ from a fixed table per hypothesis; can hold executed answers until released.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use fare_proto::domain::{
+    ActionChunk, CameraSpec, DecisionRecord, HypothesisKind, HypothesisScore, Keyframe,
+    Observation, SkipReason, TriggerReason,
+};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::Notify;
+
+use crate::config::ArmLayout;
+use crate::engine::{
+    BoxFuture, CacheStats, CandidateSummary, Controller, Engine, EngineInfo, ExecutedQuery,
+    HypothesisOutcome, HypothesisPlan, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey,
+    Plan, ProgressEstimate, ProgressFactory, ProgressSource, SessionSpec, StepInput,
+};
+use crate::error::EngineError;
+
+/// Bytes the fake cache "holds" per chunk segment (only for the reported size).
+pub const FAKE_BYTES_PER_CHUNK: u64 = 1000;
+
+/// A small layout for fast tests: two cameras, 4 keyframes per chunk, 8 x 4 actions
+/// (one arm: xyz 0..2, gripper 3).
+pub fn small_info() -> EngineInfo {
+    let arms = vec![ArmLayout {
+        name: "left".into(),
+        position: [0, 1, 2],
+        quaternion: [4, 5, 6, 7],
+        gripper: 3,
+    }];
+    EngineInfo {
+        cameras: vec![
+            CameraSpec {
+                name: "cam_high".into(),
+                height: 16,
+                width: 20,
+            },
+            CameraSpec {
+                name: "cam_wrist".into(),
+                height: 8,
+                width: 10,
+            },
+        ],
+        channels: EngineInfo::channels_from_arms(&arms, 8),
+        arms,
+        frame_chunk_size: 2,
+        action_per_frame: 4,
+        keyframes_per_chunk: 4,
+        model: test_model("test-double:small"),
+    }
+}
+
+fn test_model(source: &str) -> ModelDescription {
+    ModelDescription {
+        source: source.into(),
+        family: "test double (no model)".into(),
+        layers: 0,
+        width: 0,
+        heads: 0,
+        video_steps: 0,
+        action_steps: 0,
+        guidance: 0.0,
+        device: "cpu".into(),
+    }
+}
+
+/// One chunk in the fake cache.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FakeSegment {
+    /// The chunk it stands for.
+    pub chunk_index: u64,
+    /// Mean pixel of the observation that closed it.
+    pub mean_pixel: f32,
+}
+
+/// The double's committed session state.
+#[derive(Debug, Clone)]
+pub struct FakeSession {
+    seed: u64,
+    /// Real segments (one per executed chunk) plus the predicted chunk last committed.
+    pub segments: Vec<FakeSegment>,
+    predicted: Option<FakeSegment>,
+}
+
+/// The double's branch: the history with the new observation ingested.
+#[derive(Debug, Clone)]
+pub struct FakeBranch {
+    seed: u64,
+    history: Vec<FakeSegment>,
+    current: Keyframe,
+    mean_pixel: f32,
+}
+
+/// The double's candidate.
+#[derive(Debug, Clone)]
+pub struct FakeCandidate {
+    summary: CandidateSummary,
+    history: Vec<FakeSegment>,
+    predicted: FakeSegment,
+    imagined: ImaginedViews,
+}
+
+/// See the module docs. Deterministic; logs calls.
+pub struct ScriptedEngine {
+    info: EngineInfo,
+    warm_gate: Mutex<Option<std::sync::mpsc::Receiver<()>>>,
+    log: Mutex<Vec<String>>,
+    fail_generate: Mutex<Option<(u64, HypothesisKind)>>,
+    generated: Notify,
+    generations: AtomicU64,
+}
+
+impl std::fmt::Debug for ScriptedEngine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ScriptedEngine").finish_non_exhaustive()
+    }
+}
+
+fn mean_pixel(k: &Keyframe) -> f32 {
+    let (sum, n) = k.views.iter().fold((0u64, 0u64), |(s, n), v| {
+        (
+            s + v.as_raw().iter().map(|&b| u64::from(b)).sum::<u64>(),
+            n + v.as_raw().len() as u64,
+        )
+    });
+    if n == 0 {
+        0.0
+    } else {
+        sum as f32 / n as f32
+    }
+}
+
+fn kind_code(h: HypothesisKind) -> u64 {
+    match h {
+        HypothesisKind::Continue => 1,
+        HypothesisKind::Prefix => 2,
+        HypothesisKind::Reset => 3,
+    }
+}
+
+impl ScriptedEngine {
+    /// A double with `info`, warm at once.
+    pub fn new(info: EngineInfo) -> Self {
+        Self {
+            info,
+            warm_gate: Mutex::new(None),
+            log: Mutex::new(Vec::new()),
+            fail_generate: Mutex::new(None),
+            generated: Notify::new(),
+            generations: AtomicU64::new(0),
+        }
+    }
+
+    /// A double whose warm-up blocks until the returned sender sends (or is dropped).
+    pub fn with_warm_gate(info: EngineInfo) -> (Self, std::sync::mpsc::Sender<()>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let e = Self::new(info);
+        *e.warm_gate.lock().unwrap() = Some(rx);
+        (e, tx)
+    }
+
+    /// Makes the generation of `hypothesis` for `chunk_index` fail (once).
+    pub fn fail_generate_once(&self, chunk_index: u64, hypothesis: HypothesisKind) {
+        *self.fail_generate.lock().unwrap() = Some((chunk_index, hypothesis));
+    }
+
+    /// Every call so far, e.g. `ingest 1`, `generate 1 continue`, `commit 1 prefix`.
+    pub fn log(&self) -> Vec<String> {
+        self.log.lock().unwrap().clone()
+    }
+
+    /// Waits until at least `n` generations have started.
+    pub async fn wait_generations(&self, n: u64) {
+        loop {
+            let notified = self.generated.notified();
+            if self.generations.load(Ordering::SeqCst) >= n {
+                return;
+            }
+            notified.await;
+        }
+    }
+
+    fn push(&self, s: String) {
+        self.log.lock().unwrap().push(s);
+    }
+}
+
+impl Engine for ScriptedEngine {
+    type Session = FakeSession;
+    type Branch = FakeBranch;
+    type Candidate = FakeCandidate;
+    type Controller = ScriptedController;
+
+    fn info(&self) -> &EngineInfo {
+        &self.info
+    }
+
+    fn warm_up(&self) -> Result<(), EngineError> {
+        let gate = self.warm_gate.lock().unwrap().take();
+        if let Some(rx) = gate {
+            let _ = rx.recv();
+        }
+        self.push("warm_up".into());
+        Ok(())
+    }
+
+    fn open_session(&self, spec: &SessionSpec) -> Result<FakeSession, EngineError> {
+        self.push(format!("open {}", spec.seed));
+        Ok(FakeSession {
+            seed: spec.seed,
+            segments: Vec::new(),
+            predicted: None,
+        })
+    }
+
+    fn controller(&self, spec: &SessionSpec) -> Result<ScriptedController, EngineError> {
+        Ok(ScriptedController::new(spec))
+    }
+
+    fn ingest(&self, s: &FakeSession, obs: &Observation) -> Result<FakeBranch, EngineError> {
+        let current = obs.current().clone();
+        let m = mean_pixel(&current);
+        let mut history = s.segments.clone();
+        // Cache construction: the predicted chunk becomes real with what was observed.
+        if let Some(p) = &s.predicted {
+            history.push(FakeSegment {
+                chunk_index: p.chunk_index,
+                mean_pixel: m,
+            });
+        }
+        self.push(format!("ingest {}", history.len()));
+        Ok(FakeBranch {
+            seed: s.seed,
+            history,
+            current,
+            mean_pixel: m,
+        })
+    }
+
+    fn generate(
+        &self,
+        b: &FakeBranch,
+        plan: HypothesisPlan,
+        noise: NoiseKey,
+    ) -> Result<FakeCandidate, EngineError> {
+        self.push(format!("generate {} {}", noise.chunk_index, plan.kind()));
+        self.generations.fetch_add(1, Ordering::SeqCst);
+        self.generated.notify_waiters();
+        {
+            let mut f = self.fail_generate.lock().unwrap();
+            if *f == Some((noise.chunk_index, plan.kind())) {
+                *f = None;
+                return Err(EngineError::Internal(format!(
+                    "injected failure generating {} for chunk {}",
+                    plan.kind(),
+                    noise.chunk_index
+                )));
+            }
+        }
+        let kept: Vec<FakeSegment> = match plan {
+            HypothesisPlan::Continue => b.history.clone(),
+            HypothesisPlan::Prefix { anchor } => {
+                let keep = (anchor + 1) as usize;
+                if keep > b.history.len() {
+                    return Err(EngineError::FailedPrecondition(format!(
+                        "prefix anchor {anchor} is beyond the {} chunks of history",
+                        b.history.len()
+                    )));
+                }
+                b.history[..keep].to_vec()
+            }
+            HypothesisPlan::Reset => Vec::new(),
+        };
+        let history_sum: f32 = kept.iter().map(|s| s.mean_pixel).sum();
+        let mix = b.seed
+            ^ noise.chunk_index.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (kind_code(noise.hypothesis) << 56)
+            ^ u64::from((b.mean_pixel + history_sum).to_bits());
+        let mut rng = ChaCha8Rng::seed_from_u64(mix);
+        let steps = self.info.actions_per_chunk();
+        let channels = self.info.channels.len();
+        let data = (0..steps * channels)
+            .map(|_| rng.random_range(-0.05f32..0.05))
+            .collect();
+        let shift = (kind_code(plan.kind()) * 10) as u8;
+        let shade = |img: &RgbImage| {
+            let mut o = img.clone();
+            o.pixels_mut()
+                .for_each(|p| p.0 = p.0.map(|v| v.saturating_add(shift)));
+            o
+        };
+        let views: Vec<RgbImage> = b.current.views.iter().map(shade).collect();
+        Ok(FakeCandidate {
+            summary: CandidateSummary {
+                plan,
+                actions: ActionChunk {
+                    data,
+                    steps,
+                    channels,
+                },
+                kept_chunks: kept.len() as u64,
+            },
+            history: kept,
+            predicted: FakeSegment {
+                chunk_index: noise.chunk_index,
+                mean_pixel: b.mean_pixel,
+            },
+            imagined: ImaginedViews {
+                first: views.clone(),
+                last: views,
+            },
+        })
+    }
+
+    fn summary<'c>(&self, c: &'c FakeCandidate) -> &'c CandidateSummary {
+        &c.summary
+    }
+
+    fn imagined_views(&self, c: &FakeCandidate) -> Result<ImaginedViews, EngineError> {
+        self.push(format!("decode {}", c.summary.plan.kind()));
+        Ok(c.imagined.clone())
+    }
+
+    fn commit(
+        &self,
+        s: &mut FakeSession,
+        _b: Arc<FakeBranch>,
+        c: FakeCandidate,
+    ) -> Result<CacheStats, EngineError> {
+        self.push(format!(
+            "commit {} {}",
+            c.predicted.chunk_index,
+            c.summary.plan.kind()
+        ));
+        s.segments = c.history;
+        s.predicted = Some(c.predicted);
+        Ok(self.cache_stats(s))
+    }
+
+    fn cache_stats(&self, s: &FakeSession) -> CacheStats {
+        let chunks = s.segments.len() as u64 + u64::from(s.predicted.is_some());
+        CacheStats {
+            chunks,
+            bytes: chunks * FAKE_BYTES_PER_CHUNK,
+        }
+    }
+}
+
+/// See the module docs: a rule for tests, not FaRe.
+#[derive(Debug, Clone)]
+pub struct ScriptedController {
+    epsilon: f32,
+    stall_steps: u32,
+    r_min: u64,
+    enabled: bool,
+    hypotheses: Vec<HypothesisKind>,
+    stalled: u32,
+    interventions: u32,
+    record: DecisionRecord,
+}
+
+impl ScriptedController {
+    /// From the session's FaRe settings (epsilon_p, N_s as the stall count, r_min, hypotheses).
+    pub fn new(spec: &SessionSpec) -> Self {
+        Self {
+            epsilon: spec.fare.epsilon_p,
+            stall_steps: spec.fare.n_s,
+            r_min: u64::from(spec.fare.r_min),
+            enabled: spec.fare.enabled,
+            hypotheses: spec.fare.hypotheses.clone(),
+            stalled: 0,
+            interventions: 0,
+            record: DecisionRecord::continue_only("none", Vec::new()),
+        }
+    }
+}
+
+fn mean_abs_diff(a: &[RgbImage], b: &[RgbImage]) -> f32 {
+    let (mut s, mut n) = (0u64, 0u64);
+    for (x, y) in a.iter().zip(b) {
+        for (p, q) in x.as_raw().iter().zip(y.as_raw()) {
+            s += u64::from(p.abs_diff(*q));
+            n += 1;
+        }
+    }
+    if n == 0 {
+        0.0
+    } else {
+        s as f32 / n as f32 / 255.0
+    }
+}
+
+impl Controller for ScriptedController {
+    fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError> {
+        let mut rec = DecisionRecord::continue_only(input.progress.backend(), Vec::new());
+        rec.progress = input.progress.value();
+        rec.interventions = self.interventions;
+        rec.notes.push("scripted test controller (not FaRe)".into());
+        if input.chunk_index == 0 {
+            rec.skip_reasons.push(SkipReason::FirstObservation);
+            self.record = rec;
+            return Ok(Plan::Continue);
+        }
+        if !self.enabled {
+            rec.skip_reasons.push(SkipReason::Disabled);
+            self.record = rec;
+            return Ok(Plan::Continue);
+        }
+        match input.progress.value() {
+            None => {
+                rec.skip_reasons.push(SkipReason::NoValidProgress);
+                self.record = rec;
+                return Ok(Plan::Continue);
+            }
+            Some(p) if p <= self.epsilon => self.stalled += 1,
+            Some(_) => self.stalled = 0,
+        }
+        rec.stagnation_steps = self.stalled;
+        rec.stagnating = self.stalled >= self.stall_steps;
+        if !rec.stagnating {
+            self.record = rec;
+            return Ok(Plan::Continue);
+        }
+        rec.triggered = true;
+        rec.trigger_reason = TriggerReason::Stagnation;
+        // The chunk segments of history in the branch: one per executed chunk.
+        let anchor = input.chunk_index.checked_sub(1 + self.r_min);
+        rec.anchor = anchor;
+        let plans = self
+            .hypotheses
+            .iter()
+            .filter_map(|h| match h {
+                HypothesisKind::Continue => Some(HypothesisPlan::Continue),
+                HypothesisKind::Prefix => anchor.map(|a| HypothesisPlan::Prefix { anchor: a }),
+                HypothesisKind::Reset => Some(HypothesisPlan::Reset),
+            })
+            .collect();
+        self.record = rec;
+        Ok(Plan::Verify(plans))
+    }
+
+    fn choose(
+        &mut self,
+        current: &Keyframe,
+        outcomes: &[HypothesisOutcome<'_>],
+    ) -> Result<usize, EngineError> {
+        let mut best = (0usize, f32::NEG_INFINITY);
+        self.record.hypotheses.clear();
+        for (i, o) in outcomes.iter().enumerate() {
+            let e = mean_abs_diff(&current.views, &o.imagined.first);
+            let p = o.predicted_progress.value();
+            let score = p.unwrap_or(0.0) - e;
+            self.record.hypotheses.push(HypothesisScore {
+                hypothesis: o.summary.plan.kind(),
+                predicted_progress: p,
+                visual_discrepancy: e,
+                motion: 0.0,
+                score,
+                kept_chunks: o.summary.kept_chunks,
+            });
+            if score > best.1 {
+                best = (i, score);
+            }
+        }
+        let choice = outcomes
+            .get(best.0)
+            .map(|o| o.summary.plan.kind())
+            .ok_or_else(|| EngineError::Internal("no outcome to choose from".into()))?;
+        self.record.choice = choice;
+        if choice != HypothesisKind::Continue {
+            self.interventions += 1;
+            self.stalled = 0;
+        }
+        self.record.interventions = self.interventions;
+        Ok(best.0)
+    }
+
+    fn record(&self) -> DecisionRecord {
+        self.record.clone()
+    }
+
+    fn interventions(&self) -> u32 {
+        self.interventions
+    }
+}
+
+/// See the module docs.
+#[derive(Debug)]
+pub struct ScriptedProgress {
+    imagined: HashMap<HypothesisKind, f32>,
+    gate: Option<Arc<tokio::sync::Semaphore>>,
+}
+
+/// Name the double reports for both roles.
+pub const SCRIPTED_BACKEND: &str = "scripted";
+
+impl ProgressSource for ScriptedProgress {
+    fn executed_backend(&self) -> &str {
+        SCRIPTED_BACKEND
+    }
+    fn imagined_backend(&self) -> &str {
+        SCRIPTED_BACKEND
+    }
+    fn executed(&self, q: ExecutedQuery) -> BoxFuture<'_, ProgressEstimate> {
+        Box::pin(async move {
+            if let Some(g) = &self.gate {
+                if let Ok(p) = g.acquire().await {
+                    p.forget();
+                }
+            }
+            match q.client_progress {
+                Some(v) => ProgressEstimate::Valid {
+                    value: v,
+                    backend: SCRIPTED_BACKEND.into(),
+                },
+                None => ProgressEstimate::invalid(SCRIPTED_BACKEND, "no client progress"),
+            }
+        })
+    }
+    fn imagined(&self, qs: Vec<ImaginedQuery>) -> BoxFuture<'_, Vec<ProgressEstimate>> {
+        Box::pin(async move {
+            qs.iter()
+                .map(|q| match self.imagined.get(&q.hypothesis) {
+                    Some(v) => ProgressEstimate::Valid {
+                        value: *v,
+                        backend: SCRIPTED_BACKEND.into(),
+                    },
+                    None => ProgressEstimate::invalid(SCRIPTED_BACKEND, "no scripted value"),
+                })
+                .collect()
+        })
+    }
+}
+
+/// Makes [`ScriptedProgress`] per session.
+#[derive(Debug, Clone, Default)]
+pub struct ScriptedProgressFactory {
+    /// p^ per hypothesis.
+    pub imagined: HashMap<HypothesisKind, f32>,
+    /// When set, each executed estimate waits for one permit.
+    pub gate: Option<Arc<tokio::sync::Semaphore>>,
+}
+
+impl ProgressFactory for ScriptedProgressFactory {
+    fn backends(&self) -> (String, String) {
+        (SCRIPTED_BACKEND.into(), SCRIPTED_BACKEND.into())
+    }
+    fn for_session(&self, _spec: &SessionSpec) -> Result<Arc<dyn ProgressSource>, EngineError> {
+        Ok(Arc::new(ScriptedProgress {
+            imagined: self.imagined.clone(),
+            gate: self.gate.clone(),
+        }))
+    }
+}

@@ -1,0 +1,539 @@
+//! Unit tests of the session manager and the session actor against the test doubles
+//! (`crate::testing`): lifecycle, limits, atomicity, speculation, the recovery path,
+//! determinism, idle expiry and traces. None of them depends on wall-clock speed.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use fare_proto::domain::{FareOverrides, HypothesisKind, SessionRequest, StepOutput};
+use fare_proto::v1;
+use tokio::time::Instant;
+
+use crate::config::{Config, TraceImages};
+use crate::engine::{EngineInfo, ProgressFactory};
+use crate::manager::{ManagerSettings, Readiness, SessionManager};
+use crate::pool::EnginePool;
+use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+use crate::trace::{read_trace, JsonlTraceSink, TraceSink};
+
+fn settings() -> ManagerSettings {
+    let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
+    s.max_sessions = 4;
+    s.session_queue_depth = 2;
+    s.idle_timeout = Some(Duration::from_secs(60));
+    s
+}
+
+struct Rig {
+    engine: Arc<ScriptedEngine>,
+    manager: Arc<SessionManager<ScriptedEngine>>,
+}
+
+fn rig_with(
+    settings: ManagerSettings,
+    progress: ScriptedProgressFactory,
+    trace: Option<Arc<dyn TraceSink>>,
+) -> Rig {
+    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    let manager = Arc::new(SessionManager::new(
+        engine.clone(),
+        Arc::new(EnginePool::new(2, 8)),
+        Arc::new(progress) as Arc<dyn ProgressFactory>,
+        trace,
+        settings,
+    ));
+    manager.set_readiness(Readiness::Ready);
+    Rig { engine, manager }
+}
+
+fn rig() -> Rig {
+    rig_with(settings(), ScriptedProgressFactory::default(), None)
+}
+
+fn request(seed: u64) -> SessionRequest {
+    SessionRequest {
+        instruction: "stack the blocks".into(),
+        seed,
+        goal: None,
+        fare: FareOverrides::default(),
+        fare_enabled: None,
+    }
+}
+
+fn image(h: u32, w: u32, v: u8) -> v1::Image {
+    v1::Image {
+        width: w,
+        height: h,
+        encoding: v1::ImageEncoding::Rgb8 as i32,
+        data: vec![v; (h * w * 3) as usize],
+    }
+}
+
+fn keyframe(info: &EngineInfo, v: u8, t: f64) -> v1::Keyframe {
+    v1::Keyframe {
+        views: info
+            .cameras
+            .iter()
+            .map(|c| image(c.height, c.width, v))
+            .collect(),
+        capture_time_s: t,
+    }
+}
+
+/// The observation of step `k` (0: the initial frame), with pixel value `v`.
+fn observation(info: &EngineInfo, k: u64, v: u8, progress: Option<f32>) -> v1::Observation {
+    if k == 0 {
+        return v1::Observation {
+            keyframes: vec![keyframe(info, v, 0.0)],
+            ..Default::default()
+        };
+    }
+    let n = info.keyframes_per_chunk as usize;
+    let steps = info.actions_per_chunk();
+    let channels = info.channels.len();
+    v1::Observation {
+        keyframes: (0..n)
+            .map(|i| keyframe(info, v, k as f64 + i as f64 * 0.1))
+            .collect(),
+        executed_actions: Some(v1::ActionChunk {
+            data: vec![0.01; steps * channels],
+            steps: steps as u32,
+            channels: channels as u32,
+        }),
+        client_progress: progress,
+        expected_chunk_index: None,
+    }
+}
+
+async fn run_episode(r: &Rig, id: &str, chunks: u64) -> Vec<StepOutput> {
+    let info = r.engine.info_clone();
+    let mut out = Vec::new();
+    for k in 0..chunks {
+        let obs = observation(&info, k, (k * 7) as u8, Some(0.2));
+        out.push(r.manager.step(id, obs, Instant::now()).await.unwrap());
+    }
+    out
+}
+
+impl ScriptedEngine {
+    fn info_clone(&self) -> EngineInfo {
+        crate::engine::Engine::info(self).clone()
+    }
+}
+
+#[tokio::test]
+async fn lifecycle_create_step_close() {
+    let r = rig();
+    let s = r.manager.create(request(1)).await.unwrap();
+    let id = s.id().to_owned();
+    assert_eq!(id.len(), 32);
+    let outs = run_episode(&r, &id, 3).await;
+    for (k, o) in outs.iter().enumerate() {
+        assert_eq!(o.chunk_index, k as u64);
+        assert_eq!(o.actions.steps, 8);
+        assert_eq!(o.actions.channels, 8);
+        assert_eq!(o.actions.data.len(), 64);
+        assert_eq!(o.cache_chunks, k as u64 + 1);
+        assert!(o.timing.total_ms >= o.timing.encode_ms);
+    }
+    let st = r.manager.get(&id).unwrap().status();
+    assert_eq!(st.next_chunk_index, 3);
+    assert_eq!(st.cache.chunks, 3);
+    r.manager.close(&id, "client").unwrap();
+    assert_eq!(
+        r.manager.get(&id).unwrap_err().code(),
+        tonic::Code::NotFound
+    );
+    let e = r
+        .manager
+        .step(
+            &id,
+            observation(&r.engine.info_clone(), 3, 0, None),
+            Instant::now(),
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+    assert_eq!(
+        r.manager.close(&id, "client").unwrap_err().code(),
+        tonic::Code::NotFound
+    );
+}
+
+#[tokio::test]
+async fn a_bad_request_changes_nothing() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(5))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(5)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 1).await;
+    // A wrong view size on chunk 1.
+    let mut bad = observation(&info, 1, 7, Some(0.2));
+    bad.keyframes[2].views[1] = image(7, 10, 7);
+    let e = r.manager.step(&id, bad, Instant::now()).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert_eq!(
+        e.to_string(),
+        "observation.keyframes[2].views[1].height: expected 8, got 7"
+    );
+    // An initial-frame observation where a chunk is expected.
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 7, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("observation.keyframes: expected 4 keyframes"),
+        "{e}"
+    );
+    // A stale resume guard.
+    let mut guarded = observation(&info, 1, 7, Some(0.2));
+    guarded.expected_chunk_index = Some(5);
+    let e = r
+        .manager
+        .step(&id, guarded, Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 1);
+    for k in 1..3u64 {
+        let mut obs = observation(&info, k, (k * 7) as u8, Some(0.2));
+        obs.expected_chunk_index = Some(k);
+        got.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+    }
+    for (a, b) in want.iter().zip(&got) {
+        assert_eq!(a.actions, b.actions);
+        assert_eq!(a.cache_chunks, b.cache_chunks);
+    }
+}
+
+#[tokio::test]
+async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(9))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.fail_generate_once(2, HypothesisKind::Continue);
+    let e = r
+        .manager
+        .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("injected failure"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    got.push(
+        r.manager
+            .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+            .await
+            .unwrap(),
+    );
+    assert_eq!(want[2].actions, got[2].actions);
+    assert_eq!(want[2].cache_chunks, got[2].cache_chunks);
+}
+
+#[tokio::test]
+async fn max_sessions_and_readiness() {
+    let r = rig();
+    let mut ids = Vec::new();
+    for s in 0..4 {
+        ids.push(r.manager.create(request(s)).await.unwrap().id().to_owned());
+    }
+    let e = r.manager.create(request(9)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+    assert!(e.to_string().contains("server.max_sessions"));
+    r.manager.close(&ids[0], "client").unwrap();
+    assert!(r.manager.create(request(9)).await.is_ok());
+
+    r.manager.set_readiness(Readiness::WarmingUp);
+    assert_eq!(
+        r.manager.create(request(1)).await.unwrap_err().code(),
+        tonic::Code::Unavailable
+    );
+    r.manager
+        .set_readiness(Readiness::Failed("no weights".into()));
+    let e = r.manager.create(request(1)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unavailable);
+    assert!(e.to_string().contains("no weights"));
+}
+
+#[tokio::test]
+async fn continue_is_generated_before_progress_returns() {
+    let gate = Arc::new(tokio::sync::Semaphore::new(0));
+    let r = rig_with(
+        settings(),
+        ScriptedProgressFactory {
+            imagined: HashMap::new(),
+            gate: Some(gate.clone()),
+        },
+        None,
+    );
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    r.manager
+        .step(&id, observation(&info, 0, 1, None), Instant::now())
+        .await
+        .unwrap();
+    let m = r.manager.clone();
+    let (id2, info2) = (id.clone(), info.clone());
+    let step = tokio::spawn(async move {
+        m.step(&id2, observation(&info2, 1, 2, Some(0.5)), Instant::now())
+            .await
+    });
+    // Generation 1 was chunk 0; generation 2 (chunk 1's Continue) starts while the
+    // progress estimate is still held by the gate.
+    r.engine.wait_generations(2).await;
+    assert!(!step.is_finished());
+    assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 1);
+    gate.add_permits(1);
+    let out = step.await.unwrap().unwrap();
+    assert_eq!(out.chunk_index, 1);
+    assert_eq!(out.decision.progress, Some(0.5));
+    let log = r.engine.log();
+    let g = log.iter().position(|l| l == "generate 1 continue").unwrap();
+    let c = log.iter().position(|l| l == "commit 1 continue").unwrap();
+    assert!(g < c);
+    // Exactly one generation for chunk 1: the speculative one was used.
+    assert_eq!(
+        log.iter().filter(|l| l.starts_with("generate 1 ")).count(),
+        1
+    );
+}
+
+#[tokio::test]
+async fn session_queue_is_bounded() {
+    let gate = Arc::new(tokio::sync::Semaphore::new(0));
+    let mut s = settings();
+    s.session_queue_depth = 1;
+    let r = rig_with(
+        s,
+        ScriptedProgressFactory {
+            imagined: HashMap::new(),
+            gate: Some(gate.clone()),
+        },
+        None,
+    );
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    r.manager
+        .step(&id, observation(&info, 0, 1, None), Instant::now())
+        .await
+        .unwrap();
+    // One step runs (held at its progress estimate), one waits in the queue.
+    let spawn_step = |k: u64| {
+        let (m, id, info) = (r.manager.clone(), id.clone(), info.clone());
+        tokio::spawn(async move {
+            m.step(&id, observation(&info, k, 2, Some(0.5)), Instant::now())
+                .await
+        })
+    };
+    let first = spawn_step(1);
+    r.engine.wait_generations(2).await;
+    let second = spawn_step(2);
+    // Let the second request reach the queue.
+    while r.manager.get(&id).unwrap().in_flight() < 2 {
+        tokio::task::yield_now().await;
+    }
+    let e = r
+        .manager
+        .step(&id, observation(&info, 2, 2, Some(0.5)), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+    assert!(e.to_string().contains("server.session_queue_depth"));
+    gate.add_permits(2);
+    assert_eq!(first.await.unwrap().unwrap().chunk_index, 1);
+    // The queued request was validated against chunk 2 when it ran: it is a chunk
+    // observation, so it succeeds as chunk 2.
+    assert_eq!(second.await.unwrap().unwrap().chunk_index, 2);
+}
+
+#[tokio::test]
+async fn the_recovery_path_commits_the_chosen_hypothesis() {
+    let imagined = HashMap::from([
+        (HypothesisKind::Continue, 0.0),
+        (HypothesisKind::Prefix, 0.6),
+        (HypothesisKind::Reset, 0.3),
+    ]);
+    let r = rig_with(
+        settings(),
+        ScriptedProgressFactory {
+            imagined,
+            gate: None,
+        },
+        None,
+    );
+    let id = r.manager.create(request(4)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    // Progress: good, good, then stagnating (<= epsilon_p = 0.03) twice (N_s = 2).
+    let progress = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
+    let mut outs = Vec::new();
+    for (k, p) in progress.iter().enumerate() {
+        let obs = observation(&info, k as u64, 10 + k as u8, *p);
+        outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+    }
+    for o in &outs[..4] {
+        assert!(!o.decision.triggered);
+        assert_eq!(o.decision.choice, HypothesisKind::Continue);
+    }
+    let last = &outs[4];
+    assert!(last.decision.triggered);
+    assert_eq!(last.decision.hypotheses.len(), 3);
+    let kinds: Vec<_> = last
+        .decision
+        .hypotheses
+        .iter()
+        .map(|h| h.hypothesis)
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            HypothesisKind::Continue,
+            HypothesisKind::Prefix,
+            HypothesisKind::Reset
+        ]
+    );
+    assert_eq!(last.decision.choice, HypothesisKind::Prefix);
+    // Anchor = 4 - 1 - r_min(2) = 1: chunks 0..=1 kept, plus this chunk.
+    assert_eq!(last.decision.anchor, Some(1));
+    assert_eq!(last.decision.hypotheses[1].kept_chunks, 2);
+    assert_eq!(last.cache_chunks, 3);
+    assert_eq!(r.manager.get(&id).unwrap().status().cache.chunks, 3);
+    assert_eq!(r.manager.get(&id).unwrap().status().interventions, 1);
+    let log = r.engine.log();
+    for h in ["continue", "prefix", "reset"] {
+        assert!(log.contains(&format!("generate 4 {h}")), "{log:?}");
+        assert!(log.contains(&format!("decode {h}")), "{log:?}");
+    }
+    assert!(log.contains(&"commit 4 prefix".to_owned()));
+    assert!(!log.contains(&"commit 4 continue".to_owned()));
+    // The committed Prefix is what the next step builds on.
+    let next = r
+        .manager
+        .step(&id, observation(&info, 5, 20, Some(0.5)), Instant::now())
+        .await
+        .unwrap();
+    assert_eq!(next.cache_chunks, 4);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_sessions_match_a_serial_run() {
+    let serial = rig();
+    let a = serial
+        .manager
+        .create(request(11))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&serial, &a, 4).await;
+
+    let r = rig();
+    let ids = [
+        r.manager.create(request(11)).await.unwrap().id().to_owned(),
+        r.manager.create(request(11)).await.unwrap().id().to_owned(),
+    ];
+    let r = Arc::new(r);
+    let tasks: Vec<_> = ids
+        .iter()
+        .map(|id| {
+            let (r, id) = (r.clone(), id.clone());
+            tokio::spawn(async move { run_episode(&r, &id, 4).await })
+        })
+        .collect();
+    for t in tasks {
+        let got = t.await.unwrap();
+        for (w, g) in want.iter().zip(&got) {
+            assert_eq!(w.actions, g.actions);
+            assert_eq!(w.chunk_index, g.chunk_index);
+        }
+    }
+    // A different seed gives different actions.
+    let other = r.manager.create(request(12)).await.unwrap().id().to_owned();
+    let o = run_episode(&r, &other, 1).await;
+    assert_ne!(o[0].actions, want[0].actions);
+}
+
+#[tokio::test(start_paused = true)]
+async fn idle_sessions_expire() {
+    let r = rig();
+    let idle = r.manager.create(request(1)).await.unwrap().id().to_owned();
+    let busy = r.manager.create(request(2)).await.unwrap().id().to_owned();
+    let _reaper = r.manager.spawn_reaper().unwrap();
+    tokio::time::sleep(Duration::from_secs(40)).await;
+    run_episode(&r, &busy, 1).await;
+    tokio::time::sleep(Duration::from_secs(40)).await;
+    // idle: 80 s without a request (> 60 s); busy: 40 s.
+    assert_eq!(
+        r.manager.get(&idle).unwrap_err().code(),
+        tonic::Code::NotFound
+    );
+    assert!(r.manager.get(&busy).is_ok());
+    tokio::time::sleep(Duration::from_secs(40)).await;
+    assert!(r.manager.get(&busy).is_err());
+    assert!(r.manager.is_empty());
+}
+
+#[tokio::test]
+async fn every_committed_step_is_traced() {
+    let dir = tempfile::tempdir().unwrap();
+    let sink = Arc::new(JsonlTraceSink::new(dir.path(), TraceImages::Png).unwrap());
+    let r = rig_with(settings(), ScriptedProgressFactory::default(), Some(sink));
+    let id = r.manager.create(request(8)).await.unwrap().id().to_owned();
+    let outs = run_episode(&r, &id, 3).await;
+    // A rejected request leaves no trace line.
+    let _ = r
+        .manager
+        .step(
+            &id,
+            observation(&r.engine.info_clone(), 0, 0, None),
+            Instant::now(),
+        )
+        .await
+        .unwrap_err();
+    r.manager.close(&id, "client").unwrap();
+    let path = dir.path().join(&id).join("trace.jsonl");
+    // The writer thread finishes asynchronously: wait for the closing line.
+    let lines = loop {
+        let lines = read_trace(&path).unwrap_or_default();
+        if lines.last().is_some_and(|l| l["kind"] == "closed") {
+            break lines;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    };
+    assert_eq!(lines.len(), 5);
+    assert_eq!(lines[0]["kind"], "session");
+    for (k, line) in lines[1..4].iter().enumerate() {
+        assert_eq!(line["chunk_index"], k as u64);
+        assert_eq!(line["actions"]["data"].as_array().unwrap().len(), 64);
+        assert_eq!(
+            line["actions"]["data"][0].as_f64().unwrap() as f32,
+            outs[k].actions.data[0]
+        );
+    }
+    assert_eq!(lines[2]["keyframes"].as_array().unwrap().len(), 4);
+    assert_eq!(lines[2]["progress"]["status"], "valid");
+    assert_eq!(lines[4]["reason"], "client");
+}

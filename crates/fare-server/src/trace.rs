@@ -1,0 +1,442 @@
+//! Append-only traces: every chunk's inputs, outputs and decision record.
+//!
+//! [`TraceSink`] opens one [`SessionTrace`] per session; the session actor hands each
+//! committed step to it through a bounded queue served by a dedicated writer thread, so
+//! file I/O and PNG encoding never run on the async runtime or in the step's latency.
+//!
+//! [`JsonlTraceSink`] writes `<dir>/<session_id>/trace.jsonl`: a `session` line, then one
+//! `chunk` line per committed step (and a final `closed` line). Camera views are not put in
+//! the JSON: each view is referenced by the SHA-256 of its raw RGB8 bytes, and with
+//! `trace.images = "png"` stored once as `<dir>/<session_id>/images/<sha256>.png`
+//! (lossless, content-addressed, so a static scene costs one file). That keeps the JSONL
+//! small enough to grep and replay, and the images exact for offline analysis.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use fare_proto::domain::{ActionChunk, DecisionRecord, Keyframe, Timing};
+use image::RgbImage;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use crate::config::{FareSettings, TraceImages};
+use crate::engine::ProgressEstimate;
+
+/// The session header written when a trace opens.
+#[derive(Debug, Clone)]
+pub struct SessionHeader {
+    /// Session id.
+    pub session_id: String,
+    /// Instruction.
+    pub instruction: String,
+    /// Seed.
+    pub seed: u64,
+    /// Camera names in order.
+    pub cameras: Vec<String>,
+    /// FaRe settings in effect.
+    pub fare: FareSettings,
+    /// Goal observation, if any.
+    pub goal: Option<Arc<Keyframe>>,
+}
+
+/// One committed step.
+#[derive(Debug, Clone)]
+pub struct ChunkTrace {
+    /// Chunk index.
+    pub chunk_index: u64,
+    /// The observation's keyframes.
+    pub keyframes: Arc<Vec<Keyframe>>,
+    /// Executed actions it carried.
+    pub executed_actions: Option<ActionChunk>,
+    /// Client-reported progress it carried.
+    pub client_progress: Option<f32>,
+    /// p_t as estimated.
+    pub progress: ProgressEstimate,
+    /// The controller's record.
+    pub decision: DecisionRecord,
+    /// The actions sent back.
+    pub actions: ActionChunk,
+    /// Timing.
+    pub timing: Timing,
+    /// Cache segments after the step.
+    pub cache_chunks: u64,
+    /// Cache bytes after the step.
+    pub cache_bytes: u64,
+}
+
+/// Opens per-session traces.
+pub trait TraceSink: Send + Sync + 'static {
+    /// Opens the trace of a new session and writes its header.
+    fn open(&self, header: &SessionHeader) -> io::Result<Box<dyn SessionTrace>>;
+}
+
+/// One session's append-only trace.
+pub trait SessionTrace: Send + 'static {
+    /// Appends a committed step.
+    fn append(&mut self, chunk: &ChunkTrace) -> io::Result<()>;
+    /// Appends the closing line and flushes.
+    fn close(&mut self, reason: &str) -> io::Result<()>;
+}
+
+/// JSONL + content-addressed PNG traces under a folder.
+#[derive(Debug, Clone)]
+pub struct JsonlTraceSink {
+    dir: PathBuf,
+    images: TraceImages,
+}
+
+impl JsonlTraceSink {
+    /// Traces under `dir` (created when missing).
+    pub fn new(dir: impl Into<PathBuf>, images: TraceImages) -> io::Result<Self> {
+        let dir = dir.into();
+        fs::create_dir_all(&dir)?;
+        Ok(Self { dir, images })
+    }
+}
+
+/// A session's JSONL trace file.
+#[derive(Debug)]
+pub struct JsonlSessionTrace {
+    out: BufWriter<File>,
+    images_dir: PathBuf,
+    images: TraceImages,
+    session_id: String,
+    cameras: Vec<String>,
+}
+
+#[derive(Serialize)]
+struct ViewRef<'a> {
+    camera: &'a str,
+    height: u32,
+    width: u32,
+    sha256: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    file: Option<String>,
+}
+
+#[derive(Serialize)]
+struct KeyframeRef<'a> {
+    capture_time_s: f64,
+    views: Vec<ViewRef<'a>>,
+}
+
+#[derive(Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+enum Line<'a> {
+    Session {
+        session_id: &'a str,
+        unix_ms: u128,
+        instruction: &'a str,
+        seed: u64,
+        cameras: &'a [String],
+        fare: &'a FareSettings,
+        goal: Option<KeyframeRef<'a>>,
+    },
+    Chunk {
+        session_id: &'a str,
+        unix_ms: u128,
+        chunk_index: u64,
+        keyframes: Vec<KeyframeRef<'a>>,
+        executed_actions: &'a Option<ActionChunk>,
+        client_progress: Option<f32>,
+        progress: &'a ProgressEstimate,
+        decision: &'a DecisionRecord,
+        actions: &'a ActionChunk,
+        timing: &'a Timing,
+        cache_chunks: u64,
+        cache_bytes: u64,
+    },
+    Closed {
+        session_id: &'a str,
+        unix_ms: u128,
+        reason: &'a str,
+    },
+}
+
+fn unix_ms() -> u128 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis())
+}
+
+/// Hex SHA-256 of an image's raw RGB8 bytes (its identity in traces).
+pub fn image_sha256(img: &RgbImage) -> String {
+    let digest = Sha256::digest(img.as_raw());
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl JsonlSessionTrace {
+    fn view_ref<'a>(&self, camera: &'a str, img: &RgbImage) -> io::Result<ViewRef<'a>> {
+        let sha256 = image_sha256(img);
+        let file = match self.images {
+            TraceImages::Hash => None,
+            TraceImages::Png => {
+                let name = format!("{sha256}.png");
+                let path = self.images_dir.join(&name);
+                if !path.exists() {
+                    // Write to a temporary name and rename, so a crash never leaves a
+                    // truncated file under the content address.
+                    let tmp = self.images_dir.join(format!("{sha256}.tmp"));
+                    img.save_with_format(&tmp, image::ImageFormat::Png)
+                        .map_err(io::Error::other)?;
+                    fs::rename(&tmp, &path)?;
+                }
+                Some(format!("images/{name}"))
+            }
+        };
+        Ok(ViewRef {
+            camera,
+            height: img.height(),
+            width: img.width(),
+            sha256,
+            file,
+        })
+    }
+
+    fn keyframe_ref<'a>(&self, cams: &'a [String], k: &Keyframe) -> io::Result<KeyframeRef<'a>> {
+        let views = k
+            .views
+            .iter()
+            .zip(cams)
+            .map(|(img, cam)| self.view_ref(cam, img))
+            .collect::<io::Result<Vec<_>>>()?;
+        Ok(KeyframeRef {
+            capture_time_s: k.capture_time_s,
+            views,
+        })
+    }
+
+    fn write_line(&mut self, line: &Line<'_>) -> io::Result<()> {
+        serde_json::to_writer(&mut self.out, line)?;
+        self.out.write_all(b"\n")?;
+        self.out.flush()
+    }
+}
+
+impl TraceSink for JsonlTraceSink {
+    fn open(&self, h: &SessionHeader) -> io::Result<Box<dyn SessionTrace>> {
+        let dir = self.dir.join(&h.session_id);
+        let images_dir = dir.join("images");
+        fs::create_dir_all(&images_dir)?;
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(dir.join("trace.jsonl"))?;
+        let mut t = JsonlSessionTrace {
+            out: BufWriter::new(file),
+            images_dir,
+            images: self.images,
+            session_id: h.session_id.clone(),
+            cameras: h.cameras.clone(),
+        };
+        let cams = h.cameras.clone();
+        let goal = h
+            .goal
+            .as_ref()
+            .map(|g| t.keyframe_ref(&cams, g))
+            .transpose()?;
+        let line = Line::Session {
+            session_id: &h.session_id,
+            unix_ms: unix_ms(),
+            instruction: &h.instruction,
+            seed: h.seed,
+            cameras: &cams,
+            fare: &h.fare,
+            goal,
+        };
+        t.write_line(&line)?;
+        Ok(Box::new(t))
+    }
+}
+
+impl SessionTrace for JsonlSessionTrace {
+    fn append(&mut self, c: &ChunkTrace) -> io::Result<()> {
+        let cams = self.cameras.clone();
+        let keyframes = c
+            .keyframes
+            .iter()
+            .map(|k| self.keyframe_ref(&cams, k))
+            .collect::<io::Result<Vec<_>>>()?;
+        let session_id = self.session_id.clone();
+        let line = Line::Chunk {
+            session_id: &session_id,
+            unix_ms: unix_ms(),
+            chunk_index: c.chunk_index,
+            keyframes,
+            executed_actions: &c.executed_actions,
+            client_progress: c.client_progress,
+            progress: &c.progress,
+            decision: &c.decision,
+            actions: &c.actions,
+            timing: &c.timing,
+            cache_chunks: c.cache_chunks,
+            cache_bytes: c.cache_bytes,
+        };
+        self.write_line(&line)
+    }
+
+    fn close(&mut self, reason: &str) -> io::Result<()> {
+        let session_id = self.session_id.clone();
+        self.write_line(&Line::Closed {
+            session_id: &session_id,
+            unix_ms: unix_ms(),
+            reason,
+        })
+    }
+}
+
+/// Messages to a trace writer thread.
+#[derive(Debug)]
+pub(crate) enum TraceMsg {
+    Chunk(Box<ChunkTrace>),
+    Close(String),
+}
+
+/// The sending side of a session's trace writer thread.
+#[derive(Debug, Clone)]
+pub(crate) struct TraceHandle {
+    tx: tokio::sync::mpsc::Sender<TraceMsg>,
+}
+
+impl TraceHandle {
+    /// Starts a writer thread for `trace` with a queue of `depth` records.
+    pub(crate) fn spawn(mut trace: Box<dyn SessionTrace>, depth: usize, session: &str) -> Self {
+        let (tx, mut rx) = tokio::sync::mpsc::channel::<TraceMsg>(depth.max(1));
+        let session = session.to_owned();
+        let spawned = std::thread::Builder::new()
+            .name(format!("fare-trace-{}", &session[..session.len().min(8)]))
+            .spawn(move || {
+                while let Some(msg) = rx.blocking_recv() {
+                    let r = match &msg {
+                        TraceMsg::Chunk(c) => trace.append(c),
+                        TraceMsg::Close(reason) => trace.close(reason),
+                    };
+                    if let Err(e) = r {
+                        tracing::error!(session = %session, error = %e, "trace write failed");
+                        metrics::counter!("fare_trace_errors_total").increment(1);
+                    }
+                    if matches!(msg, TraceMsg::Close(_)) {
+                        break;
+                    }
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::error!(error = %e, "cannot start a trace writer thread; tracing off for this session");
+        }
+        Self { tx }
+    }
+
+    /// Queues a record; waits when the writer is behind (back-pressure, nothing dropped).
+    pub(crate) async fn send(&self, msg: TraceMsg) {
+        if self.tx.send(msg).await.is_err() {
+            tracing::warn!("trace writer gone; record dropped");
+        }
+    }
+}
+
+/// Reads a JSONL trace back as JSON values (for tests and tools).
+pub fn read_trace(path: &Path) -> io::Result<Vec<serde_json::Value>> {
+    fs::read_to_string(path)?
+        .lines()
+        .map(|l| serde_json::from_str(l).map_err(io::Error::other))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fare_proto::domain::SkipReason;
+
+    fn kf(v: u8) -> Keyframe {
+        Keyframe {
+            views: vec![
+                RgbImage::from_pixel(4, 2, image::Rgb([v, v, v])),
+                RgbImage::new(2, 2),
+            ],
+            capture_time_s: f64::from(v),
+        }
+    }
+
+    #[test]
+    fn jsonl_trace_has_header_chunks_and_deduplicated_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let sink = JsonlTraceSink::new(dir.path(), TraceImages::Png).unwrap();
+        let header = SessionHeader {
+            session_id: "s1".into(),
+            instruction: "lift".into(),
+            seed: 3,
+            cameras: vec!["a".into(), "b".into()],
+            fare: crate::config::Config::embedded().unwrap().fare,
+            goal: Some(Arc::new(kf(9))),
+        };
+        let mut t = sink.open(&header).unwrap();
+        let actions = ActionChunk {
+            data: vec![0.5; 4],
+            steps: 2,
+            channels: 2,
+        };
+        for i in 0..2u64 {
+            t.append(&ChunkTrace {
+                chunk_index: i,
+                keyframes: Arc::new(vec![kf(1), kf(1)]),
+                executed_actions: None,
+                client_progress: None,
+                progress: ProgressEstimate::invalid("client", "first observation"),
+                decision: DecisionRecord::continue_only(
+                    "client",
+                    vec![SkipReason::FirstObservation],
+                ),
+                actions: actions.clone(),
+                timing: Timing::default(),
+                cache_chunks: i + 1,
+                cache_bytes: 10,
+            })
+            .unwrap();
+        }
+        t.close("client").unwrap();
+        let lines = read_trace(&dir.path().join("s1/trace.jsonl")).unwrap();
+        assert_eq!(lines.len(), 4);
+        assert_eq!(lines[0]["kind"], "session");
+        assert_eq!(lines[0]["instruction"], "lift");
+        assert_eq!(lines[1]["kind"], "chunk");
+        assert_eq!(lines[2]["chunk_index"], 1);
+        assert_eq!(lines[2]["decision"]["skip_reasons"][0], "first_observation");
+        assert_eq!(lines[2]["actions"]["data"][0], 0.5);
+        assert_eq!(lines[3]["kind"], "closed");
+        let view = &lines[1]["keyframes"][0]["views"][0];
+        assert_eq!(view["camera"], "a");
+        assert_eq!(
+            view["sha256"].as_str().unwrap(),
+            image_sha256(&kf(1).views[0])
+        );
+        let png = dir.path().join("s1").join(view["file"].as_str().unwrap());
+        let back = image::open(&png).unwrap().into_rgb8();
+        assert_eq!(back, kf(1).views[0]);
+        // Distinct views: kf(1)'s two, kf(9)'s first (its second equals kf(1)'s second).
+        let files = fs::read_dir(dir.path().join("s1/images")).unwrap().count();
+        assert_eq!(files, 3);
+    }
+
+    #[test]
+    fn hash_mode_writes_no_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let sink = JsonlTraceSink::new(dir.path(), TraceImages::Hash).unwrap();
+        let header = SessionHeader {
+            session_id: "s2".into(),
+            instruction: "x".into(),
+            seed: 0,
+            cameras: vec!["a".into(), "b".into()],
+            fare: crate::config::Config::embedded().unwrap().fare,
+            goal: Some(Arc::new(kf(2))),
+        };
+        sink.open(&header).unwrap();
+        let lines = read_trace(&dir.path().join("s2/trace.jsonl")).unwrap();
+        assert!(lines[0]["goal"]["views"][0]["file"].is_null());
+        assert_eq!(
+            fs::read_dir(dir.path().join("s2/images")).unwrap().count(),
+            0
+        );
+    }
+}
