@@ -1,0 +1,671 @@
+//! End-to-end tests over real gRPC on 127.0.0.1:0: health, reflection, server info, the
+//! session lifecycle, validation, streaming and resuming, auth, shutdown and the demo robot.
+//!
+//! Until the model crates are wired in (issue 6 phase 2), sessions run on the TEST DOUBLES
+//! of `fare_server::testing` (ScriptedEngine / ScriptedController / ScriptedProgress): these
+//! tests check the server, not a model. The `fare serve` engine of this build
+//! (`UnbuiltEngine`) is tested for what it does: info, NOT_SERVING, UNAVAILABLE.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use fare_proto::domain::HypothesisKind;
+use fare_proto::v1;
+use fare_server::auth::ApiKeyAuth;
+use fare_server::engine::{Engine, NoProgress, ProgressFactory};
+use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+use fare_server::unbuilt::{info_from_config, UnbuiltEngine};
+use fare_tests::{connect, create, image, keyframe, observation, start};
+use tokio_stream::StreamExt;
+use tonic::{Code, Request};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::HealthCheckRequest;
+
+fn scripted() -> Arc<dyn ProgressFactory> {
+    Arc::new(ScriptedProgressFactory::default())
+}
+
+async fn health_of(c: &mut fare_tests::Clients, service: &str) -> i32 {
+    c.health
+        .check(HealthCheckRequest {
+            service: service.into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status
+}
+
+#[tokio::test]
+async fn health_is_not_serving_until_warm_then_serving() {
+    let (engine, release) = ScriptedEngine::with_warm_gate(small_info());
+    let server = start(
+        Arc::new(engine),
+        scripted(),
+        ApiKeyAuth::new(None),
+        None,
+        |_| {},
+    )
+    .await
+    .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    for name in ["", "fare.v1.WorldActionService"] {
+        assert_eq!(
+            health_of(&mut c, name).await,
+            ServingStatus::NotServing as i32
+        );
+    }
+    let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    let info = c
+        .fare
+        .get_server_info(v1::GetServerInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!info.model.unwrap().ready);
+
+    let mut watch = c
+        .health
+        .watch(HealthCheckRequest {
+            service: "fare.v1.WorldActionService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        watch.next().await.unwrap().unwrap().status,
+        ServingStatus::NotServing as i32
+    );
+    release.send(()).unwrap();
+    assert_eq!(
+        watch.next().await.unwrap().unwrap().status,
+        ServingStatus::Serving as i32
+    );
+    assert_eq!(health_of(&mut c, "").await, ServingStatus::Serving as i32);
+    assert!(c.fare.create_session(create("lift", 1)).await.is_ok());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn reflection_lists_the_services_and_serves_descriptors() {
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let server = start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        scripted(),
+        ApiKeyAuth::new(None),
+        None,
+        |_| {},
+    )
+    .await
+    .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    let reqs = [
+        MessageRequest::ListServices(String::new()),
+        MessageRequest::FileContainingSymbol("fare.v1.WorldActionService".into()),
+    ]
+    .map(|m| ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(m),
+    });
+    let mut resp = c
+        .reflection
+        .server_reflection_info(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) =
+        resp.next().await.unwrap().unwrap().message_response
+    else {
+        panic!("expected a service list");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    for want in ["fare.v1.WorldActionService", "grpc.health.v1.Health"] {
+        assert!(names.iter().any(|n| n == want), "{names:?}");
+    }
+    let Some(MessageResponse::FileDescriptorResponse(fd)) =
+        resp.next().await.unwrap().unwrap().message_response
+    else {
+        panic!("expected a file descriptor");
+    };
+    assert!(!fd.file_descriptor_proto.is_empty());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_unbuilt_engine_describes_itself_and_refuses_sessions() {
+    let cfg = fare_server::Config::embedded().unwrap();
+    let server = start(
+        Arc::new(UnbuiltEngine::new(&cfg)),
+        Arc::new(NoProgress),
+        ApiKeyAuth::new(None),
+        None,
+        |_| {},
+    )
+    .await
+    .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    // Warm-up fails at once; readiness says so.
+    server.manager.wait_ready().await;
+    assert_eq!(
+        health_of(&mut c, "").await,
+        ServingStatus::NotServing as i32
+    );
+    let info = c
+        .fare
+        .get_server_info(v1::GetServerInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let cams: Vec<(String, u32, u32)> = info
+        .cameras
+        .iter()
+        .map(|c| (c.name.clone(), c.height, c.width))
+        .collect();
+    assert_eq!(
+        cams,
+        [
+            ("cam_high".to_owned(), 256, 320),
+            ("cam_left_wrist".to_owned(), 128, 160),
+            ("cam_right_wrist".to_owned(), 128, 160)
+        ]
+    );
+    let chunk = info.chunk.unwrap();
+    assert_eq!(
+        (chunk.actions_per_chunk, chunk.keyframes_per_chunk),
+        (32, 8)
+    );
+    let layout = info.action_layout.unwrap();
+    assert_eq!(layout.channels.len(), 16);
+    assert_eq!(layout.channels[7].name, "left_gripper");
+    assert_eq!(info.model.as_ref().unwrap().source, "preset:small");
+    assert_eq!(info.progress.as_ref().unwrap().executed, "client");
+    assert_eq!(info.progress.as_ref().unwrap().imagined, "goal");
+    let fare = info.fare.unwrap().settings.unwrap();
+    assert_eq!(
+        (fare.epsilon_p, fare.n_s, fare.n_k),
+        (Some(0.03), Some(2), Some(3))
+    );
+    assert_eq!(fare.hypotheses, vec![1, 2, 3]);
+    let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable);
+    assert!(
+        e.message().contains("model engine not built yet"),
+        "{}",
+        e.message()
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn session_lifecycle_step_and_errors() {
+    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    let info = engine.info().clone();
+    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+
+    let e = c.fare.create_session(create("  ", 1)).await.unwrap_err();
+    assert_eq!(
+        (e.code(), e.message()),
+        (Code::InvalidArgument, "instruction: must not be empty")
+    );
+    let mut bad_goal = create("lift", 1);
+    bad_goal.goal = Some(keyframe(&info, 0, 0.0));
+    bad_goal.goal.as_mut().unwrap().views.pop();
+    let e = c.fare.create_session(bad_goal).await.unwrap_err();
+    assert!(
+        e.message().starts_with("goal.views: expected 2 views"),
+        "{}",
+        e.message()
+    );
+
+    let s = c
+        .fare
+        .create_session(create("lift", 7))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((s.seed, s.next_chunk_index), (7, 0));
+    let id = s.session_id;
+    let step = |k: u64, obs: v1::Observation| v1::StepRequest {
+        session_id: id.clone(),
+        observation: Some(obs).filter(|_| k < 100),
+    };
+    let r = c
+        .fare
+        .step(step(0, observation(&info, 0, 3, None)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.chunk_index, 0);
+    let a = r.actions.unwrap();
+    assert_eq!((a.steps, a.channels, a.data.len()), (8, 8, 64));
+    assert!(r.timing.unwrap().total_ms > 0.0);
+
+    // Validation errors name the field and change nothing.
+    let mut bad = observation(&info, 1, 3, Some(0.1));
+    bad.keyframes[2].views[1] = image(7, 10, 0);
+    let e = c.fare.step(step(1, bad)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(
+        e.message(),
+        "observation.keyframes[2].views[1].height: expected 8, got 7"
+    );
+    let e = c
+        .fare
+        .step(step(100, observation(&info, 1, 3, None)))
+        .await
+        .unwrap_err();
+    assert_eq!(
+        (e.code(), e.message()),
+        (Code::InvalidArgument, "observation: required")
+    );
+    let e = c
+        .fare
+        .step(v1::StepRequest {
+            session_id: "nope".into(),
+            observation: Some(observation(&info, 1, 3, None)),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    let got = c
+        .fare
+        .get_session(v1::GetSessionRequest {
+            session_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((got.next_chunk_index, got.cache_chunks), (1, 1));
+
+    let r = c
+        .fare
+        .step(step(1, observation(&info, 1, 3, Some(0.1))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.chunk_index, 1);
+    let closed = c
+        .fare
+        .close_session(v1::CloseSessionRequest {
+            session_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(closed.session.unwrap().next_chunk_index, 2);
+    let e = c
+        .fare
+        .close_session(v1::CloseSessionRequest {
+            session_id: id.clone(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    let e = c
+        .fare
+        .get_session(v1::GetSessionRequest {
+            session_id: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        (e.code(), e.message()),
+        (Code::InvalidArgument, "session_id: must not be empty")
+    );
+    server.shutdown().await.unwrap();
+}
+
+async fn stream_chunks(
+    c: &mut fare_tests::Clients,
+    id: &str,
+    info: &fare_server::engine::EngineInfo,
+    range: std::ops::Range<u64>,
+    progress: &[Option<f32>],
+) -> Vec<v1::StepResponse> {
+    let start = range.start;
+    // The id on the first request (required) and on every other one after (optional).
+    let reqs: Vec<v1::StreamSessionRequest> = range
+        .map(|k| v1::StreamSessionRequest {
+            session_id: if k == start || k % 2 == 0 {
+                id.to_owned()
+            } else {
+                String::new()
+            },
+            observation: Some(observation(
+                info,
+                k,
+                (10 + k) as u8,
+                progress.get(k as usize).copied().flatten(),
+            )),
+        })
+        .collect();
+    let mut out = Vec::new();
+    let mut resp = c
+        .fare
+        .stream_session(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(r) = resp.next().await {
+        out.push(r.unwrap());
+    }
+    out
+}
+
+#[tokio::test]
+async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
+    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    let info = engine.info().clone();
+    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+    let id = c
+        .fare
+        .create_session(create("lift", 3))
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+
+    let first = stream_chunks(&mut c, &id, &info, 0..3, &[]).await;
+    assert_eq!(
+        first.iter().map(|r| r.chunk_index).collect::<Vec<_>>(),
+        [0, 1, 2]
+    );
+    // The stream ended; the session did not: a new stream resumes at chunk 3.
+    let second = stream_chunks(&mut c, &id, &info, 3..5, &[]).await;
+    assert_eq!(
+        second.iter().map(|r| r.chunk_index).collect::<Vec<_>>(),
+        [3, 4]
+    );
+
+    // A bad turn ends the stream with INVALID_ARGUMENT after the good ones.
+    let mut bad = observation(&info, 6, 0, None);
+    bad.executed_actions.as_mut().unwrap().channels = 3;
+    bad.expected_chunk_index = None;
+    let reqs = vec![
+        v1::StreamSessionRequest {
+            session_id: id.clone(),
+            observation: Some(observation(&info, 5, 1, None)),
+        },
+        v1::StreamSessionRequest {
+            session_id: String::new(),
+            observation: Some(bad),
+        },
+        v1::StreamSessionRequest {
+            session_id: String::new(),
+            observation: Some(observation(&info, 6, 1, None)),
+        },
+    ];
+    let mut resp = c
+        .fare
+        .stream_session(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resp.next().await.unwrap().unwrap().chunk_index, 5);
+    let e = resp.next().await.unwrap().unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(
+        e.message(),
+        "observation.executed_actions.channels: expected 8, got 3"
+    );
+    assert!(resp.next().await.is_none());
+    let s = c
+        .fare
+        .get_session(v1::GetSessionRequest {
+            session_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(s.next_chunk_index, 6);
+
+    // A stream must name its session first, and cannot switch sessions.
+    let reqs = vec![v1::StreamSessionRequest {
+        session_id: String::new(),
+        observation: Some(observation(&info, 6, 1, None)),
+    }];
+    let mut resp = c
+        .fare
+        .stream_session(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    let e = resp.next().await.unwrap().unwrap_err();
+    assert!(
+        e.message()
+            .starts_with("session_id: required on the first request"),
+        "{}",
+        e.message()
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_streams_with_one_seed_match_a_serial_run() {
+    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    let info = engine.info().clone();
+    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    let c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+    let mut serial = c.clone();
+    let id = serial
+        .fare
+        .create_session(create("lift", 21))
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+    let want = stream_chunks(&mut serial, &id, &info, 0..4, &[]).await;
+    let mut tasks = Vec::new();
+    for _ in 0..2 {
+        let (mut c, info) = (c.clone(), info.clone());
+        tasks.push(tokio::spawn(async move {
+            let id = c
+                .fare
+                .create_session(create("lift", 21))
+                .await
+                .unwrap()
+                .into_inner()
+                .session_id;
+            stream_chunks(&mut c, &id, &info, 0..4, &[]).await
+        }));
+    }
+    for t in tasks {
+        let got = t.await.unwrap();
+        assert_eq!(got.len(), 4);
+        for (w, g) in want.iter().zip(&got) {
+            assert_eq!(w.actions, g.actions);
+            assert_eq!(w.cache_chunks, g.cache_chunks);
+        }
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_recovery_path_reaches_the_client() {
+    // Plumbing only: the ScriptedController triggers after N_s stagnating steps and the
+    // scripted imagined progress makes Prefix win. The real FaRe test is phase 2's.
+    let progress = Arc::new(ScriptedProgressFactory {
+        imagined: HashMap::from([
+            (HypothesisKind::Continue, 0.0),
+            (HypothesisKind::Prefix, 0.6),
+            (HypothesisKind::Reset, 0.3),
+        ]),
+        gate: None,
+    });
+    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    let info = engine.info().clone();
+    let server = start(engine, progress, ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+    let id = c
+        .fare
+        .create_session(create("lift", 2))
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+    let p = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
+    let out = stream_chunks(&mut c, &id, &info, 0..5, &p).await;
+    let d = out[4].decision.clone().unwrap();
+    assert!(d.triggered);
+    assert_eq!(d.hypotheses.len(), 3);
+    assert_eq!(d.choice, v1::Hypothesis::Prefix as i32);
+    assert_eq!(out[4].cache_chunks, d.hypotheses[1].kept_chunks + 1);
+    let s = c
+        .fare
+        .get_session(v1::GetSessionRequest { session_id: id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((s.cache_chunks, s.interventions), (out[4].cache_chunks, 1));
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn api_key_auth_guards_the_fare_service_only() {
+    let server = start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        scripted(),
+        ApiKeyAuth::new(Some("let-me-in".into())),
+        None,
+        |_| {},
+    )
+    .await
+    .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+    let e = c
+        .fare
+        .get_server_info(v1::GetServerInfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let mut req = Request::new(v1::GetServerInfoRequest {});
+    req.metadata_mut()
+        .insert("x-api-key", "wrong".parse().unwrap());
+    assert_eq!(
+        c.fare.get_server_info(req).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
+    let mut req = Request::new(v1::GetServerInfoRequest {});
+    req.metadata_mut()
+        .insert("authorization", "Bearer let-me-in".parse().unwrap());
+    assert!(
+        c.fare
+            .get_server_info(req)
+            .await
+            .unwrap()
+            .into_inner()
+            .auth_required
+    );
+    assert_eq!(health_of(&mut c, "").await, ServingStatus::Serving as i32);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn limits_are_resource_exhausted() {
+    let server = start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        scripted(),
+        ApiKeyAuth::new(None),
+        None,
+        |c| {
+            c.server.max_sessions = 1;
+        },
+    )
+    .await
+    .unwrap();
+    let mut c = connect(server.addr).await.unwrap();
+    server.manager.wait_ready().await;
+    c.fare.create_session(create("a", 1)).await.unwrap();
+    let e = c.fare.create_session(create("b", 2)).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn shutdown_stops_serving() {
+    let server = start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        scripted(),
+        ApiKeyAuth::new(None),
+        None,
+        |_| {},
+    )
+    .await
+    .unwrap();
+    let addr = server.addr;
+    let mut c = connect(addr).await.unwrap();
+    assert!(c
+        .fare
+        .get_server_info(v1::GetServerInfoRequest {})
+        .await
+        .is_ok());
+    tokio::time::timeout(Duration::from_secs(30), server.shutdown())
+        .await
+        .expect("graceful shutdown finishes")
+        .unwrap();
+    assert!(
+        fare_tests::connect(addr).await.is_err()
+            || c.fare
+                .get_server_info(v1::GetServerInfoRequest {})
+                .await
+                .is_err()
+    );
+}
+
+#[tokio::test]
+async fn the_demo_robot_runs_an_episode() {
+    // The demo against a server on the RoboTwin layout (three cameras, 16 channels), on the
+    // scripted engine. PNG on the wire exercises the decode path.
+    let cfg = fare_server::Config::embedded().unwrap();
+    let engine = Arc::new(ScriptedEngine::new(info_from_config(&cfg)));
+    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    server.manager.wait_ready().await;
+    let dir = tempfile::tempdir().unwrap();
+    let opts = fare_cli::demo::DemoOptions {
+        server: server.addr.to_string(),
+        chunks: 3,
+        seed: 5,
+        instruction: "put the red block on the green pad".into(),
+        trace_dir: Some(dir.path().to_owned()),
+        api_key: None,
+        encoding: fare_cli::demo::WireEncoding::Png,
+        progress_bar: false,
+    };
+    let mut out = Vec::new();
+    let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();
+    assert_eq!(rows.iter().map(|r| r.chunk).collect::<Vec<_>>(), [0, 1, 2]);
+    // The demo reports the oracle hop as client progress: p_t of chunks 1 and 2 are present.
+    assert!(rows[0].progress.is_none());
+    assert!(rows[1].progress.is_some() && rows[2].progress.is_some());
+    let text = String::from_utf8(out).unwrap();
+    assert!(text.contains(fare_cli::demo::TABLE_HEADER), "{text}");
+    assert!(text.contains("done: 3 chunks"), "{text}");
+    let lines = std::fs::read_to_string(dir.path().join("demo.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 3);
+    assert!(dir.path().join("goal_view0.png").exists());
+    assert!(dir.path().join("chunk002_view0.png").exists());
+    // The session was closed at the end.
+    assert!(server.manager.is_empty());
+    server.shutdown().await.unwrap();
+}
