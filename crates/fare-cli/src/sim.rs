@@ -608,4 +608,28 @@ mod tests {
         assert_eq!(g.phi(), 1.0);
         assert!(s.render(&CAMS)[0] != g.render(&CAMS)[0]);
     }
+
+    /// Writes a scene's views as PNGs for a look by eye:
+    /// `FARE_SIM_DUMP=/tmp/views cargo test -p fare-cli -- --ignored dump_views`.
+    #[test]
+    #[ignore = "writes files; run by hand"]
+    fn dump_views() {
+        let dir = std::path::PathBuf::from(
+            std::env::var("FARE_SIM_DUMP").unwrap_or_else(|_| "sim-views".into()),
+        );
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut s = Sim::robotwin(0);
+        let mut a = s.pose_action();
+        a[0..3].copy_from_slice(&[s.block[0], s.block[1], 0.0]);
+        a[7] = 0.0;
+        for _ in 0..20 {
+            s.step(&a);
+        }
+        for (i, v) in s.render(&CAMS).iter().enumerate() {
+            v.save(dir.join(format!("view{i}.png"))).unwrap();
+        }
+        s.goal().render(&CAMS)[0]
+            .save(dir.join("goal0.png"))
+            .unwrap();
+    }
 }
