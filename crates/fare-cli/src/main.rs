@@ -1,4 +1,5 @@
-//! The `fare` binary: `serve` (the gRPC daemon), `demo` (a synthetic robot client), and the
+//! The `fare` binary: `serve` (the gRPC daemon), `demo` (a synthetic robot client), `health`
+//! (a health probe for containers), and the
 //! model tools `init-tiny`, `check-parity`, `progress-probe` and `replay`, which arrive with
 //! the model crates (issue 6 phase 2) and until then say so and exit non-zero.
 
@@ -40,6 +41,15 @@ enum Command {
     Serve(ServeArgs),
     /// Drive a running server with a synthetic two-arm robot and print a per-chunk table.
     Demo(DemoArgs),
+    /// Ask a server's grpc.health.v1 service; exit 0 when SERVING (for container health checks).
+    Health {
+        /// Server address.
+        #[arg(long, env = "FARE_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// Service to ask about ("" for the whole server).
+        #[arg(long, default_value = "fare.v1.WorldActionService")]
+        service: String,
+    },
     /// Write a tiny random-weight checkpoint (transformer, VAE, text encoder).
     InitTiny {
         /// tiny or small.
@@ -151,6 +161,33 @@ async fn serve(args: ServeArgs) -> Result<()> {
     Ok(())
 }
 
+/// Seconds a health probe may take.
+const HEALTH_TIMEOUT_S: u64 = 5;
+
+async fn health(server: String, service: String) -> Result<bool> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let addr = if server.contains("://") {
+        server
+    } else {
+        format!("http://{server}")
+    };
+    let channel = tonic::transport::Channel::from_shared(addr.clone())
+        .with_context(|| format!("bad server address {addr}"))?
+        .timeout(Duration::from_secs(HEALTH_TIMEOUT_S))
+        .connect_timeout(Duration::from_secs(HEALTH_TIMEOUT_S))
+        .connect()
+        .await
+        .with_context(|| format!("cannot connect to {addr}"))?;
+    let resp = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest { service })
+        .await
+        .context("health check")?
+        .into_inner();
+    let status = ServingStatus::try_from(resp.status).unwrap_or(ServingStatus::Unknown);
+    println!("{}", status.as_str_name());
+    Ok(status == ServingStatus::Serving)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let runtime = || {
@@ -164,6 +201,16 @@ fn main() -> ExitCode {
         Command::CheckParity { .. } => return not_available("check-parity", 4),
         Command::ProgressProbe { .. } => return not_available("progress-probe", 5),
         Command::Replay { .. } => return not_available("replay", 2),
+        Command::Health { server, service } => {
+            return match runtime().and_then(|rt| rt.block_on(health(server, service))) {
+                Ok(true) => ExitCode::SUCCESS,
+                Ok(false) => ExitCode::FAILURE,
+                Err(e) => {
+                    eprintln!("fare health: {e:#}");
+                    ExitCode::FAILURE
+                }
+            };
+        }
         Command::Serve(args) => {
             init_tracing(&cli.log);
             runtime().and_then(|rt| rt.block_on(serve(args)))
