@@ -7,6 +7,8 @@
 use tonic::metadata::MetadataMap;
 use tonic::{Request, Status};
 
+use crate::error::ServerError;
+
 /// Prefix of the `authorization` header value.
 const BEARER: &str = "Bearer ";
 
@@ -52,7 +54,7 @@ impl ApiKeyAuth {
     }
 
     /// Checks one request's metadata.
-    pub fn check(&self, md: &MetadataMap) -> Result<(), Status> {
+    pub fn check(&self, md: &MetadataMap) -> Result<(), ServerError> {
         let Some(key) = &self.key else {
             return Ok(());
         };
@@ -66,13 +68,14 @@ impl ApiKeyAuth {
             Some(_) => {
                 metrics::counter!("fare_rejected_total", "reason" => "unauthenticated")
                     .increment(1);
-                Err(Status::unauthenticated("invalid API key"))
+                Err(ServerError::Unauthenticated("invalid API key".into()))
             }
             None => {
                 metrics::counter!("fare_rejected_total", "reason" => "unauthenticated")
                     .increment(1);
-                Err(Status::unauthenticated(
-                    "missing API key: send `authorization: Bearer <key>` or `x-api-key: <key>`",
+                Err(ServerError::Unauthenticated(
+                    "missing API key: send `authorization: Bearer <key>` or `x-api-key: <key>`"
+                        .into(),
                 ))
             }
         }
@@ -80,7 +83,7 @@ impl ApiKeyAuth {
 
     /// The tonic interceptor.
     pub fn intercept(&self, req: Request<()>) -> Result<Request<()>, Status> {
-        self.check(req.metadata())?;
+        self.check(req.metadata()).map_err(Status::from)?;
         Ok(req)
     }
 }
@@ -106,9 +109,9 @@ mod tests {
         assert!(on.check(&md(&[("authorization", "Bearer s3cret")])).is_ok());
         assert!(on.check(&md(&[("x-api-key", "s3cret")])).is_ok());
         let e = on.check(&md(&[("x-api-key", "s3cres")])).unwrap_err();
-        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+        assert_eq!(Status::from(e).code(), tonic::Code::Unauthenticated);
         let e = on.check(&md(&[])).unwrap_err();
-        assert!(e.message().starts_with("missing API key"));
+        assert!(e.to_string().starts_with("missing API key"));
         assert!(on.check(&md(&[("authorization", "s3cret")])).is_err());
         assert!(!format!("{on:?}").contains("s3cret"));
     }

@@ -39,6 +39,9 @@ pub enum ServerError {
     /// The server cannot serve yet.
     #[error("{0}")]
     Unavailable(String),
+    /// A missing or wrong API key.
+    #[error("{0}")]
+    Unauthenticated(String),
     /// The engine failed.
     #[error(transparent)]
     Engine(#[from] EngineError),
@@ -56,6 +59,7 @@ impl ServerError {
             Self::ResourceExhausted(_) => Code::ResourceExhausted,
             Self::FailedPrecondition(_) => Code::FailedPrecondition,
             Self::Unavailable(_) => Code::Unavailable,
+            Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::Engine(EngineError::Invalid(_)) => Code::InvalidArgument,
             Self::Engine(EngineError::Unavailable(_)) => Code::Unavailable,
             Self::Engine(EngineError::FailedPrecondition(_)) => Code::FailedPrecondition,
@@ -71,6 +75,7 @@ impl ServerError {
             Code::ResourceExhausted => "resource_exhausted",
             Code::FailedPrecondition => "failed_precondition",
             Code::Unavailable => "unavailable",
+            Code::Unauthenticated => "unauthenticated",
             _ => "internal",
         }
     }

@@ -163,7 +163,7 @@ impl<E: Engine> WorldActionService for FareService<E> {
         // Goal images may be JPEG/PNG: decode off the runtime.
         let parsed = tokio::task::spawn_blocking(move || session_from_proto(&req, &cameras))
             .await
-            .map_err(|e| Status::internal(format!("decode task failed: {e}")))?
+            .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))?
             .map_err(ServerError::from)?;
         let shared = self.manager.create(parsed).await?;
         tracing::info!(session = %shared.id(), seed = shared.spec.seed, "session created");
