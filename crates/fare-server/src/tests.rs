@@ -537,3 +537,37 @@ async fn every_committed_step_is_traced() {
     assert_eq!(lines[2]["progress"]["status"], "valid");
     assert_eq!(lines[4]["reason"], "client");
 }
+
+#[tokio::test]
+async fn steps_emit_fare_metrics() {
+    // A thread-local recorder: this current-thread runtime runs the actor on this thread.
+    let recorder = metrics_exporter_prometheus::PrometheusBuilder::new().build_recorder();
+    let handle = recorder.handle();
+    let _guard = metrics::set_default_local_recorder(&recorder);
+    let r = rig();
+    let id = r.manager.create(request(1)).await.unwrap().id().to_owned();
+    run_episode(&r, &id, 2).await;
+    let _ = r
+        .manager
+        .step(
+            &id,
+            observation(&r.engine.info_clone(), 0, 0, None),
+            Instant::now(),
+        )
+        .await;
+    r.manager.close(&id, "client").unwrap();
+    let text = handle.render();
+    for want in [
+        "fare_sessions_created_total 1",
+        "fare_steps_total{outcome=\"ok\"} 2",
+        "fare_steps_total{outcome=\"invalid_argument\"} 1",
+        "fare_sessions_closed_total{reason=\"client\"} 1",
+        "fare_step_duration_seconds",
+    ] {
+        assert!(text.contains(want), "missing {want:?} in\n{text}");
+    }
+    assert!(text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+        .all(|l| l.starts_with("fare_")));
+}
