@@ -571,3 +571,38 @@ async fn steps_emit_fare_metrics() {
         .filter(|l| !l.starts_with('#') && !l.is_empty())
         .all(|l| l.starts_with("fare_")));
 }
+
+#[tokio::test(start_paused = true)]
+async fn a_progress_timeout_is_invalid_progress_not_a_failed_step() {
+    // The gate is never opened: the executed estimate never answers.
+    let mut s = settings();
+    s.progress_timeout = Duration::from_secs(5);
+    let r = rig_with(
+        s,
+        ScriptedProgressFactory {
+            imagined: HashMap::new(),
+            gate: Some(Arc::new(tokio::sync::Semaphore::new(0))),
+        },
+        None,
+    );
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    r.manager
+        .step(&id, observation(&info, 0, 1, None), Instant::now())
+        .await
+        .unwrap();
+    let t0 = Instant::now();
+    let out = r
+        .manager
+        .step(&id, observation(&info, 1, 2, Some(0.5)), Instant::now())
+        .await
+        .unwrap();
+    assert!(t0.elapsed() >= Duration::from_secs(5));
+    assert_eq!(out.chunk_index, 1);
+    assert_eq!(out.decision.progress, None);
+    assert_eq!(
+        out.decision.skip_reasons,
+        vec![fare_proto::domain::SkipReason::NoValidProgress]
+    );
+    assert!(out.timing.progress_ms >= 5000.0);
+}
