@@ -86,16 +86,24 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Plain f32 matmul throughput for an (m × k) · (k × n) product, best of `reps`.
+/// Plain f32 matmul throughput for an (m × k) · (k × n) product, best of `reps`, the faster
+/// of candle's matmul (gemm with its own threading) and fare-kernels' linear.
 fn matmul_gflops(m: usize, k: usize, n: usize, reps: usize) -> Result<f64> {
     let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
     let b = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
     let bt = b.t()?;
+    let av: Vec<f32> = a.flatten_all()?.to_vec1()?;
+    let bv: Vec<f32> = b.flatten_all()?.to_vec1()?;
+    let mut out = vec![0f32; m * n];
     let mut best = f64::MAX;
     for _ in 0..reps {
         let t = Instant::now();
         let c = a.matmul(&bt)?;
-        c.sum_all()?.to_scalar::<f32>()?;
+        std::hint::black_box(&c);
+        best = best.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        fare_kernels::linear(&av, m, k, &bv, None, &mut out).map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::hint::black_box(&out);
         best = best.min(t.elapsed().as_secs_f64());
     }
     Ok(2.0 * (m * k * n) as f64 / best / 1e9)
@@ -126,8 +134,11 @@ fn main() -> Result<()> {
     let mut cache = ep.model.new_cache();
     let mut gens = vec![];
     let mut cons = vec![];
+    let mut flops = vec![];
     for c in 0..chunks {
+        fare_wam::cpu::profile::take_flops();
         let (g, k) = ep.chunk(&mut cache)?;
+        let (fl, fa) = fare_wam::cpu::profile::take_flops();
         println!(
             "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens",
             g * 1e3,
@@ -137,6 +148,7 @@ fn main() -> Result<()> {
         if c > 0 || chunks == 1 {
             gens.push(g);
             cons.push(k);
+            flops.push((fl + fa) as f64 / (g + k));
         }
     }
     let gen = median(gens);
@@ -161,27 +173,9 @@ fn main() -> Result<()> {
         median(cons) * 1e3
     );
 
-    // 2. FLOPs of one steady-state chunk against plain matmul throughput
+    // 2. FLOPs executed (counted by the CPU path) against plain matmul throughput
     let cfg = ep.model.config().clone();
     let run = ep.model.run_config().clone();
-    let dim = cfg.dim() as f64;
-    let ffn = cfg.ffn_dim as f64;
-    let lv = run.video_tokens_per_chunk(&cfg) as f64;
-    let la = run.action_tokens_per_chunk() as f64;
-    let text_len = preset.text_len() as f64;
-    let layers = cfg.num_layers as f64;
-    // per token per layer: q,k,v,o + cross q,o + ffn (2 flops per multiply-add)
-    let lin_tok = 2.0 * (6.0 * dim * dim + 2.0 * dim * ffn);
-    let attn = |keys: f64| 4.0 * keys * dim; // QK^T and PV
-    let cache_keys = (cache.len() as f64).min(run.cache_capacity_tokens(&cfg) as f64);
-    let video_pass =
-        |rows: f64| rows * lv * layers * (lin_tok + attn(cache_keys + lv) + attn(text_len));
-    let action_pass =
-        |rows: f64| rows * la * layers * (lin_tok + attn(cache_keys + lv + la) + attn(text_len));
-    let flops = run.video_steps as f64 * video_pass(2.0)
-        + video_pass(1.0)
-        + run.action_steps as f64 * action_pass(1.0);
-    let gflops = flops / gen / 1e9;
     let rows_v = 2 * run.video_tokens_per_chunk(&cfg);
     let shapes = [
         (rows_v, cfg.dim(), cfg.dim()),
@@ -194,9 +188,9 @@ fn main() -> Result<()> {
         println!("plain matmul {m}x{k} · {k}x{n}: {g:.1} GFLOP/s");
         best = best.max(g);
     }
+    let gflops = median(flops) / 1e9;
     println!(
-        "generation: {:.1} GFLOP per chunk, {gflops:.1} GFLOP/s = {:.0}% of the best plain matmul ({best:.1} GFLOP/s)",
-        flops / 1e9,
+        "chunk (generation + construction): {gflops:.1} GFLOP/s executed = {:.0}% of the best plain matmul ({best:.1} GFLOP/s)",
         100.0 * gflops / best
     );
 

@@ -89,6 +89,22 @@ pub mod profile {
         r
     }
 
+    static FLOPS: [AtomicU64; 2] = [const { AtomicU64::new(0) }; 2];
+
+    /// Counts floating-point operations of linear layers (0) or attention (1); always on.
+    #[inline]
+    pub(crate) fn flops(kind: usize, n: u64) {
+        FLOPS[kind].fetch_add(n, Ordering::Relaxed);
+    }
+
+    /// (linear, attention) FLOPs executed since the last call, and resets them.
+    pub fn take_flops() -> (u64, u64) {
+        (
+            FLOPS[0].swap(0, Ordering::Relaxed),
+            FLOPS[1].swap(0, Ordering::Relaxed),
+        )
+    }
+
     /// Accumulated seconds per kind since the last call, and resets them.
     pub fn take() -> Vec<(&'static str, f64)> {
         KINDS
@@ -99,16 +115,105 @@ pub mod profile {
     }
 }
 
+/// Activation buffers recycled across passes on the calling thread. A pass needs a few dozen
+/// buffers of up to a few MB; allocating them fresh costs page faults (measured: about half a
+/// million faults over two `small` chunks, ~10% of the CPU time spent in the kernel). A reused
+/// buffer keeps its old contents: every kernel here overwrites its output fully.
+mod pool {
+    use std::cell::RefCell;
+    use std::ops::{Deref, DerefMut};
+
+    /// Buffers kept per thread at most.
+    const KEEP: usize = 64;
+
+    thread_local! {
+        static FREE: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+    }
+
+    /// A pooled buffer of `len` f32 values (contents unspecified); returns to the pool on drop.
+    pub(crate) struct Buf(Vec<f32>);
+
+    impl Buf {
+        /// A buffer of exactly `len` values.
+        pub(crate) fn take(len: usize) -> Buf {
+            let mut v = FREE.with(|f| {
+                let mut f = f.borrow_mut();
+                let best = f
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.capacity() >= len)
+                    .min_by_key(|(_, v)| v.capacity())
+                    .map(|(i, _)| i);
+                match best {
+                    Some(i) => f.swap_remove(i),
+                    None => Vec::with_capacity(len),
+                }
+            });
+            if v.len() >= len {
+                v.truncate(len);
+            } else {
+                v.resize(len, 0.0);
+            }
+            Buf(v)
+        }
+
+        /// A pooled copy of `src` repeated `times` times.
+        pub(crate) fn repeat(src: &[f32], times: usize) -> Buf {
+            let mut b = Buf::take(src.len() * times);
+            for chunk in b.chunks_mut(src.len().max(1)) {
+                chunk.copy_from_slice(src);
+            }
+            b
+        }
+
+        /// Moves the values out (e.g. into a tensor); the storage leaves the pool.
+        pub(crate) fn into_vec(mut self) -> Vec<f32> {
+            std::mem::take(&mut self.0)
+        }
+    }
+
+    impl Deref for Buf {
+        type Target = [f32];
+        fn deref(&self) -> &[f32] {
+            &self.0
+        }
+    }
+
+    impl DerefMut for Buf {
+        fn deref_mut(&mut self) -> &mut [f32] {
+            &mut self.0
+        }
+    }
+
+    impl Drop for Buf {
+        fn drop(&mut self) {
+            let v = std::mem::take(&mut self.0);
+            if v.capacity() == 0 {
+                return;
+            }
+            FREE.with(|f| {
+                let mut f = f.borrow_mut();
+                if f.len() < KEEP {
+                    f.push(v);
+                }
+            });
+        }
+    }
+}
+
+use pool::Buf;
+
 fn kernel(e: fare_kernels::KernelError) -> WamError {
     WamError::invalid("kernel", e.to_string())
 }
 
 /// `x [rows, in] · Wᵀ + b` into a new buffer.
-fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Vec<f32>> {
+fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Buf> {
     let (out_dim, in_dim) = l.weight.dims2()?;
     let w = Host::new(&l.weight)?;
     let b = Host::new(&l.bias)?;
-    let mut out = vec![0f32; rows * out_dim];
+    let mut out = Buf::take(rows * out_dim);
+    profile::flops(0, 2 * (rows * in_dim * out_dim) as u64);
     profile::time(0, || {
         fare_kernels::linear(x, rows, in_dim, w.slice(), Some(b.slice()), &mut out)
     })
@@ -116,20 +221,14 @@ fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Vec<f32>> {
     Ok(out)
 }
 
-fn rms_norm_inplace(
-    x: &mut Vec<f32>,
-    rows: usize,
-    width: usize,
-    w: &Tensor,
-    eps: f32,
-) -> Result<()> {
+fn rms_norm_inplace(x: &mut Buf, rows: usize, width: usize, w: &Tensor, eps: f32) -> Result<()> {
     let w = Host::new(w)?;
-    let mut out = vec![0f32; x.len()];
+    let mut out = Buf::take(x.len());
     profile::time(3, || {
         fare_kernels::rms_norm(x, rows, width, eps, w.slice(), &mut out)
     })
     .map_err(kernel)?;
-    *x = out;
+    std::mem::swap(x, &mut out);
     Ok(())
 }
 
@@ -182,10 +281,7 @@ impl Transformer {
         let tokens = pass.tokens.contiguous()?;
         let x0 = linear(Host::new(&tokens)?.slice(), seq, embed)?;
         debug_assert_eq!(x0.len(), seq * c, "{feat} features in");
-        let mut x = Vec::with_capacity(n * c);
-        for _ in 0..rows {
-            x.extend_from_slice(&x0);
-        }
+        let mut x = Buf::repeat(&x0, rows);
 
         // time embedding per distinct timestep
         let groups = pass.timesteps.len();
@@ -193,7 +289,7 @@ impl Transformer {
         let mut t1 = linear(&emb, groups, &time.linear_1)?;
         fare_kernels::silu_inplace(&mut t1);
         let temb = linear(&t1, groups, &time.linear_2)?;
-        let mut st = temb.clone();
+        let mut st = Buf::repeat(&temb, 1);
         fare_kernels::silu_inplace(&mut st);
         let tproj = linear(&st, groups, &time.time_proj)?;
         let row_group: Vec<u32> = (0..n).map(|i| pass.token_timestep[i % seq]).collect();
@@ -202,7 +298,7 @@ impl Transformer {
         let mut written_k = Vec::new();
         let mut written_v = Vec::new();
         let last = self.blocks.len() - 1;
-        let mut h = vec![0f32; n * c];
+        let mut h = Buf::take(n * c);
         for (li, b) in self.blocks.iter().enumerate() {
             let base = Host::new(&b.modulation)?;
             let m = modulation_tables(base.slice(), &tproj, groups, c, 6);
@@ -226,7 +322,7 @@ impl Transformer {
                 )
             })
             .map_err(kernel)?;
-            let project = |lin: &Linear, norm: Option<&Tensor>, rotate: bool| -> Result<Vec<f32>> {
+            let project = |lin: &Linear, norm: Option<&Tensor>, rotate: bool| -> Result<Buf> {
                 let mut y = linear(&h[..hn * c], hn, lin)?;
                 if let Some(w) = norm {
                     rms_norm_inplace(&mut y, hn, c, w, eps)?;
@@ -247,7 +343,7 @@ impl Transformer {
                         .map_err(kernel)?;
                     }
                 }
-                Ok(if shared { y.repeat(rows) } else { y })
+                Ok(if shared { Buf::repeat(&y, rows) } else { y })
             };
             let k = project(&b.attn1.to_k, Some(&b.attn1.norm_k), true)?;
             let v = project(&b.attn1.to_v, None, false)?;
@@ -257,7 +353,7 @@ impl Transformer {
                 break;
             }
             let q = project(&b.attn1.to_q, Some(&b.attn1.norm_q), true)?;
-            let mut attn = vec![0f32; n * c];
+            let mut attn = Buf::take(n * c);
             {
                 let segs = cache.segments();
                 let ks: Vec<Host> = segs
@@ -298,6 +394,8 @@ impl Transformer {
                     });
                     blocks.push(bl);
                 }
+                let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
+                profile::flops(1, 4 * (seq * keys * c) as u64);
                 let mut jobs: Vec<AttentionJob> = attn
                     .chunks_mut(seq * c)
                     .zip(q.chunks(seq * c))
@@ -350,6 +448,8 @@ impl Transformer {
                         }]
                     })
                     .collect();
+                let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
+                profile::flops(1, 4 * (seq * keys * c) as u64);
                 let mut jobs: Vec<AttentionJob> = attn
                     .chunks_mut(seq * c)
                     .zip(q.chunks(seq * c))
@@ -369,7 +469,7 @@ impl Transformer {
                 .map_err(kernel)?;
             }
             let o = linear(&attn, n, &b.attn2.to_out)?;
-            for (xi, oi) in x.iter_mut().zip(&o) {
+            for (xi, oi) in x.iter_mut().zip(o.iter()) {
                 *xi += oi;
             }
 
@@ -386,9 +486,15 @@ impl Transformer {
         }
 
         if let Some((kind, chunk)) = pass.write {
-            let to_tensors = |bufs: Vec<Vec<f32>>| -> Result<Vec<Tensor>> {
+            let to_tensors = |bufs: Vec<Buf>| -> Result<Vec<Tensor>> {
                 bufs.into_iter()
-                    .map(|b| Ok(Tensor::from_vec(b, (rows, seq, c), &Device::Cpu)?))
+                    .map(|b| {
+                        Ok(Tensor::from_vec(
+                            b.into_vec(),
+                            (rows, seq, c),
+                            &Device::Cpu,
+                        )?)
+                    })
                     .collect()
             };
             cache.push(SegmentData {
@@ -424,6 +530,10 @@ impl Transformer {
         };
         let out = linear(&h, n, head)?;
         let od = out.len() / n;
-        Ok(Some(Tensor::from_vec(out, (rows, seq, od), &Device::Cpu)?))
+        Ok(Some(Tensor::from_vec(
+            out.into_vec(),
+            (rows, seq, od),
+            &Device::Cpu,
+        )?))
     }
 }
