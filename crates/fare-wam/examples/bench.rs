@@ -140,10 +140,12 @@ fn main() -> Result<()> {
         let (g, k) = ep.chunk(&mut cache)?;
         let (fl, fa) = fare_wam::cpu::profile::take_flops();
         println!(
-            "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens",
+            "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens, {:.1} GFLOP ({:.0}% attention)",
             g * 1e3,
             k * 1e3,
-            cache.len()
+            cache.len(),
+            (fl + fa) as f64 / 1e9,
+            100.0 * fa as f64 / (fl + fa).max(1) as f64
         );
         if c > 0 || chunks == 1 {
             gens.push(g);
@@ -152,8 +154,13 @@ fn main() -> Result<()> {
         }
     }
     let gen = median(gens);
-    let prof = fare_wam::cpu::profile::take();
+    let (prof, passes) = fare_wam::cpu::profile::take();
     if prof.iter().any(|(_, t)| *t > 0.0) {
+        println!(
+            "per chunk (FARE_WAM_PROFILE): video passes {:.0} ms, action passes {:.0} ms",
+            passes[0] * 1e3 / chunks as f64,
+            passes[1] * 1e3 / chunks as f64
+        );
         let total: f64 = prof.iter().map(|(_, t)| t).sum();
         let line: Vec<String> = prof
             .iter()

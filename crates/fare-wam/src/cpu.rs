@@ -69,7 +69,11 @@ pub mod profile {
         "rope",
         "other",
     ];
-    static TOTALS: [AtomicU64; 6] = [const { AtomicU64::new(0) }; 6];
+    static TOTALS: [AtomicU64; 8] = [const { AtomicU64::new(0) }; 8];
+    /// Whole passes by mode (overlapping the kinds above): video.
+    pub const VIDEO_PASSES: usize = 6;
+    /// Whole passes by mode: action.
+    pub const ACTION_PASSES: usize = 7;
     static ON: OnceLock<AtomicBool> = OnceLock::new();
 
     fn on() -> bool {
@@ -105,13 +109,16 @@ pub mod profile {
         )
     }
 
-    /// Accumulated seconds per kind since the last call, and resets them.
-    pub fn take() -> Vec<(&'static str, f64)> {
-        KINDS
+    /// Accumulated seconds per kind since the last call, and resets them; then the seconds
+    /// spent in whole video passes and whole action passes.
+    pub fn take() -> (Vec<(&'static str, f64)>, [f64; 2]) {
+        let kinds = KINDS
             .iter()
             .zip(&TOTALS)
             .map(|(k, t)| (*k, t.swap(0, Ordering::Relaxed) as f64 * 1e-9))
-            .collect()
+            .collect();
+        let pass = |i: usize| TOTALS[i].swap(0, Ordering::Relaxed) as f64 * 1e-9;
+        (kinds, [pass(VIDEO_PASSES), pass(ACTION_PASSES)])
     }
 }
 
@@ -258,6 +265,19 @@ fn modulation_tables(
 impl Transformer {
     /// The CPU forward pass (see the module docs); same contract as `run_pass`.
     pub(crate) fn run_pass_cpu(
+        &self,
+        cache: &mut KvCache,
+        text: &TextCond,
+        pass: Pass,
+    ) -> Result<Option<Tensor>> {
+        let kind = match pass.mode {
+            crate::cache::Modality::Video => profile::VIDEO_PASSES,
+            crate::cache::Modality::Action => profile::ACTION_PASSES,
+        };
+        profile::time(kind, || self.run_pass_cpu_inner(cache, text, pass))
+    }
+
+    fn run_pass_cpu_inner(
         &self,
         cache: &mut KvCache,
         text: &TextCond,
