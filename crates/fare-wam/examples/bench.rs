@@ -180,6 +180,56 @@ fn main() -> Result<()> {
         median(cons) * 1e3
     );
 
+    // single passes on the current cache, best of 15 (robust to a busy machine)
+    {
+        let dev = Device::Cpu;
+        let run = ep.model.run_config().clone();
+        let td = ep.model.config().text_dim;
+        let cond = ep.data.tensor(&[1, preset.text_len(), td], &dev)?;
+        let one_row = ep.model.transformer().prepare_text(&cond, None)?;
+        let lat = ep.data.tensor(&[1, 48, run.frame_chunk_size, run.lat_h, run.lat_w], &dev)?;
+        let act = ep.data.tensor(&[1, 30, run.frame_chunk_size, run.action_per_frame, 1], &dev)?;
+        let fs = cache.frame_st_id();
+        let best = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+            let mut b = f64::MAX;
+            for _ in 0..15 {
+                let t = Instant::now();
+                f()?;
+                b = b.min(t.elapsed().as_secs_f64());
+            }
+            Ok(b)
+        };
+        let show = |label: &str| {
+            let (prof, _) = fare_wam::cpu::profile::take();
+            if prof.iter().any(|(_, t)| *t > 0.0) {
+                let line: Vec<String> = prof
+                    .iter()
+                    .map(|(k, t)| format!("{k} {:.2}", t * 1e3 / 15.0))
+                    .collect();
+                println!("  {label} per pass (ms, FARE_WAM_PROFILE): {}", line.join(", "));
+            }
+        };
+        fare_wam::cpu::profile::take();
+        let mut c1 = cache.snapshot();
+        let tv = best(&mut || {
+            ep.model.forward(&mut c1, &ep.text, fare_wam::Modality::Video, &lat, 500.0, fs)?;
+            Ok(())
+        })?;
+        show("video step");
+        let mut c2 = cache.snapshot();
+        let ta = best(&mut || {
+            ep.model.forward(&mut c2, &one_row, fare_wam::Modality::Action, &act, 500.0, fs)?;
+            Ok(())
+        })?;
+        show("action step");
+        println!(
+            "single passes over {} cached tokens (best of 15): video step (2 rows) {:.2} ms, action step (1 row) {:.2} ms",
+            cache.len(),
+            tv * 1e3,
+            ta * 1e3
+        );
+    }
+
     // 2. FLOPs executed (counted by the CPU path) against plain matmul throughput
     let cfg = ep.model.config().clone();
     let run = ep.model.run_config().clone();
