@@ -187,8 +187,13 @@ fn main() -> Result<()> {
         let td = ep.model.config().text_dim;
         let cond = ep.data.tensor(&[1, preset.text_len(), td], &dev)?;
         let one_row = ep.model.transformer().prepare_text(&cond, None)?;
-        let lat = ep.data.tensor(&[1, 48, run.frame_chunk_size, run.lat_h, run.lat_w], &dev)?;
-        let act = ep.data.tensor(&[1, 30, run.frame_chunk_size, run.action_per_frame, 1], &dev)?;
+        let lat = ep
+            .data
+            .tensor(&[1, 48, run.frame_chunk_size, run.lat_h, run.lat_w], &dev)?;
+        let act = ep.data.tensor(
+            &[1, 30, run.frame_chunk_size, run.action_per_frame, 1],
+            &dev,
+        )?;
         let fs = cache.frame_st_id();
         let best = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
             let mut b = f64::MAX;
@@ -206,19 +211,36 @@ fn main() -> Result<()> {
                     .iter()
                     .map(|(k, t)| format!("{k} {:.2}", t * 1e3 / 15.0))
                     .collect();
-                println!("  {label} per pass (ms, FARE_WAM_PROFILE): {}", line.join(", "));
+                println!(
+                    "  {label} per pass (ms, FARE_WAM_PROFILE): {}",
+                    line.join(", ")
+                );
             }
         };
         fare_wam::cpu::profile::take();
         let mut c1 = cache.snapshot();
         let tv = best(&mut || {
-            ep.model.forward(&mut c1, &ep.text, fare_wam::Modality::Video, &lat, 500.0, fs)?;
+            ep.model.forward(
+                &mut c1,
+                &ep.text,
+                fare_wam::Modality::Video,
+                &lat,
+                500.0,
+                fs,
+            )?;
             Ok(())
         })?;
         show("video step");
         let mut c2 = cache.snapshot();
         let ta = best(&mut || {
-            ep.model.forward(&mut c2, &one_row, fare_wam::Modality::Action, &act, 500.0, fs)?;
+            ep.model.forward(
+                &mut c2,
+                &one_row,
+                fare_wam::Modality::Action,
+                &act,
+                500.0,
+                fs,
+            )?;
             Ok(())
         })?;
         show("action step");

@@ -262,6 +262,40 @@ fn modulation_tables(
         .collect()
 }
 
+/// Exact softmax attention of each batch row's queries (`q`, `[rows·seq, c]`) over that
+/// row's key/value blocks, into `out` (same layout); timed under profile kind `kind`.
+fn attend(
+    q: &[f32],
+    blocks: &[Vec<KvBlock<'_>>],
+    seq: usize,
+    c: usize,
+    heads: usize,
+    out: &mut [f32],
+    kind: usize,
+) -> Result<()> {
+    let hd = c / heads;
+    let scale = 1.0 / (hd as f32).sqrt();
+    let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
+    profile::flops(1, 4 * (seq * keys * c) as u64);
+    let mut jobs: Vec<AttentionJob> = out
+        .chunks_mut(seq * c)
+        .zip(q.chunks(seq * c))
+        .zip(blocks)
+        .map(|((out, qr), bl)| AttentionJob {
+            q: qr,
+            q_len: seq,
+            q_row_stride: c,
+            blocks: bl,
+            out,
+            out_row_stride: c,
+        })
+        .collect();
+    profile::time(kind, || {
+        fare_kernels::attention_batched(&mut jobs, heads, hd, scale)
+    })
+    .map_err(kernel)
+}
+
 impl Transformer {
     /// The CPU forward pass (see the module docs); same contract as `run_pass`.
     pub(crate) fn run_pass_cpu(
@@ -288,7 +322,6 @@ impl Transformer {
         let heads = cfg.num_attention_heads;
         let hd = cfg.attention_head_dim;
         let eps = cfg.eps as f32;
-        let scale = 1.0 / (hd as f32).sqrt();
         let (_, seq, feat) = pass.tokens.dims3()?;
         let rows = pass.rows;
         let n = rows * seq;
@@ -414,25 +447,7 @@ impl Transformer {
                     });
                     blocks.push(bl);
                 }
-                let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
-                profile::flops(1, 4 * (seq * keys * c) as u64);
-                let mut jobs: Vec<AttentionJob> = attn
-                    .chunks_mut(seq * c)
-                    .zip(q.chunks(seq * c))
-                    .zip(&blocks)
-                    .map(|((out, qr), bl)| AttentionJob {
-                        q: qr,
-                        q_len: seq,
-                        q_row_stride: c,
-                        blocks: bl,
-                        out,
-                        out_row_stride: c,
-                    })
-                    .collect();
-                profile::time(1, || {
-                    fare_kernels::attention_batched(&mut jobs, heads, hd, scale)
-                })
-                .map_err(kernel)?;
+                attend(&q, &blocks, seq, c, heads, &mut attn, 1)?;
             }
             let o = linear(&attn, n, &b.attn1.to_out)?;
             fare_kernels::gated_residual_add(&mut x, &o, n, c, &m[2], &row_group)
@@ -458,9 +473,9 @@ impl Transformer {
                 let tk = Host::new(&text.k[li])?;
                 let tv = Host::new(&text.v[li])?;
                 let tl = text.k[li].dim(1)?;
-                let blocks: Vec<[KvBlock; 1]> = (0..rows)
+                let blocks: Vec<Vec<KvBlock>> = (0..rows)
                     .map(|r| {
-                        [KvBlock {
+                        vec![KvBlock {
                             k: &tk.slice()[r * tl * c..(r + 1) * tl * c],
                             v: &tv.slice()[r * tl * c..(r + 1) * tl * c],
                             len: tl,
@@ -468,25 +483,7 @@ impl Transformer {
                         }]
                     })
                     .collect();
-                let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
-                profile::flops(1, 4 * (seq * keys * c) as u64);
-                let mut jobs: Vec<AttentionJob> = attn
-                    .chunks_mut(seq * c)
-                    .zip(q.chunks(seq * c))
-                    .zip(&blocks)
-                    .map(|((out, qr), bl)| AttentionJob {
-                        q: qr,
-                        q_len: seq,
-                        q_row_stride: c,
-                        blocks: bl,
-                        out,
-                        out_row_stride: c,
-                    })
-                    .collect();
-                profile::time(2, || {
-                    fare_kernels::attention_batched(&mut jobs, heads, hd, scale)
-                })
-                .map_err(kernel)?;
+                attend(&q, &blocks, seq, c, heads, &mut attn, 2)?;
             }
             let o = linear(&attn, n, &b.attn2.to_out)?;
             for (xi, oi) in x.iter_mut().zip(o.iter()) {
