@@ -86,16 +86,24 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Plain f32 matmul throughput for an (m × k) · (k × n) product, best of `reps`.
+/// Plain f32 matmul throughput for an (m × k) · (k × n) product, best of `reps`, the faster
+/// of candle's matmul (gemm with its own threading) and fare-kernels' linear.
 fn matmul_gflops(m: usize, k: usize, n: usize, reps: usize) -> Result<f64> {
     let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
     let b = Tensor::randn(0f32, 1.0, (n, k), &Device::Cpu)?;
     let bt = b.t()?;
+    let av: Vec<f32> = a.flatten_all()?.to_vec1()?;
+    let bv: Vec<f32> = b.flatten_all()?.to_vec1()?;
+    let mut out = vec![0f32; m * n];
     let mut best = f64::MAX;
     for _ in 0..reps {
         let t = Instant::now();
         let c = a.matmul(&bt)?;
-        c.sum_all()?.to_scalar::<f32>()?;
+        std::hint::black_box(&c);
+        best = best.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        fare_kernels::linear(&av, m, k, &bv, None, &mut out).map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::hint::black_box(&out);
         best = best.min(t.elapsed().as_secs_f64());
     }
     Ok(2.0 * (m * k * n) as f64 / best / 1e9)
@@ -126,22 +134,33 @@ fn main() -> Result<()> {
     let mut cache = ep.model.new_cache();
     let mut gens = vec![];
     let mut cons = vec![];
+    let mut flops = vec![];
     for c in 0..chunks {
+        fare_wam::cpu::profile::take_flops();
         let (g, k) = ep.chunk(&mut cache)?;
+        let (fl, fa) = fare_wam::cpu::profile::take_flops();
         println!(
-            "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens",
+            "chunk {c}: generate {:.0} ms, cache construction {:.0} ms, cache {} tokens, {:.1} GFLOP ({:.0}% attention)",
             g * 1e3,
             k * 1e3,
-            cache.len()
+            cache.len(),
+            (fl + fa) as f64 / 1e9,
+            100.0 * fa as f64 / (fl + fa).max(1) as f64
         );
         if c > 0 || chunks == 1 {
             gens.push(g);
             cons.push(k);
+            flops.push((fl + fa) as f64 / (g + k));
         }
     }
     let gen = median(gens);
-    let prof = fare_wam::cpu::profile::take();
+    let (prof, passes) = fare_wam::cpu::profile::take();
     if prof.iter().any(|(_, t)| *t > 0.0) {
+        println!(
+            "per chunk (FARE_WAM_PROFILE): video passes {:.0} ms, action passes {:.0} ms",
+            passes[0] * 1e3 / chunks as f64,
+            passes[1] * 1e3 / chunks as f64
+        );
         let total: f64 = prof.iter().map(|(_, t)| t).sum();
         let line: Vec<String> = prof
             .iter()
@@ -161,27 +180,81 @@ fn main() -> Result<()> {
         median(cons) * 1e3
     );
 
-    // 2. FLOPs of one steady-state chunk against plain matmul throughput
+    // single passes on the current cache, best of 15 (robust to a busy machine)
+    {
+        let dev = Device::Cpu;
+        let run = ep.model.run_config().clone();
+        let td = ep.model.config().text_dim;
+        let cond = ep.data.tensor(&[1, preset.text_len(), td], &dev)?;
+        let one_row = ep.model.transformer().prepare_text(&cond, None)?;
+        let lat = ep
+            .data
+            .tensor(&[1, 48, run.frame_chunk_size, run.lat_h, run.lat_w], &dev)?;
+        let act = ep.data.tensor(
+            &[1, 30, run.frame_chunk_size, run.action_per_frame, 1],
+            &dev,
+        )?;
+        let fs = cache.frame_st_id();
+        let best = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+            let mut b = f64::MAX;
+            for _ in 0..15 {
+                let t = Instant::now();
+                f()?;
+                b = b.min(t.elapsed().as_secs_f64());
+            }
+            Ok(b)
+        };
+        let show = |label: &str| {
+            let (prof, _) = fare_wam::cpu::profile::take();
+            if prof.iter().any(|(_, t)| *t > 0.0) {
+                let line: Vec<String> = prof
+                    .iter()
+                    .map(|(k, t)| format!("{k} {:.2}", t * 1e3 / 15.0))
+                    .collect();
+                println!(
+                    "  {label} per pass (ms, FARE_WAM_PROFILE): {}",
+                    line.join(", ")
+                );
+            }
+        };
+        fare_wam::cpu::profile::take();
+        let mut c1 = cache.snapshot();
+        let tv = best(&mut || {
+            ep.model.forward(
+                &mut c1,
+                &ep.text,
+                fare_wam::Modality::Video,
+                &lat,
+                500.0,
+                fs,
+            )?;
+            Ok(())
+        })?;
+        show("video step");
+        let mut c2 = cache.snapshot();
+        let ta = best(&mut || {
+            ep.model.forward(
+                &mut c2,
+                &one_row,
+                fare_wam::Modality::Action,
+                &act,
+                500.0,
+                fs,
+            )?;
+            Ok(())
+        })?;
+        show("action step");
+        println!(
+            "single passes over {} cached tokens (best of 15): video step (2 rows) {:.2} ms, action step (1 row) {:.2} ms",
+            cache.len(),
+            tv * 1e3,
+            ta * 1e3
+        );
+    }
+
+    // 2. FLOPs executed (counted by the CPU path) against plain matmul throughput
     let cfg = ep.model.config().clone();
     let run = ep.model.run_config().clone();
-    let dim = cfg.dim() as f64;
-    let ffn = cfg.ffn_dim as f64;
-    let lv = run.video_tokens_per_chunk(&cfg) as f64;
-    let la = run.action_tokens_per_chunk() as f64;
-    let text_len = preset.text_len() as f64;
-    let layers = cfg.num_layers as f64;
-    // per token per layer: q,k,v,o + cross q,o + ffn (2 flops per multiply-add)
-    let lin_tok = 2.0 * (6.0 * dim * dim + 2.0 * dim * ffn);
-    let attn = |keys: f64| 4.0 * keys * dim; // QK^T and PV
-    let cache_keys = (cache.len() as f64).min(run.cache_capacity_tokens(&cfg) as f64);
-    let video_pass =
-        |rows: f64| rows * lv * layers * (lin_tok + attn(cache_keys + lv) + attn(text_len));
-    let action_pass =
-        |rows: f64| rows * la * layers * (lin_tok + attn(cache_keys + lv + la) + attn(text_len));
-    let flops = run.video_steps as f64 * video_pass(2.0)
-        + video_pass(1.0)
-        + run.action_steps as f64 * action_pass(1.0);
-    let gflops = flops / gen / 1e9;
     let rows_v = 2 * run.video_tokens_per_chunk(&cfg);
     let shapes = [
         (rows_v, cfg.dim(), cfg.dim()),
@@ -194,9 +267,9 @@ fn main() -> Result<()> {
         println!("plain matmul {m}x{k} · {k}x{n}: {g:.1} GFLOP/s");
         best = best.max(g);
     }
+    let gflops = median(flops) / 1e9;
     println!(
-        "generation: {:.1} GFLOP per chunk, {gflops:.1} GFLOP/s = {:.0}% of the best plain matmul ({best:.1} GFLOP/s)",
-        flops / 1e9,
+        "chunk (generation + construction): {gflops:.1} GFLOP/s executed = {:.0}% of the best plain matmul ({best:.1} GFLOP/s)",
         100.0 * gflops / best
     );
 
