@@ -10,10 +10,11 @@
 
 use candle_core::{Device, Storage, Tensor};
 use fare_kernels::{AttentionJob, KvBlock};
+use rayon::prelude::*;
 
 use crate::cache::{KvCache, SegmentData};
 use crate::error::{Result, WamError};
-use crate::model::{sinusoidal_embedding, Linear, Pass, TextCond, Transformer};
+use crate::model::{sinusoidal_embedding, Block, Linear, Pass, TextCond, Transformer};
 use crate::rope::RopeTable;
 
 /// A read borrow of a contiguous f32 CPU tensor's values.
@@ -296,6 +297,201 @@ fn attend(
     .map_err(kernel)
 }
 
+/// Sizes of one pass.
+#[derive(Clone, Copy)]
+struct Geometry {
+    seq: usize,
+    c: usize,
+    heads: usize,
+    hd: usize,
+    eps: f32,
+}
+
+/// One cache segment of one layer, as slices.
+struct SegmentView<'a> {
+    k: &'a [f32],
+    v: &'a [f32],
+    /// Tokens stored per row.
+    stored: usize,
+    /// Tokens hidden by partial eviction.
+    start: usize,
+    rows: usize,
+    chunk: usize,
+}
+
+/// What every row task of a layer shares.
+struct LayerCtx<'a> {
+    block: &'a Block,
+    m: &'a [Vec<f32>],
+    row_group: &'a [u32],
+    rope: &'a RopeTable,
+    geo: Geometry,
+    kv_only: bool,
+    segments: &'a [SegmentView<'a>],
+    text_k: &'a [f32],
+    text_v: &'a [f32],
+    text_len: usize,
+    /// Layer 0's projections of row 0 when they serve every row.
+    shared: Option<SharedQkv<'a>>,
+}
+
+/// Row 0's (q, k, v) projections of layer 0, shared by every row; q is absent when only
+/// the K/V are needed.
+type SharedQkv<'a> = (Option<&'a [f32]>, &'a [f32], &'a [f32]);
+
+/// LayerNorm-modulate and the self-attention projections of `seq` tokens `x`: q (when asked)
+/// and k after RMSNorm and RoPE, and v.
+fn project_qkv(
+    b: &Block,
+    x: &[f32],
+    m: &[Vec<f32>],
+    row_group: &[u32],
+    rope: &RopeTable,
+    g: Geometry,
+    need_q: bool,
+) -> Result<(Option<Buf>, Buf, Buf)> {
+    let Geometry {
+        seq,
+        c,
+        heads,
+        hd,
+        eps,
+    } = g;
+    let mut h = Buf::take(seq * c);
+    profile::time(3, || {
+        fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[0], &m[1], row_group, &mut h)
+    })
+    .map_err(kernel)?;
+    let rotated = |lin: &Linear, norm: &Tensor| -> Result<Buf> {
+        let mut y = linear(&h, seq, lin)?;
+        rms_norm_inplace(&mut y, seq, c, norm, eps)?;
+        profile::time(4, || {
+            fare_kernels::rope_interleaved_inplace(
+                &mut y,
+                seq,
+                c,
+                heads,
+                hd,
+                &rope.cos_host,
+                &rope.sin_host,
+            )
+        })
+        .map_err(kernel)?;
+        Ok(y)
+    };
+    let k = rotated(&b.attn1.to_k, &b.attn1.norm_k)?;
+    let v = linear(&h, seq, &b.attn1.to_v)?;
+    let q = if need_q {
+        Some(rotated(&b.attn1.to_q, &b.attn1.norm_q)?)
+    } else {
+        None
+    };
+    Ok((q, k, v))
+}
+
+/// One batch row through one block: `x` (`[seq, c]`) is updated in place, and the row's
+/// self-attention K and V are left in `k_out` / `v_out` (for the current tokens' attention and
+/// for a cache write).
+fn layer_row(
+    ctx: &LayerCtx<'_>,
+    r: usize,
+    x: &mut [f32],
+    k_out: &mut [f32],
+    v_out: &mut [f32],
+) -> Result<()> {
+    let Geometry {
+        seq, c, heads, eps, ..
+    } = ctx.geo;
+    let b = ctx.block;
+    let m = ctx.m;
+    // 1. self-attention over the row's cache and the pass's own tokens
+    let own;
+    let q: &[f32] = match ctx.shared {
+        Some((q, k, v)) => {
+            k_out.copy_from_slice(k);
+            v_out.copy_from_slice(v);
+            q.unwrap_or(&[])
+        }
+        None => {
+            let (q, k, v) = project_qkv(b, x, m, ctx.row_group, ctx.rope, ctx.geo, !ctx.kv_only)?;
+            k_out.copy_from_slice(&k);
+            v_out.copy_from_slice(&v);
+            own = q;
+            own.as_deref().unwrap_or(&[])
+        }
+    };
+    if ctx.kv_only {
+        return Ok(());
+    }
+    let mut blocks = Vec::with_capacity(ctx.segments.len() + 1);
+    for s in ctx.segments {
+        if r >= s.rows {
+            return Err(WamError::invalid(
+                "cache row",
+                format!(
+                    "segment of chunk {} holds {} row(s), row {r} was asked for",
+                    s.chunk, s.rows
+                ),
+            ));
+        }
+        let off = (r * s.stored + s.start) * c;
+        let len = s.stored - s.start;
+        blocks.push(KvBlock {
+            k: &s.k[off..off + len * c],
+            v: &s.v[off..off + len * c],
+            len,
+            row_stride: c,
+        });
+    }
+    blocks.push(KvBlock {
+        k: k_out,
+        v: v_out,
+        len: seq,
+        row_stride: c,
+    });
+    let mut attn = Buf::take(seq * c);
+    attend(q, &[blocks], seq, c, heads, &mut attn, 1)?;
+    let o = linear(&attn, seq, &b.attn1.to_out)?;
+    fare_kernels::gated_residual_add(x, &o, seq, c, &m[2], ctx.row_group).map_err(kernel)?;
+
+    // 2. cross-attention over the row's text (no RoPE, no gate)
+    let mut h = Buf::take(seq * c);
+    let h2: &[f32] = match &b.norm2 {
+        Some((w, bias)) => {
+            let (w, bias) = (Host::new(w)?, Host::new(bias)?);
+            fare_kernels::layer_norm_affine(x, seq, c, eps, w.slice(), bias.slice(), &mut h)
+                .map_err(kernel)?;
+            &h
+        }
+        None => x,
+    };
+    let mut q2 = linear(h2, seq, &b.attn2.to_q)?;
+    rms_norm_inplace(&mut q2, seq, c, &b.attn2.norm_q, eps)?;
+    let tl = ctx.text_len;
+    let text = vec![KvBlock {
+        k: &ctx.text_k[r * tl * c..(r + 1) * tl * c],
+        v: &ctx.text_v[r * tl * c..(r + 1) * tl * c],
+        len: tl,
+        row_stride: c,
+    }];
+    attend(&q2, &[text], seq, c, heads, &mut attn, 2)?;
+    let o = linear(&attn, seq, &b.attn2.to_out)?;
+    for (xi, oi) in x.iter_mut().zip(o.iter()) {
+        *xi += oi;
+    }
+
+    // 3. feed-forward
+    profile::time(3, || {
+        fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[3], &m[4], ctx.row_group, &mut h)
+    })
+    .map_err(kernel)?;
+    let mut f = linear(&h, seq, &b.ffn_in)?;
+    profile::time(5, || fare_kernels::gelu_tanh_inplace(&mut f));
+    let f = linear(&f, seq, &b.ffn_out)?;
+    fare_kernels::gated_residual_add(x, &f, seq, c, &m[5], ctx.row_group).map_err(kernel)?;
+    Ok(())
+}
+
 impl Transformer {
     /// The CPU forward pass (see the module docs); same contract as `run_pass`.
     pub(crate) fn run_pass_cpu(
@@ -348,159 +544,98 @@ impl Transformer {
         let row_group: Vec<u32> = (0..n).map(|i| pass.token_timestep[i % seq]).collect();
         let rope = RopeTable::new(cfg.rope_split(), &pass.positions, &Device::Cpu)?;
 
+        let row_group_row = &row_group[..seq];
         let mut written_k = Vec::new();
         let mut written_v = Vec::new();
         let last = self.blocks.len() - 1;
-        let mut h = Buf::take(n * c);
+        let geo = Geometry {
+            seq,
+            c,
+            heads,
+            hd,
+            eps,
+        };
         for (li, b) in self.blocks.iter().enumerate() {
             let base = Host::new(&b.modulation)?;
             let m = modulation_tables(base.slice(), &tproj, groups, c, 6);
             drop(base);
+            let kv_only = li == last && !pass.need_output;
 
-            // 1. self-attention. At layer 0 every row holds the same tokens with the same
-            // modulation, so row 0's LayerNorm and q/k/v projections serve every row (exact:
-            // the rows first differ inside attention, over their own caches).
-            let shared = li == 0 && rows > 1;
-            let (hn, hrows) = if shared { (seq, 1) } else { (n, rows) };
-            profile::time(3, || {
-                fare_kernels::layer_norm_modulate(
-                    &x[..hn * c],
-                    hn,
-                    c,
-                    eps,
-                    &m[0],
-                    &m[1],
-                    &row_group[..hn],
-                    &mut h[..hn * c],
-                )
-            })
-            .map_err(kernel)?;
-            let project = |lin: &Linear, norm: Option<&Tensor>, rotate: bool| -> Result<Buf> {
-                let mut y = linear(&h[..hn * c], hn, lin)?;
-                if let Some(w) = norm {
-                    rms_norm_inplace(&mut y, hn, c, w, eps)?;
-                }
-                if rotate {
-                    for r in 0..hrows {
-                        profile::time(4, || {
-                            fare_kernels::rope_interleaved_inplace(
-                                &mut y[r * seq * c..(r + 1) * seq * c],
-                                seq,
-                                c,
-                                heads,
-                                hd,
-                                &rope.cos_host,
-                                &rope.sin_host,
-                            )
-                        })
-                        .map_err(kernel)?;
-                    }
-                }
-                Ok(if shared { Buf::repeat(&y, rows) } else { y })
+            // At layer 0 every row holds the same tokens with the same modulation, so row 0's
+            // LayerNorm and q/k/v projections serve every row (exact: the rows first differ
+            // inside attention, over their own caches). Computed once, with every thread.
+            let shared = if li == 0 && rows > 1 {
+                Some(project_qkv(
+                    b,
+                    &x[..seq * c],
+                    &m,
+                    row_group_row,
+                    &rope,
+                    geo,
+                    !kv_only,
+                )?)
+            } else {
+                None
             };
-            let k = project(&b.attn1.to_k, Some(&b.attn1.norm_k), true)?;
-            let v = project(&b.attn1.to_v, None, false)?;
-            if li == last && !pass.need_output {
-                written_k.push(k);
-                written_v.push(v);
+
+            // Borrow the cache's segments and the text K/V of this layer as slices.
+            let segs = cache.segments();
+            let seg_k: Vec<Host> = segs
+                .iter()
+                .map(|s| Host::new(&s.data.k[li]))
+                .collect::<Result<_>>()?;
+            let seg_v: Vec<Host> = segs
+                .iter()
+                .map(|s| Host::new(&s.data.v[li]))
+                .collect::<Result<_>>()?;
+            let views: Vec<SegmentView> = segs
+                .iter()
+                .zip(seg_k.iter().zip(&seg_v))
+                .map(|(s, (k, v))| SegmentView {
+                    k: k.slice(),
+                    v: v.slice(),
+                    stored: s.data.len,
+                    start: s.start,
+                    rows: s.data.rows,
+                    chunk: s.data.chunk,
+                })
+                .collect();
+            let (tk, tv) = (Host::new(&text.k[li])?, Host::new(&text.v[li])?);
+            let ctx = LayerCtx {
+                block: b,
+                m: &m,
+                row_group: row_group_row,
+                rope: &rope,
+                geo,
+                kv_only,
+                segments: &views,
+                text_k: tk.slice(),
+                text_v: tv.slice(),
+                text_len: text.k[li].dim(1)?,
+                shared: shared
+                    .as_ref()
+                    .map(|(q, k, v)| (q.as_deref(), &k[..], &v[..])),
+            };
+            // The batch rows of a pass are independent through the whole layer (each attends
+            // to its own cache row and text row), so they run as parallel tasks with no
+            // synchronisation inside the layer; the kernels inside a row still split their work
+            // when a thread is idle (one row: the action passes).
+            let mut k_all = Buf::take(n * c);
+            let mut v_all = Buf::take(n * c);
+            x.par_chunks_mut(seq * c)
+                .zip(k_all.par_chunks_mut(seq * c))
+                .zip(v_all.par_chunks_mut(seq * c))
+                .enumerate()
+                .try_for_each(|(r, ((xr, kr), vr))| layer_row(&ctx, r, xr, kr, vr))?;
+            if pass.write.is_some() {
+                written_k.push(k_all);
+                written_v.push(v_all);
+            }
+            if kv_only {
                 break;
             }
-            let q = project(&b.attn1.to_q, Some(&b.attn1.norm_q), true)?;
-            let mut attn = Buf::take(n * c);
-            {
-                let segs = cache.segments();
-                let ks: Vec<Host> = segs
-                    .iter()
-                    .map(|s| Host::new(&s.data.k[li]))
-                    .collect::<Result<_>>()?;
-                let vs: Vec<Host> = segs
-                    .iter()
-                    .map(|s| Host::new(&s.data.v[li]))
-                    .collect::<Result<_>>()?;
-                let mut blocks: Vec<Vec<KvBlock>> = Vec::with_capacity(rows);
-                for r in 0..rows {
-                    let mut bl = Vec::with_capacity(segs.len() + 1);
-                    for (si, s) in segs.iter().enumerate() {
-                        if r >= s.data.rows {
-                            return Err(WamError::invalid(
-                                "cache row",
-                                format!(
-                                    "segment of chunk {} holds {} row(s), row {r} was asked for",
-                                    s.data.chunk, s.data.rows
-                                ),
-                            ));
-                        }
-                        let off = (r * s.data.len + s.start) * c;
-                        let len = s.len();
-                        bl.push(KvBlock {
-                            k: &ks[si].slice()[off..off + len * c],
-                            v: &vs[si].slice()[off..off + len * c],
-                            len,
-                            row_stride: c,
-                        });
-                    }
-                    bl.push(KvBlock {
-                        k: &k[r * seq * c..(r + 1) * seq * c],
-                        v: &v[r * seq * c..(r + 1) * seq * c],
-                        len: seq,
-                        row_stride: c,
-                    });
-                    blocks.push(bl);
-                }
-                attend(&q, &blocks, seq, c, heads, &mut attn, 1)?;
-            }
-            let o = linear(&attn, n, &b.attn1.to_out)?;
-            fare_kernels::gated_residual_add(&mut x, &o, n, c, &m[2], &row_group)
-                .map_err(kernel)?;
-            if pass.write.is_some() {
-                written_k.push(k);
-                written_v.push(v);
-            }
-
-            // 2. cross-attention over the text
-            let h2 = match &b.norm2 {
-                Some((w, bias)) => {
-                    let (w, bias) = (Host::new(w)?, Host::new(bias)?);
-                    fare_kernels::layer_norm_affine(&x, n, c, eps, w.slice(), bias.slice(), &mut h)
-                        .map_err(kernel)?;
-                    &h
-                }
-                None => &x,
-            };
-            let mut q = linear(h2, n, &b.attn2.to_q)?;
-            rms_norm_inplace(&mut q, n, c, &b.attn2.norm_q, eps)?;
-            {
-                let tk = Host::new(&text.k[li])?;
-                let tv = Host::new(&text.v[li])?;
-                let tl = text.k[li].dim(1)?;
-                let blocks: Vec<Vec<KvBlock>> = (0..rows)
-                    .map(|r| {
-                        vec![KvBlock {
-                            k: &tk.slice()[r * tl * c..(r + 1) * tl * c],
-                            v: &tv.slice()[r * tl * c..(r + 1) * tl * c],
-                            len: tl,
-                            row_stride: c,
-                        }]
-                    })
-                    .collect();
-                attend(&q, &blocks, seq, c, heads, &mut attn, 2)?;
-            }
-            let o = linear(&attn, n, &b.attn2.to_out)?;
-            for (xi, oi) in x.iter_mut().zip(o.iter()) {
-                *xi += oi;
-            }
-
-            // 3. feed-forward
-            profile::time(3, || {
-                fare_kernels::layer_norm_modulate(&x, n, c, eps, &m[3], &m[4], &row_group, &mut h)
-            })
-            .map_err(kernel)?;
-            let mut f = linear(&h, n, &b.ffn_in)?;
-            profile::time(5, || fare_kernels::gelu_tanh_inplace(&mut f));
-            let f = linear(&f, n, &b.ffn_out)?;
-            fare_kernels::gated_residual_add(&mut x, &f, n, c, &m[5], &row_group)
-                .map_err(kernel)?;
         }
+        let mut h = Buf::take(n * c);
 
         if let Some((kind, chunk)) = pass.write {
             let to_tensors = |bufs: Vec<Buf>| -> Result<Vec<Tensor>> {
