@@ -1,24 +1,167 @@
 //! Helpers for the end-to-end tests of the fare server (in `tests/` of this package): start
 //! a real tonic server on 127.0.0.1:0 over a chosen engine, connect clients, and build
-//! observations for a layout. The engines used before the model crates land are the test
-//! doubles of `fare_server::testing`, named as such in every test.
+//! observations for a layout. `tests/model.rs` runs the real engine (`fare serve`'s
+//! `WamEngine` on the `tiny` preset, the FaRe controller, fare-progress); `tests/e2e.rs`
+//! checks the server's plumbing on the test doubles of `fare_server::testing`, named as such.
 //!
 //! # Layout
-//! - [`start`]: a server on an ephemeral loopback port with a shutdown handle.
+//! - [`start`], [`start_tiny`]: a server on an ephemeral loopback port with a shutdown handle.
+//! - [`GatedEngine`]: any engine whose warm-up waits for a signal (health before warm-up).
 //! - [`Clients`]: the fare, health and reflection clients of one server.
-//! - [`observation`] and friends: wire observations for an [`EngineInfo`].
+//! - [`observation`], [`observation_for`] and friends: wire observations for an [`EngineInfo`].
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 
+use fare_proto::domain::Observation;
 use fare_proto::v1;
 use fare_proto::v1::world_action_service_client::WorldActionServiceClient;
+use fare_server::activity::ActivitySink;
 use fare_server::auth::ApiKeyAuth;
-use fare_server::config::Config;
-use fare_server::engine::{Engine, EngineInfo, ProgressFactory};
+use fare_server::config::{Config, ServeArgs};
+use fare_server::engine::{
+    CacheStats, CandidateSummary, Engine, EngineInfo, HypothesisPlan, ImaginedViews,
+    NextObservation, NoiseKey, ProgressFactory, SessionSpec,
+};
+use fare_server::error::EngineError;
+use fare_server::progress::ModelProgressFactory;
 use fare_server::server::{self, RunningServer, ServerParts};
 use fare_server::trace::TraceSink;
+use fare_server::wam::WamEngine;
 use tonic::transport::Channel;
+
+/// `config/tiny.toml`.
+pub const TINY_TOML: &str = include_str!("../../config/tiny.toml");
+
+/// `config/tiny.toml` over the embedded default, served on 127.0.0.1:0.
+pub fn tiny_config() -> anyhow::Result<Config> {
+    let mut c = Config::from_layers(Some(("tiny.toml", TINY_TOML)), &ServeArgs::default())?;
+    c.server.bind = LOOPBACK_ANY.parse()?;
+    c.server.shutdown_grace_s = 1;
+    Ok(c)
+}
+
+/// A server running `fare serve`'s engine, controller and progress backends on the `tiny`
+/// preset (`config/tiny.toml`, adjusted by `tweak`).
+pub async fn start_tiny(
+    trace: Option<Arc<dyn TraceSink>>,
+    tweak: impl FnOnce(&mut Config),
+) -> anyhow::Result<RunningServer<WamEngine>> {
+    let mut config = tiny_config()?;
+    tweak(&mut config);
+    let engine = Arc::new(WamEngine::new(&config, None)?);
+    start_with(engine, config, trace, None).await
+}
+
+/// Starts a server for `engine` with `config` (its own progress backends).
+pub async fn start_with<E: Engine>(
+    engine: Arc<E>,
+    config: Config,
+    trace: Option<Arc<dyn TraceSink>>,
+    activity: Option<Arc<dyn ActivitySink>>,
+) -> anyhow::Result<RunningServer<E>> {
+    let progress = Arc::new(ModelProgressFactory::from_config(&config)?);
+    let listener = tokio::net::TcpListener::bind(config.server.bind).await?;
+    let parts = ServerParts {
+        config,
+        progress,
+        auth: ApiKeyAuth::new(None),
+        trace,
+        activity,
+    };
+    Ok(server::start_on(engine, parts, listener).await?)
+}
+
+/// Any engine whose warm-up first waits until the sender returned by [`GatedEngine::new`]
+/// sends (a dropped sender fails the warm-up without running it); everything else is the
+/// inner engine's.
+pub struct GatedEngine<E> {
+    inner: E,
+    gate: std::sync::Mutex<Option<std::sync::mpsc::Receiver<()>>>,
+}
+
+impl<E> std::fmt::Debug for GatedEngine<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GatedEngine").finish_non_exhaustive()
+    }
+}
+
+impl<E: Engine> GatedEngine<E> {
+    /// Wraps `inner`; its warm-up starts when the sender sends.
+    pub fn new(inner: E) -> (Self, std::sync::mpsc::Sender<()>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        (
+            Self {
+                inner,
+                gate: std::sync::Mutex::new(Some(rx)),
+            },
+            tx,
+        )
+    }
+}
+
+impl<E: Engine> Engine for GatedEngine<E> {
+    type Session = E::Session;
+    type Branch = E::Branch;
+    type Candidate = E::Candidate;
+    type Controller = E::Controller;
+
+    fn info(&self) -> &EngineInfo {
+        self.inner.info()
+    }
+    fn warm_up(&self) -> Result<(), EngineError> {
+        let gate = self
+            .gate
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take();
+        if let Some(rx) = gate {
+            if rx.recv().is_err() {
+                return Err(EngineError::Unavailable(
+                    "the warm-up gate was dropped: not warming up".into(),
+                ));
+            }
+        }
+        self.inner.warm_up()
+    }
+    fn open_session(&self, spec: &SessionSpec) -> Result<Self::Session, EngineError> {
+        self.inner.open_session(spec)
+    }
+    fn controller(&self, spec: &SessionSpec) -> Result<Self::Controller, EngineError> {
+        self.inner.controller(spec)
+    }
+    fn ingest(&self, s: &Self::Session, obs: &Observation) -> Result<Self::Branch, EngineError> {
+        self.inner.ingest(s, obs)
+    }
+    fn generate(
+        &self,
+        b: &Self::Branch,
+        plan: HypothesisPlan,
+        noise: NoiseKey,
+    ) -> Result<Self::Candidate, EngineError> {
+        self.inner.generate(b, plan, noise)
+    }
+    fn summary<'c>(&self, c: &'c Self::Candidate) -> &'c CandidateSummary {
+        self.inner.summary(c)
+    }
+    fn imagined_views(&self, c: &Self::Candidate) -> Result<ImaginedViews, EngineError> {
+        self.inner.imagined_views(c)
+    }
+    fn commit(
+        &self,
+        s: &mut Self::Session,
+        b: Arc<Self::Branch>,
+        c: Self::Candidate,
+    ) -> Result<CacheStats, EngineError> {
+        self.inner.commit(s, b, c)
+    }
+    fn cache_stats(&self, s: &Self::Session) -> CacheStats {
+        self.inner.cache_stats(s)
+    }
+    fn next_observation(&self, s: &Self::Session) -> NextObservation {
+        self.inner.next_observation(s)
+    }
+}
 
 /// The loopback address with an ephemeral port.
 pub const LOOPBACK_ANY: &str = "127.0.0.1:0";
@@ -42,6 +185,7 @@ pub async fn start<E: Engine>(
         progress,
         auth,
         trace,
+        activity: None,
     };
     Ok(server::start_on(engine, parts, listener).await?)
 }
@@ -115,6 +259,58 @@ pub fn observation(info: &EngineInfo, k: u64, v: u8, p: Option<f32>) -> v1::Obse
             data: vec![0.01; steps * channels],
             steps: steps as u32,
             channels: channels as u32,
+        }),
+        client_progress: p,
+        expected_chunk_index: Some(k),
+    }
+}
+
+/// A keyframe whose views have a horizontal gradient over `v` (so the VAE sees structure).
+pub fn textured_keyframe(info: &EngineInfo, v: u8, t: f64) -> v1::Keyframe {
+    v1::Keyframe {
+        views: info
+            .cameras
+            .iter()
+            .map(|c| {
+                let mut data = Vec::with_capacity((c.height * c.width * 3) as usize);
+                for _y in 0..c.height {
+                    for x in 0..c.width {
+                        let g = v.saturating_add((x * 32 / c.width.max(1)) as u8);
+                        data.extend_from_slice(&[g, v, 255 - g]);
+                    }
+                }
+                v1::Image {
+                    width: c.width,
+                    height: c.height,
+                    encoding: v1::ImageEncoding::Rgb8 as i32,
+                    data,
+                }
+            })
+            .collect(),
+        capture_time_s: t,
+    }
+}
+
+/// The observation of chunk `k` with what the previous response asked for (`keyframes`,
+/// `action_steps`; `k = 0` is the initial frame), views shaded `v`, executed actions all
+/// `action`, client progress `p`.
+pub fn observation_for(
+    info: &EngineInfo,
+    k: u64,
+    next: (u32, u32),
+    v: u8,
+    p: Option<f32>,
+) -> v1::Observation {
+    let (keyframes, steps) = next;
+    let channels = info.channels.len() as u32;
+    v1::Observation {
+        keyframes: (0..keyframes)
+            .map(|i| textured_keyframe(info, v, k as f64 + f64::from(i) * 0.01))
+            .collect(),
+        executed_actions: (steps > 0).then(|| v1::ActionChunk {
+            data: vec![0.02; (steps * channels) as usize],
+            steps,
+            channels,
         }),
         client_progress: p,
         expected_chunk_index: Some(k),

@@ -1,10 +1,10 @@
 //! End-to-end tests over real gRPC on 127.0.0.1:0: health, reflection, server info, the
 //! session lifecycle, validation, streaming and resuming, auth, shutdown and the demo robot.
 //!
-//! Until the model crates are wired in (issue 6 phase 2), sessions run on the TEST DOUBLES
-//! of `fare_server::testing` (ScriptedEngine / ScriptedController / ScriptedProgress): these
-//! tests check the server, not a model. The `fare serve` engine of this build
-//! (`UnbuiltEngine`) is tested for what it does: info, NOT_SERVING, UNAVAILABLE.
+//! Sessions here run on the TEST DOUBLES of `fare_server::testing` (ScriptedEngine /
+//! ScriptedController / ScriptedProgress): these tests check the server's plumbing (limits,
+//! streams, resumption, auth, shutdown) cheaply, not a model. The real engine, controller and
+//! progress backends are tested end to end in `tests/model.rs`.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -13,9 +13,9 @@ use std::time::Duration;
 use fare_proto::domain::HypothesisKind;
 use fare_proto::v1;
 use fare_server::auth::ApiKeyAuth;
-use fare_server::engine::{Engine, NoProgress, ProgressFactory};
+use fare_server::engine::EngineInfo;
+use fare_server::engine::{Engine, ProgressFactory};
 use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
-use fare_server::unbuilt::{info_from_config, UnbuiltEngine};
 use fare_tests::{connect, create, image, keyframe, observation, start};
 use tokio_stream::StreamExt;
 use tonic::{Code, Request};
@@ -136,20 +136,17 @@ async fn reflection_lists_the_services_and_serves_descriptors() {
 }
 
 #[tokio::test]
-async fn the_unbuilt_engine_describes_itself_and_refuses_sessions() {
-    let cfg = fare_server::Config::embedded().unwrap();
-    let server = start(
-        Arc::new(UnbuiltEngine::new(&cfg)),
-        Arc::new(NoProgress),
-        ApiKeyAuth::new(None),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+async fn the_default_engine_describes_itself_before_it_is_warm() {
+    // `fare serve`'s engine on the embedded default (the small preset), held before its
+    // warm-up: GetServerInfo already describes the model, sessions are UNAVAILABLE.
+    let mut cfg = fare_server::Config::embedded().unwrap();
+    cfg.server.bind = fare_tests::LOOPBACK_ANY.parse().unwrap();
+    let (engine, release) =
+        fare_tests::GatedEngine::new(fare_server::wam::WamEngine::new(&cfg, None).unwrap());
+    let server = fare_tests::start_with(Arc::new(engine), cfg, None, None)
+        .await
+        .unwrap();
     let mut c = connect(server.addr).await.unwrap();
-    // Warm-up fails at once; readiness says so.
-    server.manager.wait_ready().await;
     assert_eq!(
         health_of(&mut c, "").await,
         ServingStatus::NotServing as i32
@@ -175,13 +172,25 @@ async fn the_unbuilt_engine_describes_itself_and_refuses_sessions() {
     );
     let chunk = info.chunk.unwrap();
     assert_eq!(
-        (chunk.actions_per_chunk, chunk.keyframes_per_chunk),
-        (32, 8)
+        (
+            chunk.actions_per_chunk,
+            chunk.keyframes_per_chunk,
+            chunk.keyframes_after_pinned_chunk,
+            chunk.pinned_action_steps
+        ),
+        (32, 8, 4, 16)
     );
     let layout = info.action_layout.unwrap();
     assert_eq!(layout.channels.len(), 16);
     assert_eq!(layout.channels[7].name, "left_gripper");
-    assert_eq!(info.model.as_ref().unwrap().source, "preset:small");
+    let m = info.model.as_ref().unwrap();
+    assert_eq!(m.source, "preset:small");
+    assert_eq!((m.layers, m.width, m.heads), (4, 256, 2));
+    assert_eq!(
+        (m.latent_height, m.latent_width, m.attn_window),
+        (24, 20, 72)
+    );
+    assert!(!m.ready);
     assert_eq!(info.progress.as_ref().unwrap().executed, "client");
     assert_eq!(info.progress.as_ref().unwrap().imagined, "goal");
     let fare = info.fare.unwrap().settings.unwrap();
@@ -190,13 +199,12 @@ async fn the_unbuilt_engine_describes_itself_and_refuses_sessions() {
         (Some(0.03), Some(2), Some(3))
     );
     assert_eq!(fare.hypotheses, vec![1, 2, 3]);
+    assert_eq!(fare.view_downscale, Some(4));
+    assert_eq!(fare.counter_policy, v1::CounterPolicy::Reset as i32);
     let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
     assert_eq!(e.code(), Code::Unavailable);
-    assert!(
-        e.message().contains("model engine not built yet"),
-        "{}",
-        e.message()
-    );
+    assert!(e.message().contains("warming up"), "{}", e.message());
+    drop(release);
     server.shutdown().await.unwrap();
 }
 
@@ -636,7 +644,7 @@ async fn the_demo_robot_runs_an_episode() {
     // The demo against a server on the RoboTwin layout (three cameras, 16 channels), on the
     // scripted engine. PNG on the wire exercises the decode path.
     let cfg = fare_server::Config::embedded().unwrap();
-    let engine = Arc::new(ScriptedEngine::new(info_from_config(&cfg)));
+    let engine = Arc::new(ScriptedEngine::new(EngineInfo::from_config(&cfg)));
     let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
         .await
         .unwrap();

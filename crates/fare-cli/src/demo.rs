@@ -314,7 +314,6 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
     bar.enable_steady_tick(Duration::from_millis(120));
     let mut rows = Vec::new();
     let mut sent_at = Instant::now();
-    let per_keyframe = (chunk.actions_per_chunk / chunk.keyframes_per_chunk).max(1) as usize;
     for k in 0..u64::from(opts.chunks) {
         bar.set_message("waiting for the server");
         let resp = responses
@@ -338,14 +337,21 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
                 sim.channels()
             );
         }
-        // Execute the chunk, capturing a keyframe every `per_keyframe` steps.
+        // Execute the chunk (a pinned chunk arrives without its pinned frame's steps),
+        // capturing the keyframes the server asks for, evenly over the steps.
+        let want_keyframes = if resp.next_keyframes > 0 {
+            resp.next_keyframes as usize
+        } else {
+            chunk.keyframes_per_chunk as usize
+        };
+        let per_keyframe = (steps / want_keyframes.max(1)).max(1);
         bar.set_message("robot executing");
         let phi_before = sim.phi();
         let mut executed = Vec::with_capacity(actions.data.len());
         let mut keyframes = Vec::new();
         for t in 0..steps {
             executed.extend(sim.step(&actions.data[t * channels..(t + 1) * channels]));
-            if (t + 1) % per_keyframe == 0 && keyframes.len() < chunk.keyframes_per_chunk as usize {
+            if (t + 1) % per_keyframe == 0 && keyframes.len() < want_keyframes {
                 let time = sim.steps_done() as f64 * ACTION_DT_S;
                 keyframes.push(keyframe(&sim.render(&cams), time, opts.encoding)?);
             }

@@ -1,7 +1,8 @@
-//! The `fare` binary: `serve` (the gRPC daemon), `demo` (a synthetic robot client), `health`
-//! (a health probe for containers), and the
-//! model tools `init-tiny`, `check-parity`, `progress-probe` and `replay`, which arrive with
-//! the model crates (issue 6 phase 2) and until then say so and exit non-zero.
+//! The `fare` binary: `serve` (the gRPC daemon over the LingBot-VA engine, the FaRe controller
+//! and the progress backends), `demo` (a synthetic robot client), `health` (a health probe
+//! for containers), and the tools `init-tiny` (random-weight checkpoint in the reference
+//! layout), `check-parity` (model vs a parity fixture), `progress-probe` (one GRM estimate)
+//! and `replay` (a trace re-run under another FaRe config).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -11,15 +12,16 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use fare_cli::demo::{self, DemoOptions, WireEncoding};
+use fare_cli::display::TerminalActivity;
+use fare_cli::replay::ReplayArgs;
+use fare_cli::tools::{self, ProbeArgs};
+use fare_server::activity::ActivitySink;
 use fare_server::auth::ApiKeyAuth;
 use fare_server::config::{Config, ServeArgs};
-use fare_server::engine::NoProgress;
 use fare_server::manager::Readiness;
+use fare_server::progress::ModelProgressFactory;
 use fare_server::server::{self, ServerParts};
-use fare_server::unbuilt::UnbuiltEngine;
-
-/// Exit code of a subcommand that is not available in this build.
-const EXIT_NOT_AVAILABLE: u8 = 2;
+use fare_server::wam::WamEngine;
 
 #[derive(Parser)]
 #[command(
@@ -50,7 +52,8 @@ enum Command {
         #[arg(long, default_value = "fare.v1.WorldActionService")]
         service: String,
     },
-    /// Write a tiny random-weight checkpoint (transformer, VAE, text encoder).
+    /// Write a random-weight checkpoint in the reference layout (transformer/, vae/,
+    /// text_encoder/, tokenizer/) plus a fare.toml that serves it.
     InitTiny {
         /// tiny or small.
         #[arg(long, default_value = "tiny")]
@@ -58,24 +61,20 @@ enum Command {
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the weights.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
-    /// Check the model against a parity fixture folder.
+    /// Check the model against a parity fixture folder (exit 1 when a tensor is off).
     CheckParity {
-        /// The fixture folder.
+        /// The fixture folder, e.g. ../shared/fixtures/lingbot-va-tiny.
         dir: PathBuf,
     },
-    /// Ask a progress endpoint for one estimate.
-    ProgressProbe {
-        /// Everything after progress-probe.
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
-        args: Vec<String>,
-    },
-    /// Replay a recorded trace through the controller under another config.
-    Replay {
-        /// Everything after replay.
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
-        args: Vec<String>,
-    },
+    /// Ask an OpenAI-compatible progress endpoint (GRM on vLLM) for one estimate; prints
+    /// one JSON line, exit 0 when the answer held a score.
+    ProgressProbe(ProbeArgs),
+    /// Replay a recorded session trace through the FaRe controller under another config.
+    Replay(ReplayArgs),
 }
 
 #[derive(clap::Args)]
@@ -112,15 +111,17 @@ fn init_tracing(filter: &str) {
         .init();
 }
 
-fn not_available(what: &str, issue: u32) -> ExitCode {
-    eprintln!(
-        "fare {what}: not available in this build. It arrives with issue {issue} and is wired into \
-         the binary by issue 6 phase 2."
-    );
-    ExitCode::from(EXIT_NOT_AVAILABLE)
+/// A spinner on stderr while `work` runs (for the model tools).
+fn with_spinner<T>(msg: &str, work: impl FnOnce() -> T) -> T {
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_message(msg.to_owned());
+    bar.enable_steady_tick(Duration::from_millis(120));
+    let out = work();
+    bar.finish_and_clear();
+    out
 }
 
-async fn serve(args: ServeArgs) -> Result<()> {
+async fn serve(args: ServeArgs) -> Result<bool> {
     let cfg = Config::layered(None, &args).context("configuration")?;
     if cfg.metrics.enabled {
         fare_server::metrics::install_prometheus(cfg.metrics.bind).map_err(anyhow::Error::msg)?;
@@ -130,35 +131,44 @@ async fn serve(args: ServeArgs) -> Result<()> {
     if auth.enabled() {
         tracing::info!(var = %cfg.server.api_key_env, "API key required");
     }
-    let engine = Arc::new(UnbuiltEngine::new(&cfg));
+    let display = Arc::new(TerminalActivity::new());
+    let activity: Arc<dyn ActivitySink> = display.clone();
+    let engine = Arc::new(WamEngine::new(&cfg, Some(activity.clone())).context("model")?);
+    let progress = Arc::new(ModelProgressFactory::from_config(&cfg).context("progress")?);
     let parts = ServerParts {
         config: cfg.clone(),
-        progress: Arc::new(NoProgress),
+        progress,
         auth,
         trace: None,
+        activity: Some(activity),
     };
     let running = server::start(engine, parts).await?;
     println!("fare serve: listening on {}", running.addr);
-    let bar = indicatif::ProgressBar::new_spinner();
-    bar.set_message(format!(
-        "warming up the model ({})",
-        cfg.model.source_label()
-    ));
-    bar.enable_steady_tick(Duration::from_millis(120));
-    let ready = running.manager.wait_ready().await;
-    bar.finish_and_clear();
+    let ready = tokio::select! {
+        r = running.manager.wait_ready() => r,
+        () = server::shutdown_signal() => {
+            running.shutdown().await?;
+            println!("fare serve: stopped during warm-up");
+            return Ok(true);
+        }
+    };
     match ready {
-        Readiness::Ready => println!("fare serve: model ready, health SERVING"),
-        Readiness::Failed(why) => println!(
-            "fare serve: health NOT_SERVING: {why}. GetServerInfo, health and reflection work; \
-             sessions are UNAVAILABLE."
+        Readiness::Ready => println!(
+            "fare serve: model ready ({}, {}), health SERVING",
+            cfg.model.source_label(),
+            cfg.model.device
         ),
+        Readiness::Failed(why) => {
+            eprintln!("fare serve: the model did not warm up: {why}");
+            running.shutdown().await?;
+            return Ok(false);
+        }
         Readiness::WarmingUp => {}
     }
     server::shutdown_signal().await;
     running.shutdown().await?;
     println!("fare serve: stopped");
-    Ok(())
+    Ok(true)
 }
 
 /// Seconds a health probe may take.
@@ -197,10 +207,46 @@ fn main() -> ExitCode {
             .context("cannot start the async runtime")
     };
     let result = match cli.command {
-        Command::InitTiny { .. } => return not_available("init-tiny", 4),
-        Command::CheckParity { .. } => return not_available("check-parity", 4),
-        Command::ProgressProbe { .. } => return not_available("progress-probe", 5),
-        Command::Replay { .. } => return not_available("replay", 2),
+        Command::InitTiny { preset, out, seed } => with_spinner(
+            &format!("writing the {preset} checkpoint to {}", out.display()),
+            || tools::init_checkpoint(&preset, seed, &out),
+        )
+        .map(|files| {
+            for f in &files {
+                println!("{}", out.join(f).display());
+            }
+            println!(
+                "fare init-tiny: {} files; serve it with `fare serve --config {}`",
+                files.len(),
+                out.join(tools::CHECKPOINT_CONFIG).display()
+            );
+        }),
+        Command::CheckParity { dir } => {
+            let mut out = std::io::stdout();
+            return match with_spinner("running the parity cases", || {
+                tools::check_parity(&dir, &mut out)
+            }) {
+                Ok(true) => ExitCode::SUCCESS,
+                Ok(false) => ExitCode::FAILURE,
+                Err(e) => {
+                    eprintln!("fare check-parity: {e:#}");
+                    ExitCode::FAILURE
+                }
+            };
+        }
+        Command::ProgressProbe(args) => {
+            return match runtime().and_then(|rt| {
+                rt.block_on(async { tools::probe(&args, &mut std::io::stdout()).await })
+            }) {
+                Ok(r) if r.valid => ExitCode::SUCCESS,
+                Ok(_) => ExitCode::FAILURE,
+                Err(e) => {
+                    eprintln!("fare progress-probe: {e:#}");
+                    ExitCode::from(2)
+                }
+            };
+        }
+        Command::Replay(args) => fare_cli::replay::run(&args, &mut std::io::stdout()).map(|_| ()),
         Command::Health { server, service } => {
             return match runtime().and_then(|rt| rt.block_on(health(server, service))) {
                 Ok(true) => ExitCode::SUCCESS,
@@ -213,7 +259,11 @@ fn main() -> ExitCode {
         }
         Command::Serve(args) => {
             init_tracing(&cli.log);
-            runtime().and_then(|rt| rt.block_on(serve(args)))
+            match runtime().and_then(|rt| rt.block_on(serve(args))) {
+                Ok(true) => Ok(()),
+                Ok(false) => return ExitCode::FAILURE,
+                Err(e) => Err(e),
+            }
         }
         Command::Demo(a) => {
             init_tracing(&cli.log);

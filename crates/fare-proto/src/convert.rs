@@ -9,9 +9,11 @@ use std::sync::Arc;
 use image::{ImageFormat, ImageReader, RgbImage};
 
 use crate::domain::{
-    ActionChunk, AnchorCandidate, ArmMotion, CameraSpec, DecisionRecord, FareOverrides, FieldError,
+    ActionChunk, AnchorCandidate, ArmMotion, CameraSpec, CandidateStatus, ChoiceBasis,
+    CounterPolicy, DecisionRecord, DisplacementMeasure, FareOverrides, FieldError, GripperMeasure,
     HypothesisKind, HypothesisScore, Keyframe, Observation, ObservationKind, ObservationSpec,
-    SessionRequest, SkipReason, StepOutput, Timing, TriggerReason,
+    PeakPolicy, PostCommit, PrefixProgressPolicy, ResetProgressPolicy, ScoreTerms, SessionRequest,
+    SkipReason, StepOutput, TermStatus, Timing, TriggerReason,
 };
 use crate::v1;
 
@@ -190,7 +192,9 @@ pub fn observation_from_proto(
     if obs.keyframes.len() != expected_keyframes {
         let why = match kind {
             ObservationKind::Initial => "the first observation of a session is the initial frame",
-            ObservationKind::ChunkBoundary => "keyframes_per_chunk of the server",
+            ObservationKind::ChunkBoundary => {
+                "the previous response's next_keyframes: one per quarter latent frame executed"
+            }
         };
         return Err(FieldError::new(
             format!("{field}.keyframes"),
@@ -353,7 +357,77 @@ pub fn fare_from_proto(s: &v1::FareSettings, field: &str) -> Result<FareOverride
         lambda_m: check_non_negative(s.lambda_m, &f("lambda_m"))?,
         tau_m: check_positive_f(s.tau_m, &f("tau_m"))?,
         max_interventions: s.max_interventions,
+        cooldown_steps: s.cooldown_steps,
+        budget_without_trigger: s.budget_without_trigger,
+        counter_policy: enum_from_proto(s.counter_policy, &f("counter_policy"), |v| {
+            match v1::CounterPolicy::try_from(v).ok()? {
+                v1::CounterPolicy::Unspecified => Some(None),
+                v1::CounterPolicy::Reset => Some(Some(CounterPolicy::Reset)),
+                v1::CounterPolicy::Keep => Some(Some(CounterPolicy::Keep)),
+            }
+        })?,
+        peak_policy: enum_from_proto(s.peak_policy, &f("peak_policy"), |v| {
+            match v1::PeakPolicy::try_from(v).ok()? {
+                v1::PeakPolicy::Unspecified => Some(None),
+                v1::PeakPolicy::ResetToCurrent => Some(Some(PeakPolicy::ResetToCurrent)),
+                v1::PeakPolicy::Keep => Some(Some(PeakPolicy::Keep)),
+            }
+        })?,
+        prefix_progress: enum_from_proto(s.prefix_progress, &f("prefix_progress"), |v| {
+            match v1::PrefixProgressPolicy::try_from(v).ok()? {
+                v1::PrefixProgressPolicy::PrefixProgressUnspecified => Some(None),
+                v1::PrefixProgressPolicy::PrefixProgressKeep => {
+                    Some(Some(PrefixProgressPolicy::Keep))
+                }
+                v1::PrefixProgressPolicy::PrefixProgressRollBackToAnchor => {
+                    Some(Some(PrefixProgressPolicy::RollBackToAnchor))
+                }
+            }
+        })?,
+        reset_progress: enum_from_proto(s.reset_progress, &f("reset_progress"), |v| {
+            match v1::ResetProgressPolicy::try_from(v).ok()? {
+                v1::ResetProgressPolicy::ResetProgressUnspecified => Some(None),
+                v1::ResetProgressPolicy::ResetProgressKeep => Some(Some(ResetProgressPolicy::Keep)),
+                v1::ResetProgressPolicy::ResetProgressZero => Some(Some(ResetProgressPolicy::Zero)),
+            }
+        })?,
+        displacement: enum_from_proto(s.displacement, &f("displacement"), |v| {
+            match v1::DisplacementMeasure::try_from(v).ok()? {
+                v1::DisplacementMeasure::Unspecified => Some(None),
+                v1::DisplacementMeasure::MaxExcursion => {
+                    Some(Some(DisplacementMeasure::MaxExcursion))
+                }
+                v1::DisplacementMeasure::Net => Some(Some(DisplacementMeasure::Net)),
+                v1::DisplacementMeasure::PathLength => Some(Some(DisplacementMeasure::PathLength)),
+            }
+        })?,
+        gripper: enum_from_proto(
+            s.gripper,
+            &f("gripper"),
+            |v| match v1::GripperMeasure::try_from(v).ok()? {
+                v1::GripperMeasure::Unspecified => Some(None),
+                v1::GripperMeasure::Range => Some(Some(GripperMeasure::Range)),
+                v1::GripperMeasure::Net => Some(Some(GripperMeasure::Net)),
+                v1::GripperMeasure::TotalVariation => Some(Some(GripperMeasure::TotalVariation)),
+            },
+        )?,
+        reference_observations: check_positive_u(
+            s.reference_observations,
+            &f("reference_observations"),
+        )?,
+        history_capacity: check_positive_u(s.history_capacity, &f("history_capacity"))?,
+        view_downscale: check_positive_u(s.view_downscale, &f("view_downscale"))?,
     })
+}
+
+/// Maps a wire enum value: `map` returns `None` for an unknown number, `Some(None)` for
+/// UNSPECIFIED (keep the server's setting).
+fn enum_from_proto<T>(
+    v: i32,
+    field: &str,
+    map: impl FnOnce(i32) -> Option<Option<T>>,
+) -> Result<Option<T>> {
+    map(v).ok_or_else(|| FieldError::new(field, format!("unknown enum value {v}")))
 }
 
 /// Domain overrides back to the wire (used for ServerInfo and SessionInfo).
@@ -383,6 +457,39 @@ pub fn fare_to_proto(o: &FareOverrides) -> v1::FareSettings {
         lambda_m: o.lambda_m,
         tau_m: o.tau_m,
         max_interventions: o.max_interventions,
+        cooldown_steps: o.cooldown_steps,
+        budget_without_trigger: o.budget_without_trigger,
+        counter_policy: o.counter_policy.map_or(0, |p| match p {
+            CounterPolicy::Reset => v1::CounterPolicy::Reset as i32,
+            CounterPolicy::Keep => v1::CounterPolicy::Keep as i32,
+        }),
+        peak_policy: o.peak_policy.map_or(0, |p| match p {
+            PeakPolicy::ResetToCurrent => v1::PeakPolicy::ResetToCurrent as i32,
+            PeakPolicy::Keep => v1::PeakPolicy::Keep as i32,
+        }),
+        prefix_progress: o.prefix_progress.map_or(0, |p| match p {
+            PrefixProgressPolicy::Keep => v1::PrefixProgressPolicy::PrefixProgressKeep as i32,
+            PrefixProgressPolicy::RollBackToAnchor => {
+                v1::PrefixProgressPolicy::PrefixProgressRollBackToAnchor as i32
+            }
+        }),
+        reset_progress: o.reset_progress.map_or(0, |p| match p {
+            ResetProgressPolicy::Keep => v1::ResetProgressPolicy::ResetProgressKeep as i32,
+            ResetProgressPolicy::Zero => v1::ResetProgressPolicy::ResetProgressZero as i32,
+        }),
+        displacement: o.displacement.map_or(0, |p| match p {
+            DisplacementMeasure::MaxExcursion => v1::DisplacementMeasure::MaxExcursion as i32,
+            DisplacementMeasure::Net => v1::DisplacementMeasure::Net as i32,
+            DisplacementMeasure::PathLength => v1::DisplacementMeasure::PathLength as i32,
+        }),
+        gripper: o.gripper.map_or(0, |p| match p {
+            GripperMeasure::Range => v1::GripperMeasure::Range as i32,
+            GripperMeasure::Net => v1::GripperMeasure::Net as i32,
+            GripperMeasure::TotalVariation => v1::GripperMeasure::TotalVariation as i32,
+        }),
+        reference_observations: o.reference_observations,
+        history_capacity: o.history_capacity,
+        view_downscale: o.view_downscale,
     }
 }
 
@@ -479,12 +586,72 @@ impl From<&ArmMotion> for v1::ArmMotion {
     }
 }
 
+impl From<CandidateStatus> for v1::CandidateStatus {
+    fn from(s: CandidateStatus) -> Self {
+        match s {
+            CandidateStatus::Chosen => Self::Chosen,
+            CandidateStatus::Outranked => Self::Outranked,
+            CandidateStatus::NoProgressBoundary => Self::NoProgressBoundary,
+            CandidateStatus::AfterProgressBoundary => Self::AfterProgressBoundary,
+            CandidateStatus::TooRecent => Self::TooRecent,
+            CandidateStatus::TooDissimilar => Self::TooDissimilar,
+        }
+    }
+}
+
 impl From<&AnchorCandidate> for v1::AnchorCandidate {
     fn from(a: &AnchorCandidate) -> Self {
         Self {
             index: a.index,
             distance: a.distance,
             within_threshold: a.within_threshold,
+            step: a.step,
+            progress: a.progress,
+            status: v1::CandidateStatus::from(a.status) as i32,
+        }
+    }
+}
+
+impl From<TermStatus> for v1::TermStatus {
+    fn from(s: TermStatus) -> Self {
+        match s {
+            TermStatus::Active => Self::Active,
+            TermStatus::Disabled => Self::Disabled,
+            TermStatus::Unavailable => Self::Unavailable,
+        }
+    }
+}
+
+impl From<&ScoreTerms> for v1::ScoreTerms {
+    fn from(t: &ScoreTerms) -> Self {
+        Self {
+            progress: v1::TermStatus::from(t.progress) as i32,
+            visual: v1::TermStatus::from(t.visual) as i32,
+            motion: v1::TermStatus::from(t.motion) as i32,
+        }
+    }
+}
+
+impl From<ChoiceBasis> for v1::ChoiceBasis {
+    fn from(b: ChoiceBasis) -> Self {
+        match b {
+            ChoiceBasis::Nominal => Self::Nominal,
+            ChoiceBasis::Verified => Self::Verified,
+            ChoiceBasis::OnlyCandidate => Self::OnlyCandidate,
+            ChoiceBasis::Unverified => Self::Unverified,
+        }
+    }
+}
+
+impl From<&PostCommit> for v1::PostCommit {
+    fn from(p: &PostCommit) -> Self {
+        Self {
+            accumulated_progress: p.accumulated_progress,
+            peak_progress: p.peak_progress,
+            stagnation_steps: p.stagnation_steps,
+            peak_stall_steps: p.peak_stall_steps,
+            cache_chunks: p.cache_chunks,
+            cooldown_remaining: p.cooldown_remaining,
         }
     }
 }
@@ -498,6 +665,9 @@ impl From<&HypothesisScore> for v1::HypothesisScore {
             motion: h.motion,
             score: h.score,
             kept_chunks: h.kept_chunks,
+            progress_term: h.progress_term,
+            visual_term: h.visual_term,
+            motion_term: h.motion_term,
         }
     }
 }
@@ -528,6 +698,20 @@ impl From<&DecisionRecord> for v1::DecisionRecord {
             choice: hypothesis_to_proto(d.choice) as i32,
             interventions: d.interventions,
             notes: d.notes.clone(),
+            step: d.step,
+            cache_chunks_before: d.cache_chunks_before,
+            peak_progress_before: d.peak_progress_before,
+            interventions_budget: d.interventions_budget,
+            choice_basis: v1::ChoiceBasis::from(d.choice_basis) as i32,
+            hypotheses_requested: d
+                .hypotheses_requested
+                .iter()
+                .map(|h| hypothesis_to_proto(*h) as i32)
+                .collect(),
+            score_terms: d.score_terms.as_ref().map(Into::into),
+            anchor_current_position: d.anchor_current_position,
+            progress_invalid_reason: d.progress_invalid_reason.clone(),
+            after: d.after.as_ref().map(Into::into),
         }
     }
 }
@@ -554,6 +738,9 @@ impl From<&StepOutput> for v1::StepResponse {
             timing: Some((&s.timing).into()),
             cache_chunks: s.cache_chunks,
             cache_bytes: s.cache_bytes,
+            pinned_steps: s.pinned_steps,
+            next_keyframes: s.next_keyframes,
+            next_action_steps: s.next_action_steps,
         }
     }
 }
@@ -852,15 +1039,91 @@ mod tests {
         d.hypotheses.push(HypothesisScore {
             hypothesis: HypothesisKind::Prefix,
             predicted_progress: None,
-            visual_discrepancy: 0.1,
+            visual_discrepancy: Some(0.1),
             motion: 0.2,
             score: -0.2,
             kept_chunks: 3,
+            progress_term: None,
+            visual_term: Some(-0.2),
+            motion_term: Some(0.0),
+        });
+        d.choice_basis = ChoiceBasis::Verified;
+        d.score_terms = Some(ScoreTerms {
+            progress: TermStatus::Unavailable,
+            visual: TermStatus::Active,
+            motion: TermStatus::Active,
+        });
+        d.anchor_candidates.push(AnchorCandidate {
+            index: 1,
+            distance: None,
+            within_threshold: false,
+            step: 1,
+            progress: Some(0.2),
+            status: CandidateStatus::TooRecent,
         });
         let w = v1::DecisionRecord::from(&d);
         assert_eq!(w.choice, v1::Hypothesis::Prefix as i32);
         assert_eq!(w.skip_reasons, vec![v1::SkipReason::BudgetSpent as i32]);
         assert_eq!(w.hypotheses[0].kept_chunks, 3);
+        assert_eq!(w.hypotheses[0].visual_term, Some(-0.2));
         assert_eq!(w.progress, Some(0.25));
+        assert_eq!(w.choice_basis, v1::ChoiceBasis::Verified as i32);
+        assert_eq!(
+            w.score_terms.unwrap().progress,
+            v1::TermStatus::Unavailable as i32
+        );
+        assert_eq!(
+            w.anchor_candidates[0].status,
+            v1::CandidateStatus::TooRecent as i32
+        );
+        assert_eq!(w.anchor_candidates[0].distance, None);
+    }
+
+    #[test]
+    fn open_choice_overrides_round_trip_and_bad_enums_name_the_field() {
+        let wire = v1::FareSettings {
+            cooldown_steps: Some(2),
+            budget_without_trigger: Some(true),
+            counter_policy: v1::CounterPolicy::Keep as i32,
+            peak_policy: v1::PeakPolicy::Keep as i32,
+            prefix_progress: v1::PrefixProgressPolicy::PrefixProgressRollBackToAnchor as i32,
+            reset_progress: v1::ResetProgressPolicy::ResetProgressZero as i32,
+            displacement: v1::DisplacementMeasure::PathLength as i32,
+            gripper: v1::GripperMeasure::TotalVariation as i32,
+            reference_observations: Some(3),
+            history_capacity: Some(8),
+            view_downscale: Some(2),
+            ..Default::default()
+        };
+        let o = fare_from_proto(&wire, "fare").unwrap();
+        assert_eq!(o.counter_policy, Some(CounterPolicy::Keep));
+        assert_eq!(
+            o.prefix_progress,
+            Some(PrefixProgressPolicy::RollBackToAnchor)
+        );
+        assert_eq!(o.reset_progress, Some(ResetProgressPolicy::Zero));
+        assert_eq!(o.displacement, Some(DisplacementMeasure::PathLength));
+        assert_eq!(o.gripper, Some(GripperMeasure::TotalVariation));
+        assert_eq!(o.view_downscale, Some(2));
+        assert_eq!(fare_to_proto(&o), wire);
+        // UNSPECIFIED keeps the server's setting.
+        let o = fare_from_proto(&v1::FareSettings::default(), "fare").unwrap();
+        assert_eq!((o.counter_policy, o.gripper), (None, None));
+        let bad = v1::FareSettings {
+            peak_policy: 9,
+            ..Default::default()
+        };
+        assert_eq!(
+            fare_from_proto(&bad, "fare").unwrap_err().to_string(),
+            "fare.peak_policy: unknown enum value 9"
+        );
+        let bad = v1::FareSettings {
+            view_downscale: Some(0),
+            ..Default::default()
+        };
+        assert_eq!(
+            fare_from_proto(&bad, "fare").unwrap_err().to_string(),
+            "fare.view_downscale: must be >= 1, got 0"
+        );
     }
 }

@@ -42,14 +42,15 @@ pub struct CameraSpec {
     pub width: u32,
 }
 
-/// What a valid observation must look like: the cameras and the chunk shape.
+/// What a valid observation must look like: the cameras and the chunk shape. The server
+/// sets the two counts per step from what the previous response asked for.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ObservationSpec {
     /// Cameras in order; every keyframe has one view per camera.
     pub cameras: Vec<CameraSpec>,
-    /// Keyframes in each observation after the first.
+    /// Keyframes in this observation when it is not the first.
     pub keyframes_per_chunk: usize,
-    /// T of every executed action chunk.
+    /// T of the executed action chunk.
     pub actions_per_chunk: usize,
     /// C of every action chunk.
     pub action_channels: usize,
@@ -188,6 +189,171 @@ pub struct FareOverrides {
     pub tau_m: Option<f32>,
     /// Intervention budget per episode.
     pub max_interventions: Option<u32>,
+    /// Decision steps blocked after each recovery.
+    pub cooldown_steps: Option<u32>,
+    /// Whether the budget binds without the trigger.
+    pub budget_without_trigger: Option<bool>,
+    /// s_t, k_t after a recovery.
+    pub counter_policy: Option<CounterPolicy>,
+    /// P* after a recovery.
+    pub peak_policy: Option<PeakPolicy>,
+    /// P_t after a committed Prefix.
+    pub prefix_progress: Option<PrefixProgressPolicy>,
+    /// P_t after a committed Reset.
+    pub reset_progress: Option<ResetProgressPolicy>,
+    /// Displacement measure of M and m.
+    pub displacement: Option<DisplacementMeasure>,
+    /// Gripper-variation measure of G.
+    pub gripper: Option<GripperMeasure>,
+    /// Observations o-bar_t averages.
+    pub reference_observations: Option<u32>,
+    /// History chunks kept as anchor candidates.
+    pub history_capacity: Option<u32>,
+    /// Camera size divided by this is the controller's working resolution.
+    pub view_downscale: Option<u32>,
+}
+
+/// What happens to s_t and k_t after a recovery step (a choice the paper leaves open).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CounterPolicy {
+    /// s = k = 0.
+    #[default]
+    Reset,
+    /// Keep counting.
+    Keep,
+}
+
+/// What happens to P* after a recovery step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PeakPolicy {
+    /// P* = P.
+    #[default]
+    ResetToCurrent,
+    /// Keep the episode's peak.
+    Keep,
+}
+
+/// What happens to P_t when a Prefix is committed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrefixProgressPolicy {
+    /// Keep P.
+    #[default]
+    Keep,
+    /// P = its value after the anchor chunk.
+    RollBackToAnchor,
+}
+
+/// What happens to P_t when a Reset is committed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResetProgressPolicy {
+    /// Keep P.
+    #[default]
+    Keep,
+    /// P = 0.
+    Zero,
+}
+
+/// How end-effector displacement over a chunk is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DisplacementMeasure {
+    /// max_h |x_h - x_1|.
+    #[default]
+    MaxExcursion,
+    /// |x_T - x_1|.
+    Net,
+    /// sum_h |x_(h+1) - x_h|.
+    PathLength,
+}
+
+/// How gripper variation over a chunk is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GripperMeasure {
+    /// max - min.
+    #[default]
+    Range,
+    /// |g_T - g_1|.
+    Net,
+    /// sum_h |g_(h+1) - g_h|.
+    TotalVariation,
+}
+
+/// How the committed hypothesis was chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ChoiceBasis {
+    /// No recovery: the nominal Continue.
+    #[default]
+    Nominal,
+    /// Argmax of J.
+    Verified,
+    /// Only one hypothesis was available.
+    OnlyCandidate,
+    /// Verification disabled.
+    Unverified,
+}
+
+/// Whether a score term entered J.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TermStatus {
+    /// Used for every hypothesis.
+    Active,
+    /// Switched off by config.
+    Disabled,
+    /// Enabled but not computable for every hypothesis.
+    Unavailable,
+}
+
+/// Status of the three terms of J at one verification.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ScoreTerms {
+    /// p^.
+    pub progress: TermStatus,
+    /// -lambda_c e.
+    pub visual: TermStatus,
+    /// -lambda_m [tau_m - m]_+ / tau_m.
+    pub motion: TermStatus,
+}
+
+/// What became of an anchor candidate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CandidateStatus {
+    /// The anchor i*.
+    Chosen,
+    /// Outranked by a closer (or equally close, more recent) candidate.
+    Outranked,
+    /// No beta_t exists.
+    NoProgressBoundary,
+    /// After beta_t.
+    AfterProgressBoundary,
+    /// Fewer than r_min chunks back.
+    TooRecent,
+    /// d_i > tau_v.
+    TooDissimilar,
+}
+
+/// The controller state after a commit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PostCommit {
+    /// P.
+    pub accumulated_progress: f32,
+    /// P*.
+    pub peak_progress: f32,
+    /// s.
+    pub stagnation_steps: u32,
+    /// k.
+    pub peak_stall_steps: u32,
+    /// Cache chunks after the commit (including the new chunk).
+    pub cache_chunks: u64,
+    /// Cool-down steps left.
+    pub cooldown_remaining: u32,
 }
 
 /// A validated CreateSession request.
@@ -256,12 +422,18 @@ pub struct ArmMotion {
 /// One anchor candidate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AnchorCandidate {
-    /// Candidate chunk index i.
+    /// Candidate cache position i.
     pub index: u64,
-    /// d_i.
-    pub distance: f32,
+    /// d_i (None: not computed, the index constraints failed first).
+    pub distance: Option<f32>,
     /// d_i <= tau_v.
     pub within_threshold: bool,
+    /// Episode chunk index at which it was generated.
+    pub step: u64,
+    /// p_i.
+    pub progress: Option<f32>,
+    /// What became of it.
+    pub status: CandidateStatus,
 }
 
 /// One scored hypothesis.
@@ -271,14 +443,20 @@ pub struct HypothesisScore {
     pub hypothesis: HypothesisKind,
     /// p^ (None: no imagined progress).
     pub predicted_progress: Option<f32>,
-    /// e.
-    pub visual_discrepancy: f32,
+    /// e (None: first frame not decoded).
+    pub visual_discrepancy: Option<f32>,
     /// m.
     pub motion: f32,
     /// J.
     pub score: f32,
     /// Chunks kept in its cache before o_t is added.
     pub kept_chunks: u64,
+    /// p^ contribution, if active.
+    pub progress_term: Option<f32>,
+    /// -lambda_c e contribution, if active.
+    pub visual_term: Option<f32>,
+    /// Motion contribution, if active.
+    pub motion_term: Option<f32>,
 }
 
 /// The controller's decision record for one step (mirrors `fare.v1.DecisionRecord`).
@@ -322,6 +500,26 @@ pub struct DecisionRecord {
     pub interventions: u32,
     /// Free-text notes.
     pub notes: Vec<String>,
+    /// Decision step t.
+    pub step: u64,
+    /// Cache chunks before the decision.
+    pub cache_chunks_before: u64,
+    /// P* before this step's update.
+    pub peak_progress_before: f32,
+    /// The intervention budget, when it binds.
+    pub interventions_budget: Option<u32>,
+    /// How the choice was made.
+    pub choice_basis: ChoiceBasis,
+    /// Hypotheses asked for.
+    pub hypotheses_requested: Vec<HypothesisKind>,
+    /// Score-term statuses, when hypotheses were scored.
+    pub score_terms: Option<ScoreTerms>,
+    /// Cache position of the chunk about to be generated (anchor search).
+    pub anchor_current_position: Option<u64>,
+    /// Why p_t is absent, when it is.
+    pub progress_invalid_reason: String,
+    /// The state after the commit.
+    pub after: Option<PostCommit>,
 }
 
 impl DecisionRecord {
@@ -348,6 +546,16 @@ impl DecisionRecord {
             choice: HypothesisKind::Continue,
             interventions: 0,
             notes: Vec::new(),
+            step: 0,
+            cache_chunks_before: 0,
+            peak_progress_before: 0.0,
+            interventions_budget: None,
+            choice_basis: ChoiceBasis::Nominal,
+            hypotheses_requested: Vec::new(),
+            score_terms: None,
+            anchor_current_position: None,
+            progress_invalid_reason: String::new(),
+            after: None,
         }
     }
 }
@@ -384,4 +592,10 @@ pub struct StepOutput {
     pub cache_chunks: u64,
     /// Bytes of the committed cache after the step.
     pub cache_bytes: u64,
+    /// Steps of the pinned latent frame left out of `actions`.
+    pub pinned_steps: u32,
+    /// Keyframes the next observation must carry.
+    pub next_keyframes: u32,
+    /// Executed-action steps the next observation must carry.
+    pub next_action_steps: u32,
 }

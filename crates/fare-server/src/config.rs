@@ -10,7 +10,10 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use fare_proto::domain::{CameraSpec, FareOverrides, HypothesisKind};
+use fare_proto::domain::{
+    CameraSpec, CounterPolicy, DisplacementMeasure, FareOverrides, GripperMeasure, HypothesisKind,
+    PeakPolicy, PrefixProgressPolicy, ResetProgressPolicy,
+};
 use serde::{Deserialize, Serialize};
 
 /// The embedded default configuration (`config/default.toml`).
@@ -165,6 +168,11 @@ pub struct ModelSection {
     pub dir: PathBuf,
     /// `cpu` or `cuda:N`.
     pub device: String,
+    /// Precomputed instruction embeddings (safetensors keyed by instruction, `""` the
+    /// negative prompt) used instead of the checkpoint's umT5; empty: umT5.
+    pub text_embeddings: PathBuf,
+    /// Run one chunk through encode, generate and decode before reporting SERVING.
+    pub warm_up_chunk: bool,
     /// The chunk procedure.
     pub run: RunSettings,
 }
@@ -363,6 +371,28 @@ pub struct FareSettings {
     pub lambda_m: f32,
     /// tau_m.
     pub tau_m: f32,
+    /// Decision steps blocked after each recovery (the paper has none: 0).
+    pub cooldown_steps: u32,
+    /// Whether the intervention budget binds when the trigger is off.
+    pub budget_without_trigger: bool,
+    /// s_t and k_t after a recovery step.
+    pub counter_policy: CounterPolicy,
+    /// P* after a recovery step.
+    pub peak_policy: PeakPolicy,
+    /// P_t after a committed Prefix.
+    pub prefix_progress: PrefixProgressPolicy,
+    /// P_t after a committed Reset.
+    pub reset_progress: ResetProgressPolicy,
+    /// How M and m measure end-effector displacement.
+    pub displacement: DisplacementMeasure,
+    /// How G measures gripper variation.
+    pub gripper: GripperMeasure,
+    /// Real observations the anchor search's reference o-bar_t averages.
+    pub reference_observations: u32,
+    /// History chunks the controller keeps as anchor candidates.
+    pub history_capacity: u32,
+    /// The controller's pixel MSEs are taken at each camera's size divided by this.
+    pub view_downscale: u32,
 }
 
 impl FareSettings {
@@ -391,6 +421,21 @@ impl FareSettings {
             lambda_c: o.lambda_c.unwrap_or(self.lambda_c),
             lambda_m: o.lambda_m.unwrap_or(self.lambda_m),
             tau_m: o.tau_m.unwrap_or(self.tau_m),
+            cooldown_steps: o.cooldown_steps.unwrap_or(self.cooldown_steps),
+            budget_without_trigger: o
+                .budget_without_trigger
+                .unwrap_or(self.budget_without_trigger),
+            counter_policy: o.counter_policy.unwrap_or(self.counter_policy),
+            peak_policy: o.peak_policy.unwrap_or(self.peak_policy),
+            prefix_progress: o.prefix_progress.unwrap_or(self.prefix_progress),
+            reset_progress: o.reset_progress.unwrap_or(self.reset_progress),
+            displacement: o.displacement.unwrap_or(self.displacement),
+            gripper: o.gripper.unwrap_or(self.gripper),
+            reference_observations: o
+                .reference_observations
+                .unwrap_or(self.reference_observations),
+            history_capacity: o.history_capacity.unwrap_or(self.history_capacity),
+            view_downscale: o.view_downscale.unwrap_or(self.view_downscale),
         }
     }
 
@@ -415,6 +460,17 @@ impl FareSettings {
             lambda_m: Some(self.lambda_m),
             tau_m: Some(self.tau_m),
             max_interventions: Some(self.max_interventions),
+            cooldown_steps: Some(self.cooldown_steps),
+            budget_without_trigger: Some(self.budget_without_trigger),
+            counter_policy: Some(self.counter_policy),
+            peak_policy: Some(self.peak_policy),
+            prefix_progress: Some(self.prefix_progress),
+            reset_progress: Some(self.reset_progress),
+            displacement: Some(self.displacement),
+            gripper: Some(self.gripper),
+            reference_observations: Some(self.reference_observations),
+            history_capacity: Some(self.history_capacity),
+            view_downscale: Some(self.view_downscale),
         }
     }
 }
@@ -716,6 +772,8 @@ impl Config {
                 }
             }
         }
+        crate::wam::run_config(&self.model.run)?;
+        crate::wam::camera_layout(self)?;
         let p = &self.progress;
         if p.imagined == ProgressBackend::Client {
             return Err(invalid(
@@ -731,6 +789,7 @@ impl Config {
                 "base_url and model must be set when a role uses `openai`",
             ));
         }
+        crate::progress::progress_config(p)?;
         self.validate_fare()
     }
 
@@ -769,6 +828,9 @@ impl Config {
             ("fare.n_s", f.n_s),
             ("fare.n_k", f.n_k),
             ("fare.r_min", f.r_min),
+            ("fare.reference_observations", f.reference_observations),
+            ("fare.history_capacity", f.history_capacity),
+            ("fare.view_downscale", f.view_downscale),
         ] {
             if v == 0 {
                 return Err(invalid(key, "must be >= 1"));

@@ -33,8 +33,28 @@ use fare_proto::domain::{
 };
 use image::RgbImage;
 
-use crate::config::{ArmLayout, FareSettings};
+use crate::config::{ArmLayout, Config, FareSettings};
 use crate::error::EngineError;
+
+/// How GetServerInfo names the architecture.
+pub const MODEL_FAMILY: &str = "lingbot-va (WanTransformer3DModel)";
+
+/// What the next observation of a session must carry.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NextObservation {
+    /// Keyframes (1: the initial frame).
+    pub keyframes: usize,
+    /// Steps of its executed actions (0: none, the initial frame).
+    pub action_steps: usize,
+}
+
+impl NextObservation {
+    /// Before the initial frame: one keyframe, no actions.
+    pub const INITIAL: NextObservation = NextObservation {
+        keyframes: 1,
+        action_steps: 0,
+    };
+}
 
 /// A boxed, sendable future (the async parts of the boundary are object-safe).
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -71,6 +91,16 @@ pub struct ModelDescription {
     pub guidance: f32,
     /// Device.
     pub device: String,
+    /// Attention window (the cache holds attn_window / 2 chunks).
+    pub attn_window: u32,
+    /// Padded text length.
+    pub text_len: u32,
+    /// K/V bytes one completed chunk adds to a cache (0 when unknown).
+    pub kv_bytes_per_chunk: u64,
+    /// Latent canvas height.
+    pub latent_height: u32,
+    /// Latent canvas width.
+    pub latent_width: u32,
 }
 
 /// What the engine expects and produces: cameras, action layout, chunk shape, model.
@@ -86,16 +116,76 @@ pub struct EngineInfo {
     pub frame_chunk_size: u32,
     /// Actions per latent frame.
     pub action_per_frame: u32,
-    /// Keyframes per observation after the first.
+    /// Keyframes per observation after an ordinary (unpinned) chunk.
     pub keyframes_per_chunk: u32,
+    /// Video frames per latent frame (the VAE's temporal compression, 4).
+    pub temporal_compression: u32,
     /// The model.
     pub model: ModelDescription,
 }
 
 impl EngineInfo {
+    /// Engine info from the configuration alone: cameras, layouts and the chunk procedure
+    /// (the model's sizes are filled in by the engine that loads it).
+    pub fn from_config(cfg: &Config) -> EngineInfo {
+        let run = &cfg.model.run;
+        EngineInfo {
+            cameras: cfg.cameras.views.clone(),
+            arms: cfg.actions.arms.clone(),
+            channels: EngineInfo::channels_from_arms(&cfg.actions.arms, cfg.actions.channels),
+            frame_chunk_size: run.frame_chunk_size,
+            action_per_frame: run.action_per_frame,
+            keyframes_per_chunk: cfg.keyframes_per_chunk() as u32,
+            temporal_compression: cfg.cameras.temporal_compression,
+            model: ModelDescription {
+                source: cfg.model.source_label(),
+                family: MODEL_FAMILY.into(),
+                layers: 0,
+                width: 0,
+                heads: 0,
+                video_steps: run.video_steps,
+                action_steps: run.action_steps,
+                guidance: run.guidance,
+                device: cfg.model.device.clone(),
+                attn_window: run.attn_window,
+                text_len: run.text_len,
+                kv_bytes_per_chunk: 0,
+                latent_height: run.lat_h,
+                latent_width: run.lat_w,
+            },
+        }
+    }
+
     /// Actions per chunk (T).
     pub fn actions_per_chunk(&self) -> usize {
         self.frame_chunk_size as usize * self.action_per_frame as usize
+    }
+
+    /// Action steps of a pinned chunk's pinned latent frame (left out of its response).
+    pub fn pinned_action_steps(&self) -> usize {
+        self.action_per_frame as usize
+    }
+
+    /// Keyframes of the observation after a pinned chunk: its latent frames but the pinned
+    /// one, times the temporal compression.
+    pub fn keyframes_after_pinned_chunk(&self) -> usize {
+        (self.frame_chunk_size as usize).saturating_sub(1) * self.temporal_compression as usize
+    }
+
+    /// What the observation after a chunk must carry: after a pinned chunk one latent frame
+    /// fewer of keyframes and of executed actions.
+    pub fn next_after(&self, pinned: bool) -> NextObservation {
+        if pinned {
+            NextObservation {
+                keyframes: self.keyframes_after_pinned_chunk(),
+                action_steps: self.actions_per_chunk() - self.pinned_action_steps(),
+            }
+        } else {
+            NextObservation {
+                keyframes: self.keyframes_per_chunk as usize,
+                action_steps: self.actions_per_chunk(),
+            }
+        }
     }
 
     /// What a valid observation looks like.
@@ -208,10 +298,13 @@ pub enum Plan {
 pub struct CandidateSummary {
     /// Which hypothesis.
     pub plan: HypothesisPlan,
-    /// The action chunk, [actions_per_chunk, channels], robot units.
+    /// The action chunk for the robot, [steps, channels], robot units: the chunk without
+    /// its pinned latent frame's steps when the chunk is pinned.
     pub actions: ActionChunk,
     /// Chunk segments its cache keeps before this chunk's writes.
     pub kept_chunks: u64,
+    /// Steps of the pinned latent frame left out of `actions` (0 when not pinned).
+    pub pinned_steps: u32,
 }
 
 /// Decoded imagined frames of a candidate, for verification.
@@ -283,6 +376,15 @@ pub trait Engine: Send + Sync + 'static {
     ) -> Result<CacheStats, EngineError>;
     /// The committed cache's size.
     fn cache_stats(&self, session: &Self::Session) -> CacheStats;
+    /// What the session's next observation must carry (keyframes, executed steps). The
+    /// default: one keyframe before the first step, then the full chunk every time.
+    fn next_observation(&self, session: &Self::Session) -> NextObservation {
+        if self.cache_stats(session).chunks == 0 {
+            NextObservation::INITIAL
+        } else {
+            self.info().next_after(false)
+        }
+    }
 }
 
 /// A progress estimate: valid with a value in [-1, 1], or invalid with the reason. A progress
@@ -357,6 +459,9 @@ pub struct ImaginedQuery {
 
 /// A session's progress estimator (both roles). Async: it may call a remote model.
 pub trait ProgressSource: Send + Sync {
+    /// Called once with the episode's first observation o_0, before any estimate (GRM's
+    /// reference start image, the goal backend's d_0).
+    fn start_episode(&self, _first: Arc<Keyframe>) {}
     /// Backend name of the executed role.
     fn executed_backend(&self) -> &str;
     /// Backend name of the imagined role.
@@ -451,6 +556,11 @@ pub trait Controller: Clone + Send + 'static {
     fn record(&self) -> DecisionRecord;
     /// Recoveries committed so far.
     fn interventions(&self) -> u32;
+    /// What the latest step gave the controller and what it committed, in a form an offline
+    /// replay can feed back (`fare replay`); stored in traces. None: nothing to replay.
+    fn replay_record(&self) -> Option<serde_json::Value> {
+        None
+    }
 }
 
 #[cfg(test)]

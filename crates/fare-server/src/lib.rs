@@ -7,6 +7,8 @@
 //! task per session through bounded queues; the actor drives the [`engine::Engine`] (blocking
 //! model work, on the [`pool::EnginePool`]), the [`engine::Controller`] (sans-I/O FaRe) and
 //! the [`engine::ProgressSource`] (async). See `engine.rs` for the step, stage by stage.
+//! `fare serve` runs [`wam::WamEngine`] (LingBot-VA in candle with the Wan2.2 VAE and umT5),
+//! [`controller::FareController`] and [`progress::ModelProgressFactory`].
 //!
 //! # Layout
 //! - [`config`]: TOML schema, `fare serve` flags, layering default < file < env < flags.
@@ -20,23 +22,30 @@
 //! - [`trace`]: append-only JSONL traces with content-addressed PNG views.
 //! - [`metrics`]: the `fare_*` Prometheus metrics and their exporter.
 //! - [`error`]: `ServerError`, `EngineError` and the one `From<ServerError> for Status`.
-//! - [`unbuilt`]: the engine `fare serve` runs until the model crates are wired in.
+//! - [`activity`]: warm-up and step stages reported to progress displays.
+//! - [`wam`]: the model engine (`impl Engine` over fare-wam + fare-encoders).
+//! - [`controller`]: the FaRe controller (`impl Controller` over fare-controller) and the
+//!   decision-record conversion.
+//! - [`progress`]: the progress estimator (`impl ProgressFactory` over fare-progress).
 //! - `testing` (feature `test-double`): test doubles of the boundary, for tests only.
 
+pub mod activity;
 pub mod auth;
 pub mod config;
+pub mod controller;
 pub mod engine;
 pub mod error;
 pub mod manager;
 pub mod metrics;
 pub mod pool;
+pub mod progress;
 pub mod server;
 pub mod service;
 pub mod session;
 #[cfg(any(test, feature = "test-double"))]
 pub mod testing;
 pub mod trace;
-pub mod unbuilt;
+pub mod wam;
 
 #[cfg(test)]
 mod tests;

@@ -10,6 +10,7 @@ use fare_proto::v1;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::time::Instant;
 
+use crate::activity::ActivitySink;
 use crate::config::{Config, FareSettings};
 use crate::engine::{Engine, ProgressFactory, SessionSpec};
 use crate::error::{EngineError, ServerError};
@@ -84,6 +85,7 @@ pub struct SessionManager<E: Engine> {
     pool: Arc<EnginePool>,
     progress: Arc<dyn ProgressFactory>,
     trace: Option<Arc<dyn TraceSink>>,
+    activity: Option<Arc<dyn ActivitySink>>,
     settings: ManagerSettings,
     table: Mutex<Table>,
     ready: watch::Sender<Readiness>,
@@ -118,6 +120,7 @@ impl<E: Engine> SessionManager<E> {
             pool,
             progress,
             trace,
+            activity: None,
             settings,
             table: Mutex::new(Table::default()),
             ready,
@@ -128,6 +131,12 @@ impl<E: Engine> SessionManager<E> {
         self.table
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Reports step stages to `sink` (progress displays).
+    pub fn with_activity(mut self, sink: Option<Arc<dyn ActivitySink>>) -> Self {
+        self.activity = sink;
+        self
     }
 
     /// The engine.
@@ -231,10 +240,11 @@ impl<E: Engine> SessionManager<E> {
                 let session = engine.open_session(&spec2)?;
                 let controller = engine.controller(&spec2)?;
                 let stats = engine.cache_stats(&session);
-                Ok((session, controller, stats))
+                let next = engine.next_observation(&session);
+                Ok((session, controller, stats, next))
             })
             .await?;
-        let (session, controller, stats) = opened?;
+        let (session, controller, stats, next) = opened?;
         let trace = match &self.trace {
             None => None,
             Some(sink) => {
@@ -277,6 +287,7 @@ impl<E: Engine> SessionManager<E> {
                 next_chunk_index: 0,
                 cache: stats,
                 interventions: 0,
+                next,
             },
         ));
         let (tx, rx) = mpsc::channel(self.settings.session_queue_depth);
@@ -293,6 +304,7 @@ impl<E: Engine> SessionManager<E> {
                 progress_timeout: self.settings.progress_timeout,
             },
             trace,
+            activity: self.activity.clone(),
             prev_current: None,
         };
         tokio::spawn(actor.run(rx));

@@ -15,6 +15,7 @@ use tokio::task::JoinHandle;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 
+use crate::activity::ActivitySink;
 use crate::auth::ApiKeyAuth;
 use crate::config::{Config, ProgressBackend};
 use crate::engine::{Engine, ProgressFactory};
@@ -37,6 +38,8 @@ pub struct ServerParts {
     pub auth: ApiKeyAuth,
     /// Trace sink (None: from `config.trace`).
     pub trace: Option<Arc<dyn TraceSink>>,
+    /// Where step stages are reported (progress displays); None: nowhere.
+    pub activity: Option<Arc<dyn ActivitySink>>,
 }
 
 impl std::fmt::Debug for ServerParts {
@@ -145,13 +148,16 @@ pub async fn start_on<E: Engine>(
         cfg.server.engine_workers,
         cfg.server.engine_queue_depth,
     ));
-    let manager = Arc::new(SessionManager::new(
-        engine.clone(),
-        pool,
-        parts.progress,
-        trace,
-        ManagerSettings::from_config(&cfg),
-    ));
+    let manager = Arc::new(
+        SessionManager::new(
+            engine.clone(),
+            pool,
+            parts.progress,
+            trace,
+            ManagerSettings::from_config(&cfg),
+        )
+        .with_activity(parts.activity),
+    );
     let info = ServiceInfo {
         progress: progress_info(&cfg),
         auth_required: parts.auth.enabled(),

@@ -70,6 +70,8 @@ fn session_info(s: &SessionShared) -> v1::SessionInfo {
         has_goal: s.spec.goal.is_some(),
         fare: Some(fare_config(&s.spec.fare)),
         idle_s: s.idle().as_secs_f64(),
+        next_keyframes: st.next.keyframes as u32,
+        next_action_steps: st.next.action_steps as u32,
     }
 }
 
@@ -109,6 +111,8 @@ pub fn server_info(
             action_per_frame: info.action_per_frame,
             actions_per_chunk: info.actions_per_chunk() as u32,
             keyframes_per_chunk: info.keyframes_per_chunk,
+            keyframes_after_pinned_chunk: info.keyframes_after_pinned_chunk() as u32,
+            pinned_action_steps: info.pinned_action_steps() as u32,
         }),
         model: Some(v1::ModelInfo {
             source: m.source.clone(),
@@ -121,6 +125,12 @@ pub fn server_info(
             guidance: m.guidance,
             device: m.device.clone(),
             ready,
+            attn_window: m.attn_window,
+            text_len: m.text_len,
+            kv_bytes_per_chunk: m.kv_bytes_per_chunk,
+            temporal_compression: info.temporal_compression,
+            latent_height: m.latent_height,
+            latent_width: m.latent_width,
         }),
         progress: Some(svc.progress.clone()),
         fare: Some(fare_config(fare)),

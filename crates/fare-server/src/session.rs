@@ -17,10 +17,11 @@ use tokio::sync::{mpsc, oneshot};
 use tokio::time::Instant;
 use tracing::Instrument;
 
+use crate::activity::{Activity, ActivitySink, StepStage};
 use crate::engine::{
     CacheStats, Controller, Engine, ExecutedQuery, HypothesisOutcome, HypothesisPlan,
-    ImaginedQuery, ImaginedViews, NoiseKey, Plan, ProgressEstimate, ProgressSource, SessionSpec,
-    StepInput,
+    ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan, ProgressEstimate,
+    ProgressSource, SessionSpec, StepInput,
 };
 use crate::error::{EngineError, ServerError};
 use crate::pool::EnginePool;
@@ -35,6 +36,8 @@ pub struct SessionStatus {
     pub cache: CacheStats,
     /// Recoveries committed.
     pub interventions: u32,
+    /// What the next observation must carry.
+    pub next: NextObservation,
 }
 
 /// The part of a session shared between its actor, the manager and the gRPC handlers.
@@ -129,6 +132,8 @@ pub(crate) struct SessionActor<E: Engine> {
     pub obs_spec: ObservationSpec,
     pub settings: StepSettings,
     pub trace: Option<TraceHandle>,
+    /// Progress displays.
+    pub activity: Option<Arc<dyn ActivitySink>>,
     /// o_t of the previous step (the "before" of the next p_t).
     pub prev_current: Option<Arc<Keyframe>>,
 }
@@ -153,6 +158,7 @@ impl<E: Engine> SessionActor<E> {
                     let chunk = self.shared.status().next_chunk_index;
                     let span = tracing::info_span!("step", session = %self.shared.id(), chunk);
                     let result = self.step(observation, arrived).instrument(span).await;
+                    self.report(|session| Activity::StepDone { session, chunk });
                     self.shared.end();
                     let trace = match result {
                         Ok((out, trace)) => {
@@ -185,6 +191,20 @@ impl<E: Engine> SessionActor<E> {
         if let Some(t) = &self.trace {
             t.send(TraceMsg::Close(close_reason)).await;
         }
+    }
+
+    fn report(&self, make: impl FnOnce(String) -> Activity) {
+        if let Some(a) = &self.activity {
+            a.report(make(self.shared.id().to_owned()));
+        }
+    }
+
+    fn stage(&self, chunk: u64, stage: StepStage) {
+        self.report(|session| Activity::Step {
+            session,
+            chunk,
+            stage,
+        });
     }
 
     fn spawn_generate(
@@ -240,8 +260,12 @@ impl<E: Engine> SessionActor<E> {
             ObservationKind::ChunkBoundary
         };
 
-        // 1. Validate and decode (CPU work: a blocking thread, not the engine pool).
-        let spec = self.obs_spec.clone();
+        // 1. Validate and decode (CPU work: a blocking thread, not the engine pool). The
+        // counts are what the previous response asked for (fewer after a pinned chunk).
+        self.stage(chunk_index, StepStage::Decode);
+        let mut spec = self.obs_spec.clone();
+        spec.keyframes_per_chunk = status.next.keyframes;
+        spec.actions_per_chunk = status.next.action_steps;
         let obs = tokio::task::spawn_blocking(move || {
             observation_from_proto(&raw, &spec, kind, "observation")
         })
@@ -251,6 +275,7 @@ impl<E: Engine> SessionActor<E> {
         let _admission = self.pool.admit()?;
 
         // 2. Encode and cache construction, on a branch.
+        self.stage(chunk_index, StepStage::Encode);
         let (wait, branch) = {
             let (engine, session, obs) = (self.engine.clone(), self.session.clone(), obs.clone());
             self.pool
@@ -269,6 +294,10 @@ impl<E: Engine> SessionActor<E> {
 
         // 3. p_t, with Continue generated speculatively meanwhile.
         let current = Arc::new(obs.current().clone());
+        if chunk_index == 0 {
+            self.progress.start_episode(current.clone());
+        }
+        self.stage(chunk_index, StepStage::Progress);
         let noise = |h: HypothesisKind| NoiseKey {
             chunk_index,
             hypothesis: h,
@@ -316,6 +345,16 @@ impl<E: Engine> SessionActor<E> {
         })?;
 
         // 5. Generate what the plan needs.
+        let generating = match &plan {
+            Plan::Verify(p) => p.len(),
+            _ => 1,
+        };
+        self.stage(
+            chunk_index,
+            StepStage::Generate {
+                hypotheses: generating,
+            },
+        );
         let candidate = match plan {
             Plan::Continue | Plan::Commit(HypothesisPlan::Continue) => match speculative.take() {
                 Some(h) => Self::join(h).await?.0,
@@ -354,10 +393,15 @@ impl<E: Engine> SessionActor<E> {
                     jobs.push((*p, h));
                 }
                 let mut cands = Vec::with_capacity(jobs.len());
+                let mut verifying = false;
                 for (p, h) in jobs {
                     let (c, views) = match Self::join(h).await? {
                         (c, Some(v)) => (c, v),
                         (c, None) => {
+                            if !verifying {
+                                verifying = true;
+                                self.stage(chunk_index, StepStage::Verify);
+                            }
                             let engine = self.engine.clone();
                             let (_, (c, v)) = self
                                 .pool
@@ -421,10 +465,13 @@ impl<E: Engine> SessionActor<E> {
                 cands.swap_remove(idx).1
             }
         };
-        let actions = self.engine.summary(&candidate).actions.clone();
+        let summary = self.engine.summary(&candidate);
+        let actions = summary.actions.clone();
+        let pinned_steps = summary.pinned_steps;
 
         // 6. Commit.
-        let stats = {
+        self.stage(chunk_index, StepStage::Commit);
+        let (stats, next) = {
             let (engine, session, branch) =
                 (self.engine.clone(), self.session.clone(), branch.clone());
             let (wait, stats) = self
@@ -433,7 +480,8 @@ impl<E: Engine> SessionActor<E> {
                     let mut s = session.lock().map_err(|_| {
                         EngineError::Internal("session state poisoned by an earlier panic".into())
                     })?;
-                    engine.commit(&mut s, branch, candidate)
+                    let stats = engine.commit(&mut s, branch, candidate)?;
+                    Ok::<_, EngineError>((stats, engine.next_observation(&s)))
                 })
                 .await?;
             queue += wait;
@@ -447,6 +495,7 @@ impl<E: Engine> SessionActor<E> {
             next_chunk_index: chunk_index + 1,
             cache: stats,
             interventions,
+            next,
         };
         let decision = self.controller.record();
         if decision.triggered {
@@ -475,6 +524,9 @@ impl<E: Engine> SessionActor<E> {
             timing,
             cache_chunks: stats.chunks,
             cache_bytes: stats.bytes,
+            pinned_steps,
+            next_keyframes: next.keyframes as u32,
+            next_action_steps: next.action_steps as u32,
         };
         let trace = self.trace.as_ref().map(|_| ChunkTrace {
             chunk_index,
@@ -487,6 +539,7 @@ impl<E: Engine> SessionActor<E> {
             timing,
             cache_chunks: stats.chunks,
             cache_bytes: stats.bytes,
+            replay: self.controller.replay_record(),
         });
         Ok((out, trace))
     }

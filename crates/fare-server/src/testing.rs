@@ -64,6 +64,7 @@ pub fn small_info() -> EngineInfo {
         frame_chunk_size: 2,
         action_per_frame: 4,
         keyframes_per_chunk: 4,
+        temporal_compression: 2,
         model: test_model("test-double:small"),
     }
 }
@@ -79,6 +80,11 @@ fn test_model(source: &str) -> ModelDescription {
         action_steps: 0,
         guidance: 0.0,
         device: "cpu".into(),
+        attn_window: 0,
+        text_len: 0,
+        kv_bytes_per_chunk: 0,
+        latent_height: 0,
+        latent_width: 0,
     }
 }
 
@@ -317,6 +323,7 @@ impl Engine for ScriptedEngine {
                     channels,
                 },
                 kept_chunks: kept.len() as u64,
+                pinned_steps: 0,
             },
             history: kept,
             predicted: FakeSegment {
@@ -471,10 +478,13 @@ impl Controller for ScriptedController {
             self.record.hypotheses.push(HypothesisScore {
                 hypothesis: o.summary.plan.kind(),
                 predicted_progress: p,
-                visual_discrepancy: e,
+                visual_discrepancy: Some(e),
                 motion: 0.0,
                 score,
                 kept_chunks: o.summary.kept_chunks,
+                progress_term: p,
+                visual_term: Some(-e),
+                motion_term: None,
             });
             if score > best.1 {
                 best = (i, score);

@@ -64,6 +64,9 @@ pub struct ChunkTrace {
     pub cache_chunks: u64,
     /// Cache bytes after the step.
     pub cache_bytes: u64,
+    /// What the controller consumed and committed, for `fare replay` (see
+    /// [`crate::engine::Controller::replay_record`]).
+    pub replay: Option<serde_json::Value>,
 }
 
 /// Opens per-session traces.
@@ -147,6 +150,8 @@ enum Line<'a> {
         timing: &'a Timing,
         cache_chunks: u64,
         cache_bytes: u64,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        replay: Option<&'a serde_json::Value>,
     },
     Closed {
         session_id: &'a str,
@@ -273,6 +278,7 @@ impl SessionTrace for JsonlSessionTrace {
             timing: &c.timing,
             cache_chunks: c.cache_chunks,
             cache_bytes: c.cache_bytes,
+            replay: c.replay.as_ref(),
         };
         self.write_line(&line)
     }
@@ -392,6 +398,7 @@ mod tests {
                 timing: Timing::default(),
                 cache_chunks: i + 1,
                 cache_bytes: 10,
+                replay: (i == 1).then(|| serde_json::json!({"step": i})),
             })
             .unwrap();
         }
@@ -405,6 +412,8 @@ mod tests {
         assert_eq!(lines[2]["decision"]["skip_reasons"][0], "first_observation");
         assert_eq!(lines[2]["actions"]["data"][0], 0.5);
         assert_eq!(lines[3]["kind"], "closed");
+        assert!(lines[1].get("replay").is_none());
+        assert_eq!(lines[2]["replay"]["step"], 1);
         let view = &lines[1]["keyframes"][0]["views"][0];
         assert_eq!(view["camera"], "a");
         assert_eq!(
