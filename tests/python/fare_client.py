@@ -67,20 +67,24 @@ class SyntheticRobot:
                                        data=colour * (h * w)))
         return self.pb.Keyframe(views=views, capture_time_s=self.t)
 
-    def execute(self, chunk, keyframes_per_chunk: int):
-        """Runs an action chunk ([steps, channels], time-major); returns keyframes and what ran."""
+    def execute(self, chunk, keyframes: int):
+        """Runs an action chunk ([steps, channels], time-major), capturing ``keyframes``
+        keyframes evenly while it runs; returns them and the actions that ran.
+
+        Execute every step you receive: a pinned chunk (chunk 0, and the first after a Prefix
+        or Reset) arrives without its pinned frame's steps (``StepResponse.pinned_steps``)."""
         steps, channels = chunk.steps, chunk.channels
         assert channels == self.channels and len(chunk.data) == steps * channels
-        every = max(1, steps // keyframes_per_chunk)
-        keyframes = []
+        every = max(1, steps // keyframes)
+        captured = []
         for t in range(steps):
             row = chunk.data[t * channels:(t + 1) * channels]
             self.level += int(sum(abs(v) for v in row) * 10) % 3 + 1
             self.t += 0.04
-            if (t + 1) % every == 0 and len(keyframes) < keyframes_per_chunk:
-                keyframes.append(self.capture())
+            if (t + 1) % every == 0 and len(captured) < keyframes:
+                captured.append(self.capture())
         executed = self.pb.ActionChunk(data=list(chunk.data), steps=steps, channels=channels)
-        return keyframes, executed
+        return captured, executed
 
 
 def run_episode(pb, pb_grpc, server: str, chunks: int, seed: int = 0, instruction: str = "lift the cup"):
@@ -112,7 +116,9 @@ def run_episode(pb, pb_grpc, server: str, chunks: int, seed: int = 0, instructio
             responses.append(resp)
             if k + 1 == chunks:
                 break
-            keyframes, executed = robot.execute(resp.actions, info.chunk.keyframes_per_chunk)
+            # The response says what the next observation carries (fewer keyframes after a
+            # pinned chunk).
+            keyframes, executed = robot.execute(resp.actions, resp.next_keyframes)
             requests.put(pb.StreamSessionRequest(observation=pb.Observation(
                 keyframes=keyframes, executed_actions=executed, expected_chunk_index=k + 1)))
     finally:
@@ -132,8 +138,9 @@ def main() -> int:
         pb, pb_grpc = generate_stubs(d)
         for r in run_episode(pb, pb_grpc, args.server, args.chunks, args.seed):
             d_ = r.decision
-            print(f"chunk {r.chunk_index}: {r.actions.steps}x{r.actions.channels} actions, "
-                  f"{r.timing.total_ms:.1f} ms, triggered={d_.triggered}, choice={pb.Hypothesis.Name(d_.choice)}")
+            print(f"chunk {r.chunk_index}: {r.actions.steps}x{r.actions.channels} actions "
+                  f"({r.pinned_steps} pinned steps left out), {r.timing.total_ms:.1f} ms, "
+                  f"triggered={d_.triggered}, choice={pb.Hypothesis.Name(d_.choice)}")
     return 0
 
 

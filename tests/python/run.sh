@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Runs the Python robot client tests in the repository's ignored .venv/ (created on demand).
-#   tests/python/run.sh                        # against target/debug/fare serve
-#   FARE_REQUIRE_SERVING=1 tests/python/run.sh # also require the episode to stream
-#   FARE_SERVE_CMD=target/debug/fare-test-double-server FARE_REQUIRE_SERVING=1 tests/python/run.sh
+# Runs the Python robot client tests in the repository's ignored .venv/ (created on demand),
+# against a real `fare serve` (the embedded default, started on 127.0.0.1:0 by the tests).
+#   tests/python/run.sh
+#   FARE_SERVE_CMD="target/release/fare serve" tests/python/run.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV=.venv

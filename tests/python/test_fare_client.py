@@ -1,9 +1,9 @@
 """Tests of the Python robot client against a real server process.
 
-The server command is ``FARE_SERVE_CMD`` (default ``target/debug/fare serve``), started on
-127.0.0.1:0. Until the model engine is wired in, ``fare serve`` is NOT_SERVING: the episode
-test then checks that CreateSession is UNAVAILABLE, unless FARE_REQUIRE_SERVING=1, which
-makes it wait for SERVING and stream the episode.
+The server command is ``FARE_SERVE_CMD`` (default ``target/debug/fare serve``, the embedded
+default: the small preset on the RoboTwin layout), started on 127.0.0.1:0. The episode test
+waits until the server is SERVING (at most FARE_WARM_TIMEOUT_S seconds) and streams an
+episode through the real model engine.
 """
 
 import os
@@ -74,8 +74,11 @@ def test_server_info(stubs, server):
     assert [c.name for c in info.cameras] == ["cam_high", "cam_left_wrist", "cam_right_wrist"]
     assert (info.cameras[0].height, info.cameras[0].width) == (256, 320)
     assert info.chunk.actions_per_chunk == 32
+    assert (info.chunk.keyframes_per_chunk, info.chunk.keyframes_after_pinned_chunk) == (8, 4)
+    assert info.chunk.pinned_action_steps == 16
     assert len(info.action_layout.channels) == 16
     assert abs(info.fare.settings.epsilon_p - 0.03) < 1e-6
+    assert info.model.source == "preset:small" and info.model.layers == 4
 
 
 def test_invalid_request_names_the_field(stubs, server):
@@ -87,26 +90,38 @@ def test_invalid_request_names_the_field(stubs, server):
     assert e.value.details() == "session_id: must not be empty"
 
 
-def test_streams_an_episode(stubs, server):
-    pb, pb_grpc = stubs
-    require = os.environ.get("FARE_REQUIRE_SERVING") == "1"
-    deadline = time.monotonic() + (WARM_TIMEOUT_S if require else 0)
+def wait_serving(server):
+    deadline = time.monotonic() + WARM_TIMEOUT_S
     status = health_status(server)
     while status != "SERVING" and time.monotonic() < deadline:
         time.sleep(1)
         status = health_status(server)
-    if status != "SERVING":
-        assert not require, f"server not SERVING within {WARM_TIMEOUT_S}s"
-        assert status == "NOT_SERVING"
-        with grpc.insecure_channel(server) as ch:
-            with pytest.raises(grpc.RpcError) as e:
-                pb_grpc.WorldActionServiceStub(ch).CreateSession(pb.CreateSessionRequest(instruction="lift", seed=1))
-        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
-        pytest.skip("the server's model engine is not built (issue 6 phase 2): episode not streamed")
+    assert status == "SERVING", f"server not SERVING within {WARM_TIMEOUT_S}s: {status}"
+
+
+def test_streams_an_episode(stubs, server):
+    pb, pb_grpc = stubs
+    wait_serving(server)
     responses = fare_client.run_episode(pb, pb_grpc, server, chunks=4, seed=3)
     assert [r.chunk_index for r in responses] == [0, 1, 2, 3]
-    for r in responses:
-        assert (r.actions.steps, r.actions.channels) == (32, 16)
-        assert len(r.actions.data) == 32 * 16
+    # Chunk 0 is pinned on the initial frame: its pinned latent frame's 16 steps are left out.
+    assert (responses[0].pinned_steps, responses[0].actions.steps) == (16, 16)
+    assert responses[0].next_keyframes == 4
+    for k, r in enumerate(responses):
+        if k > 0:
+            assert (r.pinned_steps, r.actions.steps, r.next_keyframes) == (0, 32, 8)
+        assert r.actions.channels == 16
+        assert len(r.actions.data) == r.actions.steps * 16
+        assert all(abs(v) < 1e6 for v in r.actions.data)
         assert r.timing.total_ms > 0
-        assert r.cache_chunks >= 1
+        assert r.cache_chunks == k + 1
+        assert r.decision.step == k
+    assert responses[0].decision.skip_reasons == [pb.SKIP_REASON_FIRST_OBSERVATION]
+
+
+def test_same_seed_same_actions(stubs, server):
+    pb, pb_grpc = stubs
+    wait_serving(server)
+    a = fare_client.run_episode(pb, pb_grpc, server, chunks=2, seed=8)
+    b = fare_client.run_episode(pb, pb_grpc, server, chunks=2, seed=8)
+    assert [list(r.actions.data) for r in a] == [list(r.actions.data) for r in b]

@@ -659,6 +659,8 @@ async fn the_demo_robot_runs_an_episode() {
         api_key: None,
         encoding: fare_cli::demo::WireEncoding::Png,
         progress_bar: false,
+        fare: None,
+        fare_enabled: None,
     };
     let mut out = Vec::new();
     let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();

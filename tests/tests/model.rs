@@ -602,25 +602,77 @@ async fn the_demo_robot_runs_an_episode_on_the_model() {
     let dir = tempfile::tempdir().unwrap();
     let opts = fare_cli::demo::DemoOptions {
         server: server.addr.to_string(),
-        chunks: 4,
+        chunks: 6,
         seed: 5,
         instruction: "put the red block on the green pad".into(),
         trace_dir: Some(dir.path().to_owned()),
         api_key: None,
         encoding: fare_cli::demo::WireEncoding::Jpeg,
         progress_bar: false,
+        // Random weights jitter the grippers, which defers every recovery (g_t = 0); a
+        // large tau_g lifts that gate, so the stalled episode recovers.
+        fare: fare_cli::demo::fare_overrides(&["tau_g=10".into()]).unwrap(),
+        fare_enabled: None,
     };
     let mut out = Vec::new();
     let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();
-    assert_eq!(
-        rows.iter().map(|r| r.chunk).collect::<Vec<_>>(),
-        [0, 1, 2, 3]
-    );
+    assert_eq!(rows.len(), 6);
     assert!(rows[0].progress.is_none());
     assert!(rows[1..].iter().all(|r| r.progress.is_some()));
+    let recovered: Vec<_> = rows.iter().filter(|r| r.triggered).collect();
+    assert!(!recovered.is_empty(), "{rows:?}");
+    assert!(recovered.iter().all(|r| r.hypotheses >= 2));
     let text = String::from_utf8(out).unwrap();
     assert!(text.contains("model preset:tiny"), "{text}");
-    assert!(text.contains("done: 4 chunks"), "{text}");
+    assert!(text.contains("done: 6 chunks"), "{text}");
     assert!(server.manager.is_empty());
     server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_checkpoint_written_by_init_tiny_serves_the_preset_model() {
+    // `fare init-tiny` writes the preset's weights in the reference layout with a config;
+    // loading that folder (transformer/, vae/, text_encoder/, tokenizer/) must give exactly
+    // the model the preset generates in memory.
+    let dir = tempfile::tempdir().unwrap();
+    fare_cli::tools::init_checkpoint("tiny", 0, dir.path()).unwrap();
+    let text = std::fs::read_to_string(dir.path().join("fare.toml")).unwrap();
+    let mut cfg = fare_server::config::Config::from_layers(
+        Some(("fare.toml", &text)),
+        &fare_server::config::ServeArgs::default(),
+    )
+    .unwrap();
+    cfg.server.bind = fare_tests::LOOPBACK_ANY.parse().unwrap();
+    cfg.server.shutdown_grace_s = 1;
+    let from_dir = fare_tests::start_with(
+        Arc::new(WamEngine::new(&cfg, None).unwrap()),
+        cfg,
+        None,
+        None,
+    )
+    .await
+    .unwrap();
+    let preset = start_tiny(None, |_| {}).await.unwrap();
+    let mut runs = Vec::new();
+    for server in [&from_dir, &preset] {
+        assert_eq!(
+            server.manager.wait_ready().await,
+            fare_server::manager::Readiness::Ready
+        );
+        let mut c = connect(server.addr).await.unwrap();
+        let info = info(&mut c).await;
+        let id = c
+            .fare
+            .create_session(create("lift the cup", 3))
+            .await
+            .unwrap()
+            .into_inner()
+            .session_id;
+        runs.push(run_steps(&mut c, &info, &id, 0..3, &mut (1, 0), &[], 40).await);
+    }
+    for (a, b) in runs[0].iter().zip(&runs[1]) {
+        assert_eq!(a.actions, b.actions, "chunk {}", a.chunk_index);
+    }
+    from_dir.shutdown().await.unwrap();
+    preset.shutdown().await.unwrap();
 }

@@ -56,6 +56,77 @@ pub struct DemoOptions {
     pub encoding: WireEncoding,
     /// Show a progress bar (on a terminal).
     pub progress_bar: bool,
+    /// Per-session FaRe overrides sent at CreateSession (see [`fare_overrides`]).
+    pub fare: Option<v1::FareSettings>,
+    /// Per-session master switch (None: the server's).
+    pub fare_enabled: Option<bool>,
+}
+
+/// Parses `KEY=VALUE` FaRe overrides for CreateSession: the switches `trigger`, `prefix`,
+/// `verification`, `score_progress`, `score_visual`, `score_motion`, `budget_without_trigger`
+/// (true/false), the thresholds `epsilon_p`, `tau_a`, `tau_g`, `tau_v`, `lambda_c`,
+/// `lambda_m`, `tau_m` (numbers), the counts `n_s`, `n_k`, `r_min`, `max_interventions`,
+/// `cooldown_steps`, and `hypotheses=continue,prefix,reset` (a subset).
+pub fn fare_overrides(pairs: &[String]) -> Result<Option<v1::FareSettings>> {
+    if pairs.is_empty() {
+        return Ok(None);
+    }
+    let mut f = v1::FareSettings::default();
+    for kv in pairs {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--fare {kv:?}: expected KEY=VALUE"))?;
+        let (k, v) = (k.trim(), v.trim());
+        let flag = || -> Result<Option<bool>> {
+            Ok(Some(v.parse().with_context(|| {
+                format!("--fare {k}: expected true or false, got {v:?}")
+            })?))
+        };
+        let num = || -> Result<Option<f32>> {
+            Ok(Some(v.parse().with_context(|| {
+                format!("--fare {k}: expected a number, got {v:?}")
+            })?))
+        };
+        let count = || -> Result<Option<u32>> {
+            Ok(Some(v.parse().with_context(|| {
+                format!("--fare {k}: expected a count, got {v:?}")
+            })?))
+        };
+        match k {
+            "trigger" => f.trigger = flag()?,
+            "prefix" => f.prefix = flag()?,
+            "verification" => f.verification = flag()?,
+            "score_progress" => f.score_progress = flag()?,
+            "score_visual" => f.score_visual = flag()?,
+            "score_motion" => f.score_motion = flag()?,
+            "budget_without_trigger" => f.budget_without_trigger = flag()?,
+            "epsilon_p" => f.epsilon_p = num()?,
+            "tau_a" => f.tau_a = num()?,
+            "tau_g" => f.tau_g = num()?,
+            "tau_v" => f.tau_v = num()?,
+            "lambda_c" => f.lambda_c = num()?,
+            "lambda_m" => f.lambda_m = num()?,
+            "tau_m" => f.tau_m = num()?,
+            "n_s" => f.n_s = count()?,
+            "n_k" => f.n_k = count()?,
+            "r_min" => f.r_min = count()?,
+            "max_interventions" => f.max_interventions = count()?,
+            "cooldown_steps" => f.cooldown_steps = count()?,
+            "hypotheses" => {
+                f.hypotheses = v
+                    .split(',')
+                    .map(|h| match h.trim() {
+                        "continue" => Ok(Hypothesis::Continue as i32),
+                        "prefix" => Ok(Hypothesis::Prefix as i32),
+                        "reset" => Ok(Hypothesis::Reset as i32),
+                        other => bail!("--fare hypotheses: unknown hypothesis {other:?}"),
+                    })
+                    .collect::<Result<_>>()?
+            }
+            other => bail!("--fare: unknown key {other:?}"),
+        }
+    }
+    Ok(Some(f))
 }
 
 /// One printed row.
@@ -73,10 +144,13 @@ pub struct DemoRow {
     pub accumulated: f32,
     /// Oracle Φ after the chunk ran.
     pub oracle_phi: f32,
-    /// Trigger reason ("-" when not triggered).
+    /// Trigger reason ("-" when there is no stagnation; "defer:WHY" when stagnation was
+    /// detected but recovery was skipped: grasp = an arm mid-grasp, budget, cool).
     pub trigger: String,
     /// Committed hypothesis.
     pub choice: String,
+    /// Whether recovery ran at this step.
+    pub triggered: bool,
     /// Hypotheses scored.
     pub hypotheses: usize,
     /// Cache segments after the step.
@@ -192,6 +266,28 @@ fn trigger_name(r: i32) -> String {
     }
 }
 
+/// The trigger column: the reason when recovery ran, the deferral when stagnation was
+/// detected but recovery skipped, "-" otherwise.
+fn trigger_cell(d: &v1::DecisionRecord) -> String {
+    if d.triggered {
+        return trigger_name(d.trigger_reason);
+    }
+    if d.trigger_reason == TriggerReason::None as i32 {
+        return "-".into();
+    }
+    let why = d
+        .skip_reasons
+        .iter()
+        .find_map(|r| match v1::SkipReason::try_from(*r).ok()? {
+            v1::SkipReason::Inadmissible => Some("grasp"),
+            v1::SkipReason::BudgetSpent => Some("budget"),
+            v1::SkipReason::Cooldown => Some("cool"),
+            _ => None,
+        })
+        .unwrap_or("?");
+    format!("defer:{why}")
+}
+
 fn choice_name(h: i32) -> String {
     match Hypothesis::try_from(h).unwrap_or(Hypothesis::Unspecified) {
         Hypothesis::Continue => "continue".into(),
@@ -203,14 +299,14 @@ fn choice_name(h: i32) -> String {
 
 /// The table's header line.
 pub const TABLE_HEADER: &str =
-    "chunk   rtt_ms  server_ms     p_t     P_t   oracle  trigger    choice    hyp  cache";
+    "chunk   rtt_ms  server_ms     p_t     P_t   oracle  trigger      choice    hyp  cache";
 
 fn format_row(r: &DemoRow) -> String {
     let p = r
         .progress
         .map_or("    -".to_owned(), |p| format!("{p:+.3}"));
     format!(
-        "{:>5} {:>8.1} {:>10.1} {:>7} {:>7.3} {:>8.3}  {:<9}  {:<8} {:>4} {:>6}",
+        "{:>5} {:>8.1} {:>10.1} {:>7} {:>7.3} {:>8.3}  {:<11}  {:<8} {:>4} {:>6}",
         r.chunk,
         r.rtt_ms,
         r.server_ms,
@@ -273,8 +369,8 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
                 instruction: opts.instruction.clone(),
                 seed: opts.seed,
                 goal: Some(keyframe(&goal_views, 0.0, opts.encoding)?),
-                fare: None,
-                fare_enabled: None,
+                fare: opts.fare.clone(),
+                fare_enabled: opts.fare_enabled,
             },
             key,
         )?)
@@ -365,11 +461,8 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
             progress: d.progress,
             accumulated: d.accumulated_progress,
             oracle_phi: sim.phi(),
-            trigger: if d.triggered {
-                trigger_name(d.trigger_reason)
-            } else {
-                "-".into()
-            },
+            trigger: trigger_cell(&d),
+            triggered: d.triggered,
             choice: choice_name(d.choice),
             hypotheses: d.hypotheses.len(),
             cache_chunks: resp.cache_chunks,
@@ -419,9 +512,44 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
         out,
         "done: {} chunks, mean round trip {mean_rtt:.1} ms, {} triggers, {} interventions, oracle progress {:.3}",
         rows.len(),
-        rows.iter().filter(|r| r.trigger != "-").count(),
+        rows.iter().filter(|r| r.triggered).count(),
         s.interventions,
         sim.phi()
     )?;
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fare_overrides_parse_and_name_bad_keys() {
+        assert_eq!(fare_overrides(&[]).unwrap(), None);
+        let f = fare_overrides(&[
+            "trigger=false".into(),
+            "tau_g = 10".into(),
+            "n_s=3".into(),
+            "hypotheses=continue,reset".into(),
+        ])
+        .unwrap()
+        .unwrap();
+        assert_eq!(f.trigger, Some(false));
+        assert_eq!(f.tau_g, Some(10.0));
+        assert_eq!(f.n_s, Some(3));
+        assert_eq!(
+            f.hypotheses,
+            vec![Hypothesis::Continue as i32, Hypothesis::Reset as i32]
+        );
+        for (bad, want) in [
+            ("tau_x=1", "unknown key"),
+            ("trigger=maybe", "expected true or false"),
+            ("n_k=-1", "expected a count"),
+            ("hypotheses=continue,undo", "unknown hypothesis"),
+            ("trigger", "expected KEY=VALUE"),
+        ] {
+            let e = fare_overrides(&[bad.into()]).unwrap_err().to_string();
+            assert!(e.contains(want), "{bad}: {e}");
+        }
+    }
 }

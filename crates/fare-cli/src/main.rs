@@ -100,6 +100,13 @@ struct DemoArgs {
     /// API key, for servers started with one.
     #[arg(long, env = "FARE_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
+    /// A per-session FaRe override, e.g. `--fare trigger=false`, `--fare tau_g=10`,
+    /// `--fare hypotheses=continue,reset` (repeatable).
+    #[arg(long = "fare", value_name = "KEY=VALUE")]
+    fare: Vec<String>,
+    /// Switch FaRe off for the session (the base model alone).
+    #[arg(long)]
+    no_fare: bool,
 }
 
 fn init_tracing(filter: &str) {
@@ -267,7 +274,16 @@ fn main() -> ExitCode {
         }
         Command::Demo(a) => {
             init_tracing(&cli.log);
+            let fare = match demo::fare_overrides(&a.fare) {
+                Ok(f) => f,
+                Err(e) => {
+                    eprintln!("fare demo: {e:#}");
+                    return ExitCode::FAILURE;
+                }
+            };
             let opts = DemoOptions {
+                fare,
+                fare_enabled: a.no_fare.then_some(false),
                 server: a.server,
                 chunks: a.chunks,
                 seed: a.seed,

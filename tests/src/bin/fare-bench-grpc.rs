@@ -4,10 +4,13 @@
 //!    256x320 and 2x 128x160): two sessions with the same seed and inputs, one driven with
 //!    Step over loopback gRPC, the other with the same step called directly on the session
 //!    manager (in-process: same validation, decoding, engine, controller, progress). Both
-//!    compute the same chunks, so the difference is what gRPC adds (protobuf encoding of
-//!    the images, HTTP/2 over loopback, the handler). Progress is client-reported with a
-//!    stall that triggers FaRe at step 4 (goal backend for imagined frames), so the table
-//!    shows nominal and recovery steps with the server's encode / model / progress split.
+//!    compute the same chunks (checked). What gRPC adds is measured two ways: on the same
+//!    request, the client's round trip minus the server's own time from the request's
+//!    arrival (protobuf, HTTP/2, loopback; free of the model's run-to-run noise), and as the
+//!    gRPC step minus the direct step (two runs of the model: noisy on a shared machine).
+//!    Progress is client-reported with stalls that trigger FaRe (goal backend for imagined
+//!    frames), so the table shows nominal and recovery steps with the server's encode /
+//!    model / progress split.
 //! 2. **No-cost engine** (the test double of `fare_server::testing`): the same comparison
 //!    with an engine that does nothing, which isolates gRPC's cost with less noise.
 //!
@@ -25,13 +28,14 @@ use fare_server::testing::{ScriptedEngine, ScriptedProgressFactory};
 use fare_server::wam::WamEngine;
 
 /// Default chunks per session on the model.
-const DEFAULT_CHUNKS: u64 = 7;
+const DEFAULT_CHUNKS: u64 = 12;
 /// Default iterations on the no-cost engine.
 const DEFAULT_ITERATIONS: usize = 60;
 /// No-cost iterations run first and not measured.
 const WARMUP: usize = 5;
-/// Client progress per chunk input: progress, then a stall that triggers at chunk 4.
-const PROGRESS: [f32; 8] = [0.0, 0.3, 0.3, 0.0, 0.0, 0.2, 0.2, 0.2];
+/// Client progress per chunk input: progress, then a stall that triggers at chunk 4, then
+/// progress again and another stall (chunk 10).
+const PROGRESS: [f32; 12] = [0.0, 0.3, 0.3, 0.0, 0.0, 0.2, 0.2, 0.2, 0.2, 0.0, 0.0, 0.2];
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
@@ -125,10 +129,11 @@ async fn model(a: &Args) -> Result<()> {
         ))
     );
     println!(
-        "chunk  keyframes   grpc_ms  direct_ms  diff_ms | server: encode  model  progress  total | triggered choice"
+        "chunk  keyframes   grpc_ms  direct_ms  rtt-server_ms | server: encode  model  progress  total | triggered choice"
     );
     let mut next = (1u32, 0u32);
-    let (mut nominal, mut diffs, mut totals) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut nominal, mut direct_diffs, mut overheads) = (Vec::new(), Vec::new(), Vec::new());
+    let mut breakdown: [Vec<[f64; 4]>; 2] = [Vec::new(), Vec::new()];
     for k in 0..a.chunks {
         let p = (k > 0).then(|| PROGRESS[(k as usize).min(PROGRESS.len() - 1)]);
         let obs = fare_tests::observation_for(&info, k, next, 100, p);
@@ -153,10 +158,12 @@ async fn model(a: &Args) -> Result<()> {
         }
         let tm = g.timing.unwrap_or_default();
         let dec = g.decision.clone().unwrap_or_default();
+        // What gRPC adds to this very request: the client's round trip minus the server's
+        // own time from the request's arrival (protobuf, HTTP/2, loopback both ways).
+        let overhead = grpc - tm.total_ms;
         println!(
-            "{k:>5} {:>10} {grpc:>9.1} {direct:>10.1} {:>8.1} |        {:>6.1} {:>6.1} {:>9.1} {:>6.1} | {:<9} {}",
+            "{k:>5} {:>10} {grpc:>9.1} {direct:>10.1} {overhead:>14.1} |        {:>6.1} {:>6.1} {:>9.1} {:>6.1} | {:<9} {}",
             next.0,
-            grpc - direct,
             tm.encode_ms,
             tm.model_ms,
             tm.progress_ms,
@@ -164,19 +171,40 @@ async fn model(a: &Args) -> Result<()> {
             dec.triggered,
             v1::Hypothesis::try_from(dec.choice).map_or("?", |h| h.as_str_name())
         );
-        if k > 0 && !dec.triggered {
-            nominal.push(direct);
-            diffs.push(grpc - direct);
-            totals.push(tm.total_ms);
+        if k > 0 {
+            let row = [tm.encode_ms, tm.model_ms, tm.progress_ms, tm.total_ms];
+            breakdown[usize::from(dec.triggered)].push(row);
+            if !dec.triggered && next.0 == info.keyframes_per_chunk {
+                nominal.push(tm.total_ms);
+                direct_diffs.push(grpc - direct);
+                overheads.push(overhead);
+            }
         }
         next = (g.next_keyframes, g.next_action_steps);
     }
-    let (step, diff) = (median(nominal), median(diffs));
+    for (label, rows) in [("nominal", &breakdown[0]), ("recovery", &breakdown[1])] {
+        if rows.is_empty() {
+            continue;
+        }
+        let col = |i: usize| median(rows.iter().map(|r| r[i]).collect());
+        println!(
+            "{label} steps ({}): median encode {:.1} ms, model {:.1} ms, progress {:.1} ms, total {:.1} ms",
+            rows.len(),
+            col(0),
+            col(1),
+            col(2),
+            col(3)
+        );
+    }
+    let (step, overhead) = (median(nominal), median(overheads));
     println!(
-        "nominal chunk-boundary steps: median direct step {step:.1} ms, median server total \
-         {:.1} ms; gRPC adds a median {diff:.1} ms = {:.2}% of the step",
-        median(totals),
-        100.0 * diff / step
+        "nominal steps after a full chunk ({} RGB8 keyframes): median server total {step:.1} ms; \
+         gRPC adds a median {overhead:.1} ms per step (round trip minus server time) = {:.2}% \
+         of the step; gRPC minus direct call (noisier, separate runs of the step): median \
+         {:.1} ms",
+        info.keyframes_per_chunk,
+        100.0 * overhead / step,
+        median(direct_diffs)
     );
     server.shutdown().await?;
     Ok(())
