@@ -353,8 +353,9 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
         .0;
     assert_eq!(d.choice, d.hypotheses[best].hypothesis);
     assert_eq!(d.interventions, 1);
-    // The session's cache matches the choice.
+    // The session's cache matches the choice, and the controller's own count agrees.
     assert_eq!(r.cache_chunks, expected_cache(d.choice, 4, d.anchor));
+    assert_eq!(d.after.unwrap().cache_chunks, r.cache_chunks);
     let pinned = d.choice != v1::Hypothesis::Continue as i32;
     assert_eq!(r.pinned_steps, if pinned { PINNED_STEPS } else { 0 });
     let s = c
@@ -448,6 +449,7 @@ async fn ablations_are_per_session_overrides() {
     );
     assert!(d.hypotheses.is_empty());
     assert_eq!(out[4].cache_chunks, d.anchor.unwrap() + 2);
+    assert_eq!(d.after.unwrap().cache_chunks, out[4].cache_chunks);
     // {Continue, Reset} without verification: Reset, the cache restarts with one chunk.
     let mut req = create("lift", 9);
     req.fare = Some(v1::FareSettings {

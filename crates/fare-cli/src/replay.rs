@@ -22,11 +22,11 @@ use fare_server::trace::read_trace;
 pub struct ReplayArgs {
     /// A session's trace file (`<trace-dir>/<session>/trace.jsonl`).
     pub trace: PathBuf,
-    /// A fare config: its [fare] keys override the recorded session's settings, and its
-    /// [cameras] / [actions] give the layout (they must be the recorded run's).
+    /// A fare config: its `[fare]` keys override the recorded session's settings, and its
+    /// `[cameras]` / `[actions]` give the layout (they must be the recorded run's).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// One [fare] key as TOML, e.g. `--set trigger=false` or `--set 'hypotheses=["continue","reset"]'`.
+    /// One `[fare]` key as TOML, e.g. `--set trigger=false` or `--set 'hypotheses=["continue","reset"]'`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// A row of the paper's ablation tables (full, no_trigger, no_prefix, no_verification,
@@ -111,7 +111,7 @@ fn ablation(name: &str) -> Result<Ablation> {
     })
 }
 
-/// The recorded settings with the config file's [fare] and the `--set` keys over them.
+/// The recorded settings with the config file's `[fare]` and the `--set` keys over them.
 fn settings(recorded: &serde_json::Value, args: &ReplayArgs) -> Result<(FareSettings, Config)> {
     let cfg =
         Config::layered(args.config.as_deref(), &ServeArgs::default()).context("configuration")?;

@@ -107,7 +107,7 @@ pub fn check_parity(dir: &Path, out: &mut dyn Write) -> Result<bool> {
 /// `fare progress-probe` arguments.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ProbeArgs {
-    /// A fare config whose [progress.openai] section gives the endpoint settings.
+    /// A fare config whose `[progress.openai]` section gives the endpoint settings.
     #[arg(long, env = "FARE_CONFIG")]
     pub config: Option<PathBuf>,
     /// Base URL of the OpenAI-compatible endpoint (overrides the config).

@@ -17,7 +17,9 @@
 //! 6. [`Engine::commit`] installs the branch plus the chosen candidate; the controller clone
 //!    replaces the session's controller. Any failure before this point leaves the session
 //!    exactly as it was;
-//! 7. respond with the actions and [`Controller::record`].
+//! 7. respond with the actions and [`Controller::record`], and with what the next
+//!    observation must carry ([`Engine::next_observation`]: after a pinned chunk, one latent
+//!    frame fewer of keyframes and executed steps; see `wam.rs`).
 //!
 //! # Determinism
 //! Noise must be a function of the session seed and a [`NoiseKey`] (chunk index, hypothesis),

@@ -353,6 +353,21 @@ mod tests {
         );
     }
 
+    #[test]
+    fn the_robotwin_config_builds_openai_for_both_roles_without_connecting() {
+        let text = include_str!("../../../config/lingbot-va-robotwin.toml");
+        let cfg = Config::from_layers(Some(("robotwin", text)), &ServeArgs::default()).unwrap();
+        let f = ModelProgressFactory::from_config(&cfg).unwrap();
+        assert_eq!(f.backends(), ("openai".into(), "openai".into()));
+        match progress_config(&cfg.progress).unwrap().imagined {
+            BackendConfig::Openai(o) => {
+                assert_eq!(o.model, "Robo-Dopamine-GRM-2.0-8B-Preview");
+                assert_eq!((o.timeout_ms, o.max_tokens), (15000, 16));
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[tokio::test]
     async fn client_executed_and_goal_imagined_estimates() {
         let f = ModelProgressFactory::from_config(&Config::embedded().unwrap()).unwrap();

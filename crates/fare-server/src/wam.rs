@@ -1278,6 +1278,24 @@ mod tests {
     }
 
     #[test]
+    fn a_missing_checkpoint_fails_at_construction_naming_the_key() {
+        let text = include_str!("../../../config/lingbot-va-robotwin.toml");
+        let mut cfg = Config::from_layers(Some(("robotwin", text)), &ServeArgs::default()).unwrap();
+        cfg.model.dir = "/nonexistent/lingbot-va".into();
+        let e = WamEngine::new(&cfg, None).unwrap_err().to_string();
+        assert!(e.starts_with("config key model.dir:"), "{e}");
+        assert!(e.contains("/nonexistent/lingbot-va"), "{e}");
+        // A run config the preset cannot take is named too.
+        let mut cfg = tiny_config();
+        cfg.model.run.attn_window = 1;
+        let e = WamEngine::new(&cfg, None).unwrap_err().to_string();
+        assert!(
+            e.starts_with("config key model.run:") && e.contains("attn_window"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn small_preset_engine_describes_the_model_before_loading() {
         let cfg = Config::embedded().unwrap();
         let e = WamEngine::new(&cfg, None).unwrap();
