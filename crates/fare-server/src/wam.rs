@@ -243,6 +243,17 @@ impl WamSettings {
             WeightsSource::Preset { name, .. } => Ok(wam_preset(name)?.config()),
             WeightsSource::Dir { dir, .. } => {
                 let path = transformer_dir(dir).join("config.json");
+                if !path.is_file() {
+                    return Err(invalid(
+                        "model.dir",
+                        format!(
+                            "{} has no transformer/config.json: expected a checkpoint in the \
+                             reference layout (transformer/, vae/, text_encoder/, tokenizer/), \
+                             e.g. one written by `fare init-tiny`",
+                            dir.display()
+                        ),
+                    ));
+                }
                 WanConfig::from_file(&path).map_err(|e| invalid("model.dir", e.to_string()))
             }
         }
