@@ -1,8 +1,8 @@
 //! Benchmarks of fare-wam on this machine (numbers for the closing note, not a test):
 //!
 //! ```text
-//! cargo run --release -p fare-wam --example bench -- [--chunks N] [--preset small|tiny]
-//! cargo run --release -p fare-wam --example bench -- --write-checkpoint DIR   # for torch_baseline.py
+//! cargo run --release -p fare-wam --example chunk_bench -- [--chunks N] [--preset small|tiny]
+//! cargo run --release -p fare-wam --example chunk_bench -- --write-checkpoint DIR   # for torch_baseline.py
 //! ```
 //! Prints, for the preset: per-chunk latency (generation and cache construction), the
 //! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
