@@ -61,6 +61,15 @@ pub enum KernelError {
     },
     /// Attention over zero keys: the softmax of an empty set is undefined.
     NoKeys,
+    /// A pre-packed operand was packed for other dimensions than the call uses.
+    Mismatch {
+        /// The argument and its dimension, e.g. `"jobs[0].segments[2].heads"`.
+        name: String,
+        /// The call's value.
+        expected: usize,
+        /// The packed operand's value.
+        actual: usize,
+    },
     /// A shape product overflows `usize`.
     Overflow {
         /// The argument whose size overflowed.
@@ -104,6 +113,11 @@ impl fmt::Display for KernelError {
                 write!(f, "`{name}` must be {requirement}")
             }
             KernelError::NoKeys => write!(f, "attention over zero keys (all `blocks` are empty)"),
+            KernelError::Mismatch {
+                name,
+                expected,
+                actual,
+            } => write!(f, "`{name}` is {actual}, the call needs {expected}"),
             KernelError::Overflow { name } => write!(f, "the size of `{name}` overflows usize"),
         }
     }

@@ -37,11 +37,14 @@
 //!   the small preset's shapes; `bench/torch_bench.py` gives PyTorch's numbers for the same.
 
 pub mod activation;
+mod aligned;
 pub mod attention;
 mod error;
 pub mod isa;
 pub mod matmul;
 pub mod norm;
+pub mod packed_attention;
+pub mod packed_linear;
 mod par;
 pub mod residual;
 pub mod rope;
@@ -55,5 +58,7 @@ pub use error::KernelError;
 pub use isa::Isa;
 pub use matmul::{linear, matmul};
 pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
+pub use packed_attention::{attention_packed, KvSegment, PackedAttentionJob, PackedKv};
+pub use packed_linear::PackedLinear;
 pub use residual::gated_residual_add;
 pub use rope::rope_interleaved_inplace;

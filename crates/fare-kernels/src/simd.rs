@@ -50,6 +50,13 @@ pub(crate) trait F32x: Copy {
     /// `dst[x * LANES + r] = rows[r][offset + x]`.
     unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32);
 
+    /// Hints that the cache line holding `p` will be read soon: fetched into L2 (x86
+    /// `prefetcht1`). Never faults, whatever `p` is; a no-op on the scalar path.
+    #[inline(always)]
+    unsafe fn prefetch_l2(p: *const f32) {
+        let _ = p;
+    }
+
     /// Sum of the lanes in lane order, in f64.
     #[inline(always)]
     unsafe fn hsum_f64(self) -> f64 {

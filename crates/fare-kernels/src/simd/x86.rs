@@ -92,6 +92,11 @@ impl F32x for F32x16 {
         F32x16(unsafe { _mm512_scalef_ps(self.0, n.0) })
     }
     #[inline(always)]
+    unsafe fn prefetch_l2(p: *const f32) {
+        // SAFETY: a prefetch never faults and has no architectural effect (SSE, part of x86-64).
+        unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>()) }
+    }
+    #[inline(always)]
     unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32) {
         // SAFETY: 16 rows of 16 readable elements (from offset) and 256 writable elements at dst (trait
         // contract); the rest is register shuffling. Stage 1 interleaves row pairs, stage 2
@@ -244,6 +249,11 @@ impl F32x for F32x8 {
     unsafe fn max(self, o: Self) -> Self {
         // SAFETY: see `add`. vmaxps returns the second operand when either is NaN.
         F32x8(unsafe { _mm256_max_ps(self.0, o.0) })
+    }
+    #[inline(always)]
+    unsafe fn prefetch_l2(p: *const f32) {
+        // SAFETY: a prefetch never faults and has no architectural effect (SSE, part of x86-64).
+        unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>()) }
     }
     #[inline(always)]
     unsafe fn transpose_block(rows: &[*const f32], offset: usize, dst: *mut f32) {

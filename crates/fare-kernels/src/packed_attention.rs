@@ -1,0 +1,1399 @@
+//! Exact softmax attention over pre-packed, immutable key/value segments ([`PackedKv`]), mixed
+//! with plain row-major blocks ([`KvBlock`], e.g. the current pass's own tokens), through
+//! [`attention_packed`]. Same semantics as [`attention_batched`](crate::attention_batched):
+//! per batch row, head `h` and query `i`,
+//! `out[i, h] = sum_j softmax_j(scale * q[i, h] . k[j, h]) v[j, h]` over the concatenation of
+//! the segments in order (no mask); head `h` occupies columns `h*head_dim..(h+1)*head_dim` of
+//! every q, k, v and out row.
+//!
+//! # Layout of a packed segment
+//! Per head, keys are grouped by [`KEY_GROUP`] (8): group `g` stores `k[8g..8g+8, c]` for
+//! `c = 0..head_dim` as `head_dim` runs of 8 floats (`[group][c][8]`, zero-padded past the
+//! last key). Values are stored per head as `[c / 8][key][c % 8]` (zero-padded past the last
+//! column). Both are read by broadcasts only: the layout does not depend on the vector width.
+//!
+//! # Kernel
+//! Vectors run along **queries**: a task (batch row, head, block of 48 queries on AVX-512)
+//! packs its queries transposed and pre-scaled (`Q^T[c][query]`), then walks the keys in tiles
+//! of at most [`KEY_TILE`] keys, never spanning two segments:
+//! 1. `S^T = K Q^T` by micro-tiles of 8 keys x 3 query vectors (24 accumulators; per `c`,
+//!    3 vector loads of `Q^T` and 8 broadcasts of `k`),
+//! 2. online softmax down the columns of `S^T` (per query lane: running max, `P = exp(S - m)`,
+//!    running sum in f64), all vertical vector operations,
+//! 3. `O^T = alpha O^T + V^T P^T` by micro-tiles of 8 value columns x 3 query vectors (per
+//!    key, 3 vector loads of `P^T` and 8 broadcasts of `v`), the rescaling folded into the
+//!    accumulator load,
+//!
+//! and finally writes `O^T / l` back transposed. Plain blocks are packed per call (into
+//! reused per-thread buffers): about `2 * len * heads * head_dim` copies, small next to the
+//! `4 * q_len * len * heads * head_dim` FLOPs they take part in.
+//!
+//! # Determinism and accuracy
+//! Each query lane's arithmetic never depends on its neighbours, on the query block it sits
+//! in, on the number of queries or on the thread count: results are bitwise identical for any
+//! rayon pool, for a query alone or in a batch, and for the same keys given packed or plain.
+//! Key tiles depend only on each segment's start and length. Accuracy: f32 products and sums
+//! (the scale is applied to `q` once, exp ~2 ulp, running sums in f64); tested against an f64
+//! reference at `|err| <= 1e-5 * max|v|`.
+//!
+//! Non-finite input: a NaN in a query row makes that output row NaN; a NaN in any key or value
+//! row makes every output row NaN; infinities give NaN or inf (unspecified). Never a panic.
+
+use crate::aligned::AlignedBuf;
+use crate::attention::KvBlock;
+use crate::error::{mul, positive, strided, KernelError};
+use crate::par::SharedMut;
+use crate::simd::{exp, simd_entry, F32x};
+use crate::Isa;
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+/// Keys per packed key group and value columns per packed value group: the height of both
+/// micro-tiles (8 broadcasts per step next to 3 vector loads keeps the load ports below the
+/// FMA ports).
+pub const KEY_GROUP: usize = 8;
+/// Most keys per online-softmax tile: the `S^T` tile of a 48-query block (`128 x 48` floats,
+/// 24 KiB) stays in L1 while the 16 value micro-tiles of `P V` read it (measured best of
+/// 64/128/256 on the dev VM).
+pub const KEY_TILE: usize = 128;
+/// Calls with fewer floating-point operations (`4 * q_len * keys * heads * head_dim` summed
+/// over the jobs) run on the calling thread: about 200 us of work.
+pub const PARALLEL_MIN_FLOPS: usize = 1 << 25;
+/// Queries per task (rounded down to whole register blocks): a task walks the keys once and
+/// runs all its query blocks over each key tile while the tile's keys and values (128 KiB at
+/// `head_dim` 128) sit in L2, so long caches are streamed from memory once per head, not
+/// once per 48 queries. 240 = the video tokens of one batch row (5 blocks on AVX-512).
+pub const SUPER_QUERIES: usize = 240;
+/// Largest query block of any instruction set (lanes x query vectors), for stack arrays.
+const MAX_QUERY_BLOCK: usize = 64;
+/// Room for the per-query state of a task on every instruction set.
+const MAX_SUPER: usize = 256;
+
+const _: () = assert!(KEY_TILE.is_multiple_of(KEY_GROUP) && SUPER_QUERIES <= MAX_SUPER);
+
+/// Query vectors per block for an instruction set with `lanes` lanes: 3 zmm (24 accumulators
+/// of 32 registers), 1 ymm (8 of 16), 4 scalars.
+fn query_vectors(lanes: usize) -> usize {
+    match lanes {
+        16 => 3,
+        8 => 1,
+        _ => 4,
+    }
+}
+
+/// Queries per task on `isa`: whole register blocks, about [`SUPER_QUERIES`].
+fn super_block(isa: Isa) -> usize {
+    let lanes = match isa {
+        Isa::Avx512 => 16,
+        Isa::Avx2 => 8,
+        Isa::Scalar => 1,
+    };
+    let block = lanes * query_vectors(lanes);
+    block * (SUPER_QUERIES / block).max(1)
+}
+
+/// One immutable KV-cache segment packed for [`attention_packed`] (see the module docs for
+/// the layout): build it once when the segment is written, per layer and batch row, and pass
+/// it to every later call. Immutable and `Sync`.
+#[derive(Clone, Debug, Default)]
+pub struct PackedKv {
+    len: usize,
+    heads: usize,
+    head_dim: usize,
+    /// Key groups per head: `ceil(len / KEY_GROUP)`.
+    groups: usize,
+    /// Value column groups per head: `ceil(head_dim / KEY_GROUP)`.
+    dgroups: usize,
+    k: AlignedBuf,
+    v: AlignedBuf,
+}
+
+impl PackedKv {
+    /// Packs `len` key and value rows (`row_stride` apart, the same stride for both, each
+    /// using `heads * head_dim` values; the layout of [`KvBlock`]).
+    pub fn new(
+        k: &[f32],
+        v: &[f32],
+        len: usize,
+        row_stride: usize,
+        heads: usize,
+        head_dim: usize,
+    ) -> Result<Self, KernelError> {
+        let mut p = PackedKv::default();
+        p.repack(k, v, len, row_stride, heads, head_dim)?;
+        Ok(p)
+    }
+
+    /// Packs a [`KvBlock`] (see [`PackedKv::new`]).
+    pub fn from_block(
+        block: &KvBlock<'_>,
+        heads: usize,
+        head_dim: usize,
+    ) -> Result<Self, KernelError> {
+        Self::new(
+            block.k,
+            block.v,
+            block.len,
+            block.row_stride,
+            heads,
+            head_dim,
+        )
+    }
+
+    /// Packs new rows into `self`, reusing its buffers (see [`PackedKv::new`]). On error
+    /// `self` is unchanged.
+    pub fn repack(
+        &mut self,
+        k: &[f32],
+        v: &[f32],
+        len: usize,
+        row_stride: usize,
+        heads: usize,
+        head_dim: usize,
+    ) -> Result<(), KernelError> {
+        positive("heads", heads)?;
+        positive("head_dim", head_dim)?;
+        let used = mul(heads, head_dim, "heads")?;
+        for (name, buf) in [("k", k), ("v", v)] {
+            strided(
+                || name.into(),
+                || "row_stride".into(),
+                buf.len(),
+                len,
+                row_stride,
+                used,
+            )?;
+        }
+        let groups = len.div_ceil(KEY_GROUP);
+        let dgroups = head_dim.div_ceil(KEY_GROUP);
+        let k_len = mul(mul(heads * groups, head_dim, "k")?, KEY_GROUP, "k")?;
+        let v_len = mul(mul(heads * dgroups, len, "v")?, KEY_GROUP, "v")?;
+        let dpad = dgroups * KEY_GROUP;
+        // Every element is written below (data or padding zeros), so no clearing first.
+        self.k.ensure(k_len);
+        self.v.ensure(v_len);
+        let (kd, vd) = (self.k.as_mut_slice(), self.v.as_mut_slice());
+        let (g, d) = (KEY_GROUP, head_dim);
+        for h in 0..heads {
+            // Keys: group gi is the transpose of its (up to) 8 rows, zero rows past `len`.
+            for (gi, dst) in kd[h * groups * d * g..(h + 1) * groups * d * g]
+                .chunks_exact_mut(d * g)
+                .enumerate()
+            {
+                let n = g.min(len - gi * g);
+                let mut rows = [k.as_ptr(); KEY_GROUP];
+                for (i, r) in rows.iter_mut().enumerate().take(n) {
+                    // SAFETY: row gi*g+i < len, head columns: inside the validated `k`.
+                    *r = unsafe { k.as_ptr().add((gi * g + i) * row_stride + h * d) };
+                }
+                for (c, chunk) in dst.chunks_exact_mut(g).enumerate() {
+                    if n == g {
+                        for (x, r) in chunk.iter_mut().zip(&rows) {
+                            // SAFETY: c < d elements of a validated row (see above).
+                            *x = unsafe { *r.add(c) };
+                        }
+                    } else {
+                        for (i, x) in chunk.iter_mut().enumerate() {
+                            // SAFETY: as above.
+                            *x = if i < n {
+                                unsafe { *rows[i].add(c) }
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+            }
+            // Values: key block kb holds `rows` keys as [column group][key in block][8],
+            // written in that (sequential) order.
+            let head_v = &mut vd[h * len * dpad..(h + 1) * len * dpad];
+            for (kb, block) in head_v.chunks_mut(KEY_TILE * dpad).enumerate() {
+                let rows = block.len() / dpad;
+                for (cg, dst) in block.chunks_exact_mut(rows * g).enumerate() {
+                    let c0 = cg * g;
+                    let w = g.min(d - c0);
+                    for (tb, out) in dst.chunks_exact_mut(g).enumerate() {
+                        let at = (kb * KEY_TILE + tb) * row_stride + h * d + c0;
+                        if w == g {
+                            out.copy_from_slice(&v[at..at + g]);
+                        } else {
+                            out[..w].copy_from_slice(&v[at..at + w]);
+                            out[w..].fill(0.0);
+                        }
+                    }
+                }
+            }
+        }
+        self.len = len;
+        self.heads = heads;
+        self.head_dim = head_dim;
+        self.groups = groups;
+        self.dgroups = dgroups;
+        Ok(())
+    }
+
+    /// Key/value rows held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the segment holds no rows.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Heads per row.
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+
+    /// Values per head.
+    pub fn head_dim(&self) -> usize {
+        self.head_dim
+    }
+
+    /// Heap bytes held.
+    pub fn bytes(&self) -> usize {
+        self.k.capacity_bytes() + self.v.capacity_bytes()
+    }
+
+    /// Start of key group `g` of head `h` (`head_dim * KEY_GROUP` floats).
+    fn k_group(&self, h: usize, g: usize) -> *const f32 {
+        debug_assert!(h < self.heads && g < self.groups);
+        // SAFETY: (h, g) inside the packed key buffer (asserted above for debug builds; the
+        // callers derive h, g from validated ranges).
+        unsafe {
+            self.k
+                .as_slice()
+                .as_ptr()
+                .add((h * self.groups + g) * self.head_dim * KEY_GROUP)
+        }
+    }
+
+    /// Values of column group `cg` of head `h` from key `t` on (`KEY_GROUP` floats per key,
+    /// contiguous up to the end of `t`'s block of [`KEY_TILE`] keys).
+    fn v_at(&self, h: usize, cg: usize, t: usize) -> *const f32 {
+        debug_assert!(h < self.heads && cg < self.dgroups && t < self.len);
+        let (kb, tb) = (t / KEY_TILE, t % KEY_TILE);
+        let rows = KEY_TILE.min(self.len - kb * KEY_TILE);
+        let dpad = self.dgroups * KEY_GROUP;
+        let off = h * self.len * dpad + kb * KEY_TILE * dpad + (cg * rows + tb) * KEY_GROUP;
+        // SAFETY: as in `k_group`.
+        unsafe { self.v.as_slice().as_ptr().add(off) }
+    }
+}
+
+/// One segment of keys/values for [`attention_packed`].
+#[derive(Clone, Copy, Debug)]
+pub enum KvSegment<'a> {
+    /// Rows `start..start + len` of a packed segment (a partly evicted segment keeps its
+    /// packing and shows only its tail).
+    Packed {
+        /// The packed rows.
+        kv: &'a PackedKv,
+        /// First visible row.
+        start: usize,
+        /// Visible rows.
+        len: usize,
+    },
+    /// Plain rows, packed by the call (the current pass's own keys, text keys).
+    Plain(KvBlock<'a>),
+}
+
+impl<'a> From<&'a PackedKv> for KvSegment<'a> {
+    /// All rows of a packed segment.
+    fn from(kv: &'a PackedKv) -> Self {
+        KvSegment::Packed {
+            kv,
+            start: 0,
+            len: kv.len(),
+        }
+    }
+}
+
+impl<'a> From<KvBlock<'a>> for KvSegment<'a> {
+    fn from(b: KvBlock<'a>) -> Self {
+        KvSegment::Plain(b)
+    }
+}
+
+/// The queries and output of one batch row, for [`attention_packed`].
+#[derive(Debug)]
+pub struct PackedAttentionJob<'a> {
+    /// Queries, `q_len` rows `q_row_stride` apart.
+    pub q: &'a [f32],
+    /// Number of query rows.
+    pub q_len: usize,
+    /// Elements between consecutive query rows.
+    pub q_row_stride: usize,
+    /// The key/value segments, attended in order.
+    pub segments: &'a [KvSegment<'a>],
+    /// Output, `q_len` rows `out_row_stride` apart; only the head columns are written.
+    pub out: &'a mut [f32],
+    /// Elements between consecutive output rows.
+    pub out_row_stride: usize,
+}
+
+/// `out = softmax(scale * q k^T) v` per head and batch row over each job's segments (see the
+/// module docs). Validates everything first: on error nothing has been written.
+pub fn attention_packed(
+    jobs: &mut [PackedAttentionJob<'_>],
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+) -> Result<(), KernelError> {
+    attention_packed_with(Isa::active(), jobs, heads, head_dim, scale)
+}
+
+/// Visible rows of one packed segment.
+#[derive(Clone, Copy)]
+struct Seg<'a> {
+    kv: &'a PackedKv,
+    start: usize,
+    len: usize,
+}
+
+/// Keys `t0..t1` (packed-row coordinates) of segment `seg`: one online-softmax step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct KeyTile {
+    seg: usize,
+    t0: usize,
+    t1: usize,
+}
+
+/// Splits each segment into tiles that end at multiples of [`KEY_TILE`] packed rows (the
+/// packed value blocks), so every tile's keys and values are contiguous; depends only on the
+/// segments' starts and lengths.
+fn key_tiles(segs: &[Seg<'_>]) -> Vec<KeyTile> {
+    let mut tiles = Vec::new();
+    for (si, s) in segs.iter().enumerate() {
+        let end = s.start + s.len;
+        let mut t0 = s.start;
+        while t0 < end {
+            let t1 = end.min((t0 / KEY_TILE + 1) * KEY_TILE);
+            tiles.push(KeyTile { seg: si, t0, t1 });
+            t0 = t1;
+        }
+    }
+    tiles
+}
+
+/// Validates one job; returns its key count.
+fn check_job(
+    job: &PackedAttentionJob<'_>,
+    ji: usize,
+    heads: usize,
+    head_dim: usize,
+    used: usize,
+) -> Result<usize, KernelError> {
+    strided(
+        || format!("jobs[{ji}].q"),
+        || format!("jobs[{ji}].q_row_stride"),
+        job.q.len(),
+        job.q_len,
+        job.q_row_stride,
+        used,
+    )?;
+    strided(
+        || format!("jobs[{ji}].out"),
+        || format!("jobs[{ji}].out_row_stride"),
+        job.out.len(),
+        job.q_len,
+        job.out_row_stride,
+        used,
+    )?;
+    let mut total = 0usize;
+    for (si, s) in job.segments.iter().enumerate() {
+        let len = match *s {
+            KvSegment::Packed { kv, start, len } => {
+                for (what, want, got) in [
+                    ("heads", heads, kv.heads),
+                    ("head_dim", head_dim, kv.head_dim),
+                ] {
+                    // An empty packed segment carries no dimensions worth checking.
+                    if want != got && !kv.is_empty() {
+                        return Err(KernelError::Mismatch {
+                            name: format!("jobs[{ji}].segments[{si}].{what}"),
+                            expected: want,
+                            actual: got,
+                        });
+                    }
+                }
+                let needed = start
+                    .checked_add(len)
+                    .ok_or(KernelError::Overflow { name: "segments" })?;
+                if needed > kv.len {
+                    return Err(KernelError::TooShort {
+                        name: format!("jobs[{ji}].segments[{si}]"),
+                        needed,
+                        actual: kv.len,
+                    });
+                }
+                len
+            }
+            KvSegment::Plain(b) => {
+                for (what, buf) in [("k", b.k), ("v", b.v)] {
+                    strided(
+                        || format!("jobs[{ji}].segments[{si}].{what}"),
+                        || format!("jobs[{ji}].segments[{si}].row_stride"),
+                        buf.len(),
+                        b.len,
+                        b.row_stride,
+                        used,
+                    )?;
+                }
+                b.len
+            }
+        };
+        total = total
+            .checked_add(len)
+            .ok_or(KernelError::Overflow { name: "segments" })?;
+    }
+    if total == 0 && job.q_len > 0 {
+        return Err(KernelError::NoKeys);
+    }
+    Ok(total)
+}
+
+thread_local! {
+    /// Per-thread packings of plain blocks, reused across calls.
+    static PLAIN: RefCell<Vec<PackedKv>> = const { RefCell::new(Vec::new()) };
+    /// Per-thread task scratch: `Q^T`, the `S^T`/`P^T` tile and the `O^T` accumulator.
+    static SCRATCH: RefCell<AlignedBuf> = RefCell::new(AlignedBuf::default());
+}
+
+/// Everything a task needs from its job.
+struct JobCtx<'a> {
+    q: *const f32,
+    q_rs: usize,
+    out: SharedMut,
+    out_rs: usize,
+    segs: Vec<Seg<'a>>,
+    tiles: Vec<KeyTile>,
+}
+
+// SAFETY: `q` points into a slice borrowed for the whole call and is only read; `out` is only
+// written through disjoint (query rows x head columns) rectangles, one per task.
+unsafe impl Sync for JobCtx<'_> {}
+
+pub(crate) fn attention_packed_with(
+    isa: Isa,
+    jobs: &mut [PackedAttentionJob<'_>],
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+) -> Result<(), KernelError> {
+    positive("heads", heads)?;
+    positive("head_dim", head_dim)?;
+    if !scale.is_finite() {
+        return Err(KernelError::Param {
+            name: "scale",
+            requirement: "finite",
+        });
+    }
+    let used = mul(heads, head_dim, "heads")?;
+    let mut flops = 0u128;
+    for (ji, job) in jobs.iter().enumerate() {
+        let keys = check_job(job, ji, heads, head_dim, used)?;
+        flops += 4 * job.q_len as u128 * keys as u128 * used as u128;
+    }
+    // Pack the plain blocks into this thread's reusable buffers.
+    let mut pool = PLAIN.with(|c| c.take());
+    let mut n_plain = 0;
+    for job in jobs.iter() {
+        for s in job.segments {
+            if let KvSegment::Plain(b) = s {
+                if pool.len() <= n_plain {
+                    pool.push(PackedKv::default());
+                }
+                if let Err(e) = pool[n_plain].repack(b.k, b.v, b.len, b.row_stride, heads, head_dim)
+                {
+                    PLAIN.with(|c| c.replace(pool));
+                    return Err(e);
+                }
+                n_plain += 1;
+            }
+        }
+    }
+    let isa = crate::simd::usable(isa);
+    {
+        let mut plain = pool.iter();
+        let ctxs: Vec<JobCtx<'_>> = jobs
+            .iter_mut()
+            .map(|j| {
+                let segs: Vec<Seg<'_>> = j
+                    .segments
+                    .iter()
+                    .map(|s| match *s {
+                        KvSegment::Packed { kv, start, len } => Seg { kv, start, len },
+                        KvSegment::Plain(b) => Seg {
+                            // One packing per plain segment was made above, in this order.
+                            kv: plain.next().unwrap_or(&EMPTY),
+                            start: 0,
+                            len: b.len,
+                        },
+                    })
+                    .collect();
+                let tiles = key_tiles(&segs);
+                JobCtx {
+                    q: j.q.as_ptr(),
+                    q_rs: j.q_row_stride,
+                    out: SharedMut(j.out.as_mut_ptr()),
+                    out_rs: j.out_row_stride,
+                    segs,
+                    tiles,
+                }
+            })
+            .collect();
+        let qb = super_block(isa);
+        let mut tasks = Vec::new();
+        for (ji, j) in jobs.iter().enumerate() {
+            for h in 0..heads {
+                let mut q0 = 0;
+                while q0 < j.q_len {
+                    let mq = qb.min(j.q_len - q0);
+                    tasks.push((ji, h, q0, mq));
+                    q0 += mq;
+                }
+            }
+        }
+        let run = |&(ji, h, q0, mq): &(usize, usize, usize, usize)| {
+            // SAFETY: every job was validated for (heads, head_dim); the task reads rows
+            // q0..q0+mq <= q_len of its job's queries and writes only those rows' columns of
+            // head h, disjoint from every other task; its tiles lie inside its segments.
+            unsafe { task_entry(isa, &ctxs[ji], h, q0, mq, head_dim, scale) }
+        };
+        if tasks.len() <= 1 || flops < PARALLEL_MIN_FLOPS as u128 {
+            tasks.iter().for_each(run);
+        } else {
+            tasks.par_iter().for_each(run);
+        }
+    }
+    PLAIN.with(|c| c.replace(pool));
+    Ok(())
+}
+
+/// Stands in for a missing plain packing (never used: there is one per plain segment).
+static EMPTY: PackedKv = PackedKv {
+    len: 0,
+    heads: 0,
+    head_dim: 0,
+    groups: 0,
+    dgroups: 0,
+    k: AlignedBuf::EMPTY,
+    v: AlignedBuf::EMPTY,
+};
+
+simd_entry!(unsafe fn task_entry(job: &JobCtx<'_>, h: usize, q0: usize, mq: usize, d: usize,
+    scale: f32) => task_v);
+
+/// Picks the query-block width of the instruction set.
+///
+/// # Safety
+/// As [`task_g`].
+#[inline(always)]
+unsafe fn task_v<V: F32x>(job: &JobCtx<'_>, h: usize, q0: usize, mq: usize, d: usize, scale: f32) {
+    // SAFETY: forwarded.
+    unsafe {
+        match V::LANES {
+            16 => task_g::<V, 3>(job, h, q0, mq, d, scale),
+            8 => task_g::<V, 1>(job, h, q0, mq, d, scale),
+            _ => task_g::<V, 4>(job, h, q0, mq, d, scale),
+        }
+    }
+}
+
+/// One (job, head, query super-block) task; `NQ` query vectors per register block (see the
+/// module docs).
+///
+/// # Safety
+/// The job was validated for `d` and its head count, `h` is a head, `q0 + mq <= q_len`,
+/// `1 <= mq <= super_block`, and no other thread touches this task's output rectangle.
+#[inline(always)]
+unsafe fn task_g<V: F32x, const NQ: usize>(
+    job: &JobCtx<'_>,
+    h: usize,
+    q0: usize,
+    mq: usize,
+    d: usize,
+    scale: f32,
+) {
+    let l = V::LANES;
+    let ld = NQ * l;
+    let nsub = mq.div_ceil(ld);
+    debug_assert!(ld <= MAX_QUERY_BLOCK && nsub * ld <= MAX_SUPER && mq > 0);
+    let g = KEY_GROUP;
+    let dpad = d.div_ceil(g) * g;
+    let (qt_len, st_len, ot_len) = (nsub * d * ld, KEY_TILE * ld, nsub * dpad * ld);
+    // Taken out of the thread-local (closures would not inherit the target features).
+    let mut buf = SCRATCH.with(|c| c.take());
+    // S^T and O^T are written before they are read (the first tile starts O^T from zero).
+    buf.ensure(qt_len + st_len + ot_len);
+    let (qt, rest) = buf.as_mut_slice().split_at_mut(qt_len);
+    let (st, ot) = rest.split_at_mut(st_len);
+    qt.fill(0.0);
+    // Q^T per register block b: rows c of ld lanes, scaled; padding lanes stay 0 (their
+    // scores are 0 and their outputs are dropped).
+    for i in 0..mq {
+        // SAFETY: row q0+i < q_len, head columns inside the validated q slice.
+        let row = unsafe { std::slice::from_raw_parts(job.q.add((q0 + i) * job.q_rs + h * d), d) };
+        let (b, lane) = (i / ld, i % ld);
+        let dst = &mut qt[b * d * ld..(b + 1) * d * ld];
+        for (c, &x) in row.iter().enumerate() {
+            dst[c * ld + lane] = x * scale;
+        }
+    }
+    let mut m = [f32::NEG_INFINITY; MAX_SUPER];
+    let mut alpha = [0.0f32; MAX_SUPER];
+    let mut tsum = [0.0f32; MAX_SUPER];
+    let mut lsum = [0.0f64; MAX_SUPER];
+    let (qt, st, ot) = (qt.as_ptr(), st.as_mut_ptr(), ot.as_mut_ptr());
+    for (ti, tile) in job.tiles.iter().enumerate() {
+        let kv = job.segs[tile.seg].kv;
+        let g0 = tile.t0 / g;
+        let g1 = tile.t1.div_ceil(g);
+        let r0 = tile.t0 - g0 * g;
+        let n = tile.t1 - tile.t0;
+        let first = ti == 0;
+        // The next tile's keys and values, fetched into L2 by the first block's kernels.
+        let (next_k, next_v) = match job.tiles.get(ti + 1) {
+            Some(nt) => {
+                let nkv = job.segs[nt.seg].kv;
+                (nkv.k_group(h, nt.t0 / g), Some((nkv, nt.t0)))
+            }
+            None => (std::ptr::null(), None),
+        };
+        for b in 0..nsub {
+            let mb = (mq - b * ld).min(ld);
+            let nq = mb.div_ceil(l);
+            let pf = b == 0 && next_v.is_some();
+            let lanes = b * ld..b * ld + nq * l;
+            // SAFETY (block): the tile's groups g0..g1 (at most KEY_TILE / g of them) lie inside
+            // the packed segment; S^T rows stay under KEY_TILE rows of ld floats; block b's Q^T
+            // (d rows) and O^T (dpad rows) lie inside their buffers; every vector access covers
+            // nq <= NQ vectors of a row of ld floats; prefetch addresses are never dereferenced.
+            unsafe {
+                let q = qt.add(b * d * ld);
+                for gi in g0..g1 {
+                    let s = st.add((gi - g0) * g * ld);
+                    let k = kv.k_group(h, gi);
+                    let nk = next_k.wrapping_add((gi - g0) * d * g);
+                    macro_rules! s_call {
+                        ($n:literal) => {
+                            if pf {
+                                s_block::<V, $n, true>(k, q, d, ld, s, nk)
+                            } else {
+                                s_block::<V, $n, false>(k, q, d, ld, s, nk)
+                            }
+                        };
+                    }
+                    match nq {
+                        1 => s_call!(1),
+                        2 => s_call!(2),
+                        3 => s_call!(3),
+                        _ => s_call!(4),
+                    }
+                }
+                let p = st.add(r0 * ld);
+                softmax_cols::<V>(
+                    p,
+                    n,
+                    ld,
+                    nq,
+                    &mut m[lanes.clone()],
+                    &mut alpha[lanes.clone()],
+                    &mut tsum[lanes.clone()],
+                );
+                for i in lanes.clone() {
+                    lsum[i] = lsum[i] * f64::from(alpha[i]) + f64::from(tsum[i]);
+                }
+                let o_blk = ot.add(b * dpad * ld);
+                let a = alpha.as_ptr().add(b * ld);
+                for cg in 0..dpad / g {
+                    let v = kv.v_at(h, cg, tile.t0);
+                    let nv = match next_v {
+                        Some((nkv, t)) => nkv.v_at(h, cg, t),
+                        None => std::ptr::null(),
+                    };
+                    let o = o_blk.add(cg * g * ld);
+                    macro_rules! pv_call {
+                        ($n:literal) => {
+                            if pf {
+                                pv_block::<V, $n, true>(v, p, n, ld, o, a, first, nv)
+                            } else {
+                                pv_block::<V, $n, false>(v, p, n, ld, o, a, first, nv)
+                            }
+                        };
+                    }
+                    match nq {
+                        1 => pv_call!(1),
+                        2 => pv_call!(2),
+                        3 => pv_call!(3),
+                        _ => pv_call!(4),
+                    }
+                }
+            }
+        }
+    }
+    for (i, l_i) in lsum.iter().enumerate().take(mq) {
+        let inv = (1.0 / l_i) as f32;
+        let (b, lane) = (i / ld, i % ld);
+        // SAFETY: row q0+i, columns h*d..(h+1)*d of the output: inside the validated slice and
+        // written by this task only; block b's O^T holds dpad >= d rows of ld floats.
+        unsafe {
+            let dst = job.out.0.add((q0 + i) * job.out_rs + h * d);
+            let src = ot.add(b * dpad * ld + lane);
+            for c in 0..d {
+                *dst.add(c) = *src.add(c * ld) * inv;
+            }
+        }
+    }
+    SCRATCH.with(|c| c.replace(buf));
+}
+
+/// `S^T[i][..] = sum_c k[c][i] * Q^T[c][..]` for the 8 keys of one packed group and `NQ`
+/// query vectors. With `PF`, also prefetches the `d * KEY_GROUP` floats at `next` into L2.
+///
+/// # Safety
+/// `k` holds `d * KEY_GROUP` floats; `qt` has `d` rows `ld` apart and `st` `KEY_GROUP` rows
+/// `ld` apart, each with `NQ * LANES` valid floats.
+// Index loops over the const-size accumulator arrays read like the math and unroll fully.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn s_block<V: F32x, const NQ: usize, const PF: bool>(
+    k: *const f32,
+    qt: *const f32,
+    d: usize,
+    ld: usize,
+    st: *mut f32,
+    next: *const f32,
+) {
+    let l = V::LANES;
+    // SAFETY: per the contract above; the instruction set is forwarded.
+    unsafe {
+        let mut acc = [[V::splat(0.0); NQ]; KEY_GROUP];
+        let (mut kc, mut qc, mut pc) = (k, qt, next);
+        for _ in 0..d {
+            if PF {
+                V::prefetch_l2(pc);
+                pc = pc.wrapping_add(KEY_GROUP);
+            }
+            let mut qv = [V::splat(0.0); NQ];
+            for v in 0..NQ {
+                qv[v] = V::load(qc.add(v * l));
+            }
+            for i in 0..KEY_GROUP {
+                let kb = V::splat(*kc.add(i));
+                for v in 0..NQ {
+                    acc[i][v] = kb.mul_add(qv[v], acc[i][v]);
+                }
+            }
+            kc = kc.add(KEY_GROUP);
+            qc = qc.add(ld);
+        }
+        for i in 0..KEY_GROUP {
+            for v in 0..NQ {
+                acc[i][v].store(st.add(i * ld + v * l));
+            }
+        }
+    }
+}
+
+/// Online-softmax step down the `n` rows of a `P^T` tile (in place from `S^T`) for `nq`
+/// query vectors: per lane the new running max `m`, `P = exp(S - m)`, the rescale factor
+/// `alpha = exp(m_old - m)` and the tile's sum `tsum`.
+///
+/// # Safety
+/// `s` has `n` rows `ld` apart with `nq * LANES` valid floats; the slices hold `nq * LANES`.
+#[inline(always)]
+unsafe fn softmax_cols<V: F32x>(
+    s: *mut f32,
+    n: usize,
+    ld: usize,
+    nq: usize,
+    m: &mut [f32],
+    alpha: &mut [f32],
+    tsum: &mut [f32],
+) {
+    let l = V::LANES;
+    // SAFETY: per the contract above; the instruction set is forwarded.
+    unsafe {
+        for v in 0..nq {
+            let col = s.add(v * l);
+            let mut mx = V::splat(f32::NEG_INFINITY);
+            for r in 0..n {
+                mx = V::load(col.add(r * ld)).max(mx);
+            }
+            let m_old = V::load(m.as_ptr().add(v * l));
+            let m_new = mx.max(m_old);
+            let mut sum = V::splat(0.0);
+            for r in 0..n {
+                let p = exp(V::load(col.add(r * ld)).sub(m_new));
+                p.store(col.add(r * ld));
+                sum = sum.add(p);
+            }
+            exp(m_old.sub(m_new)).store(alpha.as_mut_ptr().add(v * l));
+            m_new.store(m.as_mut_ptr().add(v * l));
+            sum.store(tsum.as_mut_ptr().add(v * l));
+        }
+    }
+}
+
+/// `O^T[i][..] = alpha * O^T[i][..] + sum_t v[t][i] * P^T[t][..]` for the 8 value columns of
+/// one packed column group and `NQ` query vectors (`first`: start from zero). With `PF`, also
+/// prefetches `n * KEY_GROUP` floats at `next` into L2.
+///
+/// # Safety
+/// `v` holds `n * KEY_GROUP` floats; `p` has `n` rows `ld` apart, `o` `KEY_GROUP` rows `ld`
+/// apart, each with `NQ * LANES` valid floats; `alpha` holds `NQ * LANES` floats.
+#[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn pv_block<V: F32x, const NQ: usize, const PF: bool>(
+    v: *const f32,
+    p: *const f32,
+    n: usize,
+    ld: usize,
+    o: *mut f32,
+    alpha: *const f32,
+    first: bool,
+    next: *const f32,
+) {
+    let l = V::LANES;
+    // SAFETY: per the contract above; the instruction set is forwarded.
+    unsafe {
+        let mut acc = [[V::splat(0.0); NQ]; KEY_GROUP];
+        if !first {
+            let mut a = [V::splat(0.0); NQ];
+            for j in 0..NQ {
+                a[j] = V::load(alpha.add(j * l));
+            }
+            for i in 0..KEY_GROUP {
+                for j in 0..NQ {
+                    acc[i][j] = V::load(o.add(i * ld + j * l)).mul(a[j]);
+                }
+            }
+        }
+        let (mut vt, mut pt, mut nc) = (v, p, next);
+        for _ in 0..n {
+            if PF {
+                V::prefetch_l2(nc);
+                nc = nc.wrapping_add(KEY_GROUP);
+            }
+            let mut pv = [V::splat(0.0); NQ];
+            for j in 0..NQ {
+                pv[j] = V::load(pt.add(j * l));
+            }
+            for i in 0..KEY_GROUP {
+                let vb = V::splat(*vt.add(i));
+                for j in 0..NQ {
+                    acc[i][j] = vb.mul_add(pv[j], acc[i][j]);
+                }
+            }
+            vt = vt.add(KEY_GROUP);
+            pt = pt.add(ld);
+        }
+        for i in 0..KEY_GROUP {
+            for j in 0..NQ {
+                acc[i][j].store(o.add(i * ld + j * l));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testutil::{bits, in_pool, Rng};
+
+    /// A segment's rows as plain data: (k, v, rows, row_stride) and the visible range.
+    struct Rows {
+        k: Vec<f32>,
+        v: Vec<f32>,
+        len: usize,
+        rs: usize,
+        start: usize,
+        visible: usize,
+    }
+
+    struct Case {
+        q: Vec<f32>,
+        q_len: usize,
+        q_rs: usize,
+        heads: usize,
+        d: usize,
+        rows: Vec<Rows>,
+        packed: Vec<PackedKv>,
+    }
+
+    impl Case {
+        /// `segs`: (rows, start, visible); odd-numbered segments are given plain (start 0).
+        fn new(
+            rng: &mut Rng,
+            q_len: usize,
+            segs: &[(usize, usize, usize)],
+            heads: usize,
+            d: usize,
+            pad: usize,
+        ) -> Case {
+            let q_rs = heads * d + pad;
+            let q = rng.normals(q_len.max(1) * q_rs, 1.0);
+            let rows: Vec<Rows> = segs
+                .iter()
+                .map(|&(len, start, visible)| {
+                    let rs = heads * d + pad + (len % 3);
+                    let n = if len == 0 {
+                        0
+                    } else {
+                        (len - 1) * rs + heads * d
+                    };
+                    Rows {
+                        k: rng.normals(n, 1.0),
+                        v: rng.normals(n, 1.0),
+                        len,
+                        rs,
+                        start,
+                        visible,
+                    }
+                })
+                .collect();
+            let packed = rows
+                .iter()
+                .map(|r| PackedKv::new(&r.k, &r.v, r.len, r.rs, heads, d).unwrap())
+                .collect();
+            Case {
+                q,
+                q_len,
+                q_rs,
+                heads,
+                d,
+                rows,
+                packed,
+            }
+        }
+
+        /// Even segments packed, odd ones plain (plain ones must show all their rows).
+        fn segments(&self, all_packed: bool) -> Vec<KvSegment<'_>> {
+            self.rows
+                .iter()
+                .zip(&self.packed)
+                .enumerate()
+                .map(|(i, (r, p))| {
+                    if all_packed || i % 2 == 0 || r.start != 0 || r.visible != r.len {
+                        KvSegment::Packed {
+                            kv: p,
+                            start: r.start,
+                            len: r.visible,
+                        }
+                    } else {
+                        KvSegment::Plain(KvBlock {
+                            k: &r.k,
+                            v: &r.v,
+                            len: r.len,
+                            row_stride: r.rs,
+                        })
+                    }
+                })
+                .collect()
+        }
+
+        fn run(&self, isa: Isa, out_rs: usize, all_packed: bool) -> Vec<f32> {
+            let segs = self.segments(all_packed);
+            let mut out = vec![f32::NAN; self.q_len.max(1) * out_rs];
+            let mut jobs = [PackedAttentionJob {
+                q: &self.q,
+                q_len: self.q_len,
+                q_row_stride: self.q_rs,
+                segments: &segs,
+                out: &mut out,
+                out_row_stride: out_rs,
+            }];
+            let scale = 1.0 / (self.d as f32).sqrt();
+            attention_packed_with(isa, &mut jobs, self.heads, self.d, scale).unwrap();
+            out
+        }
+
+        /// Straightforward f64 attention over the visible rows, in order.
+        fn reference(&self) -> Vec<f64> {
+            let (heads, d) = (self.heads, self.d);
+            let scale = 1.0 / (d as f64).sqrt();
+            let scale = f64::from(scale as f32);
+            let mut out = vec![0.0; self.q_len * heads * d];
+            for h in 0..heads {
+                for i in 0..self.q_len {
+                    let qi = &self.q[i * self.q_rs + h * d..][..d];
+                    let mut scores = Vec::new();
+                    let mut vals = Vec::new();
+                    for r in &self.rows {
+                        for t in r.start..r.start + r.visible {
+                            let kr = &r.k[t * r.rs + h * d..][..d];
+                            let dot: f64 = qi
+                                .iter()
+                                .zip(kr)
+                                .map(|(&a, &c)| f64::from(a) * f64::from(c))
+                                .sum();
+                            scores.push(dot * scale);
+                            vals.push(&r.v[t * r.rs + h * d..][..d]);
+                        }
+                    }
+                    let mx = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let w: Vec<f64> = scores.iter().map(|s| (s - mx).exp()).collect();
+                    let sum: f64 = w.iter().sum();
+                    for (wj, vr) in w.iter().zip(&vals) {
+                        for c in 0..d {
+                            out[(i * heads + h) * d + c] += wj / sum * f64::from(vr[c]);
+                        }
+                    }
+                }
+            }
+            out
+        }
+
+        fn check(&self, got: &[f32], out_rs: usize, what: &str) {
+            let want = self.reference();
+            let vmax = self
+                .rows
+                .iter()
+                .flat_map(|r| r.v.iter())
+                .fold(0.0f32, |m, &x| m.max(x.abs()));
+            let hd = self.heads * self.d;
+            for i in 0..self.q_len {
+                for c in 0..hd {
+                    let g = f64::from(got[i * out_rs + c]);
+                    let w = want[i * hd + c];
+                    assert!(
+                        (g - w).abs() <= 1e-5 * f64::from(vmax),
+                        "{what}: out[{i}][{c}] = {g}, ref {w}"
+                    );
+                }
+                for c in hd..out_rs {
+                    assert!(got[i * out_rs + c].is_nan(), "{what}: wrote padding");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn key_tiles_cover_each_segment_in_group_aligned_steps() {
+        let kv = PackedKv::default();
+        let segs = [
+            Seg {
+                kv: &kv,
+                start: 0,
+                len: 300,
+            },
+            Seg {
+                kv: &kv,
+                start: 5,
+                len: 0,
+            },
+            Seg {
+                kv: &kv,
+                start: 13,
+                len: 250,
+            },
+            Seg {
+                kv: &kv,
+                start: 3,
+                len: 4,
+            },
+        ];
+        let tiles = key_tiles(&segs);
+        for (si, s) in segs.iter().enumerate() {
+            let mine: Vec<_> = tiles.iter().filter(|t| t.seg == si).collect();
+            let mut at = s.start;
+            for t in &mine {
+                assert_eq!(t.t0, at, "{si}: contiguous");
+                assert!(t.t1 > t.t0);
+                // Rows of S^T the tile needs, from its first group on.
+                assert!(
+                    t.t1.div_ceil(KEY_GROUP) * KEY_GROUP - t.t0 / KEY_GROUP * KEY_GROUP <= KEY_TILE
+                );
+                if t.t1 != s.start + s.len {
+                    assert_eq!(t.t1 % KEY_GROUP, 0, "{si}: inner boundary on a group");
+                }
+                at = t.t1;
+            }
+            assert_eq!(at, s.start + s.len, "{si}: covered");
+        }
+        assert_eq!(tiles.iter().filter(|t| t.seg == 0).count(), 3);
+    }
+
+    /// (q_len, segments as (rows, start, visible), heads, head_dim).
+    type Spec = (usize, Vec<(usize, usize, usize)>, usize, usize);
+
+    #[test]
+    fn matches_f64_reference_on_mixed_segments() {
+        let mut rng = Rng::new(81);
+        // (q_len, segments (rows, start, visible), heads, head_dim)
+        let cases: Vec<Spec> = vec![
+            (1, vec![(1, 0, 1)], 1, 8),
+            (3, vec![(1, 0, 1), (1, 0, 1), (1, 0, 1)], 2, 16),
+            (
+                17,
+                vec![(5, 0, 5), (40, 0, 40), (1, 0, 1), (9, 0, 9)],
+                2,
+                24,
+            ),
+            (32, vec![(240, 0, 240), (32, 0, 32), (240, 0, 240)], 2, 128),
+            (49, vec![(64, 0, 64)], 3, 40),
+            (7, vec![(0, 0, 0), (13, 0, 13), (0, 0, 0), (2, 0, 2)], 1, 12),
+            (9, vec![(3, 0, 3), (17, 0, 17), (1, 0, 1)], 2, 5),
+            (20, vec![(100, 0, 100), (1, 0, 1), (50, 0, 50)], 1, 48),
+            // Partly evicted packed segments: starts off the key groups.
+            (
+                33,
+                vec![(240, 37, 203), (32, 3, 20), (300, 0, 300), (11, 10, 1)],
+                2,
+                32,
+            ),
+            (
+                240,
+                vec![(240, 0, 240), (32, 0, 32), (240, 0, 240), (32, 0, 32)],
+                2,
+                128,
+            ),
+            (5, vec![(130, 0, 130), (129, 1, 128)], 1, 3),
+        ];
+        for isa in Isa::supported() {
+            for (q_len, segs, heads, d) in &cases {
+                let case = Case::new(&mut rng, *q_len, segs, *heads, *d, 3);
+                let out_rs = heads * d + 2;
+                for all_packed in [false, true] {
+                    let got = case.run(isa, out_rs, all_packed);
+                    let what =
+                        format!("{isa:?} packed={all_packed} q{q_len} {segs:?} h{heads} d{d}");
+                    case.check(&got, out_rs, &what);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn agrees_with_attention_batched() {
+        let mut rng = Rng::new(82);
+        let case = Case::new(
+            &mut rng,
+            240,
+            &[(240, 0, 240), (32, 0, 32), (240, 0, 240)],
+            2,
+            128,
+            0,
+        );
+        let blocks: Vec<KvBlock<'_>> = case
+            .rows
+            .iter()
+            .map(|r| KvBlock {
+                k: &r.k,
+                v: &r.v,
+                len: r.len,
+                row_stride: r.rs,
+            })
+            .collect();
+        let mut old = vec![0.0; 240 * 256];
+        let scale = 1.0 / (128f32).sqrt();
+        crate::attention(&case.q, 240, 256, &blocks, 2, 128, scale, &mut old, 256).unwrap();
+        let new = case.run(Isa::active(), 256, false);
+        for (i, (a, b)) in old.iter().zip(&new).enumerate() {
+            assert!((a - b).abs() <= 2e-6, "{i}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn large_scores_stay_accurate() {
+        let mut rng = Rng::new(83);
+        let mut case = Case::new(
+            &mut rng,
+            9,
+            &[(50, 0, 50), (70, 3, 60), (3, 0, 3)],
+            2,
+            16,
+            0,
+        );
+        for x in case.q.iter_mut() {
+            *x *= 12.0;
+        }
+        for isa in Isa::supported() {
+            let got = case.run(isa, 32, false);
+            case.check(&got, 32, &format!("{isa:?} large"));
+        }
+    }
+
+    #[test]
+    fn bitwise_identical_for_threads_batches_and_packing() {
+        let mut rng = Rng::new(84);
+        let segs = [
+            (240, 0, 240),
+            (32, 0, 32),
+            (240, 5, 235),
+            (32, 0, 32),
+            (240, 0, 240),
+        ];
+        let case = Case::new(&mut rng, 240, &segs, 2, 128, 0);
+        let run = || bits(&case.run(Isa::active(), 256, false));
+        let one = in_pool(1, run);
+        assert_eq!(one, in_pool(2, run));
+        assert_eq!(one, in_pool(3, run));
+        assert_eq!(one, in_pool(2, run), "same call, same bits");
+        // The same keys packed or plain.
+        assert_eq!(one, bits(&case.run(Isa::active(), 256, true)));
+        // One query alone (a different query block and lane) and a batch of two jobs.
+        let all = case.segments(false);
+        for i in [0usize, 47, 48, 239] {
+            let mut out = vec![0.0; 256];
+            let mut jobs = [PackedAttentionJob {
+                q: &case.q[i * 256..(i + 1) * 256],
+                q_len: 1,
+                q_row_stride: 256,
+                segments: &all,
+                out: &mut out,
+                out_row_stride: 256,
+            }];
+            attention_packed(&mut jobs, 2, 128, 1.0 / (128f32).sqrt()).unwrap();
+            assert_eq!(bits(&out), one[i * 256..(i + 1) * 256], "query {i}");
+        }
+        let other = Case::new(&mut rng, 100, &[(64, 0, 64), (7, 0, 7)], 2, 128, 0);
+        let (sa, sb) = (case.segments(false), other.segments(false));
+        let mut oa = vec![0.0; 240 * 256];
+        let mut ob = vec![0.0; 100 * 256];
+        let mut jobs = [
+            PackedAttentionJob {
+                q: &case.q,
+                q_len: 240,
+                q_row_stride: 256,
+                segments: &sa,
+                out: &mut oa,
+                out_row_stride: 256,
+            },
+            PackedAttentionJob {
+                q: &other.q,
+                q_len: 100,
+                q_row_stride: 256,
+                segments: &sb,
+                out: &mut ob,
+                out_row_stride: 256,
+            },
+        ];
+        in_pool(2, || {
+            attention_packed(&mut jobs, 2, 128, 1.0 / (128f32).sqrt())
+        })
+        .unwrap();
+        assert_eq!(bits(&oa), one);
+        assert_eq!(bits(&ob), bits(&other.run(Isa::active(), 256, false)));
+    }
+
+    #[test]
+    fn nan_in_a_query_row_stays_in_that_row() {
+        let mut rng = Rng::new(85);
+        let mut case = Case::new(&mut rng, 6, &[(20, 0, 20)], 1, 16, 0);
+        case.q[2 * 16 + 3] = f32::NAN;
+        let got = case.run(Isa::active(), 16, false);
+        for i in 0..6 {
+            let row = &got[i * 16..(i + 1) * 16];
+            assert_eq!(row.iter().all(|v| v.is_nan()), i == 2, "row {i}: {row:?}");
+            assert!(i == 2 || row.iter().all(|v| v.is_finite()));
+        }
+    }
+
+    #[test]
+    fn bad_arguments_are_typed_errors_and_write_nothing() {
+        let q = vec![0.0f32; 8];
+        let k = vec![0.0f32; 8];
+        let kv = PackedKv::new(&k, &k, 2, 4, 1, 4).unwrap();
+        assert_eq!(
+            (kv.len(), kv.heads(), kv.head_dim(), kv.is_empty()),
+            (2, 1, 4, false)
+        );
+        let mut out = vec![5.0f32; 8];
+        let call = |segs: &[KvSegment<'_>], heads, d, scale, out: &mut [f32]| {
+            let mut jobs = [PackedAttentionJob {
+                q: &q,
+                q_len: 2,
+                q_row_stride: 4,
+                segments: segs,
+                out,
+                out_row_stride: 4,
+            }];
+            attention_packed(&mut jobs, heads, d, scale)
+        };
+        assert_eq!(
+            call(&[], 1, 4, 1.0, &mut out).unwrap_err(),
+            KernelError::NoKeys
+        );
+        let none = [KvSegment::Packed {
+            kv: &kv,
+            start: 1,
+            len: 0,
+        }];
+        assert_eq!(
+            call(&none, 1, 4, 1.0, &mut out).unwrap_err(),
+            KernelError::NoKeys
+        );
+        let e = call(&[(&kv).into()], 1, 2, 1.0, &mut out).unwrap_err();
+        assert!(
+            matches!(e, KernelError::Mismatch { ref name, expected: 2, actual: 4 } if name == "jobs[0].segments[0].head_dim"),
+            "{e}"
+        );
+        let kv2 = PackedKv::new(&k, &k, 2, 4, 2, 2).unwrap();
+        let e = call(&[(&kv2).into()], 1, 4, 1.0, &mut out).unwrap_err();
+        assert!(
+            matches!(e, KernelError::Mismatch { ref name, .. } if name == "jobs[0].segments[0].heads"),
+            "{e}"
+        );
+        let long = [KvSegment::Packed {
+            kv: &kv,
+            start: 1,
+            len: 2,
+        }];
+        let e = call(&long, 1, 4, 1.0, &mut out).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, needed: 3, actual: 2 } if name == "jobs[0].segments[0]"),
+            "{e}"
+        );
+        let short = [KvSegment::Plain(KvBlock {
+            k: &k,
+            v: &k[..5],
+            len: 2,
+            row_stride: 4,
+        })];
+        let e = call(&short, 1, 4, 1.0, &mut out).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, .. } if name == "jobs[0].segments[0].v"),
+            "{e}"
+        );
+        let e = call(&[(&kv).into()], 2, 4, 1.0, &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Stride { .. }), "{e}");
+        let e = call(&[(&kv).into()], 1, 4, f32::INFINITY, &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Param { name: "scale", .. }), "{e}");
+        let e = call(&[(&kv).into()], 0, 4, 1.0, &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
+        assert_eq!(out, vec![5.0; 8]);
+        // Packing errors.
+        let e = PackedKv::new(&k, &k[..7], 2, 4, 1, 4).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, .. } if name == "v"),
+            "{e}"
+        );
+        let e = PackedKv::new(&k, &k, 2, 3, 1, 4).unwrap_err();
+        assert!(
+            matches!(e, KernelError::Stride { ref name, .. } if name == "row_stride"),
+            "{e}"
+        );
+        let mut p = kv.clone();
+        assert!(p.repack(&k, &k, 3, 4, 1, 4).is_err());
+        assert_eq!(p.len(), 2, "a failed repack leaves the packing as it was");
+        // No queries: nothing to do, even without keys; equal keys give the mean of the values.
+        let mut jobs = [PackedAttentionJob {
+            q: &[],
+            q_len: 0,
+            q_row_stride: 4,
+            segments: &[],
+            out: &mut [],
+            out_row_stride: 4,
+        }];
+        attention_packed(&mut jobs, 1, 4, 1.0).unwrap();
+        let vals = [1.0f32, 2.0, 3.0, 4.0, 3.0, 2.0, 1.0, 0.0];
+        let kvm = PackedKv::new(&k, &vals, 2, 4, 1, 4).unwrap();
+        call(&[(&kvm).into()], 1, 4, 1.0, &mut out).unwrap();
+        assert_eq!(out, vec![2.0; 8]);
+    }
+}
