@@ -4,7 +4,7 @@
 /// Bytes per cache line (and per AVX-512 vector).
 pub(crate) const CACHE_LINE: usize = 64;
 /// `f32` elements per cache line.
-const LINE_F32: usize = CACHE_LINE / std::mem::size_of::<f32>();
+pub(crate) const LINE_F32: usize = CACHE_LINE / std::mem::size_of::<f32>();
 
 /// `len` zero-initialised floats starting at a 64-byte boundary inside an owned `Vec`.
 /// Moving the struct does not move the heap block, so the alignment holds for its lifetime.

@@ -627,20 +627,58 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
     let (qt_len, st_len, ot_len) = (nsub * d * ld, KEY_TILE * ld, nsub * dpad * ld);
     // Taken out of the thread-local (closures would not inherit the target features).
     let mut buf = SCRATCH.with(|c| c.take());
-    // S^T and O^T are written before they are read (the first tile starts O^T from zero).
-    buf.ensure(qt_len + st_len + ot_len);
+    // S^T and O^T are written before they are read (the first tile starts O^T from zero);
+    // the transpose staging block needs no clearing either; the zero row must be zero.
+    let stage_len = l * l;
+    buf.ensure(qt_len + st_len + ot_len + stage_len + d);
     let (qt, rest) = buf.as_mut_slice().split_at_mut(qt_len);
-    let (st, ot) = rest.split_at_mut(st_len);
-    qt.fill(0.0);
-    // Q^T per register block b: rows c of ld lanes, scaled; padding lanes stay 0 (their
+    let (st, rest) = rest.split_at_mut(st_len);
+    let (ot, rest) = rest.split_at_mut(ot_len);
+    let (stage, zero) = rest.split_at_mut(stage_len);
+    zero.fill(0.0);
+    let transposed = d.is_multiple_of(l);
+    // Q^T per register block b: rows c of ld lanes, scaled; padding lanes are 0 (their
     // scores are 0 and their outputs are dropped).
-    for i in 0..mq {
-        // SAFETY: row q0+i < q_len, head columns inside the validated q slice.
-        let row = unsafe { std::slice::from_raw_parts(job.q.add((q0 + i) * job.q_rs + h * d), d) };
-        let (b, lane) = (i / ld, i % ld);
-        let dst = &mut qt[b * d * ld..(b + 1) * d * ld];
-        for (c, &x) in row.iter().enumerate() {
-            dst[c * ld + lane] = x * scale;
+    if transposed {
+        // LANES x LANES blocks through registers: queries j*l.. (zero rows past mq), columns c0...
+        let mut rows = [zero.as_ptr(); crate::simd::MAX_LANES];
+        for b in 0..nsub {
+            for j in 0..NQ {
+                for (r, row) in rows.iter_mut().enumerate().take(l) {
+                    let i = b * ld + j * l + r;
+                    *row = if i < mq {
+                        // SAFETY: row q0+i < q_len, head columns inside the validated q slice.
+                        unsafe { job.q.add((q0 + i) * job.q_rs + h * d) }
+                    } else {
+                        zero.as_ptr()
+                    };
+                }
+                for c0 in (0..d).step_by(l) {
+                    // SAFETY: each row pointer addresses d readable floats (c0 + l <= d); the
+                    // stage holds l*l floats; qt rows (b, c0+x) have ld >= (j+1)*l lanes.
+                    unsafe {
+                        V::transpose_block(&rows[..l], c0, stage.as_mut_ptr());
+                        let sc = V::splat(scale);
+                        for x in 0..l {
+                            V::load(stage.as_ptr().add(x * l))
+                                .mul(sc)
+                                .store(qt.as_mut_ptr().add((b * d + c0 + x) * ld + j * l));
+                        }
+                    }
+                }
+            }
+        }
+    } else {
+        qt.fill(0.0);
+        for i in 0..mq {
+            // SAFETY: row q0+i < q_len, head columns inside the validated q slice.
+            let row =
+                unsafe { std::slice::from_raw_parts(job.q.add((q0 + i) * job.q_rs + h * d), d) };
+            let (b, lane) = (i / ld, i % ld);
+            let dst = &mut qt[b * d * ld..(b + 1) * d * ld];
+            for (c, &x) in row.iter().enumerate() {
+                dst[c * ld + lane] = x * scale;
+            }
         }
     }
     let mut m = [f32::NEG_INFINITY; MAX_SUPER];
@@ -735,16 +773,50 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
             }
         }
     }
-    for (i, l_i) in lsum.iter().enumerate().take(mq) {
-        let inv = (1.0 / l_i) as f32;
-        let (b, lane) = (i / ld, i % ld);
-        // SAFETY: row q0+i, columns h*d..(h+1)*d of the output: inside the validated slice and
-        // written by this task only; block b's O^T holds dpad >= d rows of ld floats.
-        unsafe {
-            let dst = job.out.0.add((q0 + i) * job.out_rs + h * d);
-            let src = ot.add(b * dpad * ld + lane);
-            for c in 0..d {
-                *dst.add(c) = *src.add(c * ld) * inv;
+    let mut inv = [0.0f32; MAX_SUPER];
+    for (x, l_i) in inv.iter_mut().zip(&lsum).take(mq) {
+        *x = (1.0 / l_i) as f32;
+    }
+    if transposed {
+        let mut rows = [zero.as_ptr(); crate::simd::MAX_LANES];
+        for b in 0..nsub {
+            for j in 0..NQ {
+                let first = b * ld + j * l;
+                if first >= mq {
+                    break;
+                }
+                let cnt = l.min(mq - first);
+                for c0 in (0..d).step_by(l) {
+                    // SAFETY: O^T rows (b, c0+r) hold ld >= (j+1)*l lanes; the stage holds l*l
+                    // floats; output rows q0+first+x < q0+mq, columns h*d+c0.. +l <= (h+1)*d:
+                    // inside the validated slice and written by this task only.
+                    unsafe {
+                        for (r, row) in rows.iter_mut().enumerate().take(l) {
+                            *row = ot.add((b * dpad + c0 + r) * ld + j * l);
+                        }
+                        V::transpose_block(&rows[..l], 0, stage.as_mut_ptr());
+                        for x in 0..cnt {
+                            let i = first + x;
+                            let dst = job.out.0.add((q0 + i) * job.out_rs + h * d + c0);
+                            V::load(stage.as_ptr().add(x * l))
+                                .mul(V::splat(inv[i]))
+                                .store(dst);
+                        }
+                    }
+                }
+            }
+        }
+    } else {
+        for (i, &inv_i) in inv.iter().enumerate().take(mq) {
+            let (b, lane) = (i / ld, i % ld);
+            // SAFETY: row q0+i, columns h*d..(h+1)*d of the output: inside the validated slice
+            // and written by this task only; block b's O^T holds dpad >= d rows of ld floats.
+            unsafe {
+                let dst = job.out.0.add((q0 + i) * job.out_rs + h * d);
+                let src = ot.add(b * dpad * ld + lane);
+                for c in 0..d {
+                    *dst.add(c) = *src.add(c * ld) * inv_i;
+                }
             }
         }
     }

@@ -33,7 +33,7 @@
 //! Called from inside an already parallel task whose peers are busy, the caller simply runs
 //! the tasks itself (a few microseconds of rayon bookkeeping per call).
 
-use crate::aligned::AlignedBuf;
+use crate::aligned::{AlignedBuf, LINE_F32};
 use crate::error::{exact, mul, positive, strided, KernelError};
 use crate::par::SharedMut;
 use crate::simd::{simd_entry, F32x};
@@ -357,21 +357,27 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
                 } else {
                     Init::Load
                 };
+                // The next block's `nv * kc` cache lines are split over the first row tiles,
+                // `lines` per depth step each: software prefetches hold a fill buffer until
+                // their line arrives, so issuing them all at once would stall the kernel.
+                let row_tiles = (tile.rows.end - tile.rows.start).div_ceil(MR);
+                let lines = nv.div_ceil(row_tiles);
                 let mut i0 = tile.rows.start;
+                let mut ti = 0;
                 while i0 < tile.rows.end {
                     let mr = MR.min(tile.rows.end - i0);
                     let a = tile.x.0.add(i0 * tile.lda + k0);
                     let c = tile.out.0.add(i0 * tile.ldc + p * nr);
                     let (lda, ldc) = (tile.lda, tile.ldc);
-                    let first = i0 == tile.rows.start;
+                    let first = ti * lines < nv;
+                    let pf = (next.wrapping_add(ti * lines * kc * LINE_F32), lines);
+                    ti += 1;
                     macro_rules! call {
                         ($m:literal, $n:literal) => {
                             if first {
-                                micro::<V, $m, $n, true>(a, lda, b, w, kc, c, ldc, cols, init, next)
+                                micro::<V, $m, $n, true>(a, lda, b, w, kc, c, ldc, cols, init, pf)
                             } else {
-                                micro::<V, $m, $n, false>(
-                                    a, lda, b, w, kc, c, ldc, cols, init, next,
-                                )
+                                micro::<V, $m, $n, false>(a, lda, b, w, kc, c, ldc, cols, init, pf)
                             }
                         };
                     }
@@ -387,9 +393,9 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
                     }
                     if mr == MR && nv == NV {
                         if first {
-                            micro::<V, MR, NV, true>(a, lda, b, w, kc, c, ldc, cols, init, next);
+                            micro::<V, MR, NV, true>(a, lda, b, w, kc, c, ldc, cols, init, pf);
                         } else {
-                            micro::<V, MR, NV, false>(a, lda, b, w, kc, c, ldc, cols, init, next);
+                            micro::<V, MR, NV, false>(a, lda, b, w, kc, c, ldc, cols, init, pf);
                         }
                     } else {
                         match mr {
@@ -424,7 +430,7 @@ unsafe fn load_n<V: F32x>(p: *const f32, n: usize) -> V {
 
 /// One `MR x (NV * LANES)` micro-tile over `kc` depth steps:
 /// `c[i][..cols] = init + sum_k a[i*lda + k] * b[k*ldb ..]`. With `PF`, also prefetches
-/// `kc` rows of `ldb` floats at `next` into L2 (one row per step).
+/// `pf.1` consecutive cache lines per depth step from `pf.0` on into L2.
 ///
 /// # Safety
 /// `a` has `MR` rows `lda` apart with `kc` readable floats each; `b` has `kc` rows `ldb`
@@ -444,7 +450,7 @@ unsafe fn micro<V: F32x, const MR: usize, const NV: usize, const PF: bool>(
     ldc: usize,
     cols: usize,
     init: Init,
-    next: *const f32,
+    pf: (*const f32, usize),
 ) {
     let l = V::LANES;
     // SAFETY: per the contract above; the instruction set is forwarded.
@@ -469,13 +475,13 @@ unsafe fn micro<V: F32x, const MR: usize, const NV: usize, const PF: bool>(
         }
         let mut bk = b;
         let mut ak = a;
-        let mut pk = next;
+        let (mut pk, lines) = pf;
         for _ in 0..kc {
             if PF {
-                for v in 0..NV {
-                    V::prefetch_l2(pk.wrapping_add(v * l));
+                for j in 0..lines {
+                    V::prefetch_l2(pk.wrapping_add(j * LINE_F32));
                 }
-                pk = pk.wrapping_add(ldb);
+                pk = pk.wrapping_add(lines * LINE_F32);
             }
             let mut bv = [V::splat(0.0); NV];
             for v in 0..NV {
