@@ -1,10 +1,14 @@
 //! Benchmarks of the fare-kernels on the `small` preset's shapes, against naive versions.
 //!
-//! `cargo run --release -p fare-kernels --example bench [-- --sweep] [-- --quick]`
+//! `cargo run --release -p fare-kernels --example bench [-- --sweep] [-- --quick] [-- --only NAME]`
 //!
 //! Prints median and best wall time per call (ms) on the current rayon pool (set
 //! `RAYON_NUM_THREADS`), GFLOP/s for the products, and the fraction of the machine's measured
 //! f32 matmul peak. `--sweep` also tries other tile sizes for `linear` and attention.
+//! `--only packed` compares [`PackedLinear`] with `linear` on the model's 4 blocks x 8 weights
+//! (called in model order, so weights come from L2/L3) and [`attention_packed`] with
+//! `attention_batched` over 4 layers' caches, printing best and mean per sweep as single-thread
+//! CPU time and as 2-thread wall time.
 //! Timings on a shared machine are noisy: compare medians of repeated runs.
 
 use fare_kernels::attention::attention_batched_with_tiling;

@@ -8,7 +8,7 @@ pub(crate) const LINE_F32: usize = CACHE_LINE / std::mem::size_of::<f32>();
 
 /// `len` zero-initialised floats starting at a 64-byte boundary inside an owned `Vec`.
 /// Moving the struct does not move the heap block, so the alignment holds for its lifetime.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Default)]
 pub(crate) struct AlignedBuf {
     data: Vec<f32>,
     off: usize,
@@ -68,6 +68,13 @@ impl AlignedBuf {
     }
 }
 
+impl std::fmt::Debug for AlignedBuf {
+    /// The length only: packed operands hold megabytes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "AlignedBuf({} f32)", self.len)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -83,5 +90,6 @@ mod tests {
         b.reset(1000);
         assert_eq!(b.as_slice().len(), 1000);
         assert_eq!(b.as_slice().as_ptr() as usize % CACHE_LINE, 0);
+        assert_eq!(format!("{b:?}"), "AlignedBuf(1000 f32)");
     }
 }

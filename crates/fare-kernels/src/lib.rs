@@ -1,5 +1,6 @@
 //! Vectorised CPU kernels where candle is slow: activations, norms, RoPE, gated residuals,
-//! `gemm`-backed linear layers and flash-style softmax attention over a segmented KV cache.
+//! linear layers (through `gemm`, or pre-packed with our own micro-kernels) and flash-style
+//! softmax attention over a segmented KV cache (plain or pre-packed segments).
 //! Plain Rust on row-major `f32` slices; fare-wam wraps them for candle tensors.
 //!
 //! # Layout
@@ -11,9 +12,13 @@
 //! - [`matmul`](mod@matmul) - `linear` (PyTorch weight layout, bias folded in), `matmul`.
 //! - [`attention`](mod@attention) - `attention`, `attention_batched` over a list of [`KvBlock`]s
 //!   (flash-style, own register-blocked micro-kernels; `gemm` for unusual head dims).
+//! - [`packed_linear`] - [`PackedLinear`]: a linear layer packed once at model load, run by
+//!   our own AVX-512 / AVX2 / scalar micro-kernels (no per-call packing of the weight).
+//! - [`packed_attention`] - [`PackedKv`] (an immutable cache segment packed once when it is
+//!   written) and [`attention_packed`] over a mix of packed and plain [`KvSegment`]s.
 //! - [`isa`] - run-time instruction-set choice ([`Isa`]); `error`: [`KernelError`].
 //! - internal: `simd` (one vector trait for AVX-512, AVX2+FMA and scalar), `par` (fixed
-//!   work splitting).
+//!   work splitting), `aligned` (cache-line aligned buffers for packed operands).
 //!
 //! # Contracts
 //! - **Shapes**: every kernel validates its arguments first and returns a [`KernelError`]
@@ -27,14 +32,18 @@
 //! - **Accuracy** (each tested against an f64 reference on every supported instruction set):
 //!   exp/silu relative `<= 1e-6`; gelu `<= 1e-6 |ref| + 1e-7 |x|` (relative `<= 1e-6` for
 //!   `x >= -2`); norms `<= 1e-6 (M + 1)` with `M` the magnitude of the output's terms; RoPE `<= 2.5e-7` of the pair norm; gated
-//!   residual one rounding; linear/matmul `<= 1e-5` of `sum |a||b|`; attention
-//!   `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
+//!   residual one rounding; linear/matmul/[`PackedLinear`] `<= 1e-5` of `sum |a||b|`;
+//!   attention (both) `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
+//!   [`PackedLinear`] and [`attention_packed`] are moreover independent of the tiling: a row
+//!   (a query) gives the same bits alone or in a batch, and packed or plain keys give the
+//!   same bits. They differ in the last bits from `linear` / `attention_batched`.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
-//!   one); small inputs stay on the calling thread. `gemm` is always called single-threaded
-//!   inside our own tiles.
+//!   one); small inputs stay on the calling thread (the packed kernels: below 2^25 FLOPs,
+//!   about 200 us). `gemm` is always called single-threaded inside our own tiles.
 //! - **Speed**: `gemm` is built with its `x86-v4` feature (AVX-512 micro-kernels, chosen at
 //!   run time). `cargo run --release -p fare-kernels --example bench` measures every kernel on
-//!   the small preset's shapes; `bench/torch_bench.py` gives PyTorch's numbers for the same.
+//!   the small preset's shapes (`-- --only packed` compares the packed kernels with `linear`
+//!   and `attention_batched`); `bench/torch_bench.py` gives PyTorch's numbers for the same.
 
 pub mod activation;
 mod aligned;

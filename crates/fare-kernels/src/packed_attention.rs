@@ -9,24 +9,31 @@
 //! # Layout of a packed segment
 //! Per head, keys are grouped by [`KEY_GROUP`] (8): group `g` stores `k[8g..8g+8, c]` for
 //! `c = 0..head_dim` as `head_dim` runs of 8 floats (`[group][c][8]`, zero-padded past the
-//! last key). Values are stored per head as `[c / 8][key][c % 8]` (zero-padded past the last
-//! column). Both are read by broadcasts only: the layout does not depend on the vector width.
+//! last key). Values are stored per head in blocks of [`KEY_TILE`] keys, each block as
+//! `[c / 8][key in block][c % 8]` (zero-padded past the last column), so one key tile's keys
+//! and values are each one contiguous run. Both are read by broadcasts only: the layout does
+//! not depend on the vector width. Memory: about the size of the plain rows.
 //!
 //! # Kernel
-//! Vectors run along **queries**: a task (batch row, head, block of 48 queries on AVX-512)
-//! packs its queries transposed and pre-scaled (`Q^T[c][query]`), then walks the keys in tiles
-//! of at most [`KEY_TILE`] keys, never spanning two segments:
+//! Vectors run along **queries**. A task (batch row, head, up to [`SUPER_QUERIES`] queries)
+//! packs its queries transposed and pre-scaled (`Q^T[c][query]`) in register blocks of 48
+//! queries (AVX-512; 8 on AVX2), then walks the keys in tiles of at most [`KEY_TILE`] keys that
+//! end on multiples of `KEY_TILE` packed rows and never span two segments. For each tile, and
+//! for each query block while the tile's keys and values sit in L2:
 //! 1. `S^T = K Q^T` by micro-tiles of 8 keys x 3 query vectors (24 accumulators; per `c`,
 //!    3 vector loads of `Q^T` and 8 broadcasts of `k`),
 //! 2. online softmax down the columns of `S^T` (per query lane: running max, `P = exp(S - m)`,
 //!    running sum in f64), all vertical vector operations,
 //! 3. `O^T = alpha O^T + V^T P^T` by micro-tiles of 8 value columns x 3 query vectors (per
 //!    key, 3 vector loads of `P^T` and 8 broadcasts of `v`), the rescaling folded into the
-//!    accumulator load,
+//!    accumulator load;
 //!
-//! and finally writes `O^T / l` back transposed. Plain blocks are packed per call (into
-//! reused per-thread buffers): about `2 * len * heads * head_dim` copies, small next to the
-//! `4 * q_len * len * heads * head_dim` FLOPs they take part in.
+//! the first query block also prefetches the next tile into L2. Finally `O^T / l` is written
+//! back through register transposes. Plain blocks are packed per call (into reused per-thread
+//! buffers, ~16 us for 240 rows x 256 on the dev VM), small next to the
+//! `4 * q_len * len * heads * head_dim` FLOPs they take part in; a caller that keeps the
+//! pass's own keys for the cache can pack them once with [`PackedKv::new`] and use them both
+//! for this pass and as the new cache segment.
 //!
 //! # Determinism and accuracy
 //! Each query lane's arithmetic never depends on its neighbours, on the query block it sits
@@ -1306,6 +1313,8 @@ mod tests {
         assert_eq!(one, in_pool(2, run));
         assert_eq!(one, in_pool(3, run));
         assert_eq!(one, in_pool(2, run), "same call, same bits");
+        let (a, b) = in_pool(2, || rayon::join(run, run));
+        assert!(a == one && b == one, "called from inside parallel tasks");
         // The same keys packed or plain.
         assert_eq!(one, bits(&case.run(Isa::active(), 256, true)));
         // One query alone (a different query block and lane) and a batch of two jobs.

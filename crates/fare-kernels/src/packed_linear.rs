@@ -5,19 +5,22 @@
 //! # Layout
 //! The PyTorch weight `[out_dim, in_dim]` is stored transposed, in panels of
 //! [`PackedLinear::panel_cols`] output columns (4 vectors = 64 columns on AVX-512, 2 vectors
-//! = 16 on AVX2, 4 on scalar): panel `p` holds `W^T[k, p*nr..p*nr+w]` for every `k` as
-//! `in_dim` consecutive rows of `w` floats (`w = nr`, or the last panel's width rounded up to
-//! whole vectors, zero-padded), starting on a cache line. The bias is padded with zeros to
-//! whole panels.
+//! = 16 on AVX2, 4 on scalar; the last panel is its width rounded up to whole vectors,
+//! zero-padded) and depth blocks of [`DEPTH_BLOCK`] input features: block `(kb, p)` holds
+//! `W^T[k, p*nr..p*nr+w]` for the block's `k` as consecutive rows of `w` floats, and blocks
+//! follow each other in the order the kernel consumes them (depth block, then panel), so a
+//! call reads the weight as one sequential stream. The buffer starts on a cache line; the bias
+//! is padded with zeros to whole panels.
 //!
 //! # Kernel
 //! A micro-tile is `MR` rows x `NV` vectors of outputs held in registers (6 x 4 zmm on
 //! AVX-512, 6 x 2 ymm on AVX2, 4 x 4 on scalar). For each `k` it loads `NV` vectors of the
 //! panel and broadcasts `x[i, k]` for its `MR` rows (read in place, `x` is never copied):
-//! `acc[i][v] += x[i, k] * W^T[k, v]`. Loops, outside in: depth blocks of [`DEPTH_BLOCK`]
-//! (the panel block, `DEPTH_BLOCK * nr` floats, stays in L1 while all row tiles pass over it),
-//! panels, row tiles. Accumulators start from the bias in the first depth block and from the
-//! output written by the previous block after that.
+//! `acc[i][v] += x[i, k] * W^T[k, v]`. Loops, outside in: depth blocks, panels, row tiles;
+//! a block (`DEPTH_BLOCK * nr` floats, 32 KiB) stays in L1 while all row tiles pass over it,
+//! and the first row tiles prefetch the next block into L2, one cache line per step each
+//! (a burst of prefetches would stall on the line fill buffers). Accumulators start from the
+//! bias in the first depth block and from the output written by the previous block after.
 //!
 //! # Determinism and accuracy
 //! Every output element is one chain of fused multiply-adds in increasing `k`, started from
@@ -51,7 +54,8 @@ pub const PARALLEL_MIN_FLOPS: usize = 1 << 25;
 pub const TASK_ROWS: usize = 240;
 /// Target output columns per parallel task (rounded to whole panels).
 pub const TASK_COLS: usize = 128;
-/// How many blocks ahead (in the packed order) the first row tile of a block prefetches.
+/// How many blocks ahead (in the packed order) the first row tiles of a block prefetch
+/// (measured: 2 or 4 are no better on the dev VM).
 const PREFETCH_BLOCKS: usize = 1;
 
 /// Register tile of one instruction set: (lanes, rows `MR`, vectors `NV`).
@@ -625,6 +629,9 @@ mod tests {
             let one = in_pool(1, run);
             assert_eq!(one, in_pool(2, run));
             assert_eq!(one, in_pool(3, run));
+            // Called from inside parallel tasks (the model runs one task per batch row).
+            let (a, b) = in_pool(2, || rayon::join(run, run));
+            assert_eq!((&one, &one), (&a, &b));
             // A single row (serial path, 1-row tiles) gives the same bits as inside the batch.
             for i in [0, 7, rows - 1] {
                 let mut out = vec![0.0; n];
