@@ -64,8 +64,9 @@ pub const KEY_GROUP: usize = 8;
 /// 64/128/256 on the dev VM).
 pub const KEY_TILE: usize = 128;
 /// Calls with fewer floating-point operations (`4 * q_len * keys * heads * head_dim` summed
-/// over the jobs) run on the calling thread: about 200 us of work.
-pub const PARALLEL_MIN_FLOPS: usize = 1 << 25;
+/// over the jobs) run on the calling thread: about 170 us of work at 150 GFLOP/s per core
+/// (an action pass's 32 queries over ~1000 cached keys, 33 MFLOP, do split over the heads).
+pub const PARALLEL_MIN_FLOPS: usize = 25_000_000;
 /// Queries per task (rounded down to whole register blocks): a task walks the keys once and
 /// runs all its query blocks over each key tile while the tile's keys and values (128 KiB at
 /// `head_dim` 128) sit in L2, so long caches are streamed from memory once per head, not

@@ -47,9 +47,10 @@ use rayon::prelude::*;
 /// room for the rows of `x` being broadcast (measured best of 64/128/192/256 on the dev VM).
 pub const DEPTH_BLOCK: usize = 128;
 /// Products with fewer floating-point operations (`2 * rows * in_dim * out_dim`) run on the
-/// calling thread: about 220 us at 150 GFLOP/s, so a parallel region always has enough work
-/// to pay for waking a peer.
-pub const PARALLEL_MIN_FLOPS: usize = 1 << 25;
+/// calling thread: about 170 us at 150 GFLOP/s per core, so a parallel region always has
+/// enough work to pay for waking a peer (the 240 x 256 x 256 projections, 31 MFLOP, split
+/// in two; every product of 32 rows stays on the calling thread).
+pub const PARALLEL_MIN_FLOPS: usize = 25_000_000;
 /// Rows per parallel task (a multiple of every instruction set's tile height).
 pub const TASK_ROWS: usize = 240;
 /// Target output columns per parallel task (rounded to whole panels).
