@@ -38,8 +38,9 @@
 //!   (a query) gives the same bits alone or in a batch, and packed or plain keys give the
 //!   same bits. They differ in the last bits from `linear` / `attention_batched`.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
-//!   one); small inputs stay on the calling thread (the packed kernels: below 25 MFLOP,
-//!   about 170 us). `gemm` is always called single-threaded inside our own tiles.
+//!   one); small inputs stay on the calling thread (`PackedLinear` below 4 MFLOP,
+//!   `attention_packed` below 25 MFLOP). `gemm` is always called single-threaded inside our
+//!   own tiles.
 //! - **Speed**: `gemm` is built with its `x86-v4` feature (AVX-512 micro-kernels, chosen at
 //!   run time). `cargo run --release -p fare-kernels --example bench` measures every kernel on
 //!   the small preset's shapes (`-- --only packed` compares the packed kernels with `linear`

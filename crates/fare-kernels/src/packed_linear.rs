@@ -30,8 +30,8 @@
 //! of sequential f32 summation; tested at `<= 1e-5` of `sum |x||w|` (+ `|b|`).
 //!
 //! # Threads
-//! Products with fewer than [`PARALLEL_MIN_FLOPS`] run on the calling thread without
-//! touching rayon; larger ones are split into fixed tasks of at most [`TASK_ROWS`] rows x
+//! Products with fewer than [`PARALLEL_MIN_FLOPS`] (4 MFLOP) run on the calling thread
+//! without touching rayon; larger ones are split into fixed tasks of at most [`TASK_ROWS`] rows x
 //! [`TASK_COLS`] columns (the split depends only on the shape), run on the current pool.
 //! Called from inside an already parallel task whose peers are busy, the caller simply runs
 //! the tasks itself (a few microseconds of rayon bookkeeping per call).
@@ -47,10 +47,13 @@ use rayon::prelude::*;
 /// room for the rows of `x` being broadcast (measured best of 64/128/192/256 on the dev VM).
 pub const DEPTH_BLOCK: usize = 128;
 /// Products with fewer floating-point operations (`2 * rows * in_dim * out_dim`) run on the
-/// calling thread: about 170 us at 150 GFLOP/s per core, so a parallel region always has
-/// enough work to pay for waking a peer (the 240 x 256 x 256 projections, 31 MFLOP, split
-/// in two; every product of 32 rows stays on the calling thread).
-pub const PARALLEL_MIN_FLOPS: usize = 25_000_000;
+/// calling thread: about 25 us at 160 GFLOP/s per core. Lower than the ~200 us rule of thumb
+/// because it measured better: an action pass's 32-row projections (4.2 MFLOP) split in two
+/// column tasks took the model's linear sweep from 1.50 to 1.01-1.03 ms of wall time with an
+/// idle peer (1.51 -> 1.59 ms on one thread), while two batch rows running as parallel tasks
+/// (whose 240-row products split anyway) were unaffected. Rayon's work stealing keeps the
+/// worst case near the serial time: a task nobody stole is run by the caller.
+pub const PARALLEL_MIN_FLOPS: usize = 4_000_000;
 /// Rows per parallel task (a multiple of every instruction set's tile height).
 pub const TASK_ROWS: usize = 240;
 /// Target output columns per parallel task (rounded to whole panels).
