@@ -39,7 +39,7 @@
 //!   same bits. They differ in the last bits from `linear` / `attention_batched`.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
 //!   one); small inputs stay on the calling thread (`PackedLinear` below 4 MFLOP,
-//!   `attention_packed` below 25 MFLOP). `gemm` is always called single-threaded inside our
+//!   `attention_packed` below 8 MFLOP). `gemm` is always called single-threaded inside our
 //!   own tiles.
 //! - **Speed**: `gemm` is built with its `x86-v4` feature (AVX-512 micro-kernels, chosen at
 //!   run time). `cargo run --release -p fare-kernels --example bench` measures every kernel on

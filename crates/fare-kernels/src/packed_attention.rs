@@ -64,9 +64,12 @@ pub const KEY_GROUP: usize = 8;
 /// 64/128/256 on the dev VM).
 pub const KEY_TILE: usize = 128;
 /// Calls with fewer floating-point operations (`4 * q_len * keys * heads * head_dim` summed
-/// over the jobs) run on the calling thread: about 170 us of work at 150 GFLOP/s per core
-/// (an action pass's 32 queries over ~1000 cached keys, 33 MFLOP, do split over the heads).
-pub const PARALLEL_MIN_FLOPS: usize = 25_000_000;
+/// over the jobs) run on the calling thread: about 50 us of work at 150 GFLOP/s per core.
+/// An action pass's 32 queries over ~1000 cached keys (33 MFLOP) and a video row's 240
+/// queries over 64 text keys (16 MFLOP) split over the heads; 32 queries over the text
+/// (2 MFLOP) do not. As for [`PackedLinear`](crate::PackedLinear), work stealing keeps the
+/// cost of a split that finds no idle peer to a few microseconds.
+pub const PARALLEL_MIN_FLOPS: usize = 8_000_000;
 /// Queries per task (rounded down to whole register blocks): a task walks the keys once and
 /// runs all its query blocks over each key tile while the tile's keys and values (128 KiB at
 /// `head_dim` 128) sit in L2, so long caches are streamed from memory once per head, not
