@@ -20,6 +20,7 @@
 use std::sync::Arc;
 
 use candle_core::Tensor;
+use fare_kernels::PackedKv;
 
 use crate::actions::ActionChunk;
 use crate::error::{Result, WamError};
@@ -42,6 +43,22 @@ pub enum Modality {
     Action,
 }
 
+/// How a segment's K/V are stored.
+#[derive(Debug)]
+pub enum KvStore {
+    /// Per layer `[rows, len, width]` tensors, keys after norm and RoPE (candle's generic
+    /// ops, any device).
+    Tensors {
+        /// Keys per layer.
+        k: Vec<Tensor>,
+        /// Values per layer.
+        v: Vec<Tensor>,
+    },
+    /// Per layer, per batch row, packed once for the CPU attention kernel (fare-kernels'
+    /// `PackedKv`): what the CPU path writes, so its attention never re-packs the cache.
+    Packed(Vec<Vec<PackedKv>>),
+}
+
 /// The K/V written by one forward pass, for every layer. Immutable once built.
 #[derive(Debug)]
 pub struct SegmentData {
@@ -55,20 +72,21 @@ pub struct SegmentData {
     pub rows: usize,
     /// Tokens stored.
     pub len: usize,
-    /// Per layer, `[rows, len, width]`, keys after norm and RoPE.
-    pub k: Vec<Tensor>,
-    /// Per layer, `[rows, len, width]`.
-    pub v: Vec<Tensor>,
+    /// The keys and values.
+    pub kv: KvStore,
 }
 
 impl SegmentData {
-    /// Bytes held by this segment's tensors.
+    /// Bytes held by this segment's K/V.
     pub fn bytes(&self) -> usize {
-        self.k
-            .iter()
-            .chain(self.v.iter())
-            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
-            .sum()
+        match &self.kv {
+            KvStore::Tensors { k, v } => k
+                .iter()
+                .chain(v.iter())
+                .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+                .sum(),
+            KvStore::Packed(layers) => layers.iter().flatten().map(PackedKv::bytes).sum(),
+        }
     }
 }
 
@@ -92,17 +110,33 @@ impl Segment {
         self.len() == 0
     }
 
-    /// Visible keys of `layer`, row `row`: `[len, width]`.
+    /// Visible keys of `layer`, row `row`: `[len, width]` (tensor-stored segments).
     pub fn k(&self, layer: usize, row: usize) -> Result<Tensor> {
-        self.view(&self.data.k[layer], row)
+        self.view(true, layer, row)
     }
 
-    /// Visible values of `layer`, row `row`: `[len, width]`.
+    /// Visible values of `layer`, row `row`: `[len, width]` (tensor-stored segments).
     pub fn v(&self, layer: usize, row: usize) -> Result<Tensor> {
-        self.view(&self.data.v[layer], row)
+        self.view(false, layer, row)
     }
 
-    fn view(&self, t: &Tensor, row: usize) -> Result<Tensor> {
+    fn view(&self, keys: bool, layer: usize, row: usize) -> Result<Tensor> {
+        let t = match &self.data.kv {
+            KvStore::Tensors { k, v } => {
+                if keys {
+                    &k[layer]
+                } else {
+                    &v[layer]
+                }
+            }
+            KvStore::Packed(_) => {
+                return Err(WamError::invalid(
+                    "cache",
+                    "this segment was written by the CPU kernels (packed K/V); read it with \
+                     the same model backend",
+                ))
+            }
+        };
         if row >= self.data.rows {
             return Err(WamError::invalid(
                 "cache row",
@@ -358,8 +392,10 @@ mod tests {
             modality: Modality::Video,
             rows: 1,
             len,
-            k: vec![t.clone()],
-            v: vec![t],
+            kv: KvStore::Tensors {
+                k: vec![t.clone()],
+                v: vec![t],
+            },
         }
     }
 

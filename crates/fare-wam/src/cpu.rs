@@ -4,15 +4,18 @@
 //! speed: activations live in plain buffers, LayerNorm-modulate and the gated residuals read
 //! the per-timestep modulation tables through a per-token group index (no per-token gather),
 //! RoPE and GELU run in place, and attention reads the cache's segments where they are
-//! (no concatenation, no copy). Candle tensors are only touched at the edges: the weights and
-//! the cache's K/V are borrowed as slices, and the pass's own K/V become the new segment's
-//! tensors without a copy.
+//! (no concatenation, no copy). The linear layers use weights packed once at load
+//! ([`fare_kernels::PackedLinear`]); each pass packs its own K/V once per layer and batch row
+//! ([`fare_kernels::PackedKv`]) and uses them both for its own attention and, on a write, as the
+//! new cache segment, so cached keys are never re-packed. Candle tensors are only touched at the
+//! edges (embedding input, outputs, segments written by the generic path, which are read in
+//! place).
 
 use candle_core::{Device, Storage, Tensor};
-use fare_kernels::{AttentionJob, KvBlock};
+use fare_kernels::{KvBlock, KvSegment, PackedAttentionJob, PackedKv};
 use rayon::prelude::*;
 
-use crate::cache::{KvCache, SegmentData};
+use crate::cache::{KvCache, KvStore, SegmentData};
 use crate::error::{Result, WamError};
 use crate::model::{sinusoidal_embedding, Block, Linear, Pass, TextCond, Transformer};
 use crate::rope::RopeTable;
@@ -62,19 +65,20 @@ pub mod profile {
     use std::time::Instant;
 
     /// The kinds of work timed.
-    pub const KINDS: [&str; 6] = [
+    pub const KINDS: [&str; 7] = [
         "linear",
         "attention",
         "cross-attention",
         "norms",
         "rope",
         "other",
+        "kv packing",
     ];
-    static TOTALS: [AtomicU64; 8] = [const { AtomicU64::new(0) }; 8];
+    static TOTALS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
     /// Whole passes by mode (overlapping the kinds above): video.
-    pub const VIDEO_PASSES: usize = 6;
+    pub const VIDEO_PASSES: usize = 7;
     /// Whole passes by mode: action.
-    pub const ACTION_PASSES: usize = 7;
+    pub const ACTION_PASSES: usize = 8;
     static ON: OnceLock<AtomicBool> = OnceLock::new();
 
     fn on() -> bool {
@@ -222,8 +226,9 @@ fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Buf> {
     let b = Host::new(&l.bias)?;
     let mut out = Buf::take(rows * out_dim);
     profile::flops(0, 2 * (rows * in_dim * out_dim) as u64);
-    profile::time(0, || {
-        fare_kernels::linear(x, rows, in_dim, w.slice(), Some(b.slice()), &mut out)
+    profile::time(0, || match &l.packed {
+        Some(p) => p.forward(x, rows, &mut out),
+        None => fare_kernels::linear(x, rows, in_dim, w.slice(), Some(b.slice()), &mut out),
     })
     .map_err(kernel)?;
     Ok(out)
@@ -263,11 +268,11 @@ fn modulation_tables(
         .collect()
 }
 
-/// Exact softmax attention of each batch row's queries (`q`, `[rows·seq, c]`) over that
-/// row's key/value blocks, into `out` (same layout); timed under profile kind `kind`.
+/// Exact softmax attention of `seq` queries (`[seq, c]`) over the concatenation of
+/// `segments`, into `out` (same layout); timed under profile kind `kind`.
 fn attend(
     q: &[f32],
-    blocks: &[Vec<KvBlock<'_>>],
+    segments: &[KvSegment<'_>],
     seq: usize,
     c: usize,
     heads: usize,
@@ -276,23 +281,24 @@ fn attend(
 ) -> Result<()> {
     let hd = c / heads;
     let scale = 1.0 / (hd as f32).sqrt();
-    let keys: usize = blocks.iter().flat_map(|bl| bl.iter().map(|b| b.len)).sum();
-    profile::flops(1, 4 * (seq * keys * c) as u64);
-    let mut jobs: Vec<AttentionJob> = out
-        .chunks_mut(seq * c)
-        .zip(q.chunks(seq * c))
-        .zip(blocks)
-        .map(|((out, qr), bl)| AttentionJob {
-            q: qr,
-            q_len: seq,
-            q_row_stride: c,
-            blocks: bl,
-            out,
-            out_row_stride: c,
+    let keys: usize = segments
+        .iter()
+        .map(|s| match s {
+            KvSegment::Packed { len, .. } => *len,
+            KvSegment::Plain(b) => b.len,
         })
-        .collect();
+        .sum();
+    profile::flops(1, 4 * (seq * keys * c) as u64);
+    let mut jobs = [PackedAttentionJob {
+        q,
+        q_len: seq,
+        q_row_stride: c,
+        segments,
+        out,
+        out_row_stride: c,
+    }];
     profile::time(kind, || {
-        fare_kernels::attention_batched(&mut jobs, heads, hd, scale)
+        fare_kernels::attention_packed(&mut jobs, heads, hd, scale)
     })
     .map_err(kernel)
 }
@@ -307,16 +313,65 @@ struct Geometry {
     eps: f32,
 }
 
-/// One cache segment of one layer, as slices.
-struct SegmentView<'a> {
-    k: &'a [f32],
-    v: &'a [f32],
-    /// Tokens stored per row.
-    stored: usize,
-    /// Tokens hidden by partial eviction.
-    start: usize,
-    rows: usize,
-    chunk: usize,
+/// One cache segment of one layer, ready for the attention kernel.
+enum SegmentView<'a> {
+    /// Packed per row (written by this CPU path).
+    Packed {
+        rows: &'a [PackedKv],
+        start: usize,
+        len: usize,
+        chunk: usize,
+    },
+    /// Tensor-stored (written by the generic path): all rows as one slice.
+    Plain {
+        k: &'a [f32],
+        v: &'a [f32],
+        stored: usize,
+        start: usize,
+        rows: usize,
+        chunk: usize,
+    },
+}
+
+impl<'a> SegmentView<'a> {
+    /// The segment's visible tokens for batch row `r`.
+    fn row(&self, r: usize, c: usize) -> Result<KvSegment<'a>> {
+        let (rows, chunk) = match self {
+            SegmentView::Packed { rows, chunk, .. } => (rows.len(), *chunk),
+            SegmentView::Plain { rows, chunk, .. } => (*rows, *chunk),
+        };
+        if r >= rows {
+            return Err(WamError::invalid(
+                "cache row",
+                format!("segment of chunk {chunk} holds {rows} row(s), row {r} was asked for"),
+            ));
+        }
+        Ok(match *self {
+            SegmentView::Packed {
+                rows, start, len, ..
+            } => KvSegment::Packed {
+                kv: &rows[r],
+                start,
+                len,
+            },
+            SegmentView::Plain {
+                k,
+                v,
+                stored,
+                start,
+                ..
+            } => {
+                let off = (r * stored + start) * c;
+                let len = stored - start;
+                KvSegment::Plain(KvBlock {
+                    k: &k[off..off + len * c],
+                    v: &v[off..off + len * c],
+                    len,
+                    row_stride: c,
+                })
+            }
+        })
+    }
 }
 
 /// What every row task of a layer shares.
@@ -328,16 +383,15 @@ struct LayerCtx<'a> {
     geo: Geometry,
     kv_only: bool,
     segments: &'a [SegmentView<'a>],
-    text_k: &'a [f32],
-    text_v: &'a [f32],
-    text_len: usize,
+    /// The layer's text K/V per row.
+    text: &'a [KvSegment<'a>],
     /// Layer 0's projections of row 0 when they serve every row.
     shared: Option<SharedQkv<'a>>,
 }
 
-/// Row 0's (q, k, v) projections of layer 0, shared by every row; q is absent when only
+/// Row 0's q projection and packed K/V at layer 0, shared by every row; q is absent when only
 /// the K/V are needed.
-type SharedQkv<'a> = (Option<&'a [f32]>, &'a [f32], &'a [f32]);
+type SharedQkv<'a> = (Option<&'a [f32]>, &'a PackedKv);
 
 /// LayerNorm-modulate and the self-attention projections of `seq` tokens `x`: q (when asked)
 /// and k after RMSNorm and RoPE, and v.
@@ -389,68 +443,43 @@ fn project_qkv(
     Ok((q, k, v))
 }
 
-/// One batch row through one block: `x` (`[seq, c]`) is updated in place, and the row's
-/// self-attention K and V are left in `k_out` / `v_out` (for the current tokens' attention and
-/// for a cache write).
-fn layer_row(
-    ctx: &LayerCtx<'_>,
-    r: usize,
-    x: &mut [f32],
-    k_out: &mut [f32],
-    v_out: &mut [f32],
-) -> Result<()> {
+/// One batch row through one block: `x` (`[seq, c]`) is updated in place; returns the row's
+/// self-attention K/V packed for the attention kernel (used for the current tokens' attention
+/// and kept as the new cache segment on a write).
+fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
     let Geometry {
-        seq, c, heads, eps, ..
+        seq,
+        c,
+        heads,
+        hd,
+        eps,
     } = ctx.geo;
     let b = ctx.block;
     let m = ctx.m;
+    let pack = |k: &[f32], v: &[f32]| -> Result<PackedKv> {
+        profile::time(6, || PackedKv::new(k, v, seq, c, heads, hd)).map_err(kernel)
+    };
     // 1. self-attention over the row's cache and the pass's own tokens
-    let own;
-    let q: &[f32] = match ctx.shared {
-        Some((q, k, v)) => {
-            k_out.copy_from_slice(k);
-            v_out.copy_from_slice(v);
-            q.unwrap_or(&[])
-        }
+    let q_own;
+    let (q, own): (&[f32], PackedKv) = match ctx.shared {
+        Some((q, kv)) => (q.unwrap_or(&[]), kv.clone()),
         None => {
             let (q, k, v) = project_qkv(b, x, m, ctx.row_group, ctx.rope, ctx.geo, !ctx.kv_only)?;
-            k_out.copy_from_slice(&k);
-            v_out.copy_from_slice(&v);
-            own = q;
-            own.as_deref().unwrap_or(&[])
+            let own = pack(&k, &v)?;
+            q_own = q;
+            (q_own.as_deref().unwrap_or(&[]), own)
         }
     };
     if ctx.kv_only {
-        return Ok(());
+        return Ok(own);
     }
-    let mut blocks = Vec::with_capacity(ctx.segments.len() + 1);
+    let mut segments = Vec::with_capacity(ctx.segments.len() + 1);
     for s in ctx.segments {
-        if r >= s.rows {
-            return Err(WamError::invalid(
-                "cache row",
-                format!(
-                    "segment of chunk {} holds {} row(s), row {r} was asked for",
-                    s.chunk, s.rows
-                ),
-            ));
-        }
-        let off = (r * s.stored + s.start) * c;
-        let len = s.stored - s.start;
-        blocks.push(KvBlock {
-            k: &s.k[off..off + len * c],
-            v: &s.v[off..off + len * c],
-            len,
-            row_stride: c,
-        });
+        segments.push(s.row(r, c)?);
     }
-    blocks.push(KvBlock {
-        k: k_out,
-        v: v_out,
-        len: seq,
-        row_stride: c,
-    });
+    segments.push(KvSegment::from(&own));
     let mut attn = Buf::take(seq * c);
-    attend(q, &[blocks], seq, c, heads, &mut attn, 1)?;
+    attend(q, &segments, seq, c, heads, &mut attn, 1)?;
     let o = linear(&attn, seq, &b.attn1.to_out)?;
     fare_kernels::gated_residual_add(x, &o, seq, c, &m[2], ctx.row_group).map_err(kernel)?;
 
@@ -467,13 +496,15 @@ fn layer_row(
     };
     let mut q2 = linear(h2, seq, &b.attn2.to_q)?;
     rms_norm_inplace(&mut q2, seq, c, &b.attn2.norm_q, eps)?;
-    let tl = ctx.text_len;
-    let text = vec![KvBlock {
-        k: &ctx.text_k[r * tl * c..(r + 1) * tl * c],
-        v: &ctx.text_v[r * tl * c..(r + 1) * tl * c],
-        len: tl,
-        row_stride: c,
-    }];
+    let text = ctx.text.get(r).copied().ok_or_else(|| {
+        WamError::invalid(
+            "text",
+            format!(
+                "text holds {} row(s), row {r} was asked for",
+                ctx.text.len()
+            ),
+        )
+    })?;
     attend(&q2, &[text], seq, c, heads, &mut attn, 2)?;
     let o = linear(&attn, seq, &b.attn2.to_out)?;
     for (xi, oi) in x.iter_mut().zip(o.iter()) {
@@ -489,7 +520,7 @@ fn layer_row(
     profile::time(5, || fare_kernels::gelu_tanh_inplace(&mut f));
     let f = linear(&f, seq, &b.ffn_out)?;
     fare_kernels::gated_residual_add(x, &f, seq, c, &m[5], ctx.row_group).map_err(kernel)?;
-    Ok(())
+    Ok(own)
 }
 
 impl Transformer {
@@ -504,7 +535,12 @@ impl Transformer {
             crate::cache::Modality::Video => profile::VIDEO_PASSES,
             crate::cache::Modality::Action => profile::ACTION_PASSES,
         };
-        profile::time(kind, || self.run_pass_cpu_inner(cache, text, pass))
+        // The whole pass runs on a rayon worker: its kernels' splits then go through the
+        // worker's own deque instead of each being injected from outside the pool and waited
+        // for (measured: an action pass, 32 tokens over 1088 cached, 3.2 ms -> 2.7 ms).
+        profile::time(kind, || {
+            rayon::scope(|_| self.run_pass_cpu_inner(cache, text, pass))
+        })
     }
 
     fn run_pass_cpu_inner(
@@ -545,8 +581,7 @@ impl Transformer {
         let rope = RopeTable::new(cfg.rope_split(), &pass.positions, &Device::Cpu)?;
 
         let row_group_row = &row_group[..seq];
-        let mut written_k = Vec::new();
-        let mut written_v = Vec::new();
+        let mut written: Vec<Vec<PackedKv>> = Vec::new();
         let last = self.blocks.len() - 1;
         let geo = Geometry {
             seq,
@@ -565,42 +600,66 @@ impl Transformer {
             // LayerNorm and q/k/v projections serve every row (exact: the rows first differ
             // inside attention, over their own caches). Computed once, with every thread.
             let shared = if li == 0 && rows > 1 {
-                Some(project_qkv(
-                    b,
-                    &x[..seq * c],
-                    &m,
-                    row_group_row,
-                    &rope,
-                    geo,
-                    !kv_only,
-                )?)
+                let (q, k, v) =
+                    project_qkv(b, &x[..seq * c], &m, row_group_row, &rope, geo, !kv_only)?;
+                let kv = PackedKv::new(&k, &v, seq, c, heads, hd).map_err(kernel)?;
+                Some((q, kv))
             } else {
                 None
             };
 
-            // Borrow the cache's segments and the text K/V of this layer as slices.
+            // Borrow the cache's segments and the text K/V of this layer.
             let segs = cache.segments();
-            let seg_k: Vec<Host> = segs
-                .iter()
-                .map(|s| Host::new(&s.data.k[li]))
-                .collect::<Result<_>>()?;
-            let seg_v: Vec<Host> = segs
-                .iter()
-                .map(|s| Host::new(&s.data.v[li]))
-                .collect::<Result<_>>()?;
-            let views: Vec<SegmentView> = segs
-                .iter()
-                .zip(seg_k.iter().zip(&seg_v))
-                .map(|(s, (k, v))| SegmentView {
-                    k: k.slice(),
-                    v: v.slice(),
-                    stored: s.data.len,
-                    start: s.start,
-                    rows: s.data.rows,
-                    chunk: s.data.chunk,
-                })
-                .collect();
-            let (tk, tv) = (Host::new(&text.k[li])?, Host::new(&text.v[li])?);
+            let mut hosts = Vec::new();
+            for s in segs.iter() {
+                if let KvStore::Tensors { k, v } = &s.data.kv {
+                    hosts.push((Host::new(&k[li])?, Host::new(&v[li])?));
+                }
+            }
+            let mut plain = hosts.iter();
+            let mut views = Vec::with_capacity(segs.len());
+            for s in segs.iter() {
+                let d = &s.data;
+                views.push(match &d.kv {
+                    KvStore::Packed(layers) => SegmentView::Packed {
+                        rows: &layers[li],
+                        start: s.start,
+                        len: d.len - s.start,
+                        chunk: d.chunk,
+                    },
+                    KvStore::Tensors { .. } => {
+                        let (k, v) = plain.next().expect("one host pair per tensor segment");
+                        SegmentView::Plain {
+                            k: k.slice(),
+                            v: v.slice(),
+                            stored: d.len,
+                            start: s.start,
+                            rows: d.rows,
+                            chunk: d.chunk,
+                        }
+                    }
+                });
+            }
+            let text_hosts;
+            let text_rows: Vec<KvSegment> = match &text.packed {
+                Some(layers) => layers[li].iter().map(KvSegment::from).collect(),
+                None => {
+                    let tl = text.k[li].dim(1)?;
+                    text_hosts = (Host::new(&text.k[li])?, Host::new(&text.v[li])?);
+                    let (tk, tv) = (text_hosts.0.slice(), text_hosts.1.slice());
+                    (0..text.rows)
+                        .map(|r| {
+                            let span = r * tl * c..(r + 1) * tl * c;
+                            KvSegment::Plain(KvBlock {
+                                k: &tk[span.clone()],
+                                v: &tv[span],
+                                len: tl,
+                                row_stride: c,
+                            })
+                        })
+                        .collect()
+                }
+            };
             let ctx = LayerCtx {
                 block: b,
                 m: &m,
@@ -609,27 +668,20 @@ impl Transformer {
                 geo,
                 kv_only,
                 segments: &views,
-                text_k: tk.slice(),
-                text_v: tv.slice(),
-                text_len: text.k[li].dim(1)?,
-                shared: shared
-                    .as_ref()
-                    .map(|(q, k, v)| (q.as_deref(), &k[..], &v[..])),
+                text: &text_rows,
+                shared: shared.as_ref().map(|(q, kv)| (q.as_deref(), kv)),
             };
             // The batch rows of a pass are independent through the whole layer (each attends
             // to its own cache row and text row), so they run as parallel tasks with no
             // synchronisation inside the layer; the kernels inside a row still split their work
             // when a thread is idle (one row: the action passes).
-            let mut k_all = Buf::take(n * c);
-            let mut v_all = Buf::take(n * c);
-            x.par_chunks_mut(seq * c)
-                .zip(k_all.par_chunks_mut(seq * c))
-                .zip(v_all.par_chunks_mut(seq * c))
+            let own: Vec<PackedKv> = x
+                .par_chunks_mut(seq * c)
                 .enumerate()
-                .try_for_each(|(r, ((xr, kr), vr))| layer_row(&ctx, r, xr, kr, vr))?;
+                .map(|(r, xr)| layer_row(&ctx, r, xr))
+                .collect::<Result<_>>()?;
             if pass.write.is_some() {
-                written_k.push(k_all);
-                written_v.push(v_all);
+                written.push(own);
             }
             if kv_only {
                 break;
@@ -638,25 +690,13 @@ impl Transformer {
         let mut h = Buf::take(n * c);
 
         if let Some((kind, chunk)) = pass.write {
-            let to_tensors = |bufs: Vec<Buf>| -> Result<Vec<Tensor>> {
-                bufs.into_iter()
-                    .map(|b| {
-                        Ok(Tensor::from_vec(
-                            b.into_vec(),
-                            (rows, seq, c),
-                            &Device::Cpu,
-                        )?)
-                    })
-                    .collect()
-            };
             cache.push(SegmentData {
                 chunk,
                 kind,
                 modality: pass.mode,
                 rows,
                 len: seq,
-                k: to_tensors(written_k)?,
-                v: to_tensors(written_v)?,
+                kv: KvStore::Packed(written),
             })?;
         }
         if !pass.need_output {

@@ -42,7 +42,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 
 pub use actions::{ActionChunk, ActionCodec};
-pub use cache::{ChunkRecord, EntryKind, KvCache, Modality};
+pub use cache::{ChunkRecord, EntryKind, KvCache, KvStore, Modality};
 pub use config::{RunConfig, WanConfig};
 pub use error::{Result, WamError};
 pub use model::{TextCond, Transformer};

@@ -9,9 +9,12 @@
 //! - a pass whose outputs are not needed (cache construction, the predicted write) stops after
 //!   the last layer's K/V.
 
-use candle_core::{DType, Device, IndexOp, Tensor, D};
+use std::sync::Arc;
 
-use crate::cache::{EntryKind, KvCache, Modality, SegmentData};
+use candle_core::{DType, Device, IndexOp, Tensor, D};
+use fare_kernels::{PackedKv, PackedLinear};
+
+use crate::cache::{EntryKind, KvCache, KvStore, Modality, SegmentData};
 use crate::config::WanConfig;
 use crate::error::{Result, WamError};
 use crate::ops;
@@ -28,13 +31,27 @@ pub struct Linear {
     pub weight: Tensor,
     /// `[out]`.
     pub bias: Tensor,
+    /// On the CPU, the same weight and bias packed once for fare-kernels' micro-kernels.
+    pub packed: Option<Arc<PackedLinear>>,
 }
 
 impl Linear {
     fn load(src: &TensorSource, name: &str, out: usize, inp: usize, dev: &Device) -> Result<Self> {
+        let weight = src.get(&format!("{name}.weight"), &[out, inp], dev)?;
+        let bias = src.get(&format!("{name}.bias"), &[out], dev)?;
+        let packed = if dev.is_cpu() {
+            let w: Vec<f32> = weight.flatten_all()?.to_vec1()?;
+            let b: Vec<f32> = bias.to_vec1()?;
+            let p = PackedLinear::new(&w, out, inp, Some(&b))
+                .map_err(|e| WamError::invalid(name, e.to_string()))?;
+            Some(Arc::new(p))
+        } else {
+            None
+        };
         Ok(Linear {
-            weight: src.get(&format!("{name}.weight"), &[out, inp], dev)?,
-            bias: src.get(&format!("{name}.bias"), &[out], dev)?,
+            weight,
+            bias,
+            packed,
         })
     }
 
@@ -173,6 +190,8 @@ impl Block {
 #[derive(Debug, Clone)]
 pub struct TextCond {
     pub(crate) rows: usize,
+    /// On the CPU path, per layer and row, the same K/V packed for the attention kernel.
+    pub(crate) packed: Option<Vec<Vec<PackedKv>>>,
     /// Per layer `[rows, text_len, dim]`, after `norm_k`.
     pub(crate) k: Vec<Tensor>,
     /// Per layer `[rows, text_len, dim]`.
@@ -326,11 +345,30 @@ impl Transformer {
             )?);
             v.push(b.attn2.to_v.forward(&txt)?);
         }
-        Ok(TextCond {
-            rows: text.dim(0)?,
-            k,
-            v,
-        })
+        let rows = text.dim(0)?;
+        let packed = if self.cpu_kernels {
+            let heads = self.cfg.num_attention_heads;
+            let hd = self.cfg.attention_head_dim;
+            let c = self.cfg.dim();
+            let mut layers = Vec::with_capacity(k.len());
+            for (kl, vl) in k.iter().zip(&v) {
+                let tl = kl.dim(1)?;
+                let kh: Vec<f32> = kl.flatten_all()?.to_vec1()?;
+                let vh: Vec<f32> = vl.flatten_all()?.to_vec1()?;
+                let per_row = (0..rows)
+                    .map(|r| {
+                        let span = r * tl * c..(r + 1) * tl * c;
+                        PackedKv::new(&kh[span.clone()], &vh[span], tl, c, heads, hd)
+                            .map_err(|e| WamError::invalid("text", e.to_string()))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                layers.push(per_row);
+            }
+            Some(layers)
+        } else {
+            None
+        };
+        Ok(TextCond { rows, packed, k, v })
     }
 
     /// Chooses candle's generic ops instead of the CPU kernels (on CPU; other devices always
@@ -474,8 +512,10 @@ impl Transformer {
                 modality: pass.mode,
                 rows,
                 len: seq,
-                k: written_k,
-                v: written_v,
+                kv: KvStore::Tensors {
+                    k: written_k,
+                    v: written_v,
+                },
             })?;
         }
         if !pass.need_output {

@@ -234,3 +234,39 @@ fn bitwise_identical_for_any_thread_count() {
     assert_eq!(one, digest("2"));
     assert_eq!(one, digest("3"));
 }
+
+/// The CPU kernels read a cache the generic ops wrote (tensor segments, read in place) and
+/// compute the same chunk; the generic ops refuse, by name, a cache the CPU kernels packed.
+#[test]
+fn caches_move_between_backends_one_way_with_a_clear_error_the_other() {
+    let mut s = setup();
+    s.model.set_generic_ops(true);
+    let (generic_cache, _) = s.episode(2, &mut NoiseRng::new(1), &mut NoiseRng::new(2));
+    let noise = s.model.sample_noise(&mut NoiseRng::new(3)).unwrap();
+    let reference = s.generate(&mut generic_cache.snapshot(), &noise, false);
+
+    s.model.set_generic_ops(false);
+    let mixed = s.generate(&mut generic_cache.snapshot(), &noise, false);
+    let d_lat = max_abs_diff(
+        &values(&reference.pred_latents),
+        &values(&mixed.pred_latents),
+    );
+    let d_act = max_abs_diff(&reference.actions.data, &mixed.actions.data);
+    assert!(d_lat <= 1e-4 && d_act <= 1e-4, "{d_lat} {d_act}");
+
+    let (cpu_cache, _) = s.episode(1, &mut NoiseRng::new(1), &mut NoiseRng::new(2));
+    s.model.set_generic_ops(true);
+    let err = s
+        .model
+        .generate_chunk(
+            &mut cpu_cache.snapshot(),
+            &s.text,
+            ChunkRequest {
+                first_frame: None,
+                noise: &noise,
+            },
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("packed"), "{err}");
+}
