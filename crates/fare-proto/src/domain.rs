@@ -3,12 +3,20 @@
 //!
 //! These types carry no tensors and depend on no model crate, so the engine crates and the
 //! server can share them without pulling in candle. Images are decoded `image::RgbImage`s.
+//! The controller's plain enums (policies, measures, statuses) are fare-controller's own types,
+//! re-exported: that crate is pure (std + serde), so depending on it costs nothing, and the wire
+//! and the controller cannot drift apart.
 
 use std::fmt;
 use std::sync::Arc;
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
+
+pub use fare_controller::{
+    CandidateStatus, CounterPolicy, DisplacementMeasure, GripperMeasure, PeakPolicy,
+    PrefixProgressPolicy, ResetProgressPolicy, TermStatus,
+};
 
 /// An error naming the offending request field, e.g.
 /// `observation.keyframes[2].views[1].height: expected 128, got 120`.
@@ -213,76 +221,6 @@ pub struct FareOverrides {
     pub view_downscale: Option<u32>,
 }
 
-/// What happens to s_t and k_t after a recovery step (a choice the paper leaves open).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CounterPolicy {
-    /// s = k = 0.
-    #[default]
-    Reset,
-    /// Keep counting.
-    Keep,
-}
-
-/// What happens to P* after a recovery step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PeakPolicy {
-    /// P* = P.
-    #[default]
-    ResetToCurrent,
-    /// Keep the episode's peak.
-    Keep,
-}
-
-/// What happens to P_t when a Prefix is committed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PrefixProgressPolicy {
-    /// Keep P.
-    #[default]
-    Keep,
-    /// P = its value after the anchor chunk.
-    RollBackToAnchor,
-}
-
-/// What happens to P_t when a Reset is committed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ResetProgressPolicy {
-    /// Keep P.
-    #[default]
-    Keep,
-    /// P = 0.
-    Zero,
-}
-
-/// How end-effector displacement over a chunk is measured.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DisplacementMeasure {
-    /// max_h |x_h - x_1|.
-    #[default]
-    MaxExcursion,
-    /// |x_T - x_1|.
-    Net,
-    /// sum_h |x_(h+1) - x_h|.
-    PathLength,
-}
-
-/// How gripper variation over a chunk is measured.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GripperMeasure {
-    /// max - min.
-    #[default]
-    Range,
-    /// |g_T - g_1|.
-    Net,
-    /// sum_h |g_(h+1) - g_h|.
-    TotalVariation,
-}
-
 /// How the committed hypothesis was chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -298,18 +236,6 @@ pub enum ChoiceBasis {
     Unverified,
 }
 
-/// Whether a score term entered J.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TermStatus {
-    /// Used for every hypothesis.
-    Active,
-    /// Switched off by config.
-    Disabled,
-    /// Enabled but not computable for every hypothesis.
-    Unavailable,
-}
-
 /// Status of the three terms of J at one verification.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ScoreTerms {
@@ -319,24 +245,6 @@ pub struct ScoreTerms {
     pub visual: TermStatus,
     /// -lambda_m [tau_m - m]_+ / tau_m.
     pub motion: TermStatus,
-}
-
-/// What became of an anchor candidate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CandidateStatus {
-    /// The anchor i*.
-    Chosen,
-    /// Outranked by a closer (or equally close, more recent) candidate.
-    Outranked,
-    /// No beta_t exists.
-    NoProgressBoundary,
-    /// After beta_t.
-    AfterProgressBoundary,
-    /// Fewer than r_min chunks back.
-    TooRecent,
-    /// d_i > tau_v.
-    TooDissimilar,
 }
 
 /// The controller state after a commit.

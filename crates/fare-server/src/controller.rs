@@ -21,10 +21,8 @@ use fare_controller::{
     TriggerCause, TriggerConfig, VerificationConfig, View, ViewSpec,
 };
 use fare_proto::domain::{
-    self, ActionChunk, AnchorCandidate, ArmMotion, CandidateStatus, ChoiceBasis, CounterPolicy,
-    DecisionRecord, DisplacementMeasure, GripperMeasure, HypothesisKind, HypothesisScore, Keyframe,
-    PeakPolicy, PostCommit, PrefixProgressPolicy, ResetProgressPolicy, ScoreTerms, SkipReason,
-    TermStatus, TriggerReason,
+    self, ActionChunk, AnchorCandidate, ArmMotion, ChoiceBasis, DecisionRecord, HypothesisKind,
+    HypothesisScore, Keyframe, PostCommit, ScoreTerms, SkipReason, TriggerReason,
 };
 use image::RgbImage;
 use serde::Serialize;
@@ -122,39 +120,15 @@ pub fn fare_config(s: &FareSettings, layout: &ControllerLayout) -> FareConfig {
             tau_m: f64::from(s.tau_m),
         },
         after_recovery: AfterRecoveryConfig {
-            counters: match s.counter_policy {
-                CounterPolicy::Reset => fare_controller::CounterPolicy::Reset,
-                CounterPolicy::Keep => fare_controller::CounterPolicy::Keep,
-            },
-            peak: match s.peak_policy {
-                PeakPolicy::ResetToCurrent => fare_controller::PeakPolicy::ResetToCurrent,
-                PeakPolicy::Keep => fare_controller::PeakPolicy::Keep,
-            },
-            prefix_progress: match s.prefix_progress {
-                PrefixProgressPolicy::Keep => fare_controller::PrefixProgressPolicy::Keep,
-                PrefixProgressPolicy::RollBackToAnchor => {
-                    fare_controller::PrefixProgressPolicy::RollBackToAnchor
-                }
-            },
-            reset_progress: match s.reset_progress {
-                ResetProgressPolicy::Keep => fare_controller::ResetProgressPolicy::Keep,
-                ResetProgressPolicy::Zero => fare_controller::ResetProgressPolicy::Zero,
-            },
+            counters: s.counter_policy,
+            peak: s.peak_policy,
+            prefix_progress: s.prefix_progress,
+            reset_progress: s.reset_progress,
         },
         motion: MotionConfig {
             layout: layout.actions.clone(),
-            displacement: match s.displacement {
-                DisplacementMeasure::MaxExcursion => {
-                    fare_controller::DisplacementMeasure::MaxExcursion
-                }
-                DisplacementMeasure::Net => fare_controller::DisplacementMeasure::Net,
-                DisplacementMeasure::PathLength => fare_controller::DisplacementMeasure::PathLength,
-            },
-            gripper: match s.gripper {
-                GripperMeasure::Range => fare_controller::GripperMeasure::Range,
-                GripperMeasure::Net => fare_controller::GripperMeasure::Net,
-                GripperMeasure::TotalVariation => fare_controller::GripperMeasure::TotalVariation,
-            },
+            displacement: s.displacement,
+            gripper: s.gripper,
             // Pinned chunks are shorter: their pinned steps are not actions.
             action_steps: None,
         },
@@ -251,26 +225,6 @@ fn plan(r: Revision) -> HypothesisPlan {
 
 fn kind(r: Revision) -> HypothesisKind {
     plan(r).kind()
-}
-
-fn term(t: fare_controller::TermStatus) -> TermStatus {
-    match t {
-        fare_controller::TermStatus::Active => TermStatus::Active,
-        fare_controller::TermStatus::Disabled => TermStatus::Disabled,
-        fare_controller::TermStatus::Unavailable => TermStatus::Unavailable,
-    }
-}
-
-fn status(s: fare_controller::CandidateStatus) -> CandidateStatus {
-    use fare_controller::CandidateStatus as C;
-    match s {
-        C::Chosen => CandidateStatus::Chosen,
-        C::Outranked => CandidateStatus::Outranked,
-        C::NoProgressBoundary => CandidateStatus::NoProgressBoundary,
-        C::AfterProgressBoundary => CandidateStatus::AfterProgressBoundary,
-        C::TooRecent => CandidateStatus::TooRecent,
-        C::TooDissimilar => CandidateStatus::TooDissimilar,
-    }
 }
 
 fn opt32(v: Option<f64>) -> Option<f32> {
@@ -400,7 +354,7 @@ impl FareController {
                                 && c.status != fare_controller::CandidateStatus::TooDissimilar,
                             step: c.step,
                             progress: opt32(c.progress),
-                            status: status(c.status),
+                            status: c.status,
                         })
                         .collect()
                 })
@@ -444,9 +398,9 @@ impl FareController {
             },
             hypotheses_requested: r.hypotheses_requested.iter().map(|q| kind(*q)).collect(),
             score_terms: r.verification.as_ref().map(|v| ScoreTerms {
-                progress: term(v.terms.progress),
-                visual: term(v.terms.visual),
-                motion: term(v.terms.motion),
+                progress: v.terms.progress,
+                visual: v.terms.visual,
+                motion: v.terms.motion,
             }),
             anchor_current_position: anchor.map(|a| a.current_position as u64),
             progress_invalid_reason: invalid_reason.to_owned(),
@@ -602,7 +556,7 @@ mod tests {
     use super::*;
     use crate::config::ServeArgs;
     use crate::engine::{CandidateSummary, ImaginedViews};
-    use fare_proto::domain::Observation;
+    use fare_proto::domain::{CounterPolicy, GripperMeasure, Observation};
     use std::sync::Arc;
 
     fn tiny() -> Config {
