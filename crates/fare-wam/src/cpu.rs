@@ -394,13 +394,14 @@ struct LayerCtx<'a> {
 type SharedQkv<'a> = (Option<&'a [f32]>, &'a PackedKv);
 
 /// LayerNorm-modulate and the self-attention projections of `seq` tokens `x`: q (when asked)
-/// and k after RMSNorm and RoPE, and v.
+/// and k after RMSNorm and RoPE, and v. `row_group`, `cos` and `sin` are those tokens' rows.
+#[allow(clippy::too_many_arguments)]
 fn project_qkv(
     b: &Block,
     x: &[f32],
     m: &[Vec<f32>],
     row_group: &[u32],
-    rope: &RopeTable,
+    (cos, sin): (&[f32], &[f32]),
     g: Geometry,
     need_q: bool,
 ) -> Result<(Option<Buf>, Buf, Buf)> {
@@ -420,15 +421,7 @@ fn project_qkv(
         let mut y = linear(&h, seq, lin)?;
         rms_norm_inplace(&mut y, seq, c, norm, eps)?;
         profile::time(4, || {
-            fare_kernels::rope_interleaved_inplace(
-                &mut y,
-                seq,
-                c,
-                heads,
-                hd,
-                &rope.cos_host,
-                &rope.sin_host,
-            )
+            fare_kernels::rope_interleaved_inplace(&mut y, seq, c, heads, hd, cos, sin)
         })
         .map_err(kernel)?;
         Ok(y)
@@ -448,11 +441,7 @@ fn project_qkv(
 /// and kept as the new cache segment on a write).
 fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
     let Geometry {
-        seq,
-        c,
-        heads,
-        hd,
-        eps,
+        seq, c, heads, hd, ..
     } = ctx.geo;
     let b = ctx.block;
     let m = ctx.m;
@@ -464,7 +453,8 @@ fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
     let (q, own): (&[f32], PackedKv) = match ctx.shared {
         Some((q, kv)) => (q.unwrap_or(&[]), kv.clone()),
         None => {
-            let (q, k, v) = project_qkv(b, x, m, ctx.row_group, ctx.rope, ctx.geo, !ctx.kv_only)?;
+            let rope = (&ctx.rope.cos_host[..], &ctx.rope.sin_host[..]);
+            let (q, k, v) = project_qkv(b, x, m, ctx.row_group, rope, ctx.geo, !ctx.kv_only)?;
             let own = pack(&k, &v)?;
             q_own = q;
             (q_own.as_deref().unwrap_or(&[]), own)
@@ -478,10 +468,31 @@ fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
         segments.push(s.row(r, c)?);
     }
     segments.push(KvSegment::from(&own));
+    finish_layer(ctx, r, x, q, &segments, ctx.row_group)?;
+    Ok(own)
+}
+
+/// The rest of a block for some tokens `x` (`[len, c]`, `len = row_group.len()`) of batch row
+/// `r` whose queries `q` are known: self-attention over `segments` (the row's cache, then the
+/// pass's own K/V), the gated residual, cross-attention over the row's text and the
+/// feed-forward; `x` is updated in place. Tokens are independent here, so any split of a pass's
+/// tokens gives the same bits.
+fn finish_layer(
+    ctx: &LayerCtx<'_>,
+    r: usize,
+    x: &mut [f32],
+    q: &[f32],
+    segments: &[KvSegment<'_>],
+    row_group: &[u32],
+) -> Result<()> {
+    let Geometry { c, heads, eps, .. } = ctx.geo;
+    let seq = row_group.len();
+    let b = ctx.block;
+    let m = ctx.m;
     let mut attn = Buf::take(seq * c);
-    attend(q, &segments, seq, c, heads, &mut attn, 1)?;
+    attend(q, segments, seq, c, heads, &mut attn, 1)?;
     let o = linear(&attn, seq, &b.attn1.to_out)?;
-    fare_kernels::gated_residual_add(x, &o, seq, c, &m[2], ctx.row_group).map_err(kernel)?;
+    fare_kernels::gated_residual_add(x, &o, seq, c, &m[2], row_group).map_err(kernel)?;
 
     // 2. cross-attention over the row's text (no RoPE, no gate)
     let mut h = Buf::take(seq * c);
@@ -513,13 +524,73 @@ fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
 
     // 3. feed-forward
     profile::time(3, || {
-        fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[3], &m[4], ctx.row_group, &mut h)
+        fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[3], &m[4], row_group, &mut h)
     })
     .map_err(kernel)?;
     let mut f = linear(&h, seq, &b.ffn_in)?;
     profile::time(5, || fare_kernels::gelu_tanh_inplace(&mut f));
     let f = linear(&f, seq, &b.ffn_out)?;
-    fare_kernels::gated_residual_add(x, &f, seq, c, &m[5], ctx.row_group).map_err(kernel)?;
+    fare_kernels::gated_residual_add(x, &f, seq, c, &m[5], row_group).map_err(kernel)?;
+    Ok(())
+}
+
+/// Fewest tokens per half for [`layer_split`] (low enough that the `tiny` preset's 8-token
+/// action passes take this path in the tests).
+const SPLIT_MIN_TOKENS: usize = 4;
+
+/// A pass with a single batch row (the action passes: 32 tokens) through one block as two
+/// halves of its tokens on two tasks. Tokens only meet inside self-attention, so the halves
+/// project their own q/k/v in parallel, meet once to pack the pass's K/V, and run the rest of
+/// the block in parallel: two coarse parallel regions per layer instead of a dozen kernel
+/// splits of 4-17 MFLOP each, which a peer thread woken from sleep joins too late to help
+/// (measured, `small`, 1088 cached tokens, best of 15: one thread 2.7 ms, two threads with
+/// kernel splits 2.9-3.1 ms, with this split 2.25-2.46 ms). Same bits as [`layer_row`]: every
+/// kernel here computes a token the same way alone or in a batch (checked: the determinism
+/// digest of `tests/cache_semantics.rs` is unchanged with the split switched off).
+fn layer_split(ctx: &LayerCtx<'_>, x: &mut [f32]) -> Result<PackedKv> {
+    let Geometry {
+        seq, c, heads, hd, ..
+    } = ctx.geo;
+    let half = seq / 2;
+    let pairs = hd / 2;
+    let (xa, xb) = x.split_at_mut(half * c);
+    let project = |xp: &[f32], t0: usize, len: usize| {
+        let rope = (
+            &ctx.rope.cos_host[t0 * pairs..(t0 + len) * pairs],
+            &ctx.rope.sin_host[t0 * pairs..(t0 + len) * pairs],
+        );
+        let g = Geometry {
+            seq: len,
+            ..ctx.geo
+        };
+        let rg = &ctx.row_group[t0..t0 + len];
+        project_qkv(ctx.block, xp, ctx.m, rg, rope, g, !ctx.kv_only)
+    };
+    let (pa, pb) = rayon::join(|| project(xa, 0, half), || project(xb, half, seq - half));
+    let ((qa, ka, va), (qb, kb, vb)) = (pa?, pb?);
+    let mut k = Buf::take(seq * c);
+    let mut v = Buf::take(seq * c);
+    k[..half * c].copy_from_slice(&ka);
+    k[half * c..].copy_from_slice(&kb);
+    v[..half * c].copy_from_slice(&va);
+    v[half * c..].copy_from_slice(&vb);
+    let own = profile::time(6, || PackedKv::new(&k, &v, seq, c, heads, hd)).map_err(kernel)?;
+    if ctx.kv_only {
+        return Ok(own);
+    }
+    let mut segments = Vec::with_capacity(ctx.segments.len() + 1);
+    for s in ctx.segments {
+        segments.push(s.row(0, c)?);
+    }
+    segments.push(KvSegment::from(&own));
+    let (qa, qb) = (qa.as_deref().unwrap_or(&[]), qb.as_deref().unwrap_or(&[]));
+    let (rga, rgb) = ctx.row_group.split_at(half);
+    let (ra, rb) = rayon::join(
+        || finish_layer(ctx, 0, xa, qa, &segments, rga),
+        || finish_layer(ctx, 0, xb, qb, &segments, rgb),
+    );
+    ra?;
+    rb?;
     Ok(own)
 }
 
@@ -581,6 +652,7 @@ impl Transformer {
         let rope = RopeTable::new(cfg.rope_split(), &pass.positions, &Device::Cpu)?;
 
         let row_group_row = &row_group[..seq];
+        let rope_host = (&rope.cos_host[..], &rope.sin_host[..]);
         let mut written: Vec<Vec<PackedKv>> = Vec::new();
         let last = self.blocks.len() - 1;
         let geo = Geometry {
@@ -600,8 +672,15 @@ impl Transformer {
             // LayerNorm and q/k/v projections serve every row (exact: the rows first differ
             // inside attention, over their own caches). Computed once, with every thread.
             let shared = if li == 0 && rows > 1 {
-                let (q, k, v) =
-                    project_qkv(b, &x[..seq * c], &m, row_group_row, &rope, geo, !kv_only)?;
+                let (q, k, v) = project_qkv(
+                    b,
+                    &x[..seq * c],
+                    &m,
+                    row_group_row,
+                    rope_host,
+                    geo,
+                    !kv_only,
+                )?;
                 let kv = PackedKv::new(&k, &v, seq, c, heads, hd).map_err(kernel)?;
                 Some((q, kv))
             } else {
@@ -673,13 +752,16 @@ impl Transformer {
             };
             // The batch rows of a pass are independent through the whole layer (each attends
             // to its own cache row and text row), so they run as parallel tasks with no
-            // synchronisation inside the layer; the kernels inside a row still split their work
-            // when a thread is idle (one row: the action passes).
-            let own: Vec<PackedKv> = x
-                .par_chunks_mut(seq * c)
-                .enumerate()
-                .map(|(r, xr)| layer_row(&ctx, r, xr))
-                .collect::<Result<_>>()?;
+            // synchronisation inside the layer; a single row (the action passes) is split by
+            // tokens instead.
+            let own: Vec<PackedKv> = if rows == 1 && seq >= 2 * SPLIT_MIN_TOKENS {
+                vec![layer_split(&ctx, &mut x)?]
+            } else {
+                x.par_chunks_mut(seq * c)
+                    .enumerate()
+                    .map(|(r, xr)| layer_row(&ctx, r, xr))
+                    .collect::<Result<_>>()?
+            };
             if pass.write.is_some() {
                 written.push(own);
             }
