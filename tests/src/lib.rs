@@ -218,6 +218,19 @@ pub async fn connect(addr: SocketAddr) -> anyhow::Result<Clients> {
     })
 }
 
+impl Clients {
+    /// GetSession for `id`, which must succeed.
+    pub async fn session(&mut self, id: &str) -> v1::SessionInfo {
+        self.fare
+            .get_session(v1::GetSessionRequest {
+                session_id: id.to_owned(),
+            })
+            .await
+            .unwrap_or_else(|e| panic!("GetSession {id}: {e}"))
+            .into_inner()
+    }
+}
+
 /// A raw RGB8 image filled with `v`.
 pub fn image(h: u32, w: u32, v: u8) -> v1::Image {
     v1::Image {

@@ -283,14 +283,7 @@ async fn session_lifecycle_step_and_errors() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
-    let got = c
-        .fare
-        .get_session(v1::GetSessionRequest {
-            session_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let got = c.session(&id).await;
     assert_eq!((got.next_chunk_index, got.cache_chunks), (1, 1));
 
     let r = c
@@ -429,14 +422,7 @@ async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
         "observation.executed_actions.channels: expected 8, got 3"
     );
     assert!(resp.next().await.is_none());
-    let s = c
-        .fare
-        .get_session(v1::GetSessionRequest {
-            session_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.session(&id).await;
     assert_eq!(s.next_chunk_index, 6);
 
     // A stream must name its session first, and cannot switch sessions.
@@ -536,12 +522,7 @@ async fn the_recovery_path_reaches_the_client() {
     assert_eq!(d.hypotheses.len(), 3);
     assert_eq!(d.choice, v1::Hypothesis::Prefix as i32);
     assert_eq!(out[4].cache_chunks, d.hypotheses[1].kept_chunks + 1);
-    let s = c
-        .fare
-        .get_session(v1::GetSessionRequest { session_id: id })
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.session(&id).await;
     assert_eq!((s.cache_chunks, s.interventions), (out[4].cache_chunks, 1));
     server.shutdown().await.unwrap();
 }

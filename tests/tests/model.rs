@@ -31,6 +31,21 @@ async fn info(c: &mut Clients) -> fare_server::engine::EngineInfo {
     fare_server::engine::EngineInfo::from_config(&fare_tests::tiny_config().unwrap())
 }
 
+/// A `tiny` server that is warm (tracing to `trace`), connected clients, and its layout.
+async fn ready(
+    trace: Option<Arc<dyn fare_server::trace::TraceSink>>,
+) -> (
+    fare_server::server::RunningServer<WamEngine>,
+    Clients,
+    fare_server::engine::EngineInfo,
+) {
+    let server = start_tiny(trace, |_| {}).await.unwrap();
+    server.manager.wait_ready().await;
+    let mut c = connect(server.addr).await.unwrap();
+    let info = info(&mut c).await;
+    (server, c, info)
+}
+
 async fn health(c: &mut Clients) -> i32 {
     c.health
         .check(HealthCheckRequest {
@@ -126,10 +141,7 @@ async fn health_waits_for_the_model_and_reflection_lists_the_service() {
 
 #[tokio::test]
 async fn a_streamed_episode_then_a_unary_step() {
-    let server = start_tiny(None, |_| {}).await.unwrap();
-    server.manager.wait_ready().await;
-    let mut c = connect(server.addr).await.unwrap();
-    let info = info(&mut c).await;
+    let (server, mut c, info) = ready(None).await;
     let s = c
         .fare
         .create_session(create("put the red block on the green pad", 11))
@@ -207,12 +219,7 @@ async fn a_streamed_episode_then_a_unary_step() {
     let mut next = (r4.next_keyframes, r4.next_action_steps);
     let out = run_steps(&mut c, &info, &id, 5..6, &mut next, &[], 70).await;
     assert_eq!(out[0].chunk_index, 5);
-    let s = c
-        .fare
-        .get_session(v1::GetSessionRequest { session_id: id })
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.session(&id).await;
     assert_eq!((s.next_chunk_index, s.cache_chunks), (6, 6));
     assert_eq!((s.next_keyframes, s.next_action_steps), (KEYFRAMES, STEPS));
     assert!(s.cache_bytes > 0);
@@ -279,10 +286,7 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
     let dir = tempfile::tempdir().unwrap();
     let sink =
         Arc::new(JsonlTraceSink::new(dir.path(), fare_server::config::TraceImages::Hash).unwrap());
-    let server = start_tiny(Some(sink), |_| {}).await.unwrap();
-    server.manager.wait_ready().await;
-    let mut c = connect(server.addr).await.unwrap();
-    let info = info(&mut c).await;
+    let (server, mut c, info) = ready(Some(sink)).await;
     let mut req = create("put the red block on the green pad", 5);
     // The goal backend judges imagined frames against this goal view.
     req.goal = Some(textured_keyframe(&info, 200, 0.0));
@@ -358,14 +362,7 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
     assert_eq!(d.after.unwrap().cache_chunks, r.cache_chunks);
     let pinned = d.choice != v1::Hypothesis::Continue as i32;
     assert_eq!(r.pinned_steps, if pinned { PINNED_STEPS } else { 0 });
-    let s = c
-        .fare
-        .get_session(v1::GetSessionRequest {
-            session_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.session(&id).await;
     assert_eq!((s.cache_chunks, s.interventions), (r.cache_chunks, 1));
     // The episode goes on from the revised history.
     let more = run_steps(&mut c, &info, &id, 5..7, &mut next, &[], 110).await;
@@ -420,10 +417,7 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
 
 #[tokio::test]
 async fn ablations_are_per_session_overrides() {
-    let server = start_tiny(None, |_| {}).await.unwrap();
-    server.manager.wait_ready().await;
-    let mut c = connect(server.addr).await.unwrap();
-    let info = info(&mut c).await;
+    let (server, mut c, info) = ready(None).await;
     let p = [None, Some(0.3), Some(0.3), Some(0.0), Some(0.0)];
     // "w/o verification": the anchor's Prefix, committed without generating the others.
     let mut req = create("lift", 9);
@@ -494,10 +488,7 @@ async fn ablations_are_per_session_overrides() {
 
 #[tokio::test]
 async fn bad_input_names_the_field_and_the_session_stays_usable() {
-    let server = start_tiny(None, |_| {}).await.unwrap();
-    server.manager.wait_ready().await;
-    let mut c = connect(server.addr).await.unwrap();
-    let info = info(&mut c).await;
+    let (server, mut c, info) = ready(None).await;
     let id = c
         .fare
         .create_session(create("lift", 4))
@@ -583,14 +574,7 @@ async fn bad_input_names_the_field_and_the_session_stays_usable() {
         )
     );
     // Nothing changed: the session takes the right observation as chunk 1.
-    let s = c
-        .fare
-        .get_session(v1::GetSessionRequest {
-            session_id: id.clone(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.session(&id).await;
     assert_eq!((s.next_chunk_index, s.cache_chunks), (1, 1));
     let out = run_steps(&mut c, &info, &id, 1..3, &mut next, &[], 80).await;
     assert_eq!(out[1].chunk_index, 2);
