@@ -859,7 +859,7 @@ simd_entry!(fn rescale_rows(o: &mut [f32], d: usize, alpha: &[f32]) => rescale_r
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{bits, in_pool, Rng};
+    use crate::testutil::{bits, check_attention, in_pool, Rng};
 
     /// Straightforward f64 attention over the concatenated blocks.
     fn reference(
@@ -988,20 +988,7 @@ mod tests {
                 .flat_map(|(_, v, _, _)| v.iter())
                 .fold(0.0f32, |m, &x| m.max(x.abs()));
             let hd = self.heads * self.d;
-            for i in 0..self.q_len {
-                for c in 0..hd {
-                    let g = f64::from(got[i * out_rs + c]);
-                    let w = want[i * hd + c];
-                    assert!(
-                        (g - w).abs() <= 1e-5 * f64::from(vmax),
-                        "{what}: out[{i}][{c}] = {g}, ref {w}"
-                    );
-                }
-                // Columns past the heads are not written.
-                for c in hd..out_rs {
-                    assert!(got[i * out_rs + c].is_nan(), "{what}: wrote padding");
-                }
-            }
+            check_attention(got, &want, self.q_len, hd, out_rs, vmax, what);
         }
     }
 

@@ -257,31 +257,7 @@ fn linear_tiled(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{bits, in_pool, Rng};
-
-    fn check_linear_ref(
-        x: &[f32],
-        rows: usize,
-        k: usize,
-        w: &[f32],
-        b: Option<&[f32]>,
-        got: &[f32],
-    ) {
-        let n = w.len() / k;
-        for i in 0..rows {
-            for j in 0..n {
-                let mut s = b.map_or(0.0, |b| f64::from(b[j]));
-                let mut mag = s.abs();
-                for kk in 0..k {
-                    let p = f64::from(x[i * k + kk]) * f64::from(w[j * k + kk]);
-                    s += p;
-                    mag += p.abs();
-                }
-                let g = f64::from(got[i * n + j]);
-                assert!((g - s).abs() <= 1e-5 * mag + 1e-30, "({i},{j}) {g} vs {s}");
-            }
-        }
-    }
+    use crate::testutil::{bits, check_linear, in_pool, Rng};
 
     #[test]
     fn linear_matches_f64_on_odd_shapes() {
@@ -298,10 +274,10 @@ mod tests {
             let b = rng.normals(n, 1.0);
             let mut out = vec![f32::NAN; rows * n];
             linear(&x, rows, k, &w, Some(&b), &mut out).unwrap();
-            check_linear_ref(&x, rows, k, &w, Some(&b), &out);
+            check_linear(&x, rows, k, &w, Some(&b), &out);
             let mut out = vec![f32::NAN; rows * n];
             linear(&x, rows, k, &w, None, &mut out).unwrap();
-            check_linear_ref(&x, rows, k, &w, None, &out);
+            check_linear(&x, rows, k, &w, None, &out);
         }
     }
 
@@ -315,7 +291,7 @@ mod tests {
             matmul(&a, &b, m, k, n, &mut out).unwrap();
             // b^T as a [n, k] weight for the shared reference.
             let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
-            check_linear_ref(&a, m, k, &bt, None, &out);
+            check_linear(&a, m, k, &bt, None, &out);
         }
     }
 

@@ -986,7 +986,7 @@ unsafe fn pv_block<V: F32x, const NQ: usize, const PF: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{bits, in_pool, Rng};
+    use crate::testutil::{bits, check_attention, in_pool, Rng};
 
     /// A segment's rows as plain data: (k, v, rows, row_stride) and the visible range.
     struct Rows {
@@ -1139,19 +1139,7 @@ mod tests {
                 .flat_map(|r| r.v.iter())
                 .fold(0.0f32, |m, &x| m.max(x.abs()));
             let hd = self.heads * self.d;
-            for i in 0..self.q_len {
-                for c in 0..hd {
-                    let g = f64::from(got[i * out_rs + c]);
-                    let w = want[i * hd + c];
-                    assert!(
-                        (g - w).abs() <= 1e-5 * f64::from(vmax),
-                        "{what}: out[{i}][{c}] = {g}, ref {w}"
-                    );
-                }
-                for c in hd..out_rs {
-                    assert!(got[i * out_rs + c].is_nan(), "{what}: wrote padding");
-                }
-            }
+            check_attention(got, &want, self.q_len, hd, out_rs, vmax, what);
         }
     }
 

@@ -521,28 +521,7 @@ unsafe fn micro<V: F32x, const MR: usize, const NV: usize, const PF: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::{bits, in_pool, Rng};
-
-    /// Checks `got` against an f64 reference at `1e-5 * (sum |x||w| + |b|)` per element.
-    fn check(x: &[f32], rows: usize, k: usize, w: &[f32], b: Option<&[f32]>, got: &[f32]) {
-        let n = w.len() / k;
-        for i in 0..rows {
-            for j in 0..n {
-                let mut s = b.map_or(0.0, |b| f64::from(b[j]));
-                let mut mag = s.abs();
-                for kk in 0..k {
-                    let p = f64::from(x[i * k + kk]) * f64::from(w[j * k + kk]);
-                    s += p;
-                    mag += p.abs();
-                }
-                let g = f64::from(got[i * n + j]);
-                assert!(
-                    (g - s).abs() <= 1e-5 * mag + 1e-30,
-                    "rows {rows} k {k} n {n}: ({i},{j}) {g} vs {s}"
-                );
-            }
-        }
-    }
+    use crate::testutil::{bits, check_linear, in_pool, Rng};
 
     const SHAPES: [(usize, usize, usize); 12] = [
         (1, 1, 1),
@@ -572,7 +551,7 @@ mod tests {
                     assert_eq!(layer.isa(), isa);
                     let mut out = vec![f32::NAN; rows * n];
                     layer.forward(&x, rows, &mut out).unwrap();
-                    check(&x, rows, k, &w, bias, &out);
+                    check_linear(&x, rows, k, &w, bias, &out);
                 }
             }
         }
@@ -596,7 +575,7 @@ mod tests {
             let got: Vec<f32> = (0..rows)
                 .flat_map(|i| out[i * os..i * os + n].iter().copied())
                 .collect();
-            check(&dense, rows, k, &w, Some(&b), &got);
+            check_linear(&dense, rows, k, &w, Some(&b), &got);
             for i in 0..rows {
                 let end = if i + 1 == rows {
                     out.len()

@@ -60,3 +60,59 @@ pub(crate) fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> 
         .expect("rayon pool")
         .install(f)
 }
+
+/// Checks `got` (`rows x n`, `n = w.len() / k`) against an f64 reference of
+/// `x [rows, k] . w [n, k]^T + b` at `1e-5 * (sum |x||w| + |b|)` per element.
+pub(crate) fn check_linear(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    b: Option<&[f32]>,
+    got: &[f32],
+) {
+    let n = w.len() / k;
+    for i in 0..rows {
+        for j in 0..n {
+            let mut s = b.map_or(0.0, |b| f64::from(b[j]));
+            let mut mag = s.abs();
+            for kk in 0..k {
+                let p = f64::from(x[i * k + kk]) * f64::from(w[j * k + kk]);
+                s += p;
+                mag += p.abs();
+            }
+            let g = f64::from(got[i * n + j]);
+            assert!(
+                (g - s).abs() <= 1e-5 * mag + 1e-30,
+                "rows {rows} k {k} n {n}: ({i},{j}) {g} vs {s}"
+            );
+        }
+    }
+}
+
+/// Checks attention output `got` (`q_len` rows `out_rs` apart, `hd` head columns each)
+/// against the f64 reference `want` (`[q_len, hd]`) at `1e-5 * vmax` (`vmax` = largest
+/// `|v|`), and that the columns past the heads were not written (still NaN).
+pub(crate) fn check_attention(
+    got: &[f32],
+    want: &[f64],
+    q_len: usize,
+    hd: usize,
+    out_rs: usize,
+    vmax: f32,
+    what: &str,
+) {
+    for i in 0..q_len {
+        for c in 0..hd {
+            let g = f64::from(got[i * out_rs + c]);
+            let w = want[i * hd + c];
+            assert!(
+                (g - w).abs() <= 1e-5 * f64::from(vmax),
+                "{what}: out[{i}][{c}] = {g}, ref {w}"
+            );
+        }
+        for c in hd..out_rs {
+            assert!(got[i * out_rs + c].is_nan(), "{what}: wrote padding");
+        }
+    }
+}
