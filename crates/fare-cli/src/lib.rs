@@ -17,21 +17,12 @@ pub mod tools;
 
 use std::path::PathBuf;
 
-/// Environment variable that overrides where the shared folder (fixtures) is.
-pub const SHARED_DIR_ENV: &str = "FARE_SHARED_DIR";
-
-/// The shared folder beside the repository root (`../shared`, fixtures in `fixtures/`), or
-/// `$FARE_SHARED_DIR`. Panics with a clear message when it is missing (tests only).
-pub fn shared_dir() -> PathBuf {
-    let dir = std::env::var_os(SHARED_DIR_ENV).map_or_else(
-        || PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")),
-        PathBuf::from,
-    );
-    assert!(
-        dir.is_dir(),
-        "the shared folder {} is missing: put the fare `shared/` folder beside the repository \
-         or set {SHARED_DIR_ENV}",
-        dir.display()
-    );
-    dir
+/// The reference parity fixture committed with the repository
+/// (`crates/fare-wam/tests/fixtures/lingbot-va-tiny`, see its README): the default folder of
+/// `fare check-parity`. The path is the source tree's, fixed at build time.
+pub fn reference_fixture_dir() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../fare-wam/tests/fixtures/lingbot-va-tiny"
+    ))
 }

@@ -67,8 +67,9 @@ enum Command {
     },
     /// Check the model against a parity fixture folder (exit 1 when a tensor is off).
     CheckParity {
-        /// The fixture folder, e.g. ../shared/fixtures/lingbot-va-tiny.
-        dir: PathBuf,
+        /// The fixture folder; by default the reference fixture committed with the
+        /// repository (crates/fare-wam/tests/fixtures/lingbot-va-tiny).
+        dir: Option<PathBuf>,
     },
     /// Ask an OpenAI-compatible progress endpoint (GRM on vLLM) for one estimate; prints
     /// one JSON line, exit 0 when the answer held a score.
@@ -229,6 +230,7 @@ fn main() -> ExitCode {
             );
         }),
         Command::CheckParity { dir } => {
+            let dir = dir.unwrap_or_else(fare_cli::reference_fixture_dir);
             let mut out = std::io::stdout();
             return match with_spinner("running the parity cases", || {
                 tools::check_parity(&dir, &mut out)

@@ -184,7 +184,7 @@ mod tests {
 
     #[test]
     fn check_parity_reports_the_fixture() {
-        let dir = crate::shared_dir().join("fixtures/lingbot-va-tiny");
+        let dir = crate::reference_fixture_dir();
         let mut out = Vec::new();
         assert!(check_parity(&dir, &mut out).unwrap());
         let text = String::from_utf8(out).unwrap();

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release -p fare-wam --example chunk_bench -- [--chunks N] [--preset small|tiny]
-//! cargo run --release -p fare-wam --example chunk_bench -- --write-checkpoint DIR   # for torch_baseline.py
+//! cargo run --release -p fare-wam --example chunk_bench -- --write-checkpoint DIR   # for scripts/lingbot_torch.py time
 //! ```
 //! Prints, for the preset: per-chunk latency (generation and cache construction), the
 //! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
@@ -119,7 +119,7 @@ fn main() -> Result<()> {
     let chunks: usize = arg("--chunks").map_or(Ok(4), |s| s.parse())?;
     let preset: Preset = arg("--preset").map_or(Ok(Preset::Small), |s| s.parse())?;
     if let Some(dir) = arg("--write-checkpoint") {
-        // the same weights (seed 0) for shared/tools/torch_baseline.py --ckpt DIR
+        // the same weights (seed 0) for `scripts/lingbot_torch.py time --ckpt DIR`
         fare_wam::write_preset_checkpoint(preset, 0, std::path::Path::new(&dir))?;
         println!("wrote {dir}/transformer");
         return Ok(());

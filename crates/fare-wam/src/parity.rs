@@ -1,6 +1,6 @@
 //! The parity runner: runs every case of a fixture folder and reports the error per tensor.
 //!
-//! A fixture folder (see `shared/fixtures/lingbot-va-tiny/README.md`) has `transformer/`
+//! A fixture folder (see `crates/fare-wam/tests/fixtures/lingbot-va-tiny/README.md`) has `transformer/`
 //! (config + weights), `case_config.json` (run settings) and `cases.safetensors` (inputs and
 //! reference outputs): optional single forward passes `fwd.video_*` / `fwd.action_*`, and an
 //! episode of chunks `chunkK.*` run closed-loop through the cache. Nothing about the fixture's

@@ -1,15 +1,12 @@
-//! Parity with the reference fixture `shared/fixtures/lingbot-va-tiny`.
+//! Parity with the reference fixture `tests/fixtures/lingbot-va-tiny` (see its README).
 
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {
-    let base = std::env::var_os("FARE_SHARED_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")));
-    let p = base.join("fixtures").join(name);
+    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures")).join(name);
     assert!(
         p.join("case_config.json").is_file(),
-        "fixture {} not found: the shared/ folder must sit beside the repository (or set FARE_SHARED_DIR)",
+        "fixture {} not found (it is committed with the repository)",
         p.display()
     );
     p

@@ -2,24 +2,20 @@
 
 use std::path::PathBuf;
 
-fn shared() -> PathBuf {
-    std::env::var_os("FARE_SHARED_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")))
+fn fixtures() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures"))
 }
 
 #[test]
 fn eviction_fixture_matches_reference() {
-    let weights = shared().join("fixtures/lingbot-va-tiny/transformer");
+    // The eviction run reuses the reference fixture's weights.
+    let weights = fixtures().join("lingbot-va-tiny/transformer");
     assert!(
         weights.join("config.json").is_file(),
-        "{} not found: the shared/ folder must sit beside the repository (or set FARE_SHARED_DIR)",
+        "{} not found (it is committed with the repository)",
         weights.display()
     );
-    let own = PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/lingbot-va-tiny-evict"
-    ));
+    let own = fixtures().join("lingbot-va-tiny-evict");
     let tmp = tempfile::tempdir().unwrap();
     for f in ["case_config.json", "cases.safetensors"] {
         std::fs::copy(own.join(f), tmp.path().join(f)).unwrap();
