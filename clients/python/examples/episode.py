@@ -15,7 +15,6 @@ import os
 import sys
 
 import numpy as np
-
 from fare_client import FareClient
 
 

@@ -227,8 +227,7 @@ class FareClient:
         options: Sequence[tuple[str, Any]] = (),
     ):
         for scheme in ("http://", "grpc://"):
-            if addr.startswith(scheme):
-                addr = addr[len(scheme):]
+            addr = addr.removeprefix(scheme)
         self.addr = addr
         self.timeout_s = timeout_s
         self.reconnect_timeout_s = reconnect_timeout_s
@@ -396,7 +395,9 @@ class FareClient:
             if missing:
                 raise ValueError(f"{field}: no view for camera {missing[0]!r}")
             views = [views[n] for n in names]
-        elif isinstance(views, np.ndarray) or not isinstance(views, Sequence):
+        elif isinstance(views, np.ndarray) and views.ndim == 4:
+            views = list(views)  # cameras of one size stacked: [camera, H, W, 3]
+        elif isinstance(views, (np.ndarray, str, bytes)) or not isinstance(views, Sequence):
             raise ValueError(f"{field}: expected a list of views in camera order or a dict by camera name")
         images = []
         for i, v in enumerate(views):
