@@ -213,21 +213,34 @@ mod tests {
 
     #[test]
     fn ties_go_to_the_more_recent() {
-        // Same distance (0.01) from 0.4 and 0.6 around 0.5.
+        // Reference 0.5: 0.375 and 0.625 are both 0.125 away, d = 0.015625 exactly (binary
+        // fractions, so the tie is exact); 0.3125 is farther (d = 0.03515625) and the most
+        // recent. The tie between positions 0 and 1 goes to 1; recency never beats distance.
         let h = vec![
-            entry(0, Some(0.5), 0.4),
-            entry(1, Some(0.5), 0.6),
-            entry(2, Some(0.5), 0.4),
+            entry(0, Some(0.5), 0.375),
+            entry(1, Some(0.5), 0.625),
+            entry(2, Some(0.5), 0.3125),
         ];
         let r = run(&h, 5, 0.5);
-        // Distances may differ in the last bit between 0.4 and 0.6 in f32; compare exact ties
-        // with identical observations: entries 0 and 2 are identical.
-        let d0 = r.candidates[0].distance.unwrap();
-        let d2 = r.candidates[2].distance.unwrap();
-        assert_eq!(d0, d2);
-        let d1 = r.candidates[1].distance.unwrap();
-        let expected = if d1 < d0 { 1 } else { 2 };
-        assert_eq!(r.anchor, Some(expected));
+        let d: Vec<_> = r.candidates.iter().map(|c| c.distance).collect();
+        assert_eq!(d, vec![Some(0.015625), Some(0.015625), Some(0.03515625)]);
+        assert_eq!(r.anchor, Some(1));
+        let st: Vec<_> = r.candidates.iter().map(|c| c.status).collect();
+        assert_eq!(
+            st,
+            vec![
+                CandidateStatus::Outranked,
+                CandidateStatus::Chosen,
+                CandidateStatus::Outranked
+            ]
+        );
+        // The older candidate wins when it is closer by any margin.
+        let h = vec![
+            entry(0, Some(0.5), 0.5),
+            entry(1, Some(0.5), 0.5 + 1.0 / 1024.0),
+        ];
+        let r = run(&h, 3, 0.5);
+        assert_eq!(r.anchor, Some(0));
         // Pure tie: identical observations everywhere.
         let h = vec![entry(0, Some(0.5), 0.3), entry(1, Some(0.5), 0.3)];
         let r = run(&h, 3, 0.5);

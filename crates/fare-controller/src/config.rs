@@ -21,26 +21,42 @@
 //! - **Missing progress** (`p = None`): the step carries no evidence, so `P`, `P*`, `s`
 //!   and `k` are held, `z_t = 0`, and the record says `no_valid_progress`.
 //! - **Counters after a recovery** ([`AfterRecoveryConfig::counters`], default
-//!   [`CounterPolicy::Reset`]): `s` and `k` restart at 0 after every recovery step, even
-//!   when Continue wins. Persistence must build up again before the next intervention;
-//!   otherwise `z_t` stays 1 and the whole budget of 5 is spent on five consecutive
-//!   steps on the same stall.
+//!   [`CounterPolicy::Keep`]): §III-A defines `s_t` as "the number of consecutive steps
+//!   ending at `t` for which `p_i <= epsilon_p`" and `k_t` likewise, so both are functions
+//!   of the progress history alone and a recovery does not touch them. In a persistent
+//!   stall the trigger then fires at every step once `N_s` is reached (steps 2, 3, 4, 5, 6
+//!   with `N_s = 2`) until the budget of five is spent: the paper's reading, where each
+//!   further intervention is another chance to recover and the budget bounds the cost.
+//!   [`CounterPolicy::Reset`] (`s = k = 0` after every recovery step, even when Continue
+//!   wins) is the alternative: persistence must build up again before the next
+//!   intervention, so a stall fires every `N_s` steps (2, 4, 6, 8, 10) and the budget lasts
+//!   longer.
 //! - **The peak after a recovery** ([`AfterRecoveryConfig::peak`], default
-//!   [`PeakPolicy::ResetToCurrent`]): `P* := P`. After a recovery the question `k` asks is
-//!   "does the new plan improve?"; keeping a peak that the failure had already lost would
-//!   re-trigger after `N_k` steps unless the robot regains all of it at once.
+//!   [`PeakPolicy::Keep`]): §III-A defines `P*_t = max_{j <= t} P_j`, the episode's running
+//!   peak; a recovery does not change it. [`PeakPolicy::ResetToCurrent`] (`P* := P`) is the
+//!   alternative: after a recovery `k` then asks "does the new plan improve on where the
+//!   robot is now?", instead of re-triggering after `N_k` steps unless the robot regains
+//!   the whole peak the failure lost.
 //! - **`P` after a Prefix** ([`AfterRecoveryConfig::prefix_progress`], default
 //!   [`PrefixProgressPolicy::Keep`]) and **after a Reset**
 //!   ([`AfterRecoveryConfig::reset_progress`], default [`ResetProgressPolicy::Keep`]): a
 //!   cache revision does not move the robot; `P` integrates the progress model's view of
-//!   the *real* transitions, which are unchanged, so it is kept. Rolling back to the
-//!   anchor's `P` or zeroing on Reset are available as switches.
-//! - **Cool-down** ([`TriggerConfig::cooldown_steps`], default 0): the paper has none;
-//!   with the counter reset above, the next trigger needs at least `min(N_s, N_k)` steps
-//!   anyway. A positive value blocks that many further decision steps after a recovery.
-//! - **Indices of the anchor search**: cache positions (chunks since the episode start or
-//!   the last committed Reset), so "`r_min` chunks back" always leaves at least one chunk
-//!   of history to drop even after an earlier Prefix shortened the cache.
+//!   the *real* transitions, which are unchanged, so it is kept (Eq. 3 as written). Rolling
+//!   back to the anchor's `P` or zeroing on Reset are available as switches.
+//! - **Cool-down** ([`TriggerConfig::cooldown_steps`], default 0): the paper has none. A
+//!   positive value blocks that many further decision steps after a recovery.
+//! - **Indices of the anchor search**: the paper writes `beta_t = max{i < t : p_i >
+//!   epsilon_p}` and "at least `r_min` action chunks away from the current step" in episode
+//!   steps, for a history that was never revised. Here they are cache positions (chunks
+//!   since the episode start or the last committed Reset): after a committed Prefix with
+//!   anchor `i*` the discarded suffix is gone from the cache and cannot be an anchor, the
+//!   new chunk is position `i* + 1`, and "`r_min` chunks back" counts retained chunks, so it
+//!   always leaves at least one chunk of history to drop.
+//! - **Motion from commanded actions**: the paper measures `M_{t,b}`, `G_{t,b}` "from the
+//!   recent proprioceptive dynamics of the arm and gripper" and `m_q` over "the predicted
+//!   action chunk". The controller measures both on action chunks in the action layout:
+//!   the executed chunk `a_{t-1}` the client reports (what the robot was commanded and ran
+//!   after its own limits) stands in for the proprioceptive trace.
 //! - **`ō_t`** uses the latest real observations whatever the cache holds (they are the
 //!   physical state); [`AnchorConfig::reference_observations`] = 2 as in §IV-B.
 //! - **Working resolution** ([`ObservationConfig::views`]): the paper does not say at
@@ -244,25 +260,25 @@ impl Default for VerificationConfig {
     }
 }
 
-/// What happens to `s` and `k` after a recovery step.
+/// What happens to `s` and `k` after a recovery step (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CounterPolicy {
-    /// `s = k = 0` (default).
-    #[default]
+    /// `s = k = 0`: persistence must build up again before the next intervention.
     Reset,
-    /// Keep counting.
+    /// Keep counting: `s_t`, `k_t` are functions of the progress history (§III-A; default).
+    #[default]
     Keep,
 }
 
-/// What happens to `P*` after a recovery step.
+/// What happens to `P*` after a recovery step (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PeakPolicy {
-    /// `P* = P` (after the progress policy below) (default).
-    #[default]
+    /// `P* = P` (after the progress policy below).
     ResetToCurrent,
-    /// Keep the episode's peak (raised to `P` if a rollback put `P` above it).
+    /// `P*_t = max_{j <= t} P_j`, the episode's peak (§III-A; default).
+    #[default]
     Keep,
 }
 
@@ -542,6 +558,15 @@ mod tests {
             (2.0, 0.10, 0.01)
         );
         assert_eq!(c.motion.layout, ActionLayout::robotwin());
+        // §III-A: P*_t = max_{j<=t} P_j and s_t, k_t are functions of the progress history.
+        assert_eq!(c.after_recovery.counters, CounterPolicy::Keep);
+        assert_eq!(c.after_recovery.peak, PeakPolicy::Keep);
+        assert_eq!(c.after_recovery.prefix_progress, PrefixProgressPolicy::Keep);
+        assert_eq!(c.after_recovery.reset_progress, ResetProgressPolicy::Keep);
+        assert_eq!(c.trigger.cooldown_steps, 0);
+        let names: serde_json::Value = serde_json::to_value(c.after_recovery).unwrap();
+        assert_eq!(names["counters"], "keep");
+        assert_eq!(names["peak"], "keep");
     }
 
     #[test]

@@ -299,23 +299,118 @@ fn score_term_subsets() {
     }
 }
 
-/// Every row builds a working controller and differs from the full method exactly where
-/// its table says.
+/// What a row must generate and score at a recovery step.
+#[derive(Debug)]
+struct Expected {
+    /// Steps at which recovery runs.
+    triggered: Vec<u64>,
+    /// Hypotheses generated at the first recovery step and at the later ones.
+    first: Vec<Revision>,
+    later: Vec<Revision>,
+    /// How the choice is made at a recovery step.
+    basis: ChoiceBasis,
+    /// Progress, visual, motion term statuses (None: nothing is scored).
+    terms: Option<[TermStatus; 3]>,
+}
+
+/// Every row on one episode (p = 0.5 for chunks 0 and 1, then a stall; all hypotheses
+/// equally good, so Continue wins where scores decide): which steps recover, which
+/// hypotheses each recovery generates, how the choice is made and which score terms enter
+/// J, for every recovery step.
 #[test]
 fn every_row_runs_an_episode() {
+    use TermStatus::{Active as A, Disabled as D};
+    const C: Revision = Revision::Continue;
+    const R: Revision = Revision::Reset;
+    let stall: Vec<u64> = vec![4, 5, 6, 7, 8]; // s = 2 at step 4, then every step (budget 5)
+    let row = |triggered: &[u64], first: &[Revision], later: &[Revision], basis, terms| Expected {
+        triggered: triggered.to_vec(),
+        first: first.to_vec(),
+        later: later.to_vec(),
+        basis,
+        terms,
+    };
+    let all = Some([A, A, A]);
+    let v = ChoiceBasis::Verified;
     for a in Ablation::ALL {
+        let e = match a {
+            Ablation::Full | Ablation::HypothesesCPR | Ablation::TermsPVM => {
+                row(&stall, &[C, PREFIX, R], &[C, PREFIX, R], v, all)
+            }
+            // Step 1 has no anchor (chunk 0 is one chunk back), step 2's is chunk 0.
+            Ablation::NoTrigger => row(
+                &(1..=12).collect::<Vec<_>>(),
+                &[C, R],
+                &[C, PREFIX, R],
+                v,
+                all,
+            ),
+            Ablation::NoPrefix | Ablation::HypothesesCR => row(&stall, &[C, R], &[C, R], v, all),
+            Ablation::NoVerification => row(&stall, &[], &[], ChoiceBasis::Unverified, None),
+            Ablation::HypothesesC => row(&stall, &[], &[], ChoiceBasis::OnlyCandidate, None),
+            Ablation::HypothesesCP => row(&stall, &[C, PREFIX], &[C, PREFIX], v, all),
+            Ablation::TermsP => row(&stall, &[C, PREFIX, R], &[C, PREFIX, R], v, Some([A, D, D])),
+            Ablation::TermsPV => row(&stall, &[C, PREFIX, R], &[C, PREFIX, R], v, Some([A, A, D])),
+            Ablation::TermsPM => row(&stall, &[C, PREFIX, R], &[C, PREFIX, R], v, Some([A, D, A])),
+        };
         let cfg = config(a);
         let mut ctl = controller(&cfg);
-        let mut triggered = 0;
+        let mut triggered = Vec::new();
         for i in 0..12 {
             let p = if i < 2 { 0.5 } else { 0.0 };
             let r = run_step(&mut ctl, &cfg, Some(p), same(Outcome::new(0.1, 0.0, 0.05)));
-            triggered += u32::from(r.triggered);
+            if !r.triggered {
+                assert_eq!(
+                    r.choice_basis,
+                    ChoiceBasis::Nominal,
+                    "{a:?} step {}",
+                    r.step
+                );
+                assert!(r.hypotheses_requested.is_empty(), "{a:?} step {}", r.step);
+                continue;
+            }
+            let expected = if triggered.is_empty() {
+                &e.first
+            } else {
+                &e.later
+            };
+            let expected = match (a, r.step) {
+                (Ablation::NoTrigger, 2) => vec![C, Revision::Prefix { anchor: 0 }, R],
+                _ => expected.clone(),
+            };
+            triggered.push(r.step);
+            let at = format!("{a:?} step {}", r.step);
+            assert_eq!(r.hypotheses_requested, expected, "{at}");
+            assert_eq!(r.choice_basis, e.basis, "{at}");
+            match (e.terms, &r.verification) {
+                (None, None) => {}
+                (Some([p, vis, m]), Some(v)) => {
+                    assert_eq!(
+                        [v.terms.progress, v.terms.visual, v.terms.motion],
+                        [p, vis, m],
+                        "{at}"
+                    );
+                    let kinds: Vec<Revision> = v.hypotheses.iter().map(|h| h.revision).collect();
+                    assert_eq!(kinds, expected, "{at}: one score per generated hypothesis");
+                    for h in &v.hypotheses {
+                        assert_eq!(h.progress_term.is_some(), p == A, "{at}");
+                        assert_eq!(h.visual_term.is_some(), vis == A, "{at}");
+                        assert_eq!(h.motion_term.is_some(), m == A, "{at}");
+                        let sum = h.progress_term.unwrap_or(0.0)
+                            + h.visual_term.unwrap_or(0.0)
+                            + h.motion_term.unwrap_or(0.0);
+                        assert_eq!(h.score, sum, "{at}");
+                    }
+                }
+                (want, got) => panic!("{at}: terms {want:?}, verification {got:?}"),
+            }
+            // What is committed: Continue on equal scores, Prefix unverified, Continue alone.
+            let choice = match a {
+                Ablation::NoVerification => PREFIX,
+                _ => Revision::Continue,
+            };
+            assert_eq!(r.choice, choice, "{at}");
         }
-        if a == Ablation::NoTrigger {
-            assert_eq!(triggered, 12, "{a:?}");
-        } else {
-            assert!((1..=5).contains(&triggered), "{a:?}: {triggered}");
-        }
+        assert_eq!(triggered, e.triggered, "{a:?}");
     }
 }

@@ -6,8 +6,9 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    ActionChunk, CandidateStatus, ChoiceBasis, Controller, DecisionRecord, FareConfig, PlanAction,
-    PrefixProgressPolicy, ResetProgressPolicy, Revision, SkipReason, TermStatus, TriggerCause,
+    ActionChunk, CandidateStatus, ChoiceBasis, Controller, CounterPolicy, DecisionRecord,
+    FareConfig, HypothesisResult, Observation, PeakPolicy, PlanAction, PrefixProgressPolicy,
+    ResetProgressPolicy, Revision, SkipReason, TermStatus, TriggerCause, View,
 };
 
 const TOL: f64 = 1e-6;
@@ -149,21 +150,28 @@ fn fig4_intermittent_progress_triggers_by_k_and_prefix_wins() {
     assert_eq!(rec.interventions_used, 1);
     assert_eq!(rec.interventions_budget, Some(5));
 
-    // After the commit: positions 0..=1 kept, the new chunk is position 2.
+    // After the commit: positions 0..=1 kept, the new chunk is position 2. The cache
+    // revision does not touch the progress statistics (paper defaults): s, k, P and
+    // P* = max_j P_j stay what the progress history makes them.
     assert_eq!(rec.after.cache_chunks, 3);
     assert_eq!(
         (rec.after.stagnation_steps, rec.after.peak_stall_steps),
-        (0, 0)
+        (1, 3)
     );
     close(rec.after.accumulated_progress, 0.37512);
-    close(rec.after.peak_progress, 0.37512);
+    close(rec.after.peak_progress, 0.44);
     assert_eq!(d.ctl.history_len(), 2);
     assert_eq!(d.ctl.cache_chunks(), Some(3));
 
-    // The next step reports on cache position 2 (episode step 5).
+    // The next step reports on cache position 2 (episode step 5). P = 0.37512 + 0.62488
+    // * 0.2 = 0.500096 clears the kept peak 0.44 by more than epsilon_p: k restarts.
     let rec = d.nominal(0.3, Some(0.2));
     assert_eq!(rec.step, 6);
     assert_eq!(rec.cache_chunks, 3);
+    close(rec.accumulated_progress, 0.500096);
+    close(rec.peak_progress_before, 0.44);
+    assert_eq!((rec.stagnation_steps, rec.peak_stall_steps), (0, 0));
+    assert!(!rec.triggered);
     assert_eq!(d.ctl.history_len(), 3);
 }
 
@@ -386,31 +394,60 @@ fn ties_prefer_less_revision() {
     assert_eq!(r.choice, Revision::Prefix { anchor: 0 });
 }
 
-/// At most five interventions per episode; further stalls are skipped with a reason.
+/// At most five interventions per episode. With the paper's definitions (`s_t`, `k_t` and
+/// `P*_t` are functions of the progress history, untouched by a recovery) a persistent
+/// stall fires at every step from `N_s` on: steps 2, 3, 4, 5, 6. The named alternative
+/// (counters and peak reset after each recovery) fires every `N_s` steps: 2, 4, 6, 8, 10.
 #[test]
 fn budget_of_five() {
-    let mut d = Driver::new(FareConfig::default(), 0.1);
-    let mut triggered_steps = Vec::new();
-    for _ in 0..40 {
-        let r = d.nominal(0.2, Some(0.0));
+    let stall = |cfg: FareConfig| {
+        let mut d = Driver::new(cfg, 0.1);
+        let records: Vec<DecisionRecord> = (0..14).map(|_| d.nominal(0.2, Some(0.0))).collect();
+        (d, records)
+    };
+    let triggered = |records: &[DecisionRecord]| -> Vec<u64> {
+        records
+            .iter()
+            .filter(|r| r.triggered)
+            .map(|r| r.step)
+            .collect()
+    };
+
+    let (mut d, records) = stall(FareConfig::default());
+    assert_eq!(triggered(&records), vec![2, 3, 4, 5, 6]);
+    for r in &records {
+        // s_t counts every stalled step of the episode, recoveries or not.
+        assert_eq!(r.stagnation_steps as u64, r.step, "step {}", r.step);
+        assert_eq!(r.after.stagnation_steps as u64, r.step, "step {}", r.step);
         assert!(r.interventions_used <= 5);
-        if r.triggered {
-            triggered_steps.push(r.step);
-        }
-        if r.stagnant && r.interventions_used == 5 && !r.triggered {
+        if r.step > 6 {
+            assert!(r.stagnant && !r.triggered);
             assert_eq!(
                 r.skip_reasons,
-                vec![SkipReason::BudgetSpent { used: 5, budget: 5 }]
+                vec![SkipReason::BudgetSpent { used: 5, budget: 5 }],
+                "step {}",
+                r.step
             );
         }
     }
-    // Counters restart after each recovery, so with N_s = 2 it fires every 2 steps.
-    assert_eq!(triggered_steps, vec![2, 4, 6, 8, 10]);
     assert_eq!(d.ctl.interventions_used(), 5);
     // A new episode restores the budget.
     let cfg = d.cfg.clone();
     d.ctl.start_episode(obs(&cfg, 0.1)).unwrap();
     assert_eq!(d.ctl.interventions_used(), 0);
+
+    let mut cfg = FareConfig::default();
+    cfg.after_recovery.counters = CounterPolicy::Reset;
+    cfg.after_recovery.peak = PeakPolicy::ResetToCurrent;
+    let (_, records) = stall(cfg);
+    assert_eq!(triggered(&records), vec![2, 4, 6, 8, 10]);
+    assert_eq!(
+        (
+            records[1].after.stagnation_steps,
+            records[2].stagnation_steps
+        ),
+        (0, 1)
+    );
 }
 
 /// A cool-down blocks the configured number of decision steps after a recovery.
@@ -512,17 +549,28 @@ fn after_recovery_policies() {
     close(r.after.accumulated_progress, 0.75);
     close(r.after.peak_progress, 0.75);
 
+    // P zeroed on Reset; the paper's peak and counters are kept (defaults)...
     cfg.after_recovery.prefix_progress = PrefixProgressPolicy::Keep;
     cfg.after_recovery.reset_progress = ResetProgressPolicy::Zero;
-    cfg.after_recovery.peak = fare_controller::PeakPolicy::Keep;
-    cfg.after_recovery.counters = fare_controller::CounterPolicy::Keep;
-    let mut d = Driver::new(cfg, 0.2);
+    let mut d = Driver::new(cfg.clone(), 0.2);
     d.nominal(0.2, Some(0.5));
     let r = d.step(moving(), 0.2, Some(0.0), reset_wins);
     assert_eq!(r.choice, Revision::Reset);
     assert_eq!(r.after.accumulated_progress, 0.0);
     close(r.after.peak_progress, 0.5);
-    assert_eq!(r.after.stagnation_steps, 1);
+    assert_eq!((r.after.stagnation_steps, r.after.peak_stall_steps), (1, 1));
+    // ...or reset with it: P* := P = 0, s = k = 0.
+    cfg.after_recovery.peak = PeakPolicy::ResetToCurrent;
+    cfg.after_recovery.counters = CounterPolicy::Reset;
+    let mut d = Driver::new(cfg, 0.2);
+    d.nominal(0.2, Some(0.5));
+    let r = d.step(moving(), 0.2, Some(0.0), reset_wins);
+    assert_eq!(r.choice, Revision::Reset);
+    assert_eq!(
+        (r.after.accumulated_progress, r.after.peak_progress),
+        (0.0, 0.0)
+    );
+    assert_eq!((r.after.stagnation_steps, r.after.peak_stall_steps), (0, 0));
 }
 
 /// The history keeps at most `history_capacity` chunks; older ones cannot be anchors.
@@ -641,20 +689,198 @@ fn decision_record_field_names_are_stable() {
     );
 }
 
-/// The default config works with full-size default views end to end.
+/// The default working resolution end to end: `d_i` and `e_q` are means over the
+/// pixels of each view at its configured size (cam_high 80x64, wrists 40x32), and the
+/// maximum over views. A patch of 8x8 pixels weighs 4x more in a wrist view than in the
+/// top view, so a wrong size, a mean over the wrong count or a sum instead of a maximum
+/// over views gives another number.
 #[test]
 fn default_working_resolution_end_to_end() {
     let cfg = FareConfig::default();
-    let mut d = Driver::new(cfg, 0.1);
-    for _ in 0..6 {
-        d.nominal(0.2, Some(0.0));
-    }
-    assert!(d.ctl.interventions_used() >= 1);
-    // 80x64x3 + 2 * 40x32x3 floats per observation.
+    let sizes: Vec<(usize, usize)> = cfg
+        .observation
+        .views
+        .iter()
+        .map(|v| (v.width, v.height))
+        .collect();
+    assert_eq!(sizes, vec![(80, 64), (40, 32), (40, 32)]);
+    // Every view 0.5, with an 8x8 patch at `patch` in the top and left wrist views.
+    let scene = |patch: f32| {
+        Observation::new(
+            cfg.observation
+                .views
+                .iter()
+                .enumerate()
+                .map(|(v, s)| {
+                    let mut view = View::filled(s.width, s.height, s.channels, 0.5).unwrap();
+                    if v < 2 {
+                        for y in 0..8 {
+                            for x in 0..8 {
+                                for c in 0..3 {
+                                    view.data[(y * s.width + x) * 3 + c] = patch;
+                                }
+                            }
+                        }
+                    }
+                    view
+                })
+                .collect(),
+        )
+    };
+    let mut ctl = Controller::new(cfg.clone()).unwrap();
+    ctl.start_episode(scene(0.5)).unwrap();
+    let nominal = |ctl: &mut Controller, o: Observation, p: f32| {
+        ctl.step_with(input(moving(), o, Some(p)), |_| Vec::new())
+            .unwrap()
+    };
+    assert!(!nominal(&mut ctl, scene(0.5), 0.5).triggered); // o_1, p_0 > eps: beta = 0
+    assert!(!nominal(&mut ctl, scene(0.5), 0.0).triggered); // o_2, s = 1
+                                                            // o_3 with the patch at 1.0; s = 2 triggers.
+    let plan = ctl
+        .begin_step(input(moving(), scene(1.0), Some(0.0)))
+        .unwrap();
+    let PlanAction::Verify(req) = plan.action else {
+        panic!("expected verification, got {:?}", plan.action)
+    };
     assert_eq!(
-        obs(&FareConfig::default(), 0.0).bytes(),
-        (80 * 64 * 3 + 2 * 40 * 32 * 3) * 4
+        req,
+        vec![
+            Revision::Continue,
+            Revision::Prefix { anchor: 0 },
+            Revision::Reset
+        ]
     );
+    // Every hypothesis imagines the scene without the patch: e_q = max_v MSE(o_3, ô) is
+    // the wrist's 8*8*3 * 0.5^2 / (40*32*3) = 0.0125 (the top view gives 0.003125).
+    let results: Vec<HypothesisResult> = req
+        .iter()
+        .map(|r| HypothesisResult {
+            revision: *r,
+            first_frame: Some(scene(0.5)),
+            predicted_progress: Some(0.1),
+            actions: moving(),
+        })
+        .collect();
+    ctl.submit_hypotheses(results).unwrap();
+    let r = ctl.commit().unwrap();
+    // ō_3 = (o_2 + o_3) / 2 has the patch at 0.75: d_0 = 8*8*3 * 0.25^2 / 3840 = 0.003125.
+    let a = r.anchor.as_ref().unwrap();
+    assert_eq!(a.beta, Some(0));
+    assert_eq!(a.anchor, Some(0));
+    close(a.candidates[0].distance.unwrap(), 0.003125);
+    let v = r.verification.as_ref().unwrap();
+    for h in &v.hypotheses {
+        close(h.visual_discrepancy.unwrap(), 0.0125);
+        close(h.visual_term.unwrap(), -0.025);
+    }
+    // Memory: 3 history observations + 2 recent ones of 80*64*3 + 2 * 40*32*3 floats.
+    let per_obs = (80 * 64 * 3 + 2 * 40 * 32 * 3) * 4;
+    assert_eq!(scene(0.5).bytes(), per_obs);
+    assert_eq!(ctl.memory_bytes(), 5 * per_obs);
+}
+
+/// `beta_t = t - 1`: the latest chunk made progress (`p > epsilon_p`) yet `P` stays within
+/// `epsilon_p` of the peak, so `k` triggers. The boundary is the last chunk, which is too
+/// recent for `r_min = 2`; the anchor comes from the older chunks.
+#[test]
+fn beta_is_the_last_chunk_when_it_progressed() {
+    let mut d = Driver::new(FareConfig::default(), 0.1);
+    // p_0 = 0.9: P = 0.9. Then p = 0.05 (> eps) three times: P = 0.905, 0.90975, 0.914263,
+    // each within eps of the peak: k = 1, 2, 3, s = 0.
+    let steps = [(0.25, 0.9), (0.5, 0.05), (0.625, 0.05), (0.625, 0.05)];
+    let mut last = None;
+    for (o, p) in steps {
+        last = Some(d.nominal(o, Some(p)));
+    }
+    let r = last.unwrap();
+    assert_eq!(r.step, 4);
+    assert!(r.triggered);
+    assert_eq!(r.trigger_causes, vec![TriggerCause::PeakStall]);
+    assert_eq!((r.stagnation_steps, r.peak_stall_steps), (0, 3));
+    let a = r.anchor.as_ref().unwrap();
+    assert_eq!(a.current_position, 4);
+    assert_eq!(a.beta, Some(3), "beta_t = t - 1");
+    // ō = (0.625 + 0.625) / 2; d = 0.140625, 0.015625, 0, (too recent).
+    let st: Vec<_> = a.candidates.iter().map(|c| c.status).collect();
+    assert_eq!(
+        st,
+        vec![
+            CandidateStatus::TooDissimilar,
+            CandidateStatus::Outranked,
+            CandidateStatus::Chosen,
+            CandidateStatus::TooRecent,
+        ]
+    );
+    close(a.candidates[0].distance.unwrap(), 0.140625);
+    close(a.candidates[1].distance.unwrap(), 0.015625);
+    assert_eq!(a.candidates[2].distance, Some(0.0));
+    assert_eq!(a.candidates[3].distance, None);
+    assert_eq!(a.anchor, Some(2));
+}
+
+/// After a committed Prefix the anchor search runs over cache positions: the kept prefix
+/// `0..=i*` and the chunks generated since, whose positions restart at `i* + 1`; the
+/// discarded suffix is gone, and `r_min` counts retained chunks.
+#[test]
+fn anchor_search_after_a_committed_prefix() {
+    let mut d = Driver::new(FareConfig::default(), 0.5);
+    let prefix_wins = |q: &Revision| match q {
+        Revision::Prefix { .. } => Outcome::new(0.9, 0.0, 0.05),
+        _ => Outcome::new(0.0, 0.0, 0.05),
+    };
+    // (o_{i+1}, p_i) for chunks 0..=2: progress, progress, stall.
+    d.nominal(0.5, Some(0.5));
+    d.nominal(0.625, Some(0.5));
+    d.nominal(0.75, Some(0.0));
+    // Step 4: s = 2. ō = (0.75 + 0.625) / 2 = 0.6875: d_0 = 0.03515625, d_1 = 0.00390625.
+    let r = d.step(moving(), 0.625, Some(0.0), prefix_wins);
+    assert!(r.triggered);
+    let a = r.anchor.as_ref().unwrap();
+    assert_eq!(
+        (a.beta, a.anchor, a.current_position),
+        (Some(1), Some(1), 4)
+    );
+    assert_eq!(r.choice, Revision::Prefix { anchor: 1 });
+    assert_eq!(r.after.cache_chunks, 3);
+    assert_eq!(d.ctl.history_len(), 2);
+
+    // Step 5: the chunk generated at step 4 is cache position 2; s = 3 triggers again.
+    let r = d.step(moving(), 0.625, Some(0.0), prefix_wins);
+    assert!(r.triggered);
+    assert_eq!(r.cache_chunks, 3);
+    let a = r.anchor.as_ref().unwrap();
+    assert_eq!(a.current_position, 3);
+    let seen: Vec<(usize, u64)> = a.candidates.iter().map(|c| (c.position, c.step)).collect();
+    assert_eq!(
+        seen,
+        vec![(0, 0), (1, 1), (2, 4)],
+        "positions 2 and 3 of steps 2, 3 are gone"
+    );
+    assert_eq!(a.beta, Some(1));
+    // ō = (0.625 + 0.625) / 2: d_0 = 0.015625, d_1 = 0 (3 - 1 = 2 >= r_min in positions).
+    let st: Vec<_> = a.candidates.iter().map(|c| c.status).collect();
+    assert_eq!(
+        st,
+        vec![
+            CandidateStatus::Outranked,
+            CandidateStatus::Chosen,
+            CandidateStatus::AfterProgressBoundary,
+        ]
+    );
+    close(a.candidates[0].distance.unwrap(), 0.015625);
+    assert_eq!(a.anchor, Some(1));
+    assert_eq!(r.after.cache_chunks, 3);
+
+    // Progress in the chunk after the revision moves beta onto its new position.
+    let r = d.nominal(0.625, Some(0.5)); // step 6: position 2 (step 5) progressed
+    assert!(!r.triggered);
+    d.nominal(0.625, Some(0.0));
+    let r = d.step(moving(), 0.625, Some(0.0), prefix_wins); // step 8: s = 2
+    assert!(r.triggered);
+    let a = r.anchor.as_ref().unwrap();
+    assert_eq!(a.current_position, 5);
+    assert_eq!(a.beta, Some(2));
+    assert_eq!(a.anchor, Some(2), "equal distances: the more recent");
 }
 
 /// The server moves a controller into its session task and traces plans.
