@@ -200,7 +200,8 @@ async fn the_default_engine_describes_itself_before_it_is_warm() {
     );
     assert_eq!(fare.hypotheses, vec![1, 2, 3]);
     assert_eq!(fare.view_downscale, Some(4));
-    assert_eq!(fare.counter_policy, v1::CounterPolicy::Reset as i32);
+    assert_eq!(fare.counter_policy, v1::CounterPolicy::Keep as i32);
+    assert_eq!(fare.peak_policy, v1::PeakPolicy::Keep as i32);
     let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
     assert_eq!(e.code(), Code::Unavailable);
     assert!(e.message().contains("warming up"), "{}", e.message());

@@ -556,7 +556,7 @@ mod tests {
     use super::*;
     use crate::config::ServeArgs;
     use crate::engine::{CandidateSummary, ImaginedViews};
-    use fare_proto::domain::{CounterPolicy, GripperMeasure, Observation};
+    use fare_proto::domain::{CounterPolicy, GripperMeasure, Observation, PeakPolicy};
     use std::sync::Arc;
 
     fn tiny() -> Config {
@@ -653,7 +653,8 @@ mod tests {
         s.prefix = false;
         s.trigger = false;
         s.score_visual = false;
-        s.counter_policy = CounterPolicy::Keep;
+        s.counter_policy = CounterPolicy::Reset;
+        s.peak_policy = PeakPolicy::ResetToCurrent;
         s.gripper = GripperMeasure::Net;
         s.view_downscale = 2;
         let fc = fare_config(&s, &layout);
@@ -661,7 +662,11 @@ mod tests {
         assert!(!fc.verification.terms.visual);
         assert_eq!(
             fc.after_recovery.counters,
-            fare_controller::CounterPolicy::Keep
+            fare_controller::CounterPolicy::Reset
+        );
+        assert_eq!(
+            fc.after_recovery.peak,
+            fare_controller::PeakPolicy::ResetToCurrent
         );
         assert_eq!(fc.motion.gripper, fare_controller::GripperMeasure::Net);
         assert_eq!(fc.observation.views[0].width, 32);
