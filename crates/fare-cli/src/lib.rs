@@ -8,9 +8,11 @@
 //! - [`display`]: spinners for `fare serve` (weights, warm-up, steps in flight).
 //! - [`tools`]: `fare init-tiny`, `fare check-parity`, `fare progress-probe`.
 //! - [`replay`](mod@replay): `fare replay`, a trace re-run under another FaRe config.
+//! - [`plot`]: `fare plot`, the paper's Fig. 4 for a traced episode.
 
 pub mod demo;
 pub mod display;
+pub mod plot;
 pub mod replay;
 pub mod sim;
 pub mod tools;

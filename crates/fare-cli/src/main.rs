@@ -2,7 +2,8 @@
 //! and the progress backends), `demo` (a synthetic robot client), `health` (a health probe
 //! for containers), and the tools `init-tiny` (random-weight checkpoint in the reference
 //! layout), `check-parity` (model vs a parity fixture), `progress-probe` (one GRM estimate)
-//! and `replay` (a trace re-run under another FaRe config).
+//! `replay` (a trace re-run under another FaRe config) and `plot` (a traced episode as the
+//! paper's Fig. 4).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,6 +14,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use fare_cli::demo::{self, DemoOptions, WireEncoding};
 use fare_cli::display::TerminalActivity;
+use fare_cli::plot::PlotArgs;
 use fare_cli::replay::ReplayArgs;
 use fare_cli::tools::{self, ProbeArgs};
 use fare_server::activity::ActivitySink;
@@ -75,6 +77,9 @@ enum Command {
     ProgressProbe(ProbeArgs),
     /// Replay a recorded session trace through the FaRe controller under another config.
     Replay(ReplayArgs),
+    /// Draw a traced episode as the paper's Fig. 4 (p_t, P_t, P*, recoveries, J terms,
+    /// camera views) to a PNG or SVG.
+    Plot(PlotArgs),
 }
 
 #[derive(clap::Args)]
@@ -254,6 +259,7 @@ fn main() -> ExitCode {
             };
         }
         Command::Replay(args) => fare_cli::replay::run(&args, &mut std::io::stdout()).map(|_| ()),
+        Command::Plot(args) => fare_cli::plot::run(&args, &mut std::io::stdout()).map(|_| ()),
         Command::Health { server, service } => {
             return match runtime().and_then(|rt| rt.block_on(health(server, service))) {
                 Ok(true) => ExitCode::SUCCESS,
