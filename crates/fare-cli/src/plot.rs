@@ -912,7 +912,18 @@ mod tests {
             .map(|e| e.unwrap().path())
             .collect();
         assert_eq!(sessions.len(), 1, "{sessions:?}");
-        sessions[0].join("trace.jsonl")
+        let trace = sessions[0].join("trace.jsonl");
+        // The trace writer is a thread of its own: wait for its closing line.
+        for _ in 0..200 {
+            let closed = read_trace(&trace)
+                .map(|l| l.iter().any(|l| l["kind"] == "closed"))
+                .unwrap_or(false);
+            if closed {
+                return trace;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        panic!("{} has no closed line after 10 s", trace.display());
     }
 
     /// Vertical runs (columns, merged when adjacent) in rows `y0..y1` holding at least
