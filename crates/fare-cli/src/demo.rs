@@ -1,4 +1,4 @@
-//! `fare demo`: drives a server with the synthetic robot of [`crate::sim`].
+//! `fare demo`: drives a server with the synthetic robot of [`fare_sim`].
 //!
 //! It asks the server for its cameras and action layout, builds a matching scene, opens a
 //! session with the goal view, streams one episode over StreamSession (the initial frame,
@@ -18,7 +18,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Request;
 
-use crate::sim::{ArmChannels, Sim};
+use fare_sim::{ArmChannels, Sim};
 
 /// Seconds per action step of the synthetic robot (25 Hz control), for capture times.
 pub const ACTION_DT_S: f64 = 0.04;
@@ -452,7 +452,7 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
                 keyframes.push(keyframe(&sim.render(&cams), time, opts.encoding)?);
             }
         }
-        let hop = crate::sim::hop(phi_before, sim.phi());
+        let hop = fare_sim::hop(phi_before, sim.phi());
         let d = resp.decision.clone().unwrap_or_default();
         let row = DemoRow {
             chunk: k,

@@ -1,10 +1,9 @@
-//! The library half of the `fare` binary: the synthetic robot and the demo client, the
+//! The library half of the `fare` binary: the demo client (driving `fare-sim`'s robot), the
 //! terminal progress display, the model tools and the trace replay, kept here so the
 //! end-to-end tests can drive them.
 //!
 //! # Layout
-//! - [`sim`]: a kinematic two-arm simulator rendering the camera views.
-//! - [`demo`]: `fare demo`, streaming an episode of the simulator to a server.
+//! - [`demo`]: `fare demo`, streaming an episode of the simulator (`fare-sim`) to a server.
 //! - [`display`]: spinners for `fare serve` (weights, warm-up, steps in flight).
 //! - [`tools`]: `fare init-tiny`, `fare check-parity`, `fare progress-probe`.
 //! - [`replay`](mod@replay): `fare replay`, a trace re-run under another FaRe config.
@@ -12,7 +11,6 @@
 pub mod demo;
 pub mod display;
 pub mod replay;
-pub mod sim;
 pub mod tools;
 
 use std::path::PathBuf;

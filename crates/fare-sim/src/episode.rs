@@ -1,0 +1,162 @@
+//! Expert episodes at the server's cadence: what the dataset records.
+//!
+//! The cadence is LingBot-VA's: a latent frame covers 4 video frames and `action_per_frame`
+//! actions, so a keyframe is taken after every `keyframe_every` = 4 executed steps (with
+//! RoboTwin's 16 actions per latent frame); the first observation is keyframe 0. A chunk
+//! is two latent frames; chunk 0 pins the first observation as its first latent frame, so
+//! it executes `action_per_frame` steps and every later chunk `2 · action_per_frame`. An
+//! episode ends at the end of the chunk during which the block first came to rest on the
+//! pad, as an online episode would: `steps = action_per_frame · (2n + 1)` for some n ≥ 0.
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::expert::{Expert, ExpertConfig};
+use crate::failure::{Event, FailureConfig};
+use crate::render::Cameras;
+use crate::world::{Phase, Sim};
+
+/// The task's instruction.
+pub const INSTRUCTION: &str = "pick up the red block and place it on the green pad";
+
+/// How expert episodes are run and recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EpisodeConfig {
+    /// Camera sizes; `None` renders nothing (fast runs that only need the state).
+    pub cameras: Option<Cameras>,
+    /// Actions per latent frame (RoboTwin: 16).
+    pub action_per_frame: u32,
+    /// Executed steps per keyframe (LingBot-VA: 4 keyframes per latent frame of 16 steps).
+    pub keyframe_every: u32,
+    /// The episode gives up (unsuccessful) after this many steps.
+    pub max_steps: u32,
+    /// Injected failures.
+    pub failures: FailureConfig,
+    /// The expert's noise.
+    pub expert: ExpertConfig,
+}
+
+impl Default for EpisodeConfig {
+    fn default() -> Self {
+        Self {
+            cameras: Some(Cameras::default()),
+            action_per_frame: 16,
+            keyframe_every: 4,
+            max_steps: 1200,
+            failures: FailureConfig::none(),
+            expert: ExpertConfig::default(),
+        }
+    }
+}
+
+impl EpisodeConfig {
+    /// Checks the cadence and the failures; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.action_per_frame == 0 {
+            return Err("action_per_frame: must be at least 1".into());
+        }
+        if self.keyframe_every == 0 || self.action_per_frame % self.keyframe_every != 0 {
+            return Err(format!(
+                "keyframe_every: must divide action_per_frame = {}, got {}",
+                self.action_per_frame, self.keyframe_every
+            ));
+        }
+        if self.max_steps < self.action_per_frame {
+            return Err(format!(
+                "max_steps: must be at least action_per_frame = {}, got {}",
+                self.action_per_frame, self.max_steps
+            ));
+        }
+        self.failures.validate().map_err(|e| e.0)
+    }
+
+    /// Whether `steps` executed steps end a chunk (chunk 0 has `action_per_frame` steps,
+    /// later chunks twice that).
+    pub fn chunk_boundary(&self, steps: u64) -> bool {
+        let a = u64::from(self.action_per_frame);
+        steps >= a && (steps - a) % (2 * a) == 0
+    }
+}
+
+/// One expert episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Scene, failure and expert seed.
+    pub seed: u64,
+    /// Views per camera (top, left wrist, right wrist), each a list of keyframes: index 0
+    /// the initial observation, then one after every `keyframe_every` steps.
+    pub views: Vec<Vec<RgbImage>>,
+    /// Executed actions, `steps x channels`, row-major.
+    pub actions: Vec<f32>,
+    /// Channels per step.
+    pub channels: usize,
+    /// The phase after each step.
+    pub phase: Vec<Phase>,
+    /// Φ at each keyframe.
+    pub progress: Vec<f32>,
+    /// The step during which the block first came to rest on the pad.
+    pub success_step: Option<u64>,
+    /// The episode log.
+    pub log: Vec<Event>,
+}
+
+impl Episode {
+    /// Executed steps.
+    pub fn steps(&self) -> usize {
+        self.phase.len()
+    }
+
+    /// Keyframes (Φ values; views where rendered).
+    pub fn keyframes(&self) -> usize {
+        self.progress.len()
+    }
+
+    /// Whether the task succeeded.
+    pub fn success(&self) -> bool {
+        self.success_step.is_some()
+    }
+}
+
+/// Runs the expert on the RoboTwin scene of `seed`.
+pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
+    cfg.validate()?;
+    let mut sim = Sim::robotwin(seed).with_failures(cfg.failures.clone());
+    let mut expert = Expert::new(&sim, seed, &cfg.expert);
+    let sizes = cfg.cameras.map(|c| c.sizes());
+    let mut views: Vec<Vec<RgbImage>> = vec![Vec::new(); sizes.as_ref().map_or(0, Vec::len)];
+    let capture = |sim: &Sim, views: &mut Vec<Vec<RgbImage>>| {
+        if let Some(s) = &sizes {
+            for (v, img) in views.iter_mut().zip(sim.render(s)) {
+                v.push(img);
+            }
+        }
+    };
+    capture(&sim, &mut views);
+    let mut progress = vec![sim.phi()];
+    let mut actions = Vec::new();
+    let mut phase = Vec::new();
+    loop {
+        let a = expert.act(&sim);
+        actions.extend(sim.step(&a));
+        phase.push(sim.phase());
+        let t = sim.steps_done();
+        if t % u64::from(cfg.keyframe_every) == 0 {
+            capture(&sim, &mut views);
+            progress.push(sim.phi());
+        }
+        if sim.succeeded() && cfg.chunk_boundary(t) || t >= u64::from(cfg.max_steps) {
+            break;
+        }
+    }
+    Ok(Episode {
+        seed,
+        views,
+        actions,
+        channels: sim.channels(),
+        phase,
+        progress,
+        success_step: sim.success_step(),
+        log: sim.log().to_vec(),
+    })
+}
