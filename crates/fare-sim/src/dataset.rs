@@ -18,6 +18,21 @@ use crate::render::CAMERA_NAMES;
 pub const VIEW_TENSORS: [&str; 3] = ["view_top", "view_left", "view_right"];
 /// Version of this on-disk format (in `meta.json`'s `fare_sim.format`).
 pub const FORMAT_VERSION: u32 = 1;
+/// The one key of an episode file's safetensors metadata: [`EpisodeInfo`] as JSON.
+pub const METADATA_KEY: &str = "fare_sim";
+
+/// Per-episode facts in the safetensors metadata (key [`METADATA_KEY`], JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeInfo {
+    /// `fare-sim/<FORMAT_VERSION>`.
+    pub format: String,
+    /// The episode seed.
+    pub seed: u64,
+    /// The step during which the block first came to rest on the pad.
+    pub success_step: Option<u64>,
+    /// The episode log: grasps, releases, injected failures, success, with their steps.
+    pub events: Vec<crate::failure::Event>,
+}
 
 /// A camera in `meta.json`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -283,18 +298,17 @@ impl DatasetWriter {
             "progress",
             TensorView::new(Dtype::F32, vec![k], &progress).map_err(bad)?,
         ));
-        let info = HashMap::from([
-            ("seed".to_owned(), seed.to_string()),
-            (
-                "success_step".to_owned(),
-                ep.success_step.map_or(String::new(), |s| s.to_string()),
-            ),
-            (
-                "events".to_owned(),
-                serde_json::to_string(&ep.log).unwrap_or_default(),
-            ),
-            ("format".to_owned(), format!("fare-sim/{FORMAT_VERSION}")),
-        ]);
+        // (one key: safetensors writes its metadata map in hash order, so several keys would
+        // make the files differ from run to run)
+        let info = EpisodeInfo {
+            format: format!("fare-sim/{FORMAT_VERSION}"),
+            seed,
+            success_step: ep.success_step,
+            events: ep.log.clone(),
+        };
+        let info = serde_json::to_string(&info)
+            .map_err(|e| DatasetError::Invalid(format!("episode {seed}: metadata: {e}")))?;
+        let info = HashMap::from([(METADATA_KEY.to_owned(), info)]);
         let bytes = safetensors::serialize(tensors, Some(info)).map_err(bad)?;
         let file = format!("ep_{:05}.safetensors", self.meta.episodes.len());
         write_atomic(&self.dir.join(&file), &bytes)?;
@@ -331,8 +345,8 @@ pub struct EpisodeData {
     pub phase: Vec<u8>,
     /// Φ per keyframe.
     pub progress: Vec<f32>,
-    /// The safetensors metadata (seed, success_step, events, format).
-    pub metadata: HashMap<String, String>,
+    /// The per-episode facts of the safetensors metadata.
+    pub info: EpisodeInfo,
 }
 
 fn f32s(b: &[u8]) -> Vec<f32> {
@@ -367,12 +381,19 @@ pub fn read_episode(dir: &Path, ep: &EpisodeMeta) -> Result<EpisodeData, Dataset
     let (actions_shape, actions) = get("actions", Dtype::F32)?;
     let (_, phase) = get("phase", Dtype::U8)?;
     let (_, progress) = get("progress", Dtype::F32)?;
+    let info = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(METADATA_KEY))
+        .ok_or_else(|| format_err(&path, format!("metadata: no {METADATA_KEY:?} entry")))?;
+    let info: EpisodeInfo = serde_json::from_str(info)
+        .map_err(|e| format_err(&path, format!("metadata {METADATA_KEY:?}: {e}")))?;
     Ok(EpisodeData {
         views,
         actions_shape,
         actions: f32s(&actions),
         phase,
         progress: f32s(&progress),
-        metadata: header.metadata().clone().unwrap_or_default(),
+        info,
     })
 }

@@ -156,7 +156,7 @@ pub enum Phase {
     Lift = 2,
     /// Held and lifted, not over the pad.
     Carry = 3,
-    /// Held over the pad.
+    /// Held over the pad (or falling onto it, just released).
     Place = 4,
     /// The block rests on the pad, released.
     Done = 5,
@@ -381,28 +381,31 @@ impl Sim {
             && arm.pos[2] <= GRASP_HEIGHT_M
     }
 
+    /// Whether the block is carried: held, or in the air over the pad (just released onto
+    /// it). A block falling elsewhere (a slip) is not.
+    fn carried(&self) -> bool {
+        self.held_by.is_some()
+            || (!self.block_resting() && self.block_to_target() <= TARGET_RADIUS_M)
+    }
+
     /// The task phase now.
     pub fn phase(&self) -> Phase {
         if self.on_target() {
             return Phase::Done;
         }
-        match self.held_by {
-            None => {
-                if self.arms.iter().any(|a| !a.closed() && self.can_grasp(a)) {
-                    Phase::Grasp
-                } else {
-                    Phase::Reach
-                }
-            }
-            Some(_) => {
-                if self.block_to_target() <= TARGET_RADIUS_M {
-                    Phase::Place
-                } else if self.block.pos[2] - BLOCK_REST_Z >= LIFT_CLEARANCE_M {
-                    Phase::Carry
-                } else {
-                    Phase::Lift
-                }
-            }
+        if !self.carried() {
+            return if self.arms.iter().any(|a| !a.closed() && self.can_grasp(a)) {
+                Phase::Grasp
+            } else {
+                Phase::Reach
+            };
+        }
+        if self.block_to_target() <= TARGET_RADIUS_M {
+            Phase::Place
+        } else if self.block.pos[2] - BLOCK_REST_Z >= LIFT_CLEARANCE_M {
+            Phase::Carry
+        } else {
+            Phase::Lift
         }
     }
 
@@ -412,40 +415,40 @@ impl Sim {
     /// - block free elsewhere (at the start, or after a miss, a slip or a nudge):
     ///   0.25 · reach, reach = 1 − min(1, d/0.4 m) with d the distance of the nearest end
     ///   effector to the block's centre;
-    /// - block held: 0.35 + 0.10 · lift + 0.35 · carry + 0.15 · lower, with carry = 1 −
-    ///   min(1, horizontal block-pad distance / d_0), lift = height gained over
+    /// - block carried (held, or falling onto the pad just after its release): 0.35 +
+    ///   0.10 · lift + 0.35 · carry + 0.15 · lower, with carry = 1 −
+    ///   min(1, (d − r) / (d_0 − r)) for the horizontal block-pad distance d (r the pad's
+    ///   radius, d_0 the initial distance: 1 anywhere over the pad), lift = height gained over
     ///   [`LIFT_CLEARANCE_M`] (1 once over the pad), lower = how far it came back down
     ///   once over the pad (0 elsewhere). A held block resting on the pad gives 0.95.
     pub fn phi(&self) -> f32 {
         if self.on_target() {
             return 1.0;
         }
-        match self.held_by {
-            None => {
-                let d = self
-                    .arms
-                    .iter()
-                    .map(|a| {
-                        (0..3)
-                            .map(|k| (a.pos[k] - self.block.pos[k]).powi(2))
-                            .sum::<f32>()
-                            .sqrt()
-                    })
-                    .fold(f32::INFINITY, f32::min);
-                0.25 * (1.0 - clamp01(d / REACH_SCALE_M))
-            }
-            Some(_) => {
-                let height = clamp01((self.block.pos[2] - BLOCK_REST_Z) / LIFT_CLEARANCE_M);
-                let carry = 1.0 - clamp01(self.block_to_target() / self.start_distance.max(1e-6));
-                let over = self.block_to_target() <= TARGET_RADIUS_M;
-                let (lift, lower) = if over {
-                    (1.0, 1.0 - height)
-                } else {
-                    (height, 0.0)
-                };
-                0.35 + 0.10 * lift + 0.35 * carry + 0.15 * lower
-            }
+        if !self.carried() {
+            let d = self
+                .arms
+                .iter()
+                .map(|a| {
+                    (0..3)
+                        .map(|k| (a.pos[k] - self.block.pos[k]).powi(2))
+                        .sum::<f32>()
+                        .sqrt()
+                })
+                .fold(f32::INFINITY, f32::min);
+            return 0.25 * (1.0 - clamp01(d / REACH_SCALE_M));
         }
+        let height = clamp01((self.block.pos[2] - BLOCK_REST_Z) / LIFT_CLEARANCE_M);
+        // (1 anywhere over the pad: the task asks for the pad, not its centre)
+        let span = (self.start_distance - TARGET_RADIUS_M).max(1e-6);
+        let carry = 1.0 - clamp01((self.block_to_target() - TARGET_RADIUS_M) / span);
+        let over = self.block_to_target() <= TARGET_RADIUS_M;
+        let (lift, lower) = if over {
+            (1.0, 1.0 - height)
+        } else {
+            (height, 0.0)
+        };
+        0.35 + 0.10 * lift + 0.35 * carry + 0.15 * lower
     }
 
     /// The current pose as an action step (what "stay here" would command).

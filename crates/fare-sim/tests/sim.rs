@@ -77,6 +77,10 @@ fn the_expert_succeeds_in_nominal_episodes() {
             ok += 1;
             steps.push(ep.steps());
         }
+        // Without failures Φ only grows (up to the jitter), through the release too.
+        for (k, w) in ep.progress.windows(2).enumerate() {
+            assert!(w[1] >= w[0] - 0.01, "seed {seed}, keyframe {k}: {w:?}");
+        }
     }
     assert!(ok >= 49, "{ok} of 50 nominal episodes succeeded");
     let mean = steps.iter().sum::<usize>() as f32 / steps.len() as f32;
@@ -219,6 +223,17 @@ fn the_dataset_round_trips() {
     // A second dataset in the same place is refused.
     assert!(DatasetWriter::create(&out, INSTRUCTION, &cfg, 0).is_err());
 
+    // The same episodes write the same bytes.
+    let again = dir.path().join("again");
+    let mut w2 = DatasetWriter::create(&again, INSTRUCTION, &cfg, 100).unwrap();
+    for ep in &eps {
+        w2.add(ep).unwrap();
+    }
+    for f in ["meta.json", "ep_00000.safetensors", "ep_00001.safetensors"] {
+        let same = std::fs::read(out.join(f)).unwrap() == std::fs::read(again.join(f)).unwrap();
+        assert!(same, "{f} differs between two writes of the same episodes");
+    }
+
     let meta = read_meta(&out).unwrap();
     assert_eq!(meta.episodes.len(), 2);
     assert_eq!(meta.action_channels, 16);
@@ -276,10 +291,58 @@ fn the_dataset_round_trips() {
         assert_eq!(d.phase.len(), t);
         assert_eq!(d.phase.last(), Some(&(Phase::Done as u8)));
         assert_eq!(d.progress, ep.progress);
-        assert_eq!(d.metadata["seed"], ep.seed.to_string());
-        assert_eq!(
-            d.metadata["success_step"],
-            ep.success_step.unwrap().to_string()
+        assert_eq!(d.info.seed, ep.seed);
+        assert_eq!(d.info.success_step, ep.success_step);
+        assert_eq!(d.info.events, ep.log);
+        assert_eq!(d.info.format, "fare-sim/1");
+    }
+}
+
+/// Writes one episode's keyframes as a contact sheet (one row per camera, every second
+/// keyframe) for a look by eye:
+/// `FARE_SIM_DUMP=/tmp/ep cargo test -p fare-sim --test sim -- --ignored dump_episode`.
+#[test]
+#[ignore = "writes files; run by hand"]
+fn dump_episode() {
+    let dir = std::path::PathBuf::from(
+        std::env::var("FARE_SIM_DUMP").unwrap_or_else(|_| "sim-episode".into()),
+    );
+    std::fs::create_dir_all(&dir).unwrap();
+    for (name, failures) in [
+        ("nominal", FailureConfig::none()),
+        ("grasp_miss", FailureConfig::only(FailureKind::GraspMiss)),
+        ("slip", FailureConfig::only(FailureKind::Slip)),
+        (
+            "release_nudge",
+            FailureConfig::only(FailureKind::ReleaseNudge),
+        ),
+    ] {
+        let ep = run_expert(
+            2,
+            &EpisodeConfig {
+                failures,
+                ..bench()
+            },
+        )
+        .unwrap();
+        let picks: Vec<usize> = (0..ep.keyframes()).step_by(2).collect();
+        let (cw, ch) = (66u32, 66u32);
+        let mut sheet = image::RgbImage::from_pixel(
+            cw * picks.len() as u32,
+            ch * 3,
+            image::Rgb([255, 255, 255]),
         );
+        for (col, &k) in picks.iter().enumerate() {
+            for (row, frames) in ep.views.iter().enumerate() {
+                image::imageops::replace(
+                    &mut sheet,
+                    &frames[k],
+                    i64::from(col as u32 * cw),
+                    i64::from(row as u32 * ch),
+                );
+            }
+        }
+        sheet.save(dir.join(format!("{name}.png"))).unwrap();
+        println!("{name}: {} steps, log {:?}", ep.steps(), ep.log);
     }
 }
