@@ -147,7 +147,7 @@ pub struct DatasetWriter {
 }
 
 impl DatasetWriter {
-    /// Starts a dataset in `dir` (created if missing; it must not hold a `meta.json`).
+    /// Starts a dataset in `dir` (created if missing; it must be empty).
     pub fn create(
         dir: &Path,
         instruction: &str,
@@ -158,12 +158,13 @@ impl DatasetWriter {
         let cams = config.cameras.ok_or_else(|| {
             DatasetError::Invalid("cameras: a dataset needs rendered views".into())
         })?;
-        let meta_path = dir.join("meta.json");
-        if meta_path.exists() {
-            return Err(DatasetError::Invalid(format!(
-                "{} already holds a dataset (meta.json); choose an empty directory",
-                dir.display()
-            )));
+        if let Ok(mut entries) = std::fs::read_dir(dir) {
+            if entries.next().is_some() {
+                return Err(DatasetError::Invalid(format!(
+                    "{} is not empty; a dataset goes into a new or empty directory",
+                    dir.display()
+                )));
+            }
         }
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let meta = Meta {

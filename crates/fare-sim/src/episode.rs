@@ -62,6 +62,13 @@ impl EpisodeConfig {
                 self.action_per_frame, self.keyframe_every
             ));
         }
+        if let Some(c) = &self.cameras {
+            for (name, (h, w)) in [("cameras.top", c.top), ("cameras.wrist", c.wrist)] {
+                if h == 0 || w == 0 {
+                    return Err(format!("{name}: sizes must be at least 1x1, got {h}x{w}"));
+                }
+            }
+        }
         if self.max_steps < self.action_per_frame {
             return Err(format!(
                 "max_steps: must be at least action_per_frame = {}, got {}",

@@ -197,6 +197,14 @@ fn unsuccessful_episodes_end_at_max_steps() {
     assert!(run_expert(1, &bad)
         .unwrap_err()
         .starts_with("keyframe_every"));
+    let bad = EpisodeConfig {
+        cameras: Some(Cameras {
+            top: (0, 64),
+            wrist: (32, 32),
+        }),
+        ..bench()
+    };
+    assert!(run_expert(1, &bad).unwrap_err().starts_with("cameras.top"));
 }
 
 #[test]
@@ -221,7 +229,10 @@ fn the_dataset_round_trips() {
     let e = w.add(&short).unwrap_err().to_string();
     assert!(e.contains("successful episodes only"), "{e}");
     // A second dataset in the same place is refused.
-    assert!(DatasetWriter::create(&out, INSTRUCTION, &cfg, 0).is_err());
+    let e = DatasetWriter::create(&out, INSTRUCTION, &cfg, 0)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not empty"), "{e}");
 
     // The same episodes write the same bytes.
     let again = dir.path().join("again");
