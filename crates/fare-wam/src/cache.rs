@@ -16,6 +16,11 @@
 //! (its real latents and executed actions), so `truncate(i)` can restore `frame_st_id`, and a
 //! prefix can be rebuilt by replay ([`crate::WorldActionModel::replay`]) when truncation is not
 //! exact because tokens of the kept prefix were evicted.
+//!
+//! Records are bounded: with [`KvCache::with_record_limit`] only the latest `limit` records are
+//! kept (a session's memory stays bounded however long the episode runs); chunk indices keep
+//! counting ([`KvCache::num_chunks`]), [`KvCache::first_record_chunk`] is the oldest chunk that
+//! still has its record, and truncation or replay can only reach back that far.
 
 use std::sync::Arc;
 
@@ -178,6 +183,10 @@ pub struct KvCache {
     frame_st_id: usize,
     /// Highest chunk index whose real tokens were (partly) evicted.
     evicted_through: Option<usize>,
+    /// Most records kept (the oldest go first).
+    record_limit: usize,
+    /// Chunk index of `records[0]` (records of earlier chunks were dropped).
+    first_record: usize,
     /// The pinned first frame of the chunk being generated, prepended to its real latents by
     /// cache construction (chunk 0, and the first chunk after a Prefix or Reset revision).
     pending_first_frame: Option<Tensor>,
@@ -192,7 +201,59 @@ impl KvCache {
             capacity,
             frame_st_id: 0,
             evicted_through: None,
+            record_limit: usize::MAX,
+            first_record: 0,
             pending_first_frame: None,
+        }
+    }
+
+    /// This cache keeping at most `limit` chunk records (at least 1), the latest.
+    pub fn with_record_limit(mut self, limit: usize) -> Self {
+        self.record_limit = limit.max(1);
+        self.prune_records();
+        self
+    }
+
+    /// Most chunk records kept.
+    pub fn record_limit(&self) -> usize {
+        self.record_limit
+    }
+
+    /// Chunk index of the oldest record kept (0 while none was dropped).
+    pub fn first_record_chunk(&self) -> usize {
+        self.first_record
+    }
+
+    /// An empty cache with this one's capacity and record limit whose next chunk is
+    /// `chunk`, starting at latent frame `frame_st_id` (native positions): where a replay of
+    /// records that begin at `chunk` starts.
+    pub fn empty_at(&self, chunk: usize, frame_st_id: usize) -> KvCache {
+        KvCache {
+            first_record: chunk,
+            frame_st_id,
+            ..KvCache::new(self.capacity).with_record_limit(self.record_limit)
+        }
+    }
+
+    /// Distinct chunks with tokens in the cache (what it holds, the predicted entries of the
+    /// chunk being generated included), as opposed to [`Self::num_chunks`].
+    pub fn held_chunks(&self) -> usize {
+        let mut n = 0;
+        let mut last = None;
+        for s in self.segments.iter().filter(|s| !s.is_empty()) {
+            if last != Some(s.data.chunk) {
+                n += 1;
+                last = Some(s.data.chunk);
+            }
+        }
+        n
+    }
+
+    fn prune_records(&mut self) {
+        let excess = self.records.len().saturating_sub(self.record_limit);
+        if excess > 0 {
+            Arc::make_mut(&mut self.records).drain(..excess);
+            self.first_record += excess;
         }
     }
 
@@ -221,12 +282,14 @@ impl KvCache {
         &self.segments
     }
 
-    /// Completed chunks (cache construction done).
+    /// Completed chunks (cache construction done) since the cache was empty: the index of the
+    /// next chunk. Records of the oldest may have been dropped (see [`Self::record_limit`]).
     pub fn num_chunks(&self) -> usize {
-        self.records.len()
+        self.first_record + self.records.len()
     }
 
-    /// Records of the completed chunks.
+    /// Records of the latest completed chunks: `records()[i]` is chunk
+    /// `first_record_chunk() + i`.
     pub fn records(&self) -> &[ChunkRecord] {
         &self.records
     }
@@ -265,12 +328,24 @@ impl KvCache {
 
     /// Keeps the first `n` chunks (`n = 0` empties the cache).
     pub fn keep_chunks(&mut self, n: usize) -> Result<()> {
-        if n > self.records.len() {
+        if n > self.num_chunks() {
             return Err(WamError::invalid(
                 "chunk",
                 format!(
                     "cannot keep {n} chunks: the cache has {} completed chunk(s)",
-                    self.records.len()
+                    self.num_chunks()
+                ),
+            ));
+        }
+        if n > 0 && n - 1 < self.first_record {
+            return Err(WamError::invalid(
+                "chunk",
+                format!(
+                    "cannot keep chunks up to {}: records are kept from chunk {} on (record \
+                     limit {})",
+                    n - 1,
+                    self.first_record,
+                    self.record_limit
                 ),
             ));
         }
@@ -292,12 +367,14 @@ impl KvCache {
             .cloned()
             .collect();
         self.segments = Arc::new(keep);
-        let records: Vec<ChunkRecord> = self.records[..n].to_vec();
+        let records: Vec<ChunkRecord> =
+            self.records[..n.saturating_sub(self.first_record)].to_vec();
         self.frame_st_id = records.last().map_or(0, |r| r.frame_start + r.frames());
         self.records = Arc::new(records);
         self.pending_first_frame = None;
         if n == 0 {
             self.evicted_through = None;
+            self.first_record = 0;
         }
         Ok(())
     }
@@ -374,6 +451,7 @@ impl KvCache {
     pub(crate) fn finish_chunk(&mut self, record: ChunkRecord) {
         self.frame_st_id = record.frame_start + record.frames();
         Arc::make_mut(&mut self.records).push(record);
+        self.prune_records();
         self.pending_first_frame = None;
     }
 }
@@ -446,6 +524,47 @@ mod tests {
         assert!(Arc::ptr_eq(&snap.segments()[0].data, &c.segments()[0].data));
         c.drop_predicted();
         assert_eq!(c.len(), 4);
+    }
+
+    #[test]
+    fn records_are_bounded_and_chunk_indices_keep_counting() {
+        let mut c = KvCache::new(100).with_record_limit(2);
+        for i in 0..5 {
+            c.make_room(4).unwrap();
+            c.push(seg(i, EntryKind::Real, 4, 1.0)).unwrap();
+            c.finish_chunk(record(2 * i, 2));
+        }
+        assert_eq!(c.num_chunks(), 5);
+        assert_eq!(c.records().len(), 2);
+        assert_eq!(c.first_record_chunk(), 3);
+        assert_eq!(c.records()[0].frame_start, 6);
+        assert_eq!(c.frame_st_id(), 10);
+        assert_eq!(c.held_chunks(), 5);
+        // Chunks whose record is gone cannot be kept; later ones can.
+        assert!(c.snapshot().truncate(2).is_err());
+        let mut t = c.snapshot();
+        t.truncate(3).unwrap();
+        assert_eq!(
+            (t.num_chunks(), t.records().len(), t.frame_st_id()),
+            (4, 1, 8)
+        );
+        assert_eq!(t.held_chunks(), 4);
+        let mut e = c.snapshot();
+        e.keep_chunks(0).unwrap();
+        assert_eq!(
+            (e.num_chunks(), e.first_record_chunk(), e.record_limit()),
+            (0, 0, 2)
+        );
+        // A replay start: chunk 3 at frame 6, same limits.
+        let r = c.empty_at(3, 6);
+        assert_eq!((r.num_chunks(), r.frame_st_id(), r.capacity()), (3, 6, 100));
+        assert!(r.is_empty() && r.records().is_empty());
+        // Without a limit nothing is dropped.
+        let mut u = KvCache::new(100);
+        for i in 0..5 {
+            u.finish_chunk(record(2 * i, 2));
+        }
+        assert_eq!((u.records().len(), u.first_record_chunk()), (5, 0));
     }
 
     #[test]
