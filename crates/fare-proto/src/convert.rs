@@ -741,6 +741,7 @@ impl From<&StepOutput> for v1::StepResponse {
             pinned_steps: s.pinned_steps,
             next_keyframes: s.next_keyframes,
             next_action_steps: s.next_action_steps,
+            replayed: s.replayed,
         }
     }
 }

@@ -506,4 +506,8 @@ pub struct StepOutput {
     pub next_keyframes: u32,
     /// Executed-action steps the next observation must carry.
     pub next_action_steps: u32,
+    /// This is the response of an earlier request sent again (a retry of the chunk just
+    /// committed with the same observation); nothing was recomputed or committed.
+    #[serde(default)]
+    pub replayed: bool,
 }

@@ -19,9 +19,9 @@ use tracing::Instrument;
 
 use crate::activity::{Activity, ActivitySink, StepStage};
 use crate::engine::{
-    CacheStats, Controller, Engine, ExecutedQuery, HypothesisOutcome, HypothesisPlan,
-    ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan, ProgressEstimate,
-    ProgressSource, SessionSpec, StepInput,
+    CacheStats, CandidateSummary, Controller, Engine, ExecutedQuery, HypothesisOutcome,
+    HypothesisPlan, ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan,
+    ProgressEstimate, ProgressSource, SessionSpec, StepInput,
 };
 use crate::error::{EngineError, ServerError};
 use crate::pool::EnginePool;
@@ -136,9 +136,106 @@ pub(crate) struct SessionActor<E: Engine> {
     pub activity: Option<Arc<dyn ActivitySink>>,
     /// o_t of the previous step (the "before" of the next p_t).
     pub prev_current: Option<Arc<Keyframe>>,
+    /// The response of the chunk last committed, with the digest of the observation that
+    /// produced it: a retry of that observation gets it again (see [`Self::replay`]).
+    pub last: Option<LastResponse>,
+}
+
+/// A session's last response, kept so that a lost response can be fetched again.
+#[derive(Debug, Clone)]
+pub(crate) struct LastResponse {
+    /// SHA-256 of the observation ([`observation_digest`]).
+    pub digest: [u8; 32],
+    /// The response as sent.
+    pub out: StepOutput,
+}
+
+/// SHA-256 over every field of a wire observation except `expected_chunk_index`, each
+/// length-prefixed, so two observations have the same digest exactly when they carry the
+/// same keyframes (views, encodings, bytes, capture times), executed actions and client
+/// progress.
+pub fn observation_digest(o: &v1::Observation) -> [u8; 32] {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update((o.keyframes.len() as u64).to_le_bytes());
+    for k in &o.keyframes {
+        h.update(k.capture_time_s.to_bits().to_le_bytes());
+        h.update((k.views.len() as u64).to_le_bytes());
+        for v in &k.views {
+            h.update(v.width.to_le_bytes());
+            h.update(v.height.to_le_bytes());
+            h.update(v.encoding.to_le_bytes());
+            h.update((v.data.len() as u64).to_le_bytes());
+            h.update(&v.data);
+        }
+    }
+    match &o.executed_actions {
+        None => h.update([0u8]),
+        Some(a) => {
+            h.update([1u8]);
+            h.update(a.steps.to_le_bytes());
+            h.update(a.channels.to_le_bytes());
+            h.update((a.data.len() as u64).to_le_bytes());
+            for x in &a.data {
+                h.update(x.to_bits().to_le_bytes());
+            }
+        }
+    }
+    match o.client_progress {
+        None => h.update([0u8]),
+        Some(p) => {
+            h.update([1u8]);
+            h.update(p.to_bits().to_le_bytes());
+        }
+    }
+    h.finalize().into()
+}
+
+/// An observation whose `expected_chunk_index` names the chunk just committed (`last`):
+/// with the same observation (same digest), that chunk's response again, marked `replayed`
+/// (nothing is recomputed or committed); with a different one FAILED_PRECONDITION.
+async fn replay_last(
+    raw: v1::Observation,
+    last: LastResponse,
+    id: &str,
+    chunk_index: u64,
+) -> Result<(StepOutput, Option<ChunkTrace>), ServerError> {
+    let expected = last.out.chunk_index;
+    let digest = tokio::task::spawn_blocking(move || observation_digest(&raw))
+        .await
+        .map_err(|e| ServerError::Internal(format!("digest task failed: {e}")))?;
+    if digest != last.digest {
+        return Err(ServerError::FailedPrecondition(format!(
+            "observation.expected_chunk_index is {expected}, the chunk session {id} just \
+             committed, but this observation differs from the one that produced it: a retry \
+             must resend the same observation; the next one expects chunk {chunk_index}"
+        )));
+    }
+    tracing::info!(session = %id, chunk = expected, "lost response sent again (replay)");
+    let mut out = last.out;
+    out.replayed = true;
+    Ok((out, None))
 }
 
 type GenResult<C> = Result<(C, Option<ImaginedViews>), ServerError>;
+
+/// A generated chunk with a NaN or an infinity is never sent or committed: the step fails
+/// (INTERNAL) and the session stays as it was.
+fn check_finite(summary: &CandidateSummary, noise: NoiseKey) -> Result<(), EngineError> {
+    let a = &summary.actions;
+    match a.data.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(EngineError::Internal(format!(
+            "the model generated a non-finite action ({} at step {}, channel {}) for the {} \
+             hypothesis of chunk {}; nothing was committed",
+            a.data[i],
+            i / a.channels.max(1),
+            i % a.channels.max(1),
+            noise.hypothesis,
+            noise.chunk_index
+        ))),
+    }
+}
 
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
@@ -162,9 +259,13 @@ impl<E: Engine> SessionActor<E> {
                     self.shared.end();
                     let trace = match result {
                         Ok((out, trace)) => {
-                            metrics::counter!("fare_steps_total", "outcome" => "ok").increment(1);
-                            metrics::histogram!("fare_step_duration_seconds")
-                                .record(out.timing.total_ms / 1e3);
+                            let outcome = if out.replayed { "replayed" } else { "ok" };
+                            metrics::counter!("fare_steps_total", "outcome" => outcome)
+                                .increment(1);
+                            if !out.replayed {
+                                metrics::histogram!("fare_step_duration_seconds")
+                                    .record(out.timing.total_ms / 1e3);
+                            }
                             // A failed send means the client left; the step stays committed
                             // and GetSession reports it, so a resumed client can see where it is.
                             let _ = reply.send(Ok(out));
@@ -173,7 +274,11 @@ impl<E: Engine> SessionActor<E> {
                         Err(e) => {
                             metrics::counter!("fare_steps_total", "outcome" => e.label())
                                 .increment(1);
-                            tracing::debug!(session = %self.shared.id(), error = %e, "step failed");
+                            if e.code() == tonic::Code::Internal {
+                                tracing::error!(session = %self.shared.id(), chunk, code = ?e.code(), error = %e, "step failed");
+                            } else {
+                                tracing::warn!(session = %self.shared.id(), chunk, code = ?e.code(), error = %e, "step failed");
+                            }
                             let _ = reply.send(Err(e));
                             None
                         }
@@ -219,6 +324,7 @@ impl<E: Engine> SessionActor<E> {
             let (_, out) = pool
                 .run(move || -> Result<_, EngineError> {
                     let c = engine.generate(&branch, plan, noise)?;
+                    check_finite(engine.summary(&c), noise)?;
                     let views = if decode {
                         Some(engine.imagined_views(&c)?)
                     } else {
@@ -236,6 +342,25 @@ impl<E: Engine> SessionActor<E> {
             .map_err(|e| ServerError::Internal(format!("generation task failed: {e}")))?
     }
 
+    /// For an `expected_chunk_index` that is not the next chunk: the last response when it
+    /// names the chunk just committed (see [`replay_last`]), else FAILED_PRECONDITION.
+    fn replay_candidate(
+        &self,
+        expected: u64,
+        chunk_index: u64,
+    ) -> Result<LastResponse, ServerError> {
+        match &self.last {
+            Some(l) if l.out.chunk_index == expected && expected + 1 == chunk_index => {
+                Ok(l.clone())
+            }
+            _ => Err(ServerError::FailedPrecondition(format!(
+                "observation.expected_chunk_index is {expected} but session {} is at chunk \
+                 {chunk_index}",
+                self.shared.id()
+            ))),
+        }
+    }
+
     /// One step. Nothing of the session changes unless it returns Ok.
     async fn step(
         &mut self,
@@ -248,10 +373,10 @@ impl<E: Engine> SessionActor<E> {
         let chunk_index = status.next_chunk_index;
         if let Some(expected) = raw.expected_chunk_index {
             if expected != chunk_index {
-                return Err(ServerError::FailedPrecondition(format!(
-                    "observation.expected_chunk_index is {expected} but session {} is at chunk {chunk_index}",
-                    self.shared.id()
-                )));
+                // Owned copies: the actor is not Sync, so no `&self` may cross an await.
+                let last = self.replay_candidate(expected, chunk_index)?;
+                let id = self.shared.id().to_owned();
+                return replay_last(raw, last, &id, chunk_index).await;
             }
         }
         let kind = if chunk_index == 0 {
@@ -266,8 +391,9 @@ impl<E: Engine> SessionActor<E> {
         let mut spec = self.obs_spec.clone();
         spec.keyframes_per_chunk = status.next.keyframes;
         spec.actions_per_chunk = status.next.action_steps;
-        let obs = tokio::task::spawn_blocking(move || {
+        let (obs, digest) = tokio::task::spawn_blocking(move || {
             observation_from_proto(&raw, &spec, kind, "observation")
+                .map(|o| (o, observation_digest(&raw)))
         })
         .await
         .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))??;
@@ -527,7 +653,12 @@ impl<E: Engine> SessionActor<E> {
             pinned_steps,
             next_keyframes: next.keyframes as u32,
             next_action_steps: next.action_steps as u32,
+            replayed: false,
         };
+        self.last = Some(LastResponse {
+            digest,
+            out: out.clone(),
+        });
         let trace = self.trace.as_ref().map(|_| ChunkTrace {
             chunk_index,
             keyframes: obs.keyframes.clone(),
