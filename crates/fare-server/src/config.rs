@@ -135,6 +135,10 @@ pub struct TraceSection {
     pub images: TraceImages,
     /// Records buffered per session.
     pub queue_depth: usize,
+    /// Size cap of the trace folder in bytes (0: no cap). Beyond it the folders of the oldest
+    /// closed sessions are deleted, oldest first, when a session opens or closes; a session
+    /// still open is never deleted.
+    pub max_bytes: u64,
 }
 
 impl TraceSection {
@@ -186,6 +190,10 @@ impl ModelSection {
         }
     }
 }
+
+/// The smallest trace cap accepted (1 MiB): below it a single session's header and a few
+/// chunks would not fit.
+pub const MIN_TRACE_BYTES: u64 = 1 << 20;
 
 /// The presets fare-wam provides.
 pub const PRESETS: [&str; 2] = ["tiny", "small"];
@@ -274,6 +282,10 @@ pub struct ActionsSection {
     pub channels: usize,
     /// The arms.
     pub arms: Vec<ArmLayout>,
+    /// Bound on |x_norm| of every executed action after the model's quantile normalisation
+    /// `(x - q01) / (q99 - q01 + 1e-6) * 2 - 1` (the q01..q99 range is -1..1). An observation
+    /// with a value beyond it is INVALID_ARGUMENT.
+    pub max_normalized_abs: f32,
 }
 
 /// A progress backend.
@@ -641,6 +653,15 @@ impl Config {
         if self.trace.queue_depth == 0 {
             return Err(invalid("trace.queue_depth", "must be >= 1"));
         }
+        if self.trace.max_bytes != 0 && self.trace.max_bytes < MIN_TRACE_BYTES {
+            return Err(invalid(
+                "trace.max_bytes",
+                format!(
+                    "must be 0 (no cap) or >= {MIN_TRACE_BYTES}, got {}",
+                    self.trace.max_bytes
+                ),
+            ));
+        }
         let m = &self.model;
         match m.source {
             ModelSource::Preset if !PRESETS.contains(&m.preset.as_str()) => {
@@ -790,50 +811,86 @@ impl Config {
             ));
         }
         crate::progress::progress_config(p)?;
+        crate::progress::check_deadline_fit(p, s.progress_timeout_ms)?;
+        if !(a.max_normalized_abs.is_finite() && a.max_normalized_abs >= 1.0) {
+            return Err(invalid(
+                "actions.max_normalized_abs",
+                format!(
+                    "must be finite and >= 1 (the q01..q99 range), got {}",
+                    a.max_normalized_abs
+                ),
+            ));
+        }
         self.validate_fare()
     }
 
     fn validate_fare(&self) -> Result<(), ConfigError> {
-        let f = &self.fare;
+        self.fare.check("fare")
+    }
+}
+
+/// Upper bound of `fare.history_capacity`: each history chunk holds one working-resolution
+/// observation in the controller and one replay record in the model's cache, per session.
+pub const MAX_HISTORY_CAPACITY: u32 = 256;
+/// Upper bound of `fare.reference_observations` (observations the controller keeps).
+pub const MAX_REFERENCE_OBSERVATIONS: u32 = 64;
+/// Upper bound of the step counts `fare.n_s`, `fare.n_k` and `fare.r_min`.
+pub const MAX_FARE_STEPS: u32 = 1024;
+/// Upper bound of `fare.view_downscale`.
+pub const MAX_VIEW_DOWNSCALE: u32 = 64;
+
+impl FareSettings {
+    /// Checks every setting's range; the error names `<prefix>.<key>`. Used for `[fare]` and
+    /// for a session's settings after its overrides (`fare.<key>` of CreateSession).
+    pub fn check(&self, prefix: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{prefix}.{k}");
+        let f = self;
         if !f.hypotheses.contains(&HypothesisKind::Continue) {
-            return Err(invalid("fare.hypotheses", "must contain \"continue\""));
+            return Err(invalid(&key("hypotheses"), "must contain \"continue\""));
         }
         for (i, h) in f.hypotheses.iter().enumerate() {
             if f.hypotheses[..i].contains(h) {
-                return Err(invalid("fare.hypotheses", format!("duplicate {h:?}")));
+                return Err(invalid(&key("hypotheses"), format!("duplicate {h:?}")));
             }
         }
-        for (key, v) in [("fare.epsilon_p", f.epsilon_p), ("fare.tau_v", f.tau_v)] {
+        for (k, v) in [("epsilon_p", f.epsilon_p), ("tau_v", f.tau_v)] {
             if !(0.0..=1.0).contains(&v) {
-                return Err(invalid(key, format!("must be in [0, 1], got {v}")));
+                return Err(invalid(&key(k), format!("must be in [0, 1], got {v}")));
             }
         }
-        for (key, v) in [
-            ("fare.tau_a", f.tau_a),
-            ("fare.tau_g", f.tau_g),
-            ("fare.lambda_c", f.lambda_c),
-            ("fare.lambda_m", f.lambda_m),
+        for (k, v) in [
+            ("tau_a", f.tau_a),
+            ("tau_g", f.tau_g),
+            ("lambda_c", f.lambda_c),
+            ("lambda_m", f.lambda_m),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(invalid(key, format!("must be finite and >= 0, got {v}")));
+                return Err(invalid(
+                    &key(k),
+                    format!("must be finite and >= 0, got {v}"),
+                ));
             }
         }
         if !(f.tau_m.is_finite() && f.tau_m > 0.0) {
             return Err(invalid(
-                "fare.tau_m",
+                &key("tau_m"),
                 format!("must be finite and > 0, got {}", f.tau_m),
             ));
         }
-        for (key, v) in [
-            ("fare.n_s", f.n_s),
-            ("fare.n_k", f.n_k),
-            ("fare.r_min", f.r_min),
-            ("fare.reference_observations", f.reference_observations),
-            ("fare.history_capacity", f.history_capacity),
-            ("fare.view_downscale", f.view_downscale),
+        for (k, v, max) in [
+            ("n_s", f.n_s, MAX_FARE_STEPS),
+            ("n_k", f.n_k, MAX_FARE_STEPS),
+            ("r_min", f.r_min, MAX_FARE_STEPS),
+            (
+                "reference_observations",
+                f.reference_observations,
+                MAX_REFERENCE_OBSERVATIONS,
+            ),
+            ("history_capacity", f.history_capacity, MAX_HISTORY_CAPACITY),
+            ("view_downscale", f.view_downscale, MAX_VIEW_DOWNSCALE),
         ] {
-            if v == 0 {
-                return Err(invalid(key, "must be >= 1"));
+            if !(1..=max).contains(&v) {
+                return Err(invalid(&key(k), format!("must be in [1, {max}], got {v}")));
             }
         }
         Ok(())

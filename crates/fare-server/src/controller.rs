@@ -233,7 +233,15 @@ fn opt32(v: Option<f64>) -> Option<f32> {
 
 impl FareController {
     /// A controller for a session's settings (`spec.fare`).
+    /// Every setting is range-checked first (a session's overrides included); the error
+    /// names the field, e.g. `fare.history_capacity`.
     pub fn new(s: &FareSettings, layout: &ControllerLayout) -> Result<Self, EngineError> {
+        s.check("fare").map_err(|e| match e {
+            crate::config::ConfigError::Invalid { key, message } => {
+                EngineError::Invalid(domain::FieldError::new(key, message))
+            }
+            other => EngineError::Invalid(domain::FieldError::new("fare", other.to_string())),
+        })?;
         let cfg = fare_config(s, layout);
         let views = cfg.observation.views.clone();
         let inner = fare_controller::Controller::new(cfg).map_err(|e| {
@@ -749,6 +757,46 @@ mod tests {
         let replay = c.replay_record().unwrap();
         assert_eq!(replay["step"]["committed"]["kind"], "reset");
         assert_eq!(replay["step"]["hypotheses"].as_array().unwrap().len(), 3);
+    }
+
+    #[test]
+    fn every_session_setting_is_range_checked_naming_the_field() {
+        let cfg = tiny();
+        let layout = ControllerLayout::from_config(&cfg);
+        type Set = fn(&mut FareSettings);
+        let cases: [(&str, Set); 6] = [
+            ("fare.history_capacity", |s| s.history_capacity = u32::MAX),
+            ("fare.reference_observations", |s| {
+                s.reference_observations = 100_000
+            }),
+            ("fare.n_s", |s| s.n_s = u32::MAX),
+            ("fare.r_min", |s| s.r_min = 0),
+            ("fare.view_downscale", |s| s.view_downscale = 1 << 20),
+            ("fare.tau_m", |s| s.tau_m = f32::INFINITY),
+        ];
+        for (field, set) in cases {
+            let mut s = cfg.fare.clone();
+            set(&mut s);
+            match FareController::new(&s, &layout) {
+                Err(EngineError::Invalid(f)) => assert_eq!(f.field, field, "{f}"),
+                Err(other) => panic!("{field}: {other:?}"),
+                Ok(_) => panic!("{field}: accepted"),
+            }
+        }
+        let mut s = cfg.fare.clone();
+        s.history_capacity = crate::config::MAX_HISTORY_CAPACITY;
+        assert!(FareController::new(&s, &layout).is_ok());
+        // The config file is held to the same bounds.
+        let e = Config::from_layers(
+            Some(("f", "[fare]\nhistory_capacity = 4294967295\n")),
+            &crate::config::ServeArgs::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with("config key fare.history_capacity: must be in [1, 256]"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -16,7 +16,7 @@ use crate::engine::{Engine, ProgressFactory, SessionSpec};
 use crate::error::{EngineError, ServerError};
 use crate::pool::EnginePool;
 use crate::session::{Command, SessionActor, SessionShared, SessionStatus, StepSettings};
-use crate::trace::{SessionHeader, TraceHandle, TraceSink};
+use crate::trace::{SessionHeader, TraceHandle, TraceSink, TraceWriters};
 
 /// Random bytes in a session id (128 bits: unguessable, so ids double as capabilities).
 const SESSION_ID_BYTES: usize = 16;
@@ -89,6 +89,7 @@ pub struct SessionManager<E: Engine> {
     settings: ManagerSettings,
     table: Mutex<Table>,
     ready: watch::Sender<Readiness>,
+    trace_writers: TraceWriters,
 }
 
 impl<E: Engine> std::fmt::Debug for SessionManager<E> {
@@ -124,6 +125,7 @@ impl<E: Engine> SessionManager<E> {
             settings,
             table: Mutex::new(Table::default()),
             ready,
+            trace_writers: TraceWriters::default(),
         }
     }
 
@@ -271,6 +273,7 @@ impl<E: Engine> SessionManager<E> {
                         t,
                         self.settings.trace_queue_depth,
                         &spec.id,
+                        &self.trace_writers,
                     )),
                     Err(e) => {
                         return Err(ServerError::Internal(format!(
@@ -306,6 +309,7 @@ impl<E: Engine> SessionManager<E> {
             trace,
             activity: self.activity.clone(),
             prev_current: None,
+            last: None,
         };
         tokio::spawn(actor.run(rx));
         Ok((
@@ -387,6 +391,24 @@ impl<E: Engine> SessionManager<E> {
             let _ = tx.send(Command::Close { reason }).await;
         });
         Ok(h.shared)
+    }
+
+    /// On shutdown: closes every session (reason `shutdown`; steps already queued still run)
+    /// and waits at most `timeout` until every trace writer has written its last chunk and
+    /// its `closed` line. Returns whether they all finished.
+    pub async fn shutdown(&self, timeout: Duration) -> bool {
+        let ids: Vec<String> = self.table().sessions.keys().cloned().collect();
+        for id in &ids {
+            let _ = self.close(id, "shutdown");
+        }
+        let done = self.trace_writers.wait_idle(timeout).await;
+        if !done {
+            tracing::warn!(
+                writers = self.trace_writers.running(),
+                "trace writers still running at shutdown: their last records may be lost"
+            );
+        }
+        done
     }
 
     /// Closes every session idle for at least the idle timeout with nothing in flight.

@@ -134,14 +134,15 @@ pub async fn start_on<E: Engine>(
         Some(t) => Some(t),
         None => match cfg.trace.dir() {
             None => None,
-            Some(dir) => Some(
-                Arc::new(JsonlTraceSink::new(dir, cfg.trace.images).map_err(|e| {
-                    ServerError::Unavailable(format!(
-                        "cannot create trace dir {}: {e}",
-                        dir.display()
-                    ))
-                })?) as Arc<dyn TraceSink>,
-            ),
+            Some(dir) => Some(Arc::new(
+                JsonlTraceSink::with_max_bytes(dir, cfg.trace.images, cfg.trace.max_bytes)
+                    .map_err(|e| {
+                        ServerError::Unavailable(format!(
+                            "cannot create trace dir {}: {e}",
+                            dir.display()
+                        ))
+                    })?,
+            ) as Arc<dyn TraceSink>),
         },
     };
     let pool = Arc::new(EnginePool::new(
@@ -240,6 +241,7 @@ pub async fn start_on<E: Engine>(
             tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
             signal,
         );
+    let manager_on_stop = manager.clone();
     let join = tokio::spawn(async move {
         tokio::pin!(serve);
         let grace_over = async {
@@ -256,6 +258,10 @@ pub async fn start_on<E: Engine>(
         if let Some(r) = reaper {
             r.abort();
         }
+        // Close the sessions still open and flush their traces before the process exits.
+        manager_on_stop
+            .shutdown(grace.max(Duration::from_secs(1)))
+            .await;
         result
     });
     tracing::info!(%addr, "fare listening");

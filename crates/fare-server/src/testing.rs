@@ -130,6 +130,7 @@ pub struct ScriptedEngine {
     warm_gate: Mutex<Option<std::sync::mpsc::Receiver<()>>>,
     log: Mutex<Vec<String>>,
     fail_generate: Mutex<Option<(u64, HypothesisKind)>>,
+    poison_generate: Mutex<Option<(u64, HypothesisKind)>>,
     generated: Notify,
     generations: AtomicU64,
 }
@@ -170,6 +171,7 @@ impl ScriptedEngine {
             warm_gate: Mutex::new(None),
             log: Mutex::new(Vec::new()),
             fail_generate: Mutex::new(None),
+            poison_generate: Mutex::new(None),
             generated: Notify::new(),
             generations: AtomicU64::new(0),
         }
@@ -186,6 +188,12 @@ impl ScriptedEngine {
     /// Makes the generation of `hypothesis` for `chunk_index` fail (once).
     pub fn fail_generate_once(&self, chunk_index: u64, hypothesis: HypothesisKind) {
         *self.fail_generate.lock().unwrap() = Some((chunk_index, hypothesis));
+    }
+
+    /// Makes the generation of `hypothesis` for `chunk_index` return a NaN action (once), as
+    /// a model whose state overflowed would.
+    pub fn poison_generate_once(&self, chunk_index: u64, hypothesis: HypothesisKind) {
+        *self.poison_generate.lock().unwrap() = Some((chunk_index, hypothesis));
     }
 
     /// Every call so far, e.g. `ingest 1`, `generate 1 continue`, `commit 1 prefix`.
@@ -303,9 +311,16 @@ impl Engine for ScriptedEngine {
         let mut rng = ChaCha8Rng::seed_from_u64(mix);
         let steps = self.info.actions_per_chunk();
         let channels = self.info.channels.len();
-        let data = (0..steps * channels)
+        let mut data: Vec<f32> = (0..steps * channels)
             .map(|_| rng.random_range(-0.05f32..0.05))
             .collect();
+        {
+            let mut p = self.poison_generate.lock().unwrap();
+            if *p == Some((noise.chunk_index, plan.kind())) {
+                *p = None;
+                data[channels + 1] = f32::NAN;
+            }
+        }
         let shift = (kind_code(plan.kind()) * 10) as u8;
         let shade = |img: &RgbImage| {
             let mut o = img.clone();

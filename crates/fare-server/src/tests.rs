@@ -35,11 +35,20 @@ fn rig_with(
     progress: ScriptedProgressFactory,
     trace: Option<Arc<dyn TraceSink>>,
 ) -> Rig {
-    let engine = Arc::new(ScriptedEngine::new(small_info()));
+    rig_with_factory(small_info(), settings, Arc::new(progress), trace)
+}
+
+fn rig_with_factory(
+    info: EngineInfo,
+    settings: ManagerSettings,
+    progress: Arc<dyn ProgressFactory>,
+    trace: Option<Arc<dyn TraceSink>>,
+) -> Rig {
+    let engine = Arc::new(ScriptedEngine::new(info));
     let manager = Arc::new(SessionManager::new(
         engine.clone(),
         Arc::new(EnginePool::new(2, 8)),
-        Arc::new(progress) as Arc<dyn ProgressFactory>,
+        progress,
         trace,
         settings,
     ));
@@ -605,4 +614,369 @@ async fn a_progress_timeout_is_invalid_progress_not_a_failed_step() {
         vec![fare_proto::domain::SkipReason::NoValidProgress]
     );
     assert!(out.timing.progress_ms >= 5000.0);
+}
+
+/// A log buffer for a thread-local subscriber (the current-thread runtime runs the actor on
+/// the test's thread).
+#[derive(Clone, Default)]
+struct LogBuf(Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogBuf {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl LogBuf {
+    fn text(&self) -> String {
+        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
+    }
+}
+
+fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
+    let buf = LogBuf::default();
+    let writer = buf.clone();
+    let sub = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::INFO)
+        .finish();
+    (buf, tracing::subscriber::set_default(sub))
+}
+
+#[tokio::test]
+async fn a_non_finite_chunk_is_never_sent_or_committed() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(21))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 4).await;
+
+    let (logs, _guard) = capture_logs();
+    let r = rig();
+    let id = r.manager.create(request(21)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.poison_generate_once(2, HypothesisKind::Continue);
+    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
+    let e = r
+        .manager
+        .step(&id, obs(2), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("non-finite action"), "{e}");
+    // Nothing committed: same status, no commit for chunk 2 in the engine's log.
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    assert!(!r.engine.log().iter().any(|l| l.starts_with("commit 2 ")));
+    // The failure is logged at ERROR (not debug), with the session and the reason.
+    let text = logs.text();
+    let line = text
+        .lines()
+        .find(|l| l.contains("step failed"))
+        .unwrap_or_else(|| panic!("no 'step failed' line in {text:?}"));
+    assert!(
+        line.contains("ERROR") && line.contains("non-finite"),
+        "{line}"
+    );
+    // The next step with good input works and is what a clean run gives.
+    for k in 2..4 {
+        got.push(r.manager.step(&id, obs(k), Instant::now()).await.unwrap());
+    }
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!(w.actions, g.actions);
+        assert!(g.actions.data.iter().all(|v| v.is_finite()));
+    }
+    // A rejected request is logged at WARN.
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 0, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    let text = logs.text();
+    assert!(
+        text.lines()
+            .any(|l| l.contains("WARN") && l.contains("step failed") && l.contains("keyframes")),
+        "{text}"
+    );
+}
+
+#[tokio::test]
+async fn a_lost_response_is_sent_again_without_recomputing() {
+    let r = rig();
+    let id = r.manager.create(request(31)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let obs = |k: u64, v: u8| {
+        let mut o = observation(&info, k, v, Some(0.2));
+        o.expected_chunk_index = Some(k);
+        o
+    };
+    let mut outs = Vec::new();
+    for k in 0..2 {
+        outs.push(
+            r.manager
+                .step(&id, obs(k, k as u8 * 7), Instant::now())
+                .await
+                .unwrap(),
+        );
+    }
+    assert!(outs.iter().all(|o| !o.replayed));
+    let log_before = r.engine.log();
+    let status_before = r.manager.get(&id).unwrap().status();
+    // The client lost chunk 1's response and sends the same observation again.
+    let again = r
+        .manager
+        .step(&id, obs(1, 7), Instant::now())
+        .await
+        .unwrap();
+    assert!(again.replayed);
+    assert_eq!(again.chunk_index, 1);
+    assert_eq!(again.actions, outs[1].actions);
+    assert_eq!(again.decision, outs[1].decision);
+    // Nothing recomputed or committed.
+    assert_eq!(r.engine.log(), log_before);
+    assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
+    // Twice is fine too.
+    assert!(
+        r.manager
+            .step(&id, obs(1, 7), Instant::now())
+            .await
+            .unwrap()
+            .replayed
+    );
+    // The same index with a different observation: FAILED_PRECONDITION, nothing changes.
+    let e = r
+        .manager
+        .step(&id, obs(1, 8), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert!(e.to_string().contains("differs"), "{e}");
+    let mut other_progress = obs(1, 7);
+    other_progress.client_progress = Some(0.3);
+    assert_eq!(
+        r.manager
+            .step(&id, other_progress, Instant::now())
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::FailedPrecondition
+    );
+    // An older chunk is not kept: FAILED_PRECONDITION.
+    assert_eq!(
+        r.manager
+            .step(&id, obs(0, 0), Instant::now())
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::FailedPrecondition
+    );
+    assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
+    // The episode goes on as if nothing happened.
+    let next = r
+        .manager
+        .step(&id, obs(2, 14), Instant::now())
+        .await
+        .unwrap();
+    assert_eq!((next.chunk_index, next.replayed), (2, false));
+    let clean = rig();
+    let cid = clean
+        .manager
+        .create(request(31))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &cid, 3).await;
+    assert_eq!(want[2].actions, next.actions);
+}
+
+#[test]
+fn the_observation_digest_covers_every_field_but_the_guard() {
+    use crate::session::observation_digest;
+    let info = small_info();
+    let base = observation(&info, 1, 5, Some(0.1));
+    let d = observation_digest(&base);
+    let mut guarded = base.clone();
+    guarded.expected_chunk_index = Some(3);
+    assert_eq!(observation_digest(&guarded), d);
+    let mut variants = Vec::new();
+    let mut o = base.clone();
+    o.keyframes[1].views[0].data[3] ^= 1;
+    variants.push(o);
+    let mut o = base.clone();
+    o.keyframes[0].capture_time_s += 1.0;
+    variants.push(o);
+    let mut o = base.clone();
+    o.executed_actions.as_mut().unwrap().data[0] = 0.5;
+    variants.push(o);
+    let mut o = base.clone();
+    o.client_progress = None;
+    variants.push(o);
+    let mut o = base.clone();
+    o.keyframes.pop();
+    variants.push(o);
+    for v in &variants {
+        assert_ne!(observation_digest(v), d);
+    }
+}
+
+#[tokio::test]
+async fn shutdown_writes_the_last_chunk_and_closed_line_of_every_open_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let sink = Arc::new(JsonlTraceSink::new(dir.path(), TraceImages::Hash).unwrap());
+    let r = rig_with(settings(), ScriptedProgressFactory::default(), Some(sink));
+    let mut ids = Vec::new();
+    for (seed, chunks) in [(1, 2), (2, 3)] {
+        let id = r
+            .manager
+            .create(request(seed))
+            .await
+            .unwrap()
+            .id()
+            .to_owned();
+        run_episode(&r, &id, chunks).await;
+        ids.push((id, chunks));
+    }
+    // No waiting loop: when shutdown returns, everything is on disk.
+    assert!(r.manager.shutdown(Duration::from_secs(10)).await);
+    assert!(r.manager.is_empty());
+    for (id, chunks) in ids {
+        let lines = read_trace(&dir.path().join(&id).join("trace.jsonl")).unwrap();
+        assert_eq!(lines.len() as u64, chunks + 2, "{lines:?}");
+        assert_eq!(lines[chunks as usize]["chunk_index"], chunks - 1);
+        assert_eq!(lines.last().unwrap()["kind"], "closed");
+        assert_eq!(lines.last().unwrap()["reason"], "shutdown");
+    }
+}
+
+/// An endpoint that accepts TCP connections and never answers (holds them open).
+async fn hanging_endpoint() -> (std::net::SocketAddr, tokio::task::JoinHandle<()>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let task = tokio::spawn(async move {
+        let mut held = Vec::new();
+        while let Ok((sock, _)) = listener.accept().await {
+            held.push(sock);
+        }
+    });
+    (addr, task)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hung_progress_endpoint_costs_a_few_slow_steps_then_the_breaker_opens() {
+    let (addr, _endpoint) = hanging_endpoint().await;
+    let text = format!(
+        "[server]\nprogress_timeout_ms = 2000\n\
+         [progress]\nexecuted = \"openai\"\nimagined = \"none\"\n\
+         [progress.openai]\nbase_url = \"http://{addr}/v1\"\ntimeout_ms = 300\n\
+         max_retries = 1\nbackoff_initial_ms = 10\nbackoff_max_ms = 10\n\
+         max_retry_after_ms = 10\nbreaker_failure_threshold = 2\n\
+         breaker_cooldown_ms = 600000\n"
+    );
+    let cfg = Config::from_layers(
+        Some(("hang.toml", &text)),
+        &crate::config::ServeArgs::default(),
+    )
+    .unwrap();
+    let factory = Arc::new(crate::progress::ModelProgressFactory::from_config(&cfg).unwrap());
+    let mut s = ManagerSettings::from_config(&cfg);
+    s.max_sessions = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let sink = Arc::new(JsonlTraceSink::new(dir.path(), TraceImages::Hash).unwrap());
+    // GRM's prompt has three views per set (RoboTwin's cameras).
+    let mut info = small_info();
+    info.cameras.push(fare_proto::domain::CameraSpec {
+        name: "cam_right_wrist".into(),
+        height: 8,
+        width: 10,
+    });
+    let r = rig_with_factory(info, s, factory.clone(), Some(sink));
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let steps = 8u64;
+    let mut outs = Vec::new();
+    for k in 0..steps {
+        let obs = observation(&info, k, k as u8, None);
+        outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+    }
+    assert!(r.manager.shutdown(Duration::from_secs(10)).await);
+    let lines = read_trace(&dir.path().join(&id).join("trace.jsonl")).unwrap();
+    let reasons: Vec<String> = lines[2..2 + steps as usize - 1]
+        .iter()
+        .map(|l| l["progress"]["reason"].as_str().unwrap_or("").to_owned())
+        .collect();
+    // The breaker is open: no request reaches the endpoint any more.
+    let breaker = factory
+        .models()
+        .backend(fare_progress::Role::Executed)
+        .breaker()
+        .unwrap();
+    assert_eq!(breaker.state, "open", "{breaker:?} {reasons:?}");
+    // Steps 1 and 2 wait for the client's own timeout (the failures the breaker counts);
+    // every later step is answered at once by the open breaker.
+    let slow = outs[1..]
+        .iter()
+        .filter(|o| o.timing.progress_ms >= 300.0)
+        .count();
+    assert!(slow <= 2, "{slow} slow steps: {reasons:?}");
+    for (o, why) in outs[3..].iter().zip(&reasons[2..]) {
+        assert!(why.contains("circuit open"), "{why}");
+        assert!(o.timing.progress_ms < 300.0, "{}", o.timing.progress_ms);
+    }
+    // The server's deadline never cut a request short: each failure was the client's own.
+    assert!(
+        reasons
+            .iter()
+            .all(|r| !r.contains("timed out after 2000 ms")),
+        "{reasons:?}"
+    );
+}
+
+#[test]
+fn progress_settings_that_cannot_fit_the_server_deadline_are_rejected() {
+    let args = crate::config::ServeArgs::default();
+    // The old defaults: 3 attempts x 8000 ms > 10000 ms.
+    let text = "[progress]\nexecuted = \"openai\"\n[progress.openai]\ntimeout_ms = 8000\nmax_retries = 2\n";
+    let e = Config::from_layers(Some(("f", text)), &args)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("config key progress.openai.timeout_ms:"),
+        "{e}"
+    );
+    for k in [
+        "max_retries",
+        "backoff_max_ms",
+        "max_retry_after_ms",
+        "server.progress_timeout_ms",
+    ] {
+        assert!(e.contains(k), "{k} not named in {e}");
+    }
+    // A long Retry-After allowance counts too.
+    let text = "[progress]\nimagined = \"openai\"\n[progress.openai]\nmax_retry_after_ms = 9000\n";
+    assert!(Config::from_layers(Some(("f", text)), &args).is_err());
+    // The defaults fit, for both roles, and so does the RoboTwin config.
+    let text = "[progress]\nexecuted = \"openai\"\nimagined = \"openai\"\n";
+    let c = Config::from_layers(Some(("f", text)), &args).unwrap();
+    let pc = crate::progress::progress_config(&c.progress).unwrap();
+    match pc.executed {
+        fare_progress::BackendConfig::Openai(o) => {
+            assert!(crate::progress::openai_worst_case_ms(&o) <= c.server.progress_timeout_ms);
+        }
+        other => panic!("{other:?}"),
+    }
+    // A progress backend that is not openai is not constrained.
+    let text = "[server]\nprogress_timeout_ms = 1\n";
+    assert!(Config::from_layers(Some(("f", text)), &args).is_ok());
 }

@@ -208,6 +208,8 @@ pub struct WamSettings {
     pub warm_up_chunk: bool,
     /// Arms and cameras the controller works with.
     pub controller: ControllerLayout,
+    /// Bound on |x_norm| of executed actions (`actions.max_normalized_abs`).
+    pub max_normalized_abs: f32,
 }
 
 impl WamSettings {
@@ -233,6 +235,7 @@ impl WamSettings {
             layout: camera_layout(cfg)?,
             warm_up_chunk: m.warm_up_chunk,
             controller: ControllerLayout::from_config(cfg),
+            max_normalized_abs: cfg.actions.max_normalized_abs,
         })
     }
 
@@ -310,6 +313,8 @@ pub struct WamEngine {
     loaded: OnceLock<Loaded>,
     loading: Mutex<()>,
     activity: Option<Arc<dyn ActivitySink>>,
+    /// Chunks' worth of tokens the cache holds (its attention window), rounded up.
+    window_chunks: usize,
 }
 
 impl std::fmt::Debug for WamEngine {
@@ -361,6 +366,10 @@ impl WamEngine {
         info.model.heads = wan.num_attention_heads as u32;
         info.model.kv_bytes_per_chunk =
             (wan.num_layers * 2 * tokens * wan.dim() * 4 * run.cache_rows()) as u64;
+        let window_chunks = settings
+            .run
+            .cache_capacity_tokens(&wan)
+            .div_ceil(tokens.max(1));
         Ok(Self {
             info,
             settings,
@@ -368,7 +377,16 @@ impl WamEngine {
             loaded: OnceLock::new(),
             loading: Mutex::new(()),
             activity,
+            window_chunks,
         })
+    }
+
+    /// Chunk records a session's cache keeps for Prefix replays: the anchors the controller
+    /// can still choose (`fare.history_capacity` chunks back) plus one attention window
+    /// before the oldest of them, so a replayed prefix starts with the context the model had.
+    /// The rest is dropped: a session's memory is bounded however long the episode runs.
+    pub fn record_limit(&self, history_capacity: u32) -> usize {
+        history_capacity as usize + self.window_chunks
     }
 
     /// The resolved settings.
@@ -540,6 +558,48 @@ impl WamEngine {
     }
 }
 
+/// Rejects executed actions whose quantile-normalised value (the model's input, computed in
+/// f32 by fare-wam) is not finite or lies outside `±bound`: a finite but huge value (1e38)
+/// overflows the normalisation and would poison the session's cache with NaN. The error
+/// names the wire field `observation.executed_actions.data[i]` with its step and channel.
+pub fn check_executed_actions(
+    run: &RunConfig,
+    channels: &[crate::engine::ActionChannelInfo],
+    executed: &ActionChunk,
+    bound: f32,
+) -> Result<(), FieldError> {
+    for (i, &x) in executed.data.iter().enumerate() {
+        let ch = i % executed.channels.max(1);
+        let Some(&c) = run.used_action_channel_ids.get(ch) else {
+            return Err(FieldError::new(
+                "observation.executed_actions.channels",
+                format!(
+                    "expected {} channels, got {}",
+                    run.used_action_channel_ids.len(),
+                    executed.channels
+                ),
+            ));
+        };
+        let (q01, q99) = (run.norm_q01[c], run.norm_q99[c]);
+        // The same arithmetic as fare-wam's ActionCodec::normalize, in f32.
+        let range = q99 - q01 + fare_wam::actions::QUANTILE_EPS;
+        let norm = (x - q01) / range * 2.0 - 1.0;
+        if !(norm.is_finite() && norm.abs() <= bound) {
+            let name = channels.get(ch).map_or("?", |c| c.name.as_str());
+            return Err(FieldError::new(
+                format!("observation.executed_actions.data[{i}]"),
+                format!(
+                    "step {}, channel {ch} ({name}): {x} normalises to {norm} with the model's \
+                     quantiles (q01 {q01}, q99 {q99}); |normalised| must be <= {bound} \
+                     (actions.max_normalized_abs)",
+                    i / executed.channels.max(1)
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The chunk last sent to the robot, awaiting its observation.
 #[derive(Debug, Clone)]
 struct SentChunk {
@@ -677,7 +737,10 @@ impl Engine for WamEngine {
         Ok(WamSession {
             seed: spec.seed,
             text: Arc::new(text),
-            cache: l.model.new_cache(),
+            cache: l
+                .model
+                .new_cache()
+                .with_record_limit(self.record_limit(spec.fare.history_capacity)),
             stream: l.encoder.new_stream(),
             sent: None,
         })
@@ -713,6 +776,12 @@ impl Engine for WamEngine {
             }
             (Some(executed), Some(sent)) => {
                 let run = l.model.run_config();
+                check_executed_actions(
+                    run,
+                    &self.info.channels,
+                    executed,
+                    self.settings.max_normalized_abs,
+                )?;
                 let mut stream = s.stream.clone();
                 let real = l
                     .encoder
@@ -795,22 +864,37 @@ impl Engine for WamEngine {
                         "prefix anchor {anchor} is not in the cache ({n} chunks)"
                     )));
                 }
-                let cache = if b.cache.truncation_is_exact(keep) {
+                let first = b.cache.first_record_chunk();
+                let cache = if b.cache.truncation_is_exact(keep) && keep >= first {
                     let mut c = b.cache.clone();
                     c.truncate(keep).map_err(internal("truncation"))?;
                     c
                 } else {
-                    // Tokens of the kept prefix were evicted: rebuild it natively.
-                    model
-                        .replay(&b.text, &b.cache.records()[..=keep])
-                        .map_err(internal("prefix replay"))?
+                    // Tokens of the kept prefix were evicted: rebuild it natively from the
+                    // records kept (all of them while the episode is shorter than the record
+                    // limit; else from the oldest kept, at its native positions).
+                    if keep < first {
+                        return Err(EngineError::FailedPrecondition(format!(
+                            "prefix anchor {anchor} is older than the records kept (from chunk \
+                             {first} on; fare.history_capacity bounds them)"
+                        )));
+                    }
+                    let records = &b.cache.records()[..=keep - first];
+                    let mut c = b.cache.empty_at(first, records[0].frame_start);
+                    for r in records {
+                        model
+                            .construct_cache(&mut c, &b.text, &r.latents, &r.executed)
+                            .map_err(internal("prefix replay"))?;
+                    }
+                    c
                 };
                 let (latent, stream) = restart()?;
                 (cache, Some(latent), stream)
             }
             HypothesisPlan::Reset => {
                 let (latent, stream) = restart()?;
-                (model.new_cache(), Some(latent), stream)
+                let cache = model.new_cache().with_record_limit(b.cache.record_limit());
+                (cache, Some(latent), stream)
             }
         };
         let kept_chunks = cache.num_chunks() as u64;
@@ -895,8 +979,10 @@ impl Engine for WamEngine {
     }
 
     fn cache_stats(&self, s: &WamSession) -> CacheStats {
+        // What the cache holds (the chunk last sent included, by its predicted entries), not
+        // how many chunks the episode has had.
         CacheStats {
-            chunks: s.cache.num_chunks() as u64 + u64::from(s.sent.is_some()),
+            chunks: s.cache.held_chunks() as u64,
             bytes: s.cache.bytes() as u64,
         }
     }
@@ -1083,6 +1169,52 @@ mod tests {
     }
 
     #[test]
+    fn huge_executed_actions_are_rejected_naming_the_field_and_change_nothing() {
+        let (cfg, e) = warm_tiny();
+        let info = e.info().clone();
+        let mut s = e.open_session(&spec(&cfg, 4)).unwrap();
+        run_continue(&e, &mut s, 0, 1);
+        let next = e.next_observation(&s);
+        let stats = e.cache_stats(&s);
+        for (i, bad) in [(5usize, 1e38f32), (17, -1e38), (2, 100.0)] {
+            let mut o = obs(&info, next, 30);
+            o.executed_actions.as_mut().unwrap().data[i] = bad;
+            match e.ingest(&s, &o) {
+                Err(EngineError::Invalid(f)) => {
+                    assert_eq!(f.field, format!("observation.executed_actions.data[{i}]"));
+                    let (step, ch) = (i / 16, i % 16);
+                    assert!(
+                        f.message
+                            .starts_with(&format!("step {step}, channel {ch} (")),
+                        "{}",
+                        f.message
+                    );
+                    assert!(
+                        f.message.contains("actions.max_normalized_abs"),
+                        "{}",
+                        f.message
+                    );
+                }
+                Err(other) => panic!("{other:?}"),
+                Ok(_) => panic!("{bad} at data[{i}] was accepted"),
+            }
+        }
+        assert_eq!(e.cache_stats(&s), stats);
+        // In range (inside 10x the quantile span): accepted, and the session goes on finite.
+        let mut o = obs(&info, next, 30);
+        o.executed_actions.as_mut().unwrap().data[2] = 0.5;
+        let b = Arc::new(e.ingest(&s, &o).unwrap());
+        let c = e
+            .generate(
+                &b,
+                HypothesisPlan::Continue,
+                key(1, HypothesisKind::Continue),
+            )
+            .unwrap();
+        assert!(c.summary.actions.data.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
     fn hypotheses_branch_from_one_snapshot_and_are_deterministic() {
         let (cfg, e) = warm_tiny();
         let mut s = e.open_session(&spec(&cfg, 5)).unwrap();
@@ -1208,6 +1340,59 @@ mod tests {
         assert_eq!(c.summary.kept_chunks, 2);
         assert_eq!(c.cache().num_chunks(), 2);
         assert!(c.summary.actions.data.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn chunk_records_are_bounded_by_what_prefix_can_use() {
+        let (cfg, e) = warm_tiny();
+        let mut sp = spec(&cfg, 6);
+        sp.fare.history_capacity = 2;
+        // Tiny's cache holds 10 chunks' worth of tokens: 2 + 10 records are kept.
+        let limit = e.record_limit(2);
+        assert_eq!(limit, 12);
+        let mut s = e.open_session(&sp).unwrap();
+        run_continue(&e, &mut s, 0, 15);
+        // 15 chunks sent, 14 constructed (the last one awaits its observation).
+        let c = s.cache();
+        assert_eq!(c.num_chunks(), 14);
+        assert_eq!(c.records().len(), limit);
+        assert_eq!(c.first_record_chunk(), 14 - limit);
+        // cache_chunks is what the cache holds (at most its window plus the chunk sent), not
+        // the 15 chunks of the episode.
+        let held = e.cache_stats(&s).chunks;
+        assert_eq!(held, c.held_chunks() as u64);
+        assert!((1..=11).contains(&held), "{held}");
+        let next = e.next_observation(&s);
+        let b = e.ingest(&s, &obs(e.info(), next, 77)).unwrap();
+        assert_eq!(b.cache.records().len(), limit);
+        // The oldest anchor the controller can still choose (history_capacity chunks back)
+        // replays from the records kept, with finite actions.
+        assert_eq!(b.cache.num_chunks(), 15);
+        let anchor = 15 - 2;
+        assert!(!b.cache.truncation_is_exact(anchor as usize));
+        let p = e
+            .generate(
+                &b,
+                HypothesisPlan::Prefix { anchor },
+                key(15, HypothesisKind::Prefix),
+            )
+            .unwrap();
+        assert_eq!(p.summary.kept_chunks, anchor + 1);
+        assert!(p.summary.actions.data.iter().all(|v| v.is_finite()));
+        // An anchor older than the records kept is a precondition failure.
+        let first = b.cache.first_record_chunk() as u64;
+        assert!(matches!(
+            e.generate(
+                &b,
+                HypothesisPlan::Prefix { anchor: first - 1 },
+                key(15, HypothesisKind::Prefix)
+            ),
+            Err(EngineError::FailedPrecondition(_))
+        ));
+        // Committing the replayed prefix keeps the bound.
+        e.commit(&mut s, Arc::new(b), p).unwrap();
+        run_continue(&e, &mut s, 16, 3);
+        assert!(s.cache().records().len() <= limit);
     }
 
     #[test]
