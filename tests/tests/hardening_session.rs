@@ -1,0 +1,177 @@
+//! The real `fare` binary under session-side faults: SIGTERM with sessions still open must
+//! leave complete traces (every chunk the client received, then a `closed` line).
+//!
+//! The binary is `target/<profile>/fare`, built (or found up to date) by the cargo that runs
+//! the tests: `cargo test` does not build another package's binaries.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use fare_proto::v1;
+use fare_server::engine::EngineInfo;
+use fare_server::trace::read_trace;
+use fare_tests::{connect, create, observation_for, tiny_config, TINY_TOML};
+
+/// How long the tiny server may take to start and warm up (debug build, shared CPUs).
+const START_TIMEOUT: Duration = Duration::from_secs(300);
+/// How long it may take to stop after SIGTERM.
+const STOP_TIMEOUT: Duration = Duration::from_secs(60);
+
+fn fare_binary() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>")
+        .to_path_buf();
+    let bin = profile_dir.join(format!("fare{}", std::env::consts::EXE_SUFFIX));
+    // Always ask cargo: a binary left from an older build would test old code (this is a
+    // no-op when it is up to date).
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.current_dir(&root)
+        .args(["build", "--quiet", "-p", "fare-cli", "--bin", "fare"]);
+    if profile_dir.file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    let status = cmd.status().expect("run cargo build");
+    assert!(
+        status.success(),
+        "cargo build -p fare-cli --bin fare failed"
+    );
+    assert!(bin.is_file(), "{} is missing", bin.display());
+    bin
+}
+
+/// `fare serve` on the tiny preset with traces under `trace_dir`; returns the child, its
+/// address and its stdout lines.
+fn serve(dir: &Path, trace_dir: &Path) -> (Child, String, mpsc::Receiver<String>) {
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, TINY_TOML).unwrap();
+    let mut child = Command::new(fare_binary())
+        .args(["--log", "warn", "serve", "--config"])
+        .arg(&config)
+        .args(["--bind", "127.0.0.1:0", "--trace-dir"])
+        .arg(trace_dir)
+        .env_remove("FARE_API_KEY")
+        .env_remove("FARE_CONFIG")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start fare serve");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut addr = None;
+    loop {
+        let line = rx
+            .recv_timeout(START_TIMEOUT)
+            .unwrap_or_else(|e| panic!("fare serve did not get ready: {e}"));
+        if let Some(a) = line.strip_prefix("fare serve: listening on ") {
+            addr = Some(a.trim().to_owned());
+        }
+        if line.starts_with("fare serve: model ready") {
+            break;
+        }
+        assert!(
+            !line.contains("did not warm up"),
+            "fare serve failed to warm up: {line}"
+        );
+    }
+    (child, addr.expect("listening line"), rx)
+}
+
+fn sigterm(child: &Child) {
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("run kill");
+    assert!(status.success());
+}
+
+fn wait_exit(child: &mut Child) -> std::process::ExitStatus {
+    let until = std::time::Instant::now() + STOP_TIMEOUT;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if std::time::Instant::now() > until {
+            let _ = child.kill();
+            panic!("fare serve did not stop within {STOP_TIMEOUT:?} of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_flushes_the_traces_of_every_open_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace_dir = dir.path().join("traces");
+    let (mut child, addr, _stdout) = serve(dir.path(), &trace_dir);
+    let info = EngineInfo::from_config(&tiny_config().unwrap());
+    let mut c = connect(addr.parse().unwrap()).await.unwrap();
+    // Two sessions, left open: 2 chunks and 1 chunk.
+    let mut sessions = Vec::new();
+    for (seed, chunks) in [(1u64, 2u64), (2, 1)] {
+        let id = c
+            .fare
+            .create_session(create("put the red block on the green pad", seed))
+            .await
+            .unwrap()
+            .into_inner()
+            .session_id;
+        let mut next = (1, 0);
+        let mut last: Option<v1::StepResponse> = None;
+        for k in 0..chunks {
+            let r = c
+                .fare
+                .step(v1::StepRequest {
+                    session_id: id.clone(),
+                    observation: Some(observation_for(&info, k, next, 40 + k as u8, None)),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            next = (r.next_keyframes, r.next_action_steps);
+            last = Some(r);
+        }
+        sessions.push((id, last.unwrap()));
+    }
+    drop(c);
+    sigterm(&child);
+    let status = wait_exit(&mut child);
+    assert!(status.success(), "fare serve exited with {status}");
+    for (id, last) in sessions {
+        let lines = read_trace(&trace_dir.join(&id).join("trace.jsonl")).unwrap();
+        let kinds: Vec<&str> = lines.iter().filter_map(|l| l["kind"].as_str()).collect();
+        let chunks = last.chunk_index as usize + 1;
+        let mut want = vec!["session"];
+        want.extend(std::iter::repeat_n("chunk", chunks));
+        want.push("closed");
+        assert_eq!(kinds, want, "session {id}");
+        // The last chunk the client received is on disk, with its actions.
+        let chunk = &lines[chunks];
+        assert_eq!(chunk["chunk_index"], last.chunk_index);
+        let sent = last.actions.unwrap().data;
+        let written: Vec<f32> = chunk["actions"]["data"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(written, sent);
+        assert_eq!(lines.last().unwrap()["reason"], "shutdown");
+    }
+}
