@@ -980,3 +980,31 @@ fn progress_settings_that_cannot_fit_the_server_deadline_are_rejected() {
     let text = "[server]\nprogress_timeout_ms = 1\n";
     assert!(Config::from_layers(Some(("f", text)), &args).is_ok());
 }
+
+#[test]
+fn the_session_side_config_keys_are_range_checked() {
+    let args = crate::config::ServeArgs::default();
+    let c = Config::embedded().unwrap();
+    assert_eq!(c.actions.max_normalized_abs, 10.0);
+    assert_eq!(c.trace.max_bytes, 4 << 30);
+    for (text, want) in [
+        (
+            "[actions]\nmax_normalized_abs = 0.5\n",
+            "config key actions.max_normalized_abs: must be finite and >= 1",
+        ),
+        (
+            "[actions]\nmax_normalized_abs = inf\n",
+            "config key actions.max_normalized_abs:",
+        ),
+        (
+            "[trace]\nmax_bytes = 1000\n",
+            "config key trace.max_bytes: must be 0 (no cap) or >= 1048576",
+        ),
+    ] {
+        let e = Config::from_layers(Some(("f", text)), &args)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with(want), "{text:?}: {e}");
+    }
+    assert!(Config::from_layers(Some(("f", "[trace]\nmax_bytes = 0\n")), &args).is_ok());
+}
