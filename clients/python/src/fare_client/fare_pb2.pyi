@@ -617,7 +617,7 @@ class Timing(_message.Message):
     def __init__(self, encode_ms: _Optional[float] = ..., model_ms: _Optional[float] = ..., progress_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class StepResponse(_message.Message):
-    __slots__ = ("session_id", "chunk_index", "actions", "decision", "timing", "cache_chunks", "cache_bytes", "pinned_steps", "next_keyframes", "next_action_steps")
+    __slots__ = ("session_id", "chunk_index", "actions", "decision", "timing", "cache_chunks", "cache_bytes", "pinned_steps", "next_keyframes", "next_action_steps", "replayed")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
@@ -628,6 +628,7 @@ class StepResponse(_message.Message):
     PINNED_STEPS_FIELD_NUMBER: _ClassVar[int]
     NEXT_KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     NEXT_ACTION_STEPS_FIELD_NUMBER: _ClassVar[int]
+    REPLAYED_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     chunk_index: int
     actions: ActionChunk
@@ -638,4 +639,5 @@ class StepResponse(_message.Message):
     pinned_steps: int
     next_keyframes: int
     next_action_steps: int
-    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., actions: _Optional[_Union[ActionChunk, _Mapping]] = ..., decision: _Optional[_Union[DecisionRecord, _Mapping]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., cache_chunks: _Optional[int] = ..., cache_bytes: _Optional[int] = ..., pinned_steps: _Optional[int] = ..., next_keyframes: _Optional[int] = ..., next_action_steps: _Optional[int] = ...) -> None: ...
+    replayed: bool
+    def __init__(self, session_id: _Optional[str] = ..., chunk_index: _Optional[int] = ..., actions: _Optional[_Union[ActionChunk, _Mapping]] = ..., decision: _Optional[_Union[DecisionRecord, _Mapping]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., cache_chunks: _Optional[int] = ..., cache_bytes: _Optional[int] = ..., pinned_steps: _Optional[int] = ..., next_keyframes: _Optional[int] = ..., next_action_steps: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
