@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from conftest import CLIENT_DIR, start_server, stop_server
 from episode import SyntheticRobot, run_episode
-from fare_client import FareClient, FareError, ResponseLostError, StepResult, fare_pb2_grpc
+from fare_client import FareClient, FareError, StepResult, fare_pb2_grpc
 from fare_client import fare_pb2 as pb
-from fare_client._client import _REPLAY_FIELDS
 
 SEED = 3
 CHUNKS = 4
@@ -379,9 +378,6 @@ def test_step_retries_after_the_connection_drops_before_the_request(serving, ref
         proxy.close()
 
 
-REPLAYS = any(f in pb.StepResponse.DESCRIPTOR.fields_by_name for f in _REPLAY_FIELDS)
-
-
 def lose_the_response_of_chunk_1(serving, check):
     """Chunk 0 goes through a proxy; then the link goes dead while chunk 1 is stepped, the
     server commits chunk 1 (GetSession on a direct channel shows it), and the connection
@@ -405,7 +401,6 @@ def lose_the_response_of_chunk_1(serving, check):
         proxy.close()
 
 
-@pytest.mark.skipif(not REPLAYS, reason="StepResponse has no replay field yet: the server does not replay")
 def test_a_response_lost_after_the_commit_is_replayed(serving, reference):
     """A server that keeps its last response answers the retry with chunk 1, marked as a
     replay, and the episode goes on as an uninterrupted one."""
@@ -417,22 +412,5 @@ def test_a_response_lost_after_the_commit_is_replayed(serving, reference):
         got += drive(s, robot, r, 1)
         assert [x.replayed for x in got] == [False, True, False]
         assert_same_chunks(got, reference[:3])
-
-    lose_the_response_of_chunk_1(serving, check)
-
-
-@pytest.mark.skipif(REPLAYS, reason="the server replays lost responses (see the replay test)")
-def test_a_response_lost_after_the_commit_without_replay_is_reported(serving, reference):
-    """A server that does not replay refuses the repeated chunk index: the step raises
-    ResponseLostError, which says so, with the session one chunk further."""
-
-    def check(s, robot, got, wait):
-        with pytest.raises(ResponseLostError) as e:
-            wait()
-        assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION
-        assert "chunk 1 of session" in e.value.details and "did not replay" in e.value.details
-        assert e.value.session_info.next_chunk_index == 2
-        assert s.next_chunk_index == 1 and s.refresh().next_chunk_index == 2
-        assert_same_chunks(got, reference[:1])
 
     lose_the_response_of_chunk_1(serving, check)

@@ -20,10 +20,6 @@ from ._png import check_view, encode_png
 #: Largest message either way (a keyframe set at RoboTwin sizes is a few MB as PNG).
 MAX_MESSAGE_BYTES = 64 << 20
 
-#: StepResponse fields that mark a replayed response (a repeated expected_chunk_index with the
-#: same observation answered from the server's last response). Servers without replay have none.
-_REPLAY_FIELDS = ("replay", "replayed", "is_replay")
-
 _FIELD_PATH = re.compile(r"^[A-Za-z_]\w*(\[\d+\])*(\.[A-Za-z_]\w*(\[\d+\])*)*$")
 
 
@@ -125,15 +121,10 @@ class StepResult:
             timing=Timing(t.encode_ms, t.model_ms, t.progress_ms, t.queue_ms, t.total_ms),
             cache_chunks=r.cache_chunks,
             cache_bytes=r.cache_bytes,
-            replayed=_replay_mark(r),
+            replayed=r.replayed,
             attempts=attempts,
             raw=r,
         )
-
-
-def _replay_mark(r: pb.StepResponse) -> bool:
-    fields = r.DESCRIPTOR.fields_by_name
-    return any(bool(getattr(r, name)) for name in _REPLAY_FIELDS if name in fields)
 
 
 def _enum_value(enum: Any, value: Any, field: str) -> int:
