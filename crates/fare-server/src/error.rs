@@ -3,6 +3,37 @@
 use fare_proto::domain::FieldError;
 use tonic::{Code, Status};
 
+/// Characters of a client-given id that messages show; the rest is elided.
+pub const SHOWN_ID_CHARS: usize = 64;
+
+/// Longest `grpc-message` the server sends, in bytes. A message echoes client input at
+/// most this far, so a status always fits a default client's header limits.
+pub const MAX_STATUS_MESSAGE_BYTES: usize = 1024;
+
+/// `id` for messages: as is up to [`SHOWN_ID_CHARS`] characters, else its head, an
+/// ellipsis and its length.
+pub fn short_id(id: &str) -> std::borrow::Cow<'_, str> {
+    match id.char_indices().nth(SHOWN_ID_CHARS) {
+        None => std::borrow::Cow::Borrowed(id),
+        Some((cut, _)) => {
+            std::borrow::Cow::Owned(format!("{}... ({} bytes)", &id[..cut], id.len()))
+        }
+    }
+}
+
+/// `message` cut to at most `max` bytes at a character boundary (with a marker when cut).
+pub fn bounded_message(message: String, max: usize) -> String {
+    if message.len() <= max {
+        return message;
+    }
+    const MARK: &str = "... (truncated)";
+    let mut cut = max.saturating_sub(MARK.len());
+    while !message.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    format!("{}{MARK}", &message[..cut])
+}
+
 /// An error of the engine boundary (model, encoders, controller).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EngineError {
@@ -27,8 +58,8 @@ pub enum ServerError {
     /// A request field is invalid.
     #[error(transparent)]
     InvalidArgument(#[from] FieldError),
-    /// No such session.
-    #[error("session {0} not found (closed, expired or never created)")]
+    /// No such session (the message shows at most [`SHOWN_ID_CHARS`] characters of the id).
+    #[error("session {} not found (closed, expired or never created)", short_id(.0))]
     SessionNotFound(String),
     /// A limit is reached (sessions, queues).
     #[error("{0}")]
@@ -84,8 +115,27 @@ impl ServerError {
 /// The single mapping from server errors to gRPC statuses.
 impl From<ServerError> for Status {
     fn from(e: ServerError) -> Self {
-        Status::new(e.code(), e.to_string())
+        Status::new(
+            e.code(),
+            bounded_message(e.to_string(), MAX_STATUS_MESSAGE_BYTES),
+        )
     }
+}
+
+/// The start of tonic's message for a request over `max_decoding_message_size`.
+const TONIC_OVERSIZE: &str = "Error, decoded message length too large";
+
+/// tonic reports a request message over the decoding limit as OUT_OF_RANGE; the gRPC
+/// status-code guide says RESOURCE_EXHAUSTED. Returns that status (through the one mapping
+/// above) for such a status, None for any other.
+pub fn oversize_to_resource_exhausted(s: &Status) -> Option<Status> {
+    (s.code() == Code::OutOfRange && s.message().starts_with(TONIC_OVERSIZE)).then(|| {
+        ServerError::ResourceExhausted(format!(
+            "request message too large (server.max_message_bytes): {}",
+            s.message()
+        ))
+        .into()
+    })
 }
 
 #[cfg(test)]
@@ -116,5 +166,37 @@ mod tests {
             Code::ResourceExhausted
         );
         assert_eq!(ServerError::Internal("x".into()).label(), "internal");
+    }
+
+    #[test]
+    fn long_ids_are_shortened_and_messages_bounded() {
+        let id = "x".repeat(20_000);
+        let s: Status = ServerError::SessionNotFound(id.clone()).into();
+        assert_eq!(s.code(), Code::NotFound);
+        assert!(s.message().len() < 200, "{}", s.message().len());
+        assert!(s.message().contains(&"x".repeat(SHOWN_ID_CHARS)));
+        assert!(s.message().contains("(20000 bytes)"));
+        assert_eq!(short_id("abc"), "abc");
+        // Cut at a character boundary.
+        let wide = "é".repeat(100);
+        assert_eq!(short_id(&wide).chars().filter(|&c| c == 'é').count(), 64);
+        let s: Status = ServerError::FailedPrecondition("ü".repeat(5000)).into();
+        assert!(s.message().len() <= MAX_STATUS_MESSAGE_BYTES);
+        assert!(s.message().ends_with("(truncated)"));
+        let s: Status = ServerError::FailedPrecondition("short".into()).into();
+        assert_eq!(s.message(), "short");
+    }
+
+    #[test]
+    fn an_oversized_request_is_resource_exhausted() {
+        let tonic = Status::out_of_range(
+            "Error, decoded message length too large: found 2000 bytes, the limit is: 1024 bytes",
+        );
+        let s = oversize_to_resource_exhausted(&tonic).unwrap();
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert!(s.message().contains("server.max_message_bytes"));
+        assert!(s.message().contains("found 2000 bytes"));
+        assert!(oversize_to_resource_exhausted(&Status::out_of_range("other")).is_none());
+        assert!(oversize_to_resource_exhausted(&Status::internal(TONIC_OVERSIZE)).is_none());
     }
 }
