@@ -13,7 +13,7 @@ use tokio::time::Instant;
 use crate::activity::ActivitySink;
 use crate::config::{Config, FareSettings};
 use crate::engine::{Engine, ProgressFactory, SessionSpec};
-use crate::error::{EngineError, ServerError};
+use crate::error::{short_id, EngineError, ServerError};
 use crate::pool::EnginePool;
 use crate::session::{Command, SessionActor, SessionShared, SessionStatus, StepSettings};
 use crate::trace::{SessionHeader, TraceHandle, TraceSink};
@@ -79,6 +79,47 @@ struct Table {
     opening: usize,
 }
 
+/// A reserved session slot (see [`SessionManager::reserve`]); dropping it unfilled frees it.
+pub struct SlotReservation<'a> {
+    table: &'a Mutex<Table>,
+    filled: bool,
+}
+
+impl std::fmt::Debug for SlotReservation<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SlotReservation")
+            .field("filled", &self.filled)
+            .finish()
+    }
+}
+
+fn lock_table(table: &Mutex<Table>) -> std::sync::MutexGuard<'_, Table> {
+    table
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl SlotReservation<'_> {
+    /// Turns the reservation into the session `id`, under one lock. Returns the sessions held.
+    fn fill(mut self, id: String, handle: Handle) -> usize {
+        let mut t = lock_table(self.table);
+        t.opening -= 1;
+        t.sessions.insert(id, handle);
+        self.filled = true;
+        let n = t.sessions.len();
+        drop(t);
+        n
+    }
+}
+
+impl Drop for SlotReservation<'_> {
+    fn drop(&mut self) {
+        if !self.filled {
+            lock_table(self.table).opening -= 1;
+        }
+    }
+}
+
 /// Owns every session of the server.
 pub struct SessionManager<E: Engine> {
     engine: Arc<E>,
@@ -128,9 +169,7 @@ impl<E: Engine> SessionManager<E> {
     }
 
     fn table(&self) -> std::sync::MutexGuard<'_, Table> {
-        self.table
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
+        lock_table(&self.table)
     }
 
     /// Reports step stages to `sink` (progress displays).
@@ -196,27 +235,49 @@ impl<E: Engine> SessionManager<E> {
         self.len() == 0
     }
 
+    /// Reserves a session slot (readiness and `server.max_sessions` are checked here, before
+    /// any work on the request). The slot counts against the limit until the reservation
+    /// becomes a session in [`Self::create_in`] or is dropped: a CreateSession cancelled at
+    /// any await point (a client deadline, a dropped connection) frees its slot.
+    pub fn reserve(&self) -> Result<SlotReservation<'_>, ServerError> {
+        self.check_ready()?;
+        let mut t = self.table();
+        if t.sessions.len() + t.opening >= self.settings.max_sessions {
+            metrics::counter!("fare_rejected_total", "reason" => "max_sessions").increment(1);
+            return Err(ServerError::ResourceExhausted(format!(
+                "the server holds its maximum of {} sessions (server.max_sessions); close one first",
+                self.settings.max_sessions
+            )));
+        }
+        t.opening += 1;
+        Ok(SlotReservation {
+            table: &self.table,
+            filled: false,
+        })
+    }
+
+    /// Slots reserved by CreateSession calls still opening their session.
+    pub fn opening(&self) -> usize {
+        self.table().opening
+    }
+
     /// Opens a session: reserves a slot, opens the engine state on the pool, starts its actor.
     pub async fn create(&self, req: SessionRequest) -> Result<Arc<SessionShared>, ServerError> {
-        self.check_ready()?;
-        {
-            let mut t = self.table();
-            if t.sessions.len() + t.opening >= self.settings.max_sessions {
-                metrics::counter!("fare_rejected_total", "reason" => "max_sessions").increment(1);
-                return Err(ServerError::ResourceExhausted(format!(
-                    "the server holds its maximum of {} sessions (server.max_sessions); close one first",
-                    self.settings.max_sessions
-                )));
-            }
-            t.opening += 1;
-        }
-        let result = self.open(req).await;
-        let mut t = self.table();
-        t.opening -= 1;
-        let (handle, shared) = result?;
-        t.sessions.insert(shared.id().to_owned(), handle);
+        let slot = self.reserve()?;
+        self.create_in(slot, req).await
+    }
+
+    /// Opens a session in a slot reserved by [`Self::reserve`]: opens the engine state on the
+    /// pool and starts its actor. The slot is released on failure and on cancellation.
+    pub async fn create_in(
+        &self,
+        slot: SlotReservation<'_>,
+        req: SessionRequest,
+    ) -> Result<Arc<SessionShared>, ServerError> {
+        let (handle, shared) = self.open(req).await?;
+        let active = slot.fill(shared.id().to_owned(), handle);
         metrics::counter!("fare_sessions_created_total").increment(1);
-        metrics::gauge!("fare_sessions_active").set(t.sessions.len() as f64);
+        metrics::gauge!("fare_sessions_active").set(active as f64);
         Ok(shared)
     }
 
@@ -357,7 +418,8 @@ impl<E: Engine> SessionManager<E> {
                     metrics::counter!("fare_rejected_total", "reason" => "session_queue_full")
                         .increment(1);
                     ServerError::ResourceExhausted(format!(
-                        "session {id} already has {} requests queued (server.session_queue_depth)",
+                        "session {} already has {} requests queued (server.session_queue_depth)",
+                        short_id(id),
                         self.settings.session_queue_depth
                     ))
                 }
@@ -434,5 +496,174 @@ impl<E: Engine> SessionManager<E> {
             .goal
             .as_ref()
             .is_some_and(|g: &Arc<Keyframe>| !g.views.is_empty())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Condvar;
+
+    use fare_proto::domain::FareOverrides;
+
+    use super::*;
+    use crate::config::Config;
+    use crate::engine::ProgressFactory;
+    use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+    use crate::trace::{ChunkTrace, SessionTrace};
+
+    /// A trace sink whose `open` blocks while held: it parks a CreateSession inside
+    /// `open().await`, after its slot is reserved. Its traces discard what they get.
+    #[derive(Default)]
+    struct HeldSink {
+        held: Mutex<bool>,
+        cv: Condvar,
+        entered: AtomicUsize,
+    }
+
+    struct Discard;
+
+    impl SessionTrace for Discard {
+        fn append(&mut self, _: &ChunkTrace) -> std::io::Result<()> {
+            Ok(())
+        }
+        fn close(&mut self, _: &str) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl TraceSink for HeldSink {
+        fn open(&self, _: &SessionHeader) -> std::io::Result<Box<dyn SessionTrace>> {
+            self.entered.fetch_add(1, Ordering::SeqCst);
+            let mut held = self.held.lock().unwrap();
+            while *held {
+                held = self.cv.wait(held).unwrap();
+            }
+            Ok(Box::new(Discard))
+        }
+    }
+
+    impl HeldSink {
+        fn hold(&self, on: bool) {
+            *self
+                .held
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner) = on;
+            self.cv.notify_all();
+        }
+    }
+
+    /// Releases the sink when dropped, so a failing test unwinds instead of leaving
+    /// blocking threads parked (the runtime waits for them).
+    struct Release(Arc<HeldSink>);
+
+    impl Drop for Release {
+        fn drop(&mut self) {
+            self.0.hold(false);
+        }
+    }
+
+    fn manager(max_sessions: usize, sink: Arc<HeldSink>) -> Arc<SessionManager<ScriptedEngine>> {
+        let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
+        s.max_sessions = max_sessions;
+        let m = SessionManager::new(
+            Arc::new(ScriptedEngine::new(small_info())),
+            Arc::new(EnginePool::new(1, 4)),
+            Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
+            Some(sink as Arc<dyn TraceSink>),
+            s,
+        );
+        m.set_readiness(Readiness::Ready);
+        Arc::new(m)
+    }
+
+    fn request(seed: u64) -> SessionRequest {
+        SessionRequest {
+            instruction: "stack the blocks".into(),
+            seed,
+            goal: None,
+            fare: FareOverrides::default(),
+            fare_enabled: None,
+        }
+    }
+
+    async fn wait_entered(sink: &HeldSink, n: usize) {
+        while sink.entered.load(Ordering::SeqCst) < n {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_create_cancelled_mid_open_frees_its_slot() {
+        let sink = Arc::new(HeldSink::default());
+        let _release = Release(sink.clone());
+        let m = manager(3, sink.clone());
+        // One session open, then three creates parked inside open() and cancelled there.
+        m.create(request(0)).await.unwrap();
+        sink.hold(true);
+        let mut tasks = Vec::new();
+        for seed in 1..=2 {
+            let m = m.clone();
+            tasks.push(tokio::spawn(async move { m.create(request(seed)).await }));
+        }
+        wait_entered(&sink, 3).await;
+        assert_eq!(m.opening(), 2);
+        // Full now: the two reserved slots count.
+        let e = m.create(request(9)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        for t in &tasks {
+            t.abort();
+        }
+        for t in tasks {
+            assert!(t.await.unwrap_err().is_cancelled());
+        }
+        assert_eq!(m.opening(), 0);
+        assert_eq!(m.len(), 1);
+        // Every slot is usable again, and the limit still holds.
+        sink.hold(false);
+        m.create(request(3)).await.unwrap();
+        m.create(request(4)).await.unwrap();
+        assert_eq!(m.len(), 3);
+        let e = m.create(request(5)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert_eq!(m.opening(), 0);
+    }
+
+    #[tokio::test]
+    async fn a_dropped_create_future_frees_its_slot() {
+        let sink = Arc::new(HeldSink::default());
+        let _release = Release(sink.clone());
+        let m = manager(1, sink.clone());
+        sink.hold(true);
+        {
+            let fut = m.create(request(1));
+            tokio::pin!(fut);
+            // Poll it until it is parked inside open(), then drop it.
+            tokio::select! {
+                _ = &mut fut => panic!("open should be held"),
+                () = wait_entered(&sink, 1) => {}
+            }
+            assert_eq!(m.opening(), 1);
+        }
+        assert_eq!(m.opening(), 0);
+        sink.hold(false);
+        m.create(request(2)).await.unwrap();
+        assert_eq!(m.len(), 1);
+    }
+
+    #[tokio::test]
+    async fn an_unused_reservation_frees_its_slot() {
+        let sink = Arc::new(HeldSink::default());
+        let m = manager(1, sink);
+        let slot = m.reserve().unwrap();
+        assert_eq!(m.opening(), 1);
+        assert_eq!(
+            m.reserve().unwrap_err().code(),
+            tonic::Code::ResourceExhausted
+        );
+        drop(slot);
+        assert_eq!(m.opening(), 0);
+        m.create(request(1)).await.unwrap();
+        assert_eq!(m.opening(), 0);
     }
 }
