@@ -103,6 +103,57 @@ pub struct ServerSection {
     pub progress_timeout_ms: u64,
     /// Environment variable holding the API key (auth on when set and non-empty).
     pub api_key_env: String,
+    /// `[server.tls]`: TLS for the gRPC listener (off unless both paths are set).
+    #[serde(default)]
+    pub tls: TlsSection,
+    /// `[server.decode]`: bounds on image decoding in request handlers.
+    #[serde(default)]
+    pub decode: DecodeSection,
+}
+
+/// `[server.tls]`: PEM files of the server's certificate chain and private key. Both empty
+/// (the default): plaintext gRPC.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsSection {
+    /// Certificate chain (PEM), leaf first.
+    #[serde(default)]
+    pub cert: PathBuf,
+    /// Private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[serde(default)]
+    pub key: PathBuf,
+}
+
+impl TlsSection {
+    /// Whether TLS is on.
+    pub fn enabled(&self) -> bool {
+        !self.cert.as_os_str().is_empty() || !self.key.as_os_str().is_empty()
+    }
+}
+
+/// The default of `server.decode.max_concurrent`.
+pub const DEFAULT_MAX_CONCURRENT_DECODES: usize = 2;
+
+/// `[server.decode]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecodeSection {
+    /// CreateSession goal-image decodes running at once, server-wide; more wait (after
+    /// admission, so a refused request decodes nothing).
+    #[serde(default = "default_max_concurrent_decodes")]
+    pub max_concurrent: usize,
+}
+
+fn default_max_concurrent_decodes() -> usize {
+    DEFAULT_MAX_CONCURRENT_DECODES
+}
+
+impl Default for DecodeSection {
+    fn default() -> Self {
+        Self {
+            max_concurrent: DEFAULT_MAX_CONCURRENT_DECODES,
+        }
+    }
 }
 
 /// `[metrics]`.
@@ -512,6 +563,12 @@ pub struct ServeArgs {
     /// Base URL of the OpenAI-compatible progress endpoint (progress.openai.base_url).
     #[arg(long, env = "FARE_PROGRESS_URL")]
     pub progress_url: Option<String>,
+    /// Server certificate chain, PEM (server.tls.cert); with --tls-key turns TLS on.
+    #[arg(long, env = "FARE_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Server private key, PEM (server.tls.key).
+    #[arg(long, env = "FARE_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl ServeArgs {
@@ -549,6 +606,12 @@ impl ServeArgs {
         }
         if let Some(u) = &self.progress_url {
             cfg.progress.openai.base_url = u.clone();
+        }
+        if let Some(c) = &self.tls_cert {
+            cfg.server.tls.cert = c.clone();
+        }
+        if let Some(k) = &self.tls_key {
+            cfg.server.tls.key = k.clone();
         }
     }
 }
@@ -641,6 +704,7 @@ impl Config {
         if self.trace.queue_depth == 0 {
             return Err(invalid("trace.queue_depth", "must be >= 1"));
         }
+        self.validate_front()?;
         let m = &self.model;
         match m.source {
             ModelSource::Preset if !PRESETS.contains(&m.preset.as_str()) => {
@@ -791,6 +855,26 @@ impl Config {
         }
         crate::progress::progress_config(p)?;
         self.validate_fare()
+    }
+
+    /// `[server.tls]` and `[server.decode]` (the files themselves are read at start-up).
+    fn validate_front(&self) -> Result<(), ConfigError> {
+        let s = &self.server;
+        if s.decode.max_concurrent == 0 {
+            return Err(invalid("server.decode.max_concurrent", "must be >= 1"));
+        }
+        let t = &s.tls;
+        match (t.cert.as_os_str().is_empty(), t.key.as_os_str().is_empty()) {
+            (false, true) => Err(invalid(
+                "server.tls.key",
+                "must be set when server.tls.cert is (or pass --tls-key)",
+            )),
+            (true, false) => Err(invalid(
+                "server.tls.cert",
+                "must be set when server.tls.key is (or pass --tls-cert)",
+            )),
+            _ => Ok(()),
+        }
     }
 
     fn validate_fare(&self) -> Result<(), ConfigError> {
@@ -963,6 +1047,53 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.starts_with("config f.toml:") && e.contains("bnid"), "{e}");
+    }
+
+    #[test]
+    fn tls_and_decode_keys() {
+        let c = Config::embedded().unwrap();
+        assert!(!c.server.tls.enabled());
+        assert_eq!(
+            c.server.decode.max_concurrent,
+            DEFAULT_MAX_CONCURRENT_DECODES
+        );
+        let file = "[server.tls]\ncert = \"/etc/fare/cert.pem\"\nkey = \"/etc/fare/key.pem\"\n[server.decode]\nmax_concurrent = 5\n";
+        let c = Config::from_layers(Some(("f", file)), &ServeArgs::default()).unwrap();
+        assert!(c.server.tls.enabled());
+        assert_eq!(c.server.tls.key, PathBuf::from("/etc/fare/key.pem"));
+        assert_eq!(c.server.decode.max_concurrent, 5);
+        let args = Cli::try_parse_from(["x", "--tls-cert", "/a.pem", "--tls-key", "/b.pem"])
+            .unwrap()
+            .serve;
+        let c = Config::from_layers(Some(("f", file)), &args).unwrap();
+        assert_eq!(c.server.tls.cert, PathBuf::from("/a.pem"));
+        assert_eq!(c.server.tls.key, PathBuf::from("/b.pem"));
+        for (text, want) in [
+            (
+                "[server.tls]\ncert = \"/c.pem\"\n",
+                "config key server.tls.key: must be set",
+            ),
+            (
+                "[server.tls]\nkey = \"/k.pem\"\n",
+                "config key server.tls.cert: must be set",
+            ),
+            (
+                "[server.decode]\nmax_concurrent = 0\n",
+                "config key server.decode.max_concurrent: must be >= 1",
+            ),
+        ] {
+            let e = Config::from_layers(Some(("f", text)), &ServeArgs::default())
+                .unwrap_err()
+                .to_string();
+            assert!(e.starts_with(want), "{text:?}: got {e:?}");
+        }
+        let e = Config::from_layers(
+            Some(("f", "[server.tls]\ncrt = \"/c.pem\"\n")),
+            &ServeArgs::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("crt"), "{e}");
     }
 
     #[test]
