@@ -1,25 +1,32 @@
 //! Assembling and running the gRPC server: the fare service (behind optional API-key auth),
 //! `grpc.health.v1.Health` (NOT_SERVING until the engine is warm, then SERVING), server
-//! reflection (v1, plus v1alpha for older clients), warm-up, idle-session reaping and
-//! graceful shutdown with a grace period.
+//! reflection (v1, plus v1alpha for older clients), optional TLS (rustls, `[server.tls]`),
+//! warm-up, idle-session reaping and graceful shutdown with a grace period.
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::path::Path;
+use std::pin::Pin;
 use std::sync::Arc;
+use std::task::{Context, Poll};
 use std::time::Duration;
 
 use fare_proto::v1::world_action_service_server::WorldActionServiceServer;
 use tokio::net::TcpListener;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::{oneshot, watch, Semaphore};
 use tokio::task::JoinHandle;
+use tonic::codegen::{http, Service};
+use tonic::server::NamedService;
 use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, ServerTlsConfig};
+use tonic::Status;
 use tonic_health::ServingStatus;
 
 use crate::activity::ActivitySink;
-use crate::auth::ApiKeyAuth;
-use crate::config::{Config, ProgressBackend};
+use crate::auth::{exposure_warnings, ApiKeyAuth};
+use crate::config::{Config, ConfigError, ProgressBackend, TlsSection};
 use crate::engine::{Engine, ProgressFactory};
-use crate::error::ServerError;
+use crate::error::{oversize_to_resource_exhausted, ServerError};
 use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
 use crate::service::{FareService, ServiceInfo};
@@ -27,6 +34,110 @@ use crate::trace::{JsonlTraceSink, TraceSink};
 
 /// The health-check name of the whole server (the empty service name).
 const OVERALL: &str = "";
+
+/// Largest request header list the server takes (HTTP/2 SETTINGS_MAX_HEADER_LIST_SIZE,
+/// hyper's default made explicit). See the README's grpc section for what a client
+/// sending more gets.
+pub const MAX_HEADER_LIST_BYTES: u32 = 16 * 1024;
+
+/// A TLS handshake that takes longer than this drops its connection.
+pub const TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+
+fn tls_error(key: &str, message: String) -> ServerError {
+    ServerError::Unavailable(
+        ConfigError::Invalid {
+            key: key.to_owned(),
+            message,
+        }
+        .to_string(),
+    )
+}
+
+/// Reads `[server.tls]`: None when TLS is off. Errors name the key and the file: a file
+/// that cannot be read, a certificate file without a PEM certificate, a key file without a
+/// PEM private key.
+pub fn load_tls(t: &TlsSection) -> Result<Option<ServerTlsConfig>, ServerError> {
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+
+    if !t.enabled() {
+        return Ok(None);
+    }
+    let read = |key: &str, path: &Path| {
+        if path.as_os_str().is_empty() {
+            return Err(tls_error(key, "must be set when TLS is on".into()));
+        }
+        std::fs::read(path)
+            .map_err(|e| tls_error(key, format!("cannot read {}: {e}", path.display())))
+    };
+    let cert = read("server.tls.cert", &t.cert)?;
+    let key = read("server.tls.key", &t.key)?;
+    let certs = CertificateDer::pem_slice_iter(&cert)
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| {
+            tls_error(
+                "server.tls.cert",
+                format!("{} is not a PEM certificate chain: {e}", t.cert.display()),
+            )
+        })?;
+    if certs.is_empty() {
+        return Err(tls_error(
+            "server.tls.cert",
+            format!("no PEM certificate in {}", t.cert.display()),
+        ));
+    }
+    PrivateKeyDer::from_pem_slice(&key).map_err(|e| {
+        tls_error(
+            "server.tls.key",
+            format!("no usable PEM private key in {}: {e}", t.key.display()),
+        )
+    })?;
+    Ok(Some(
+        ServerTlsConfig::new()
+            .identity(Identity::from_pem(cert, key))
+            .timeout(TLS_HANDSHAKE_TIMEOUT),
+    ))
+}
+
+/// Wraps a gRPC service so that tonic's OUT_OF_RANGE for a request message over the
+/// decoding limit reaches the client as RESOURCE_EXHAUSTED (the gRPC code for it), through
+/// [`oversize_to_resource_exhausted`]. Every other response passes unchanged.
+#[derive(Debug, Clone)]
+pub struct OversizeIsResourceExhausted<S>(pub S);
+
+impl<S, B, RB> Service<http::Request<B>> for OversizeIsResourceExhausted<S>
+where
+    S: Service<http::Request<B>, Response = http::Response<RB>>,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+    RB: Send + 'static,
+{
+    type Response = http::Response<RB>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.0.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        let fut = self.0.call(req);
+        Box::pin(async move {
+            let mut res = fut.await?;
+            let remapped = Status::from_header_map(res.headers())
+                .as_ref()
+                .and_then(oversize_to_resource_exhausted);
+            if let Some(s) = remapped {
+                let _ = s.add_header(res.headers_mut());
+            }
+            Ok(res)
+        })
+    }
+}
+
+impl<S: NamedService> NamedService for OversizeIsResourceExhausted<S> {
+    const NAME: &'static str = S::NAME;
+}
 
 /// Everything a server needs besides its engine.
 pub struct ServerParts {
@@ -130,6 +241,10 @@ pub async fn start_on<E: Engine>(
     let addr = listener
         .local_addr()
         .map_err(|e| ServerError::Internal(format!("listener has no address: {e}")))?;
+    let tls = load_tls(&cfg.server.tls)?;
+    for w in exposure_warnings(addr, parts.auth.enabled(), tls.is_some()) {
+        tracing::warn!("{w}");
+    }
     let trace = match parts.trace {
         Some(t) => Some(t),
         None => match cfg.trace.dir() {
@@ -162,6 +277,7 @@ pub async fn start_on<E: Engine>(
         progress: progress_info(&cfg),
         auth_required: parts.auth.enabled(),
         session_idle_timeout_s: cfg.server.session_idle_timeout_s,
+        decode_limit: Arc::new(Semaphore::new(cfg.server.decode.max_concurrent)),
     };
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -182,9 +298,11 @@ pub async fn start_on<E: Engine>(
         .map_err(|e| ServerError::Internal(format!("reflection: {e}")))?;
 
     let max = cfg.server.max_message_bytes;
-    let service = WorldActionServiceServer::new(FareService::new(manager.clone(), info))
-        .max_decoding_message_size(max)
-        .max_encoding_message_size(max);
+    let service = OversizeIsResourceExhausted(
+        WorldActionServiceServer::new(FareService::new(manager.clone(), info))
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max),
+    );
     let auth = parts.auth.clone();
     let service = InterceptedService::new(service, move |req| auth.intercept(req));
 
@@ -230,7 +348,23 @@ pub async fn start_on<E: Engine>(
         let _ = stopping_tx.send(true);
         tracing::info!("shutting down: finishing in-flight calls");
     };
-    let serve = tonic::transport::Server::builder()
+    let mut builder =
+        tonic::transport::Server::builder().http2_max_header_list_size(MAX_HEADER_LIST_BYTES);
+    if let Some(tls) = tls {
+        // rustls takes its crypto provider from its crate features: ring, the only one
+        // this workspace links.
+        builder = builder.tls_config(tls).map_err(|e| {
+            tls_error(
+                "server.tls",
+                format!(
+                    "the certificate {} and key {} do not make a usable identity: {e}",
+                    cfg.server.tls.cert.display(),
+                    cfg.server.tls.key.display()
+                ),
+            )
+        })?;
+    }
+    let serve = builder
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -258,7 +392,7 @@ pub async fn start_on<E: Engine>(
         }
         result
     });
-    tracing::info!(%addr, "fare listening");
+    tracing::info!(%addr, tls = cfg.server.tls.enabled(), "fare listening");
     Ok(RunningServer {
         addr,
         manager,

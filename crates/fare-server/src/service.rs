@@ -6,19 +6,23 @@ use std::sync::Arc;
 use fare_proto::convert::{fare_to_proto, session_from_proto};
 use fare_proto::v1;
 use fare_proto::v1::world_action_service_server::WorldActionService;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, Semaphore};
 use tokio::time::Instant;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::FareSettings;
 use crate::engine::{Engine, EngineInfo};
-use crate::error::ServerError;
+use crate::error::{oversize_to_resource_exhausted, short_id, ServerError};
 use crate::manager::{Readiness, SessionManager};
 use crate::session::SessionShared;
 
 /// Responses buffered per stream before the session waits for the client to read.
 const STREAM_BUFFER: usize = 4;
+
+/// Longest id a request may carry, in bytes (session ids the server makes are 32 hex
+/// characters). A longer one is INVALID_ARGUMENT naming the field.
+pub const MAX_ID_BYTES: usize = 128;
 
 /// Static parts of ServerInfo that come from the config, not the engine.
 #[derive(Debug, Clone)]
@@ -29,6 +33,8 @@ pub struct ServiceInfo {
     pub auth_required: bool,
     /// Idle timeout reported.
     pub session_idle_timeout_s: u64,
+    /// Permits for image decodes at once, server-wide (`server.decode.max_concurrent`).
+    pub decode_limit: Arc<Semaphore>,
 }
 
 /// The service.
@@ -140,9 +146,23 @@ pub fn server_info(
     }
 }
 
+/// An id field must be present and at most [`MAX_ID_BYTES`] long.
 fn require_id(id: &str, field: &str) -> Result<(), ServerError> {
     if id.is_empty() {
         Err(fare_proto::domain::FieldError::new(field, "must not be empty").into())
+    } else {
+        check_id_len(id, field)
+    }
+}
+
+/// An id field, when given, is at most [`MAX_ID_BYTES`] long.
+fn check_id_len(id: &str, field: &str) -> Result<(), ServerError> {
+    if id.len() > MAX_ID_BYTES {
+        Err(fare_proto::domain::FieldError::new(
+            field,
+            format!("must be at most {MAX_ID_BYTES} bytes, got {}", id.len()),
+        )
+        .into())
     } else {
         Ok(())
     }
@@ -169,13 +189,34 @@ impl<E: Engine> WorldActionService for FareService<E> {
         request: Request<v1::CreateSessionRequest>,
     ) -> Result<Response<v1::SessionInfo>, Status> {
         let req = request.into_inner();
+        // Admission first: a request the server would refuse costs no decoding. The slot is
+        // released if this call fails or is cancelled at any await below.
+        let slot = self.manager.reserve()?;
         let cameras = self.manager.engine().info().cameras.clone();
-        // Goal images may be JPEG/PNG: decode off the runtime.
-        let parsed = tokio::task::spawn_blocking(move || session_from_proto(&req, &cameras))
-            .await
-            .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))?
-            .map_err(ServerError::from)?;
-        let shared = self.manager.create(parsed).await?;
+        // Goal images may be JPEG/PNG: decode off the runtime, at most
+        // `server.decode.max_concurrent` at once server-wide. The permit moves into the
+        // blocking job, so a cancelled call keeps it until its decode has really stopped.
+        let permit = if req.goal.is_some() {
+            Some(
+                self.info
+                    .decode_limit
+                    .clone()
+                    .acquire_owned()
+                    .await
+                    .map_err(|_| ServerError::Internal("decode limit closed".into()))?,
+            )
+        } else {
+            None
+        };
+        let parsed = tokio::task::spawn_blocking(move || {
+            let parsed = session_from_proto(&req, &cameras);
+            drop(permit);
+            parsed
+        })
+        .await
+        .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))?
+        .map_err(ServerError::from)?;
+        let shared = self.manager.create_in(slot, parsed).await?;
         tracing::info!(session = %shared.id(), seed = shared.spec.seed, "session created");
         Ok(Response::new(session_info(&shared)))
     }
@@ -197,11 +238,17 @@ impl<E: Engine> WorldActionService for FareService<E> {
                     Ok(None) => break,
                     Err(status) => {
                         tracing::debug!(%status, "stream read ended");
+                        // A message over the limit is RESOURCE_EXHAUSTED, as on unary calls;
+                        // other read errors (a reset stream) have nobody to tell.
+                        if let Some(s) = oversize_to_resource_exhausted(&status) {
+                            let _ = tx.send(Err(s)).await;
+                        }
                         break;
                     }
                 };
                 let arrived = Instant::now();
                 let result = async {
+                    check_id_len(&msg.session_id, "session_id")?;
                     let id = match (&bound, msg.session_id.as_str()) {
                         (None, "") => {
                             return Err(ServerError::from(fare_proto::domain::FieldError::new(
@@ -215,7 +262,11 @@ impl<E: Engine> WorldActionService for FareService<E> {
                         (Some(b), id) => {
                             return Err(fare_proto::domain::FieldError::new(
                                 "session_id",
-                                format!("this stream is bound to session {b}, got {id}"),
+                                format!(
+                                    "this stream is bound to session {}, got {}",
+                                    short_id(b),
+                                    short_id(id)
+                                ),
                             )
                             .into())
                         }
@@ -284,5 +335,192 @@ impl<E: Engine> WorldActionService for FareService<E> {
         Ok(Response::new(v1::CloseSessionResponse {
             session: Some(session_info(&shared)),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+    use crate::config::Config;
+    use crate::engine::ProgressFactory;
+    use crate::manager::ManagerSettings;
+    use crate::pool::EnginePool;
+    use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+    use tonic::Code;
+
+    fn service(max_sessions: usize, decodes: usize) -> FareService<ScriptedEngine> {
+        let cfg = Config::embedded().unwrap();
+        let mut s = ManagerSettings::from_config(&cfg);
+        s.max_sessions = max_sessions;
+        let m = SessionManager::new(
+            Arc::new(ScriptedEngine::new(small_info())),
+            Arc::new(EnginePool::new(1, 4)),
+            Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
+            None,
+            s,
+        );
+        m.set_readiness(Readiness::Ready);
+        FareService::new(
+            Arc::new(m),
+            ServiceInfo {
+                progress: v1::ProgressInfo::default(),
+                auth_required: false,
+                session_idle_timeout_s: 0,
+                decode_limit: Arc::new(Semaphore::new(decodes)),
+            },
+        )
+    }
+
+    fn png_goal(garbage: bool) -> v1::Keyframe {
+        v1::Keyframe {
+            views: small_info()
+                .cameras
+                .iter()
+                .map(|c| {
+                    let img = image::RgbImage::from_pixel(c.width, c.height, image::Rgb([9, 8, 7]));
+                    let mut data = Vec::new();
+                    if garbage {
+                        data.extend_from_slice(b"\x89PNG\r\n\x1a\nnot really a png");
+                    } else {
+                        img.write_to(
+                            &mut std::io::Cursor::new(&mut data),
+                            image::ImageFormat::Png,
+                        )
+                        .unwrap();
+                    }
+                    v1::Image {
+                        width: c.width,
+                        height: c.height,
+                        encoding: v1::ImageEncoding::Png as i32,
+                        data,
+                    }
+                })
+                .collect(),
+            capture_time_s: 0.0,
+        }
+    }
+
+    fn create(seed: u64, goal: Option<v1::Keyframe>) -> Request<v1::CreateSessionRequest> {
+        Request::new(v1::CreateSessionRequest {
+            instruction: "lift the cup".into(),
+            seed,
+            goal,
+            ..Default::default()
+        })
+    }
+
+    #[tokio::test]
+    async fn admission_comes_before_any_decoding() {
+        let svc = service(1, 2);
+        // With a free slot, a goal that cannot be decoded is INVALID_ARGUMENT and frees it.
+        let e = svc
+            .create_session(create(1, Some(png_goal(true))))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(e.message().starts_with("goal"), "{e:?}");
+        assert_eq!(svc.manager.opening(), 0);
+        svc.create_session(create(2, Some(png_goal(false))))
+            .await
+            .unwrap();
+        // Full: the same request is refused before its images are looked at.
+        let e = svc
+            .create_session(create(3, Some(png_goal(true))))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("server.max_sessions"), "{e:?}");
+        assert_eq!(svc.manager.len(), 1);
+    }
+
+    #[tokio::test]
+    async fn goal_decodes_wait_for_a_permit_and_cancelling_frees_everything() {
+        let svc = Arc::new(service(4, 1));
+        // Take the only decode permit: a create with a goal waits (its slot reserved) ...
+        let taken = svc.info.decode_limit.clone().acquire_owned().await.unwrap();
+        let s2 = svc.clone();
+        let mut waiting =
+            tokio::spawn(async move { s2.create_session(create(1, Some(png_goal(false)))).await });
+        let r = tokio::time::timeout(Duration::from_millis(300), &mut waiting).await;
+        assert!(r.is_err(), "the create should wait for the decode permit");
+        assert_eq!(svc.manager.opening(), 1);
+        // ... while one without images does not wait at all.
+        svc.create_session(create(2, None)).await.unwrap();
+        drop(taken);
+        waiting.await.unwrap().unwrap();
+        assert_eq!(svc.manager.len(), 2);
+        assert_eq!(svc.info.decode_limit.available_permits(), 1);
+
+        // Cancelled while waiting for the permit: the slot and the permit come back.
+        let taken = svc.info.decode_limit.clone().acquire_owned().await.unwrap();
+        let s2 = svc.clone();
+        let waiting =
+            tokio::spawn(async move { s2.create_session(create(3, Some(png_goal(false)))).await });
+        while svc.manager.opening() == 0 {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        waiting.abort();
+        assert!(waiting.await.unwrap_err().is_cancelled());
+        assert_eq!(svc.manager.opening(), 0);
+        drop(taken);
+        assert_eq!(svc.info.decode_limit.available_permits(), 1);
+        assert_eq!(svc.manager.len(), 2);
+    }
+
+    #[tokio::test]
+    async fn ids_are_bounded_and_never_echoed_whole() {
+        let svc = service(2, 1);
+        let long = "a".repeat(MAX_ID_BYTES + 1);
+        let e = svc
+            .step(Request::new(v1::StepRequest {
+                session_id: long.clone(),
+                observation: Some(v1::Observation::default()),
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert_eq!(
+            e.message(),
+            format!("session_id: must be at most {MAX_ID_BYTES} bytes, got 129")
+        );
+        let e = svc
+            .get_session(Request::new(v1::GetSessionRequest {
+                session_id: "b".repeat(20_000),
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().len() < 100);
+        let e = svc
+            .close_session(Request::new(v1::CloseSessionRequest { session_id: long }))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        // At the bound: NOT_FOUND, with the id shortened in the message.
+        let at = "c".repeat(MAX_ID_BYTES);
+        let e = svc
+            .get_session(Request::new(v1::GetSessionRequest {
+                session_id: at.clone(),
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::NotFound);
+        assert!(!e.message().contains(&at), "{}", e.message());
+        assert!(e.message().contains("(128 bytes)"), "{}", e.message());
+        // A Step to an unknown (well-formed) session is NOT_FOUND through the same mapping.
+        let e = svc
+            .step(Request::new(v1::StepRequest {
+                session_id: "0123456789abcdef0123456789abcdef".into(),
+                observation: Some(v1::Observation::default()),
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::NotFound);
+        assert_eq!(
+            e.message(),
+            "session 0123456789abcdef0123456789abcdef not found (closed, expired or never created)"
+        );
     }
 }
