@@ -6,8 +6,15 @@
 //! fast with [`ProgressError::CircuitOpen`]) → once the cool-down has passed, the next
 //! request is let through as the single *trial* (`HalfOpen`): success closes the breaker,
 //! failure re-opens it for another cool-down. Any success closes it.
+//!
+//! A request that its caller abandons while it is at the endpoint (the server's deadline
+//! drops the future of a request to an endpoint that accepted and never answered) counts
+//! as a failure: the permit is a drop guard. Otherwise a hung endpoint would never open the
+//! breaker, since every attempt is cancelled before it can report, and each step would pay
+//! the caller's whole deadline for ever.
 
 use std::fmt;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -112,16 +119,22 @@ pub struct CircuitBreaker {
     cfg: BreakerConfig,
     clock: Arc<dyn Clock>,
     state: Mutex<BreakerState>,
+    cancelled: AtomicU64,
 }
 
-/// Permission to send one request, from [`CircuitBreaker::try_acquire`]. Report the outcome
-/// with [`BreakerPermit::success`] or [`BreakerPermit::failure`]; dropping it unreported
-/// (cancelled request) records nothing, and a cancelled trial lets the next request be the
-/// trial instead.
+/// Permission to send one request, from [`CircuitBreaker::try_acquire`]. Call
+/// [`BreakerPermit::in_flight`] when the request is handed to the endpoint, then report the
+/// outcome with [`BreakerPermit::success`] or [`BreakerPermit::failure`].
+///
+/// Dropped unreported — the caller's deadline cancelled the request — the permit records a
+/// failure if the request was in flight (a hung endpoint must open the breaker), and nothing
+/// if it was not sent yet (the fault, e.g. encoding, was ours); a trial dropped before it
+/// was sent lets the next request be the trial instead.
 #[derive(Debug)]
 pub struct BreakerPermit<'a> {
     breaker: &'a CircuitBreaker,
     trial: bool,
+    in_flight: bool,
     reported: bool,
 }
 
@@ -137,7 +150,13 @@ impl CircuitBreaker {
             state: Mutex::new(BreakerState::Closed {
                 consecutive_failures: 0,
             }),
+            cancelled: AtomicU64::new(0),
         }
+    }
+
+    /// Requests cancelled by their caller while in flight (each counted as a failure).
+    pub fn cancelled(&self) -> u64 {
+        self.cancelled.load(Ordering::Relaxed)
     }
 
     fn lock(&self) -> MutexGuard<'_, BreakerState> {
@@ -173,6 +192,7 @@ impl CircuitBreaker {
         Ok(BreakerPermit {
             breaker: self,
             trial,
+            in_flight: false,
             reported: false,
         })
     }
@@ -260,6 +280,20 @@ impl BreakerPermit<'_> {
         self.trial
     }
 
+    /// The request is being handed to the endpoint: from now on, dropping the permit
+    /// unreported (a cancelled request) counts as an endpoint failure.
+    pub fn in_flight(&mut self) {
+        self.in_flight = true;
+    }
+
+    /// The request was not sent, or failed for a reason that is not the endpoint's: record
+    /// nothing (a trial's slot goes to the next request).
+    pub fn release(self) {
+        // Drop does it: not in flight, not reported.
+        let mut this = self;
+        this.in_flight = false;
+    }
+
     /// The request reached the endpoint and got a usable answer.
     pub fn success(mut self) {
         self.reported = true;
@@ -275,7 +309,14 @@ impl BreakerPermit<'_> {
 
 impl Drop for BreakerPermit<'_> {
     fn drop(&mut self) {
-        if !self.reported && self.trial {
+        if self.reported {
+            return;
+        }
+        if self.in_flight {
+            // Cancelled at the endpoint: a timeout by another name.
+            self.breaker.cancelled.fetch_add(1, Ordering::Relaxed);
+            self.breaker.on_failure(self.trial);
+        } else if self.trial {
             self.breaker.on_abandoned_trial();
         }
     }
@@ -381,6 +422,46 @@ mod tests {
             }
         );
         assert!(b.try_acquire().unwrap().is_trial());
+    }
+
+    #[test]
+    fn a_request_cancelled_in_flight_is_a_failure() {
+        let (clock, b) = breaker(2, 5);
+        for n in 1..=2u32 {
+            let mut p = b.try_acquire().unwrap();
+            p.in_flight();
+            drop(p);
+            assert_eq!(b.cancelled(), u64::from(n));
+        }
+        assert!(matches!(b.state(), BreakerState::Open { .. }));
+        assert!(b.try_acquire().is_err());
+        // A trial cancelled at the endpoint re-opens the breaker for another cool-down.
+        clock.advance(Duration::from_secs(5));
+        let mut trial = b.try_acquire().unwrap();
+        assert!(trial.is_trial());
+        trial.in_flight();
+        drop(trial);
+        assert_eq!(
+            b.try_acquire().unwrap_err(),
+            ProgressError::CircuitOpen { retry_in_ms: 5_000 }
+        );
+        assert_eq!(b.cancelled(), 3);
+    }
+
+    #[test]
+    fn a_released_permit_records_nothing() {
+        let (_clock, b) = breaker(1, 5);
+        let mut p = b.try_acquire().unwrap();
+        p.in_flight();
+        p.release();
+        b.try_acquire().unwrap().release();
+        assert_eq!(
+            b.state(),
+            BreakerState::Closed {
+                consecutive_failures: 0
+            }
+        );
+        assert_eq!(b.cancelled(), 0);
     }
 
     #[test]

@@ -17,11 +17,13 @@
 //! field by its full path (`progress.executed.timeout_ms`).
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{BackendKind, Role};
 use crate::error::ConfigError;
+use crate::retry::{Backoff, MAX_DOUBLINGS};
 
 /// Default chat-completions base URL: a vLLM server on this machine.
 pub const DEFAULT_BASE_URL: &str = "http://127.0.0.1:8000/v1";
@@ -84,6 +86,32 @@ impl ProgressConfig {
         Ok(())
     }
 
+    /// The longest one estimate of either role can wait on its endpoint: the larger of
+    /// [`BackendConfig::worst_case_latency`] over both roles, or `None` when neither role
+    /// talks to an endpoint (`goal`, `client`, `none` compute locally).
+    ///
+    /// A caller that cancels estimates after a deadline (the server's
+    /// `progress_timeout_ms`) should require this to fit inside it
+    /// ([`Self::check_deadline`]): otherwise the last retries can never happen and every
+    /// step on a failing endpoint pays the whole deadline.
+    pub fn worst_case_latency(&self) -> Option<Duration> {
+        [&self.executed, &self.imagined]
+            .into_iter()
+            .filter_map(BackendConfig::worst_case_latency)
+            .max()
+    }
+
+    /// Check that every role's [`BackendConfig::worst_case_latency`] fits inside
+    /// `deadline`; the error names `{prefix}.{role}.timeout_ms` and gives the arithmetic.
+    pub fn check_deadline(&self, prefix: &str, deadline: Duration) -> Result<(), ConfigError> {
+        for role in [Role::Executed, Role::Imagined] {
+            if let BackendConfig::Openai(c) = self.role(role) {
+                c.check_deadline(&format!("{prefix}.{role}"), deadline)?;
+            }
+        }
+        Ok(())
+    }
+
     /// The config of one role.
     pub fn role(&self, role: Role) -> &BackendConfig {
         match role {
@@ -116,6 +144,15 @@ impl BackendConfig {
             BackendConfig::Goal(_) => BackendKind::Goal,
             BackendConfig::Client {} => BackendKind::Client,
             BackendConfig::None {} => BackendKind::None,
+        }
+    }
+
+    /// The longest one estimate can wait on an endpoint
+    /// ([`OpenAiConfig::worst_case_latency`]); `None` for the backends that compute locally.
+    pub fn worst_case_latency(&self) -> Option<Duration> {
+        match self {
+            BackendConfig::Openai(c) => Some(c.worst_case_latency()),
+            BackendConfig::Goal(_) | BackendConfig::Client {} | BackendConfig::None {} => None,
         }
     }
 
@@ -288,6 +325,61 @@ impl OpenAiConfig {
         }
     }
 
+    /// The longest one estimate can take when every attempt fails as slowly as it can:
+    ///
+    /// `timeout_ms × (max_retries + 1) + Σ_{r < max_retries} max(backoff(r), max_retry_after_ms)`
+    ///
+    /// where `backoff(r) = min(backoff_max_ms, backoff_initial_ms · 2^r)` (jitter only
+    /// shortens it) and `max_retry_after_ms` is the longest wait a 429 can impose. Each
+    /// attempt's `timeout_ms` covers connect, request and body. Not included: the wait for
+    /// a concurrency slot (`max_concurrency`) behind other estimates, and local JPEG
+    /// encoding (milliseconds); an open circuit breaker fails in microseconds.
+    pub fn worst_case_latency(&self) -> Duration {
+        let backoff = Backoff {
+            initial: Duration::from_millis(self.backoff_initial_ms),
+            max: Duration::from_millis(self.backoff_max_ms),
+            jitter: self.backoff_jitter,
+        };
+        let retry_after = Duration::from_millis(self.max_retry_after_ms);
+        let attempts = self.max_retries.saturating_add(1);
+        let wait = |r: u32| backoff.delay(r, 0.0).max(retry_after);
+        // The backoff stops growing after `MAX_DOUBLINGS` retries: sum the first ones, then
+        // multiply (max_retries is unbounded).
+        let growing = self.max_retries.min(MAX_DOUBLINGS);
+        let waits = (0..growing)
+            .map(wait)
+            .fold(Duration::ZERO, Duration::saturating_add)
+            .saturating_add(wait(MAX_DOUBLINGS).saturating_mul(self.max_retries - growing));
+        Duration::from_millis(self.timeout_ms)
+            .saturating_mul(attempts)
+            .saturating_add(waits)
+    }
+
+    /// Check that [`Self::worst_case_latency`] fits inside `deadline` (the caller's
+    /// cancellation deadline, e.g. the server's `progress_timeout_ms`); `path` is the
+    /// section's path and the error names `{path}.timeout_ms`.
+    pub fn check_deadline(&self, path: &str, deadline: Duration) -> Result<(), ConfigError> {
+        let worst = self.worst_case_latency();
+        if worst <= deadline {
+            return Ok(());
+        }
+        Err(ConfigError::invalid(
+            format!("{path}.timeout_ms"),
+            format!(
+                "timeout_ms {} x {} attempts (max_retries {} + 1) plus the waits between \
+                 them (each the larger of the backoff and max_retry_after_ms {}) is {} ms, \
+                 more than the deadline of {} ms the caller gives an estimate; lower \
+                 timeout_ms, max_retries or max_retry_after_ms",
+                self.timeout_ms,
+                u64::from(self.max_retries) + 1,
+                self.max_retries,
+                self.max_retry_after_ms,
+                worst.as_millis(),
+                deadline.as_millis()
+            ),
+        ))
+    }
+
     /// Check ranges and the URL; `path` is the section's path.
     pub fn validate(&self, path: &str) -> Result<(), ConfigError> {
         let f = |name: &str| format!("{path}.{name}");
@@ -440,6 +532,66 @@ mod tests {
             "[progress]\nexecuted_role = 1\n",
         ] {
             assert!(parse(bad).is_err(), "accepted: {bad}");
+        }
+    }
+
+    #[test]
+    fn worst_case_latency_adds_attempts_and_waits() {
+        let c = OpenAiConfig {
+            timeout_ms: 2_000,
+            max_retries: 3,
+            backoff_initial_ms: 250,
+            backoff_max_ms: 800,
+            max_retry_after_ms: 300,
+            ..OpenAiConfig::default()
+        };
+        // 4 attempts of 2 s + waits max(250, 300) + max(500, 300) + max(800, 300).
+        assert_eq!(c.worst_case_latency(), Duration::from_millis(8_000 + 1_600));
+        let no_retries = OpenAiConfig {
+            max_retries: 0,
+            ..c.clone()
+        };
+        assert_eq!(no_retries.worst_case_latency(), Duration::from_secs(2));
+        let huge = OpenAiConfig {
+            timeout_ms: u64::MAX,
+            max_retries: u32::MAX,
+            ..c.clone()
+        };
+        assert_eq!(huge.worst_case_latency(), Duration::MAX);
+        let many = OpenAiConfig {
+            timeout_ms: 1,
+            max_retries: 100,
+            backoff_initial_ms: 1,
+            backoff_max_ms: 1_000_000_000,
+            max_retry_after_ms: 0,
+            ..c.clone()
+        };
+        // Waits 1, 2, 4, ... 2^19 ms, then 2^20 ms for each of the other 80 retries.
+        let expected = 101 + ((1u64 << 20) - 1) + 80 * (1 << 20);
+        assert_eq!(many.worst_case_latency(), Duration::from_millis(expected));
+
+        let progress = ProgressConfig {
+            executed: BackendConfig::Openai(c.clone()),
+            imagined: BackendConfig::Goal(GoalConfig::default()),
+        };
+        assert_eq!(
+            progress.worst_case_latency(),
+            Some(Duration::from_millis(9_600))
+        );
+        assert_eq!(ProgressConfig::default().worst_case_latency(), None);
+        progress
+            .check_deadline("progress", Duration::from_millis(9_600))
+            .unwrap();
+        let e = progress
+            .check_deadline("progress", Duration::from_millis(9_599))
+            .unwrap_err();
+        match e {
+            ConfigError::Invalid { field, reason } => {
+                assert_eq!(field, "progress.executed.timeout_ms");
+                assert!(reason.contains("9600 ms"), "{reason}");
+                assert!(reason.contains("9599 ms"), "{reason}");
+            }
+            other => panic!("{other:?}"),
         }
     }
 

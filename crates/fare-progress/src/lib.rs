@@ -40,8 +40,10 @@
 //! - **Breaker accounting** is per estimate (after its retries), and only endpoint faults
 //!   count (connect, timeout, transport, HTTP errors, 429, malformed JSON, empty choices).
 //!   An unparsable answer is a working endpoint with a bad answer: it is `Unparsable`,
-//!   never 0, but it does not open the breaker. The half-open state lets exactly one trial
-//!   request through; a cancelled trial frees the slot for the next request.
+//!   never 0, but it does not open the breaker. A request its caller cancels while it is at
+//!   the endpoint (the server's deadline expiring on an endpoint that accepted and never
+//!   answered) counts as a failure, like a timeout. The half-open state lets exactly one
+//!   trial request through; a trial cancelled before it was sent frees the slot.
 //! - **Retries** cover connect/timeout/transport faults, 5xx and 429; other 4xx, malformed
 //!   JSON and empty choices are not retried (they would fail the same way). A Retry-After
 //!   longer than `max_retry_after_ms` fails at once instead of stalling the robot.

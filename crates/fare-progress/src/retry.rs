@@ -69,8 +69,8 @@ pub struct Backoff {
     pub jitter: f64,
 }
 
-/// Doublings after which the delay is certainly at its cap (2^20 · 1 ms ≈ 17 min).
-const MAX_DOUBLINGS: u32 = 20;
+/// Doublings after which the delay stops growing (2^20 · 1 ms ≈ 17 min).
+pub(crate) const MAX_DOUBLINGS: u32 = 20;
 
 impl Backoff {
     /// The delay before retry `retry` (0-based); `unit` in [0, 1) picks the point in the

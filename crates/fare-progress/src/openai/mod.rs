@@ -72,6 +72,9 @@ pub struct OpenAiStats {
     pub unparsable: u64,
     /// Estimates refused by the open circuit breaker.
     pub circuit_rejections: u64,
+    /// Estimates cancelled by their caller (a deadline) while the request was at the
+    /// endpoint; each counts as a breaker failure (not in `endpoint_failures`).
+    pub cancelled: u64,
     /// Images served from the encoded-image cache.
     pub image_cache_hits: u64,
     /// Images JPEG-encoded.
@@ -294,6 +297,7 @@ impl OpenAiBackend {
             endpoint_failures: c.endpoint_failures.load(Ordering::Relaxed),
             unparsable: c.unparsable.load(Ordering::Relaxed),
             circuit_rejections: c.circuit_rejections.load(Ordering::Relaxed),
+            cancelled: self.breaker.cancelled(),
             image_cache_hits: hits,
             image_cache_misses: misses,
         }
@@ -514,12 +518,25 @@ impl ProgressBackend for OpenAiBackend {
                 ),
             ));
         }
-        let permit = self.breaker.try_acquire().inspect_err(|_| {
+        let mut permit = self.breaker.try_acquire().inspect_err(|_| {
             bump(&self.counters.circuit_rejections);
         })?;
-        // Encoding failures are ours, not the endpoint's: the permit is dropped unreported.
-        let images = self.images(ctx, before, after).await?;
-        let body = self.body(ctx.instruction(), &images)?;
+        // Encoding failures are ours, not the endpoint's: the permit is released (and a
+        // cancellation while encoding is not counted either: nothing was sent).
+        let body = match self.images(ctx, before, after).await {
+            Ok(images) => self.body(ctx.instruction(), &images),
+            Err(e) => Err(e),
+        };
+        let body = match body {
+            Ok(b) => b,
+            Err(e) => {
+                permit.release();
+                return Err(e);
+            }
+        };
+        // From here a cancellation (the caller's deadline dropping this future while the
+        // endpoint hangs) counts as an endpoint failure: the permit's drop guard records it.
+        permit.in_flight();
         let (answer, attempts) = self.send(&body).await;
         let answer = match answer {
             Ok(a) => {
@@ -530,6 +547,8 @@ impl ProgressBackend for OpenAiBackend {
                 if e.is_endpoint_failure() {
                     bump(&self.counters.endpoint_failures);
                     permit.failure();
+                } else {
+                    permit.release();
                 }
                 return Err(e);
             }

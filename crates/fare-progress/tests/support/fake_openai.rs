@@ -521,3 +521,53 @@ pub fn decode_jpeg_url(url: &str) -> Result<image::RgbImage, String> {
         .map(|i| i.to_rgb8())
         .map_err(|e| format!("not a JPEG: {e}"))
 }
+
+/// A TCP endpoint that accepts connections and then neither reads nor answers: a hung
+/// server (a wedged vLLM, a black-holing proxy). Stops accepting when dropped.
+pub struct SilentEndpoint {
+    addr: SocketAddr,
+    accepted: Arc<AtomicUsize>,
+    accept: JoinHandle<()>,
+}
+
+impl Drop for SilentEndpoint {
+    fn drop(&mut self) {
+        self.accept.abort();
+    }
+}
+
+impl SilentEndpoint {
+    /// Bind 127.0.0.1:0 and hold every accepted connection open, silent.
+    pub async fn start() -> Self {
+        let listener = TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind 127.0.0.1:0");
+        let addr = listener.local_addr().expect("local addr");
+        let accepted = Arc::new(AtomicUsize::new(0));
+        let count = accepted.clone();
+        let accept = tokio::spawn(async move {
+            let mut held = Vec::new();
+            loop {
+                if let Ok((stream, _)) = listener.accept().await {
+                    count.fetch_add(1, Ordering::SeqCst);
+                    held.push(stream);
+                }
+            }
+        });
+        SilentEndpoint {
+            addr,
+            accepted,
+            accept,
+        }
+    }
+
+    /// `http://127.0.0.1:PORT/v1`.
+    pub fn base_url(&self) -> String {
+        format!("http://{}/v1", self.addr)
+    }
+
+    /// Connections accepted so far.
+    pub fn accepted(&self) -> usize {
+        self.accepted.load(Ordering::SeqCst)
+    }
+}
