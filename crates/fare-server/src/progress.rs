@@ -83,41 +83,23 @@ pub fn progress_config(section: &ProgressSection) -> Result<ProgressConfig, Conf
     Ok(cfg)
 }
 
-/// The longest one `openai` estimate can take with these settings: every attempt running to
-/// its timeout, and the longest wait before each retry (the backoff cap, or a Retry-After up
-/// to `max_retry_after_ms`).
-pub fn openai_worst_case_ms(c: &OpenAiConfig) -> u64 {
-    let attempts = u64::from(c.max_retries) + 1;
-    let wait = c.backoff_max_ms.max(c.max_retry_after_ms);
-    attempts
-        .saturating_mul(c.timeout_ms)
-        .saturating_add(u64::from(c.max_retries).saturating_mul(wait))
-}
-
 /// Checks that every `openai` role's per-request timeout, retries and backoff fit inside the
 /// server's progress deadline (`server.progress_timeout_ms`), so the client's own timeout, not
-/// the server's cancellation, ends a hung request and the circuit breaker counts it.
+/// the server's cancellation, ends a hung request and the circuit breaker counts it. The
+/// arithmetic is fare-progress's ([`OpenAiConfig::worst_case_latency`]).
 pub fn check_deadline_fit(section: &ProgressSection, deadline_ms: u64) -> Result<(), ConfigError> {
-    let cfg = progress_config(section)?;
-    for b in [&cfg.executed, &cfg.imagined] {
-        if let BackendConfig::Openai(c) = b {
-            let worst = openai_worst_case_ms(c);
-            if worst > deadline_ms {
-                return Err(invalid(
-                    "progress.openai.timeout_ms",
-                    format!(
-                        "(max_retries + 1) x timeout_ms + max_retries x max(backoff_max_ms,                          max_retry_after_ms) = ({} + 1) x {} + {} x max({}, {}) = {worst} ms does                          not fit server.progress_timeout_ms = {deadline_ms}: lower                          progress.openai.timeout_ms / max_retries / backoff_max_ms /                          max_retry_after_ms or raise server.progress_timeout_ms",
-                        c.max_retries,
-                        c.timeout_ms,
-                        c.max_retries,
-                        c.backoff_max_ms,
-                        c.max_retry_after_ms
-                    ),
-                ));
-            }
-        }
-    }
-    Ok(())
+    progress_config(section)?
+        .check_deadline("progress", Duration::from_millis(deadline_ms))
+        .map_err(|e| match e {
+            fare_progress::ConfigError::Invalid { field, reason } => ConfigError::Invalid {
+                key: rename_role_key(&field, section),
+                message: format!(
+                    "{reason} (the deadline is server.progress_timeout_ms = {deadline_ms}; \
+                     backoff_max_ms bounds the backoff)"
+                ),
+            },
+            other => invalid("progress", other.to_string()),
+        })
 }
 
 fn rename_role_key(field: &str, section: &ProgressSection) -> String {
@@ -400,7 +382,9 @@ mod tests {
             BackendConfig::Openai(o) => {
                 assert_eq!(o.model, "Robo-Dopamine-GRM-2.0-8B-Preview");
                 assert_eq!((o.timeout_ms, o.max_tokens), (9000, 16));
-                assert!(openai_worst_case_ms(&o) <= cfg.server.progress_timeout_ms);
+                assert!(
+                    o.worst_case_latency() <= Duration::from_millis(cfg.server.progress_timeout_ms)
+                );
             }
             other => panic!("{other:?}"),
         }

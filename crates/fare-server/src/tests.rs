@@ -972,7 +972,10 @@ fn progress_settings_that_cannot_fit_the_server_deadline_are_rejected() {
     let pc = crate::progress::progress_config(&c.progress).unwrap();
     match pc.executed {
         fare_progress::BackendConfig::Openai(o) => {
-            assert!(crate::progress::openai_worst_case_ms(&o) <= c.server.progress_timeout_ms);
+            assert!(
+                o.worst_case_latency()
+                    <= std::time::Duration::from_millis(c.server.progress_timeout_ms)
+            );
         }
         other => panic!("{other:?}"),
     }
