@@ -5,16 +5,15 @@
 //! Sessions run on the TEST DOUBLES of `fare_server::testing` (ScriptedEngine and friends):
 //! these tests check the transport and the admission plumbing, not a model.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use fare_proto::v1;
 use fare_proto::v1::world_action_service_client::WorldActionServiceClient;
 use fare_server::auth::ApiKeyAuth;
 use fare_server::engine::{Engine, ProgressFactory};
-use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
-use fare_server::trace::{ChunkTrace, SessionHeader, SessionTrace, TraceSink};
+use fare_server::testing::{small_info, HeldSink, ScriptedEngine, ScriptedProgressFactory};
+use fare_server::trace::TraceSink;
 use fare_tests::{connect, create, observation, start};
 use tokio_stream::StreamExt;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
@@ -22,57 +21,6 @@ use tonic::{Code, Request};
 
 fn scripted() -> Arc<dyn ProgressFactory> {
     Arc::new(ScriptedProgressFactory::default())
-}
-
-/// A trace sink whose `open` blocks while held, so a CreateSession parks inside the
-/// session's opening (after its slot is reserved). Its traces discard what they get.
-#[derive(Default)]
-struct HeldSink {
-    held: Mutex<bool>,
-    cv: Condvar,
-    entered: AtomicUsize,
-}
-
-struct Discard;
-
-impl SessionTrace for Discard {
-    fn append(&mut self, _: &ChunkTrace) -> std::io::Result<()> {
-        Ok(())
-    }
-    fn close(&mut self, _: &str) -> std::io::Result<()> {
-        Ok(())
-    }
-}
-
-impl TraceSink for HeldSink {
-    fn open(&self, _: &SessionHeader) -> std::io::Result<Box<dyn SessionTrace>> {
-        self.entered.fetch_add(1, Ordering::SeqCst);
-        let mut held = self.held.lock().unwrap();
-        while *held {
-            held = self.cv.wait(held).unwrap();
-        }
-        Ok(Box::new(Discard))
-    }
-}
-
-impl HeldSink {
-    fn hold(&self, on: bool) {
-        *self
-            .held
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) = on;
-        self.cv.notify_all();
-    }
-}
-
-/// Releases the sink when dropped, so a failing test unwinds instead of leaving blocking
-/// threads parked (the runtime waits for them).
-struct Release(Arc<HeldSink>);
-
-impl Drop for Release {
-    fn drop(&mut self) {
-        self.0.hold(false);
-    }
 }
 
 /// Polls `cond` every 10 ms for at most 10 s (a generous bound: it only guards a hang).
@@ -89,7 +37,7 @@ async fn eventually(what: &str, mut cond: impl FnMut() -> bool) {
 #[tokio::test]
 async fn create_session_calls_cut_by_their_deadline_free_their_slots() {
     let sink = Arc::new(HeldSink::default());
-    let _release = Release(sink.clone());
+    let _release = sink.release_on_drop();
     let server = start(
         Arc::new(ScriptedEngine::new(small_info())),
         scripted(),
@@ -117,7 +65,7 @@ async fn create_session_calls_cut_by_their_deadline_free_their_slots() {
             "{e:?}"
         );
     }
-    assert!(sink.entered.load(Ordering::SeqCst) >= 4);
+    assert!(sink.entered() >= 4);
     eventually("the cancelled creates to release their slots", || {
         server.manager.opening() == 0
     })

@@ -523,67 +523,12 @@ impl<E: Engine> SessionManager<E> {
 
 #[cfg(test)]
 mod tests {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::sync::Condvar;
-
     use fare_proto::domain::FareOverrides;
 
     use super::*;
     use crate::config::Config;
     use crate::engine::ProgressFactory;
-    use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
-    use crate::trace::{ChunkTrace, SessionTrace};
-
-    /// A trace sink whose `open` blocks while held: it parks a CreateSession inside
-    /// `open().await`, after its slot is reserved. Its traces discard what they get.
-    #[derive(Default)]
-    struct HeldSink {
-        held: Mutex<bool>,
-        cv: Condvar,
-        entered: AtomicUsize,
-    }
-
-    struct Discard;
-
-    impl SessionTrace for Discard {
-        fn append(&mut self, _: &ChunkTrace) -> std::io::Result<()> {
-            Ok(())
-        }
-        fn close(&mut self, _: &str) -> std::io::Result<()> {
-            Ok(())
-        }
-    }
-
-    impl TraceSink for HeldSink {
-        fn open(&self, _: &SessionHeader) -> std::io::Result<Box<dyn SessionTrace>> {
-            self.entered.fetch_add(1, Ordering::SeqCst);
-            let mut held = self.held.lock().unwrap();
-            while *held {
-                held = self.cv.wait(held).unwrap();
-            }
-            Ok(Box::new(Discard))
-        }
-    }
-
-    impl HeldSink {
-        fn hold(&self, on: bool) {
-            *self
-                .held
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner) = on;
-            self.cv.notify_all();
-        }
-    }
-
-    /// Releases the sink when dropped, so a failing test unwinds instead of leaving
-    /// blocking threads parked (the runtime waits for them).
-    struct Release(Arc<HeldSink>);
-
-    impl Drop for Release {
-        fn drop(&mut self) {
-            self.0.hold(false);
-        }
-    }
+    use crate::testing::{small_info, HeldSink, ScriptedEngine, ScriptedProgressFactory};
 
     fn manager(max_sessions: usize, sink: Arc<HeldSink>) -> Arc<SessionManager<ScriptedEngine>> {
         let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
@@ -610,7 +555,7 @@ mod tests {
     }
 
     async fn wait_entered(sink: &HeldSink, n: usize) {
-        while sink.entered.load(Ordering::SeqCst) < n {
+        while sink.entered() < n {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     }
@@ -618,7 +563,7 @@ mod tests {
     #[tokio::test]
     async fn a_create_cancelled_mid_open_frees_its_slot() {
         let sink = Arc::new(HeldSink::default());
-        let _release = Release(sink.clone());
+        let _release = sink.release_on_drop();
         let m = manager(3, sink.clone());
         // One session open, then three creates parked inside open() and cancelled there.
         m.create(request(0)).await.unwrap();
@@ -654,7 +599,7 @@ mod tests {
     #[tokio::test]
     async fn a_dropped_create_future_frees_its_slot() {
         let sink = Arc::new(HeldSink::default());
-        let _release = Release(sink.clone());
+        let _release = sink.release_on_drop();
         let m = manager(1, sink.clone());
         sink.hold(true);
         {

@@ -10,6 +10,8 @@
 //! - [`ScriptedController`]: a tiny rule (NOT FaRe): after `stall_steps` consecutive valid
 //!   p_t <= `epsilon`, verify every configured hypothesis; choose by
 //!   p^ - (mean |first imagined - o_t|) / 255.
+//! - [`HeldSink`]: a trace sink whose `open` blocks while held, to park a CreateSession
+//!   inside the session's opening (after its slot is reserved).
 //! - [`ScriptedProgress`]: executed p_t = the client's value (like the `client` backend);
 //!   imagined p^ from a fixed table per hypothesis; can hold executed answers until released.
 
@@ -593,5 +595,71 @@ impl ProgressFactory for ScriptedProgressFactory {
             imagined: self.imagined.clone(),
             gate: self.gate.clone(),
         }))
+    }
+}
+
+/// A trace sink whose `open` blocks while held, so a CreateSession parks inside the
+/// session's opening, after its slot is reserved. Its traces discard what they get.
+#[derive(Debug, Default)]
+pub struct HeldSink {
+    held: Mutex<bool>,
+    cv: std::sync::Condvar,
+    entered: std::sync::atomic::AtomicUsize,
+}
+
+struct Discard;
+
+impl crate::trace::SessionTrace for Discard {
+    fn append(&mut self, _: &crate::trace::ChunkTrace) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn close(&mut self, _: &str) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl crate::trace::TraceSink for HeldSink {
+    fn open(
+        &self,
+        _: &crate::trace::SessionHeader,
+    ) -> std::io::Result<Box<dyn crate::trace::SessionTrace>> {
+        self.entered.fetch_add(1, Ordering::SeqCst);
+        let mut held = self.held.lock().unwrap();
+        while *held {
+            held = self.cv.wait(held).unwrap();
+        }
+        Ok(Box::new(Discard))
+    }
+}
+
+impl HeldSink {
+    /// Holds (`true`) or releases (`false`) every `open`.
+    pub fn hold(&self, on: bool) {
+        *self
+            .held
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = on;
+        self.cv.notify_all();
+    }
+
+    /// How many `open` calls have started.
+    pub fn entered(&self) -> usize {
+        self.entered.load(Ordering::SeqCst)
+    }
+
+    /// Releases the sink when the guard drops, so a failing test unwinds instead of
+    /// leaving blocking threads parked (the runtime waits for them).
+    pub fn release_on_drop(self: &Arc<Self>) -> ReleaseOnDrop {
+        ReleaseOnDrop(self.clone())
+    }
+}
+
+/// See [`HeldSink::release_on_drop`].
+#[derive(Debug)]
+pub struct ReleaseOnDrop(Arc<HeldSink>);
+
+impl Drop for ReleaseOnDrop {
+    fn drop(&mut self) {
+        self.0.hold(false);
     }
 }
