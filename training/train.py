@@ -1,0 +1,569 @@
+"""Trains the `bench` LingBot-VA (the real architecture at small sizes) on successful demos and
+writes a checkpoint folder fare serves through the same loader as the released one:
+
+    python training/train.py --data /work/data/bench-v1 --out /work/ckpt/bench-v1 --seed 0
+    fare serve --config /work/ckpt/bench-v1/fare.toml
+
+Stages (each logged, with a tqdm bar):
+1. action statistics: per canonical channel q01/q99 of the executed actions (fare's quantile
+   normalisation), written to fare.toml's [model.run];
+2. the Wan2.2 VAE (diffusers AutoencoderKLWan, small widths) trained for reconstruction of the
+   T-shape canvas exactly as fare composes it: cam_high encoded on its own stream, the two wrists
+   together on theirs, latents placed wrists-above-top, the canvas decoded as one; then its
+   latent statistics (latents_mean/std) are fitted and `vae/` is written with save_pretrained;
+3. the transformer by flow matching, whole episodes as one block-masked sequence of clean and
+   noisy chunks (lingbot_torch.sequence_mask): what every noisy chunk sees is what fare's chunk
+   procedure gives it (positions, pinned first frame, timestep schedule and shifts);
+4. evaluation on held-out episodes with the cached chunk procedure (the function fare runs);
+5. the checkpoint: transformer/, vae/, text_embeddings.safetensors, fare.toml, stats.json,
+   train_log.txt, loss_curves.png.
+
+Text: one instruction, so its embedding is a fixed random tensor (seeded), precomputed in
+text_embeddings.safetensors (fare's model.text_embeddings); no umT5 is trained or shipped."""
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as Fn
+from safetensors.torch import load_file, save_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import lingbot_torch as lb  # noqa: E402
+
+# Names fare uses for the three cameras (RoboTwin order), and the data's tensor names.
+FARE_CAMERAS = ['cam_high', 'cam_left_wrist', 'cam_right_wrist']
+DATA_VIEWS = ['top', 'left', 'right']
+WARM_UP_INSTRUCTION = 'warm up'  # fare-server's warm-up pass instruction
+MIN_QUANTILE_RANGE = 1e-2  # a channel whose q99-q01 is narrower is widened to this (see README)
+
+
+def log(msg, fh=None):
+    print(msg, flush=True)
+    if fh:
+        fh.write(msg + '\n'); fh.flush()
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+def load_dataset(d, max_episodes=None):
+    meta = json.load(open(os.path.join(d, 'meta.json')))
+    if meta.get('keyframe_every', 4) != 4:
+        raise ValueError(f'{d}/meta.json: keyframe_every must be 4 (one VAE latent per 4 keyframes)')
+    if meta.get('action_channels', 16) != 16:
+        raise ValueError(f'{d}/meta.json: action_channels must be 16 (RoboTwin layout)')
+    names = [c['name'] for c in meta['cameras']]
+    eps = []
+    for e in meta['episodes']:
+        if not e.get('success', True):
+            continue
+        t = load_file(os.path.join(d, e['file']))
+        views = []
+        for i, n in enumerate(names):
+            key = f'view_{n}' if f'view_{n}' in t else f'view_{DATA_VIEWS[i]}'
+            views.append(t[key])
+        eps.append({'views': views, 'actions': t['actions'].float(), 'seed': e.get('seed'), 'file': e['file']})
+        if max_episodes and len(eps) >= max_episodes:
+            break
+    if not eps:
+        raise ValueError(f'{d}: no successful episodes')
+    return meta, eps
+
+
+def pad_episode(ep, A, F):
+    """Truncates the actions to whole keyframe groups and pads (holding the last action and the
+    last keyframe) to whole chunks: chunk 0 = 1 observed latent frame (A actions, 4 keyframes) after
+    the pinned first frame, every later chunk F latent frames."""
+    K = ep['views'][0].shape[0]
+    steps = min(ep['actions'].shape[0], 4 * (K - 1))
+    per_lat = A
+    lat_obs = math.ceil(steps / per_lat)            # observed latent frames after frame 0
+    n_chunks = 1 + math.ceil(max(lat_obs - (F - 1), 0) / F)
+    lat_total = F * n_chunks                         # including the pinned frame 0
+    T = (lat_total - 1) * per_lat
+    acts = ep['actions'][:steps]
+    acts = torch.cat([acts, acts[-1:].expand(T - steps, -1)], 0) if T > steps else acts[:T]
+    Kp = 1 + T // 4
+    views = [torch.cat([v[:1 + steps // 4], v[steps // 4:steps // 4 + 1].expand(Kp - 1 - steps // 4, -1, -1, -1)], 0)
+             if Kp > 1 + steps // 4 else v[:Kp] for v in ep['views']]
+    return {'views': views, 'actions': acts, 'n_chunks': n_chunks, 'steps': steps}
+
+
+def fit_quantiles(eps, used, action_dim=30):
+    allx = torch.cat([e['actions'] for e in eps], 0).double()
+    q01 = [0.0] * action_dim; q99 = [0.0] * action_dim
+    widened = []
+    for i, j in enumerate(used):
+        lo, hi = torch.quantile(allx[:, i], 0.01).item(), torch.quantile(allx[:, i], 0.99).item()
+        if hi - lo < MIN_QUANTILE_RANGE:
+            mid = (hi + lo) / 2
+            lo, hi = mid - MIN_QUANTILE_RANGE / 2, mid + MIN_QUANTILE_RANGE / 2
+            widened.append(j)
+        q01[j], q99[j] = lo, hi
+    return q01, q99, widened
+
+
+# ----------------------------------------------------------------------------------------------
+# VAE
+def make_vae(base_dim, dec_dim, res_blocks):
+    from diffusers import AutoencoderKLWan
+    return AutoencoderKLWan(base_dim=base_dim, decoder_base_dim=dec_dim, z_dim=48, dim_mult=[1, 2, 4, 4],
+                            num_res_blocks=res_blocks, attn_scales=[], temperal_downsample=[False, True, True],
+                            latents_mean=[0.0] * 48, latents_std=[1.0] * 48, is_residual=True,
+                            in_channels=12, out_channels=12, patch_size=2, scale_factor_temporal=4,
+                            scale_factor_spatial=16)
+
+
+def vae_encode(vae, x):
+    """[B,3,T,H,W] in [-1,1] -> (mu, logvar) [B,48,1+(T-1)/4,h,w]: diffusers' _encode (first frame
+    alone, then groups of 4 on the causal feature cache = fare's streaming encoder)."""
+    from diffusers.models.autoencoders.autoencoder_kl_wan import patchify
+    vae.clear_cache()
+    x = patchify(x, patch_size=2)
+    outs = []
+    for i in range(1 + (x.shape[2] - 1) // 4):
+        vae._enc_conv_idx = [0]
+        sl = x[:, :, :1] if i == 0 else x[:, :, 1 + 4 * (i - 1):1 + 4 * i]
+        outs.append(vae.encoder(sl, feat_cache=vae._enc_feat_map, feat_idx=vae._enc_conv_idx))
+    enc = vae.quant_conv(torch.cat(outs, 2))
+    vae.clear_cache()
+    return enc[:, :48], enc[:, 48:]
+
+
+def vae_decode(vae, z):
+    """diffusers' _decode without the final clamp (so the loss has gradients everywhere)."""
+    from diffusers.models.autoencoders.autoencoder_kl_wan import unpatchify
+    vae.clear_cache()
+    x = vae.post_quant_conv(z)
+    outs = []
+    for i in range(z.shape[2]):
+        vae._conv_idx = [0]
+        outs.append(vae.decoder(x[:, :, i:i + 1], feat_cache=vae._feat_map, feat_idx=vae._conv_idx,
+                                first_chunk=(i == 0)))
+    vae.clear_cache()
+    return unpatchify(torch.cat(outs, 2), patch_size=2)
+
+
+def to_pixels(v):
+    """uint8 [..., T, H, W, 3] -> float [..., 3, T, H, W] in [-1, 1] (fare: p/255*2-1)."""
+    x = v.float() / 255.0 * 2 - 1
+    return x.movedim(-1, -4)
+
+
+def canvas_latents(vae, high, wrists):
+    """fare's T-shape: cam_high on its own stream, the wrists as one batch of 2 on theirs; the
+    canvas = [left | right] stacked above high. high [B,3,T,H,W], wrists [B,2,3,T,h,w]."""
+    B = high.shape[0]
+    mh, lvh = vae_encode(vae, high)
+    mw, lvw = vae_encode(vae, wrists.flatten(0, 1))
+    mw, lvw = mw.unflatten(0, (B, 2)), lvw.unflatten(0, (B, 2))
+    top = torch.cat([mw[:, 0], mw[:, 1]], 4); topl = torch.cat([lvw[:, 0], lvw[:, 1]], 4)
+    return torch.cat([top, mh], 3), torch.cat([topl, lvh], 3)
+
+
+def canvas_pixels(high, wrists):
+    top = torch.cat([wrists[:, 0], wrists[:, 1]], 4)
+    return torch.cat([top, high], 3)
+
+
+def episode_pixels(ep):
+    high = to_pixels(ep['views'][0])[None]
+    wr = torch.stack([to_pixels(ep['views'][1]), to_pixels(ep['views'][2])], 0)[None]
+    return high, wr
+
+
+def sample_clip(eps, latent_frames, rng):
+    """A random clip of 1 + 4*latent_frames keyframes from a random episode (any start: fare
+    restarts the stream on arbitrary frames after a Prefix/Reset)."""
+    ep = eps[rng.randrange(len(eps))]
+    K = ep['views'][0].shape[0]
+    T = 1 + 4 * latent_frames
+    s = rng.randrange(max(K - T + 1, 1))
+    sl = lambda v: v[s:s + T] if v.shape[0] >= s + T else torch.cat([v[s:], v[-1:].expand(s + T - v.shape[0], -1, -1, -1)])
+    high = to_pixels(sl(ep['views'][0]))
+    wr = torch.stack([to_pixels(sl(ep['views'][1])), to_pixels(sl(ep['views'][2]))], 0)
+    return high, wr
+
+
+def train_vae(a, eps, fh, tqdm):
+    vae = make_vae(a.vae_base, a.vae_dec_base, a.vae_res_blocks)
+    n = sum(p.numel() for p in vae.parameters())
+    log(f'[vae] AutoencoderKLWan base {a.vae_base}/{a.vae_dec_base}, res blocks {a.vae_res_blocks}: {n/1e6:.2f}M params', fh)
+    opt = torch.optim.AdamW(vae.parameters(), lr=a.vae_lr, weight_decay=0.0)
+    rng = random.Random(a.seed + 1)
+    t0 = time.time(); hist = []
+    bar = tqdm(total=a.vae_steps, desc='vae', dynamic_ncols=True)
+    for step in range(a.vae_steps):
+        frac = max(step / a.vae_steps, (time.time() - t0) / (60 * a.vae_minutes))
+        if frac >= 1: break
+        lr = a.vae_lr * min(1.0, (step + 1) / 50) * 0.5 * (1 + math.cos(math.pi * frac))
+        for g in opt.param_groups: g['lr'] = lr
+        clips = [sample_clip(eps, rng.choice([1, 2]) if step % 2 else 1, rng) for _ in range(a.vae_batch)]
+        T = min(c[0].shape[1] for c in clips)
+        high = torch.stack([c[0][:, :T] for c in clips]); wr = torch.stack([c[1][:, :, :T] for c in clips])
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=a.amp == 'bf16'):
+            mu, lv = canvas_latents(vae, high, wr)
+            lv = lv.float().clamp(-30, 20)
+            z = mu.float() + torch.randn_like(mu.float()) * torch.exp(0.5 * lv) * a.vae_sample
+            rec = vae_decode(vae, z).float()
+        target = canvas_pixels(high, wr)
+        l_rec = Fn.mse_loss(rec, target)
+        l_kl = 0.5 * (mu.float() ** 2 + lv.exp() - 1 - lv).mean()
+        loss = l_rec + a.vae_kl * l_kl
+        opt.zero_grad(set_to_none=True); loss.backward()
+        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0); opt.step()
+        hist.append((step, l_rec.item(), l_kl.item()))
+        bar.update(1); bar.set_postfix(rec=f'{l_rec.item():.4f}', kl=f'{l_kl.item():.3f}')
+        if step % 50 == 0:
+            log(f'[vae] step {step} rec {l_rec.item():.5f} kl {l_kl.item():.4f} lr {lr:.2e} {time.time()-t0:.0f}s', fh)
+    bar.close()
+    log(f'[vae] done: {len(hist)} steps in {time.time()-t0:.0f}s, final rec {np.mean([h[1] for h in hist[-20:]]):.5f}', fh)
+    return vae, hist
+
+
+@torch.no_grad()
+def encode_episodes(vae, peps):
+    """Unnormalised mu of every padded episode, [48, N, lh, lw], in f32 (as fare encodes)."""
+    out = []
+    for ep in peps:
+        high, wr = episode_pixels(ep)
+        mu, _ = canvas_latents(vae, high, wr)
+        out.append(mu[0].float())
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# transformer
+def episode_tensors(lat, acts, codec, A, F):
+    """Normalised latents [48,N,lh,lw] and actions [30,N,A,1] (frame 0 zeros) of one episode."""
+    N = lat.shape[1]
+    ex = acts.T.reshape(16, N - 1, A)                 # [16, N-1, A] robot units
+    an = codec.normalize(ex)[0]                      # [30, N-1, A, 1]
+    an = torch.cat([torch.zeros(30, 1, A, 1), an], 1)
+    return lat, an
+
+
+def make_batch(items, n_max, gen, run, cfg):
+    """Pads episodes to n_max chunks at the end (the block mask keeps padding out of every real
+    chunk's context) and draws noise and timesteps per chunk."""
+    F, A = run['frame_chunk_size'], run['action_per_frame']
+    B = len(items)
+    lat = torch.zeros(B, 48, n_max * F, run['lat_h'], run['lat_w'])
+    act = torch.zeros(B, 30, n_max * F, A, 1)
+    valid = torch.zeros(B, n_max)
+    for b, (l, a_, n) in enumerate(items):
+        lat[b, :, :n * F] = l; act[b, :, :n * F] = a_; valid[b, :n] = 1
+    shift = lambda u, s: s * u / (1 + (s - 1) * u)
+    sv = shift(torch.rand(B, n_max, generator=gen), run['video_shift'])
+    sa = shift(torch.rand(B, n_max, generator=gen), run['action_shift'])
+    ev = torch.randn(lat.shape, generator=gen); ea = torch.randn(act.shape, generator=gen)
+    mask30 = torch.zeros(30, dtype=torch.bool); mask30[run['used_action_channel_ids']] = True
+    ea = ea * mask30.view(1, 30, 1, 1, 1)
+    svf = sv.repeat_interleave(F, 1).view(B, 1, n_max * F, 1, 1)
+    saf = sa.repeat_interleave(F, 1).view(B, 1, n_max * F, 1, 1)
+    nv = (1 - svf) * lat + svf * ev
+    na = (1 - saf) * act + saf * ea
+    return lat, act, nv, na, sv * lb.NUM_TRAIN_TIMESTEPS, sa * lb.NUM_TRAIN_TIMESTEPS, ev - lat, ea - act, valid, mask30
+
+
+def sequence_loss(model, batch, text, mask, run):
+    lat, act, nv, na, tv, ta, tgt_v, tgt_a, valid, mask30 = batch
+    F, A = run['frame_chunk_size'], run['action_per_frame']
+    lh, lw = run['lat_h'], run['lat_w']
+    n = valid.shape[1]
+    groups = lb.build_groups(lat, act, nv, na, tv, ta, F, A)
+    outs = model.forward_sequence(groups, text.expand(lat.shape[0], -1, -1), mask)
+    lv, la, wv, wa = 0.0, 0.0, 0.0, 0.0
+    for c in range(n):
+        fs = c * F
+        pv = lb.unpatchify(outs[4 * c + 2], F, lh, lw, 48)     # [B,48,F,lh,lw]
+        pa = lb.action_untokens(outs[4 * c + 3], F)            # [B,30,F,A,1]
+        w = valid[:, c].view(-1, 1, 1, 1, 1)
+        f0 = 1 if c == 0 else 0                                # chunk 0's frame 0 is pinned
+        ev = ((pv[:, :, f0:] - tgt_v[:, :, fs + f0:fs + F]) ** 2 * w)
+        ea = ((pa[:, :, f0:] - tgt_a[:, :, fs + f0:fs + F]) ** 2 * w)[:, mask30]
+        lv = lv + ev.sum(); wv = wv + w.sum() * ev[0].numel()
+        la = la + ea.sum(); wa = wa + w.sum() * ea[0].numel()
+    return lv / wv, la / wa
+
+
+@torch.no_grad()
+def evaluate(model, run, text, items, codec, seed, fh, tag):
+    """Closed loop over held-out demos with the cached chunk procedure (the function fare runs),
+    fed the demo's real latents and executed actions: per chunk, the sampled actions vs the demo's
+    (normalised units, used channels) and the imagined vs real latents."""
+    model.eval()
+    F, A = run['frame_chunk_size'], run['action_per_frame']
+    g = torch.Generator().manual_seed(seed)
+    errs_a, errs_v, base_a = [], [], []
+    for lat, an, n, acts in items:
+        s = lb.ChunkSampler(model, run, text)
+        for c in range(n):
+            fs = c * F
+            nvd = torch.randn(1, 48, F, run['lat_h'], run['lat_w'], generator=g)
+            nac = torch.randn(1, 30, F, A, 1, generator=g)
+            plat, pact, _ = s.generate(nvd, nac, lat[None, :, :1] if c == 0 else None)
+            real_a = an[None, :, fs:fs + F]
+            f0 = 1 if c == 0 else 0
+            errs_a.append(((pact - real_a)[:, codec.mask][:, :, f0:] ** 2).mean().item())
+            base_a.append(((real_a - an[None, :, max(fs - 1, 0):max(fs - 1, 0) + 1, -1:].expand_as(real_a))[:, codec.mask][:, :, f0:] ** 2).mean().item())
+            errs_v.append(((plat - lat[None, :, fs:fs + F])[:, :, f0:] ** 2).mean().item())
+            ex = codec.denormalize(an[None, :, fs:fs + F])
+            s.construct(lat[None, :, fs + (1 if c == 0 else 0):fs + F], ex)
+    model.train()
+    r = {'action_mse': float(np.mean(errs_a)), 'hold_last_action_mse': float(np.mean(base_a)),
+         'video_mse': float(np.mean(errs_v)), 'chunks': len(errs_a)}
+    log(f'[eval {tag}] held-out closed loop (cached chunk procedure, {r["chunks"]} chunks): action mse '
+        f'{r["action_mse"]:.4f} (hold-last-action baseline {r["hold_last_action_mse"]:.4f}), '
+        f'imagined-latent mse {r["video_mse"]:.4f}', fh)
+    return r
+
+
+def train_transformer(a, run, cfg, text, train_items, n_max, fh, tqdm, eval_fn):
+    torch.manual_seed(a.seed)
+    model = lb.LingBot(cfg)
+    with torch.no_grad():  # zero-init the output heads (diffusion transformer practice)
+        for lin in (model.proj_out, model.action_proj_out):
+            lin.weight.mul_(0.1); lin.bias.zero_()
+    n = sum(p.numel() for p in model.parameters())
+    log(f'[transformer] {cfg["num_layers"]} layers x width {cfg["num_attention_heads"]*cfg["attention_head_dim"]} '
+        f'({cfg["num_attention_heads"]} heads x {cfg["attention_head_dim"]}), ffn {cfg["ffn_dim"]}: {n/1e6:.2f}M params; '
+        f'{len(train_items)} train episodes, up to {n_max} chunks', fh)
+    F, A = run['frame_chunk_size'], run['action_per_frame']
+    vt = F * (run['lat_h'] // 2) * (run['lat_w'] // 2)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.01, betas=(0.9, 0.99))
+    gen = torch.Generator().manual_seed(a.seed + 7)
+    rng = random.Random(a.seed + 3)
+    masks = {}
+    t0 = time.time(); hist = []
+    bar = tqdm(total=a.steps, desc='transformer', dynamic_ncols=True)
+    for step in range(a.steps):
+        frac = max(step / a.steps, (time.time() - t0) / (60 * a.minutes))
+        if frac >= 1: break
+        lr = a.lr * min(1.0, (step + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+        for g_ in opt.param_groups: g_['lr'] = lr
+        items = [train_items[rng.randrange(len(train_items))] for _ in range(a.batch)]
+        nb = max(it[2] for it in items)
+        if nb not in masks:
+            masks[nb] = lb.sequence_mask(nb, vt, F * A)
+        batch = make_batch([(it[0], it[1], it[2]) for it in items], nb, gen, run, cfg)
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=a.amp == 'bf16'):
+            lv, la = sequence_loss(model, batch, text, masks[nb], run)
+        loss = lv + a.action_weight * la
+        opt.zero_grad(set_to_none=True); loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0); opt.step()
+        hist.append((step, lv.item(), la.item()))
+        bar.update(1); bar.set_postfix(video=f'{lv.item():.4f}', action=f'{la.item():.4f}')
+        if step % 50 == 0:
+            log(f'[transformer] step {step} video {lv.item():.5f} action {la.item():.5f} lr {lr:.2e} {time.time()-t0:.0f}s', fh)
+        if a.eval_every and step and step % a.eval_every == 0:
+            eval_fn(model, f'step {step}')
+    bar.close()
+    log(f'[transformer] done: {len(hist)} steps in {time.time()-t0:.0f}s, final video '
+        f'{np.mean([h[1] for h in hist[-20:]]):.5f} action {np.mean([h[2] for h in hist[-20:]]):.5f}', fh)
+    return model, hist
+
+
+# ----------------------------------------------------------------------------------------------
+def toml_list(v):
+    return '[' + ', '.join(repr(float(x)) if isinstance(x, float) else str(x) for x in v) + ']'
+
+
+def write_fare_toml(out, run, meta, text_len, instruction):
+    abs_out = os.path.abspath(out)
+    cams = meta['cameras']
+    views = ',\n'.join(f'  {{ name = "{FARE_CAMERAS[i]}", height = {c["height"]}, width = {c["width"]} }}'
+                       for i, c in enumerate(cams))
+    r = run
+    text = f"""# Written by training/train.py: serves this trained `bench` checkpoint (LingBot-VA
+# architecture at bench sizes) through the checkpoint loader.
+#   fare serve --config {abs_out}/fare.toml
+# Instruction the model was trained on: "{instruction}" (precomputed embedding).
+
+[model]
+source = "dir"
+dir = "{abs_out}"
+text_embeddings = "{abs_out}/text_embeddings.safetensors"
+
+[model.run]
+lat_h = {r['lat_h']}
+lat_w = {r['lat_w']}
+frame_chunk_size = {r['frame_chunk_size']}
+action_per_frame = {r['action_per_frame']}
+video_steps = {r['video_steps']}
+video_shift = {float(r['video_shift'])}
+action_steps = {r['action_steps']}
+action_shift = {float(r['action_shift'])}
+guidance = {float(r['guidance'])}
+action_guidance = {float(r['action_guidance'])}
+attn_window = {r['attn_window']}
+text_len = {text_len}
+used_action_channel_ids = {toml_list(r['used_action_channel_ids'])}
+norm_q01 = {toml_list(r['norm_q01'])}
+norm_q99 = {toml_list(r['norm_q99'])}
+
+[cameras]
+layout = "robotwin"
+temporal_compression = 4
+views = [
+{views},
+]
+
+[progress.goal]
+height = 16
+width = 16
+"""
+    open(os.path.join(out, 'fare.toml'), 'w').write(text)
+
+
+def plot(out, vae_hist, tf_hist):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    sm = lambda y, k=20: np.convolve(y, np.ones(k) / k, mode='valid') if len(y) > k else np.array(y)
+    if vae_hist:
+        ax[0].semilogy(sm([h[1] for h in vae_hist]), label='reconstruction mse')
+        ax[0].set_title('VAE'); ax[0].set_xlabel('step'); ax[0].legend()
+    if tf_hist:
+        ax[1].semilogy(sm([h[1] for h in tf_hist]), label='video flow loss')
+        ax[1].semilogy(sm([h[2] for h in tf_hist]), label='action flow loss')
+        ax[1].set_title('transformer (flow matching)'); ax[1].set_xlabel('step'); ax[1].legend()
+    fig.tight_layout(); fig.savefig(os.path.join(out, 'loss_curves.png'), dpi=80); plt.close(fig)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--data', required=True); ap.add_argument('--out', required=True)
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--max-episodes', type=int, default=0)
+    ap.add_argument('--holdout', type=int, default=4, help='episodes kept out of training for evaluation')
+    ap.add_argument('--threads', type=int, default=2)
+    ap.add_argument('--amp', choices=['none', 'bf16'], default='none',
+                    help='bf16 autocast (f32 master weights); measured slower than f32 on the loaded 2-core box')
+    # VAE
+    ap.add_argument('--vae-base', type=int, default=8); ap.add_argument('--vae-dec-base', type=int, default=12)
+    ap.add_argument('--vae-res-blocks', type=int, default=1)
+    ap.add_argument('--vae-steps', type=int, default=3000); ap.add_argument('--vae-minutes', type=float, default=14)
+    ap.add_argument('--vae-batch', type=int, default=4); ap.add_argument('--vae-lr', type=float, default=1e-3)
+    ap.add_argument('--vae-kl', type=float, default=1e-4); ap.add_argument('--vae-sample', type=float, default=1.0)
+    ap.add_argument('--vae-from', help='reuse the vae/ of an earlier checkpoint instead of training one')
+    # transformer
+    ap.add_argument('--heads', type=int, default=2); ap.add_argument('--head-dim', type=int, default=96)
+    ap.add_argument('--layers', type=int, default=4); ap.add_argument('--ffn', type=int, default=768)
+    ap.add_argument('--text-dim', type=int, default=64); ap.add_argument('--text-len', type=int, default=8)
+    ap.add_argument('--freq-dim', type=int, default=64)
+    ap.add_argument('--steps', type=int, default=20000); ap.add_argument('--minutes', type=float, default=36)
+    ap.add_argument('--batch', type=int, default=8); ap.add_argument('--lr', type=float, default=5e-4)
+    ap.add_argument('--action-weight', type=float, default=1.0)
+    ap.add_argument('--eval-every', type=int, default=0)
+    # chunk procedure at inference
+    ap.add_argument('--video-steps', type=int, default=8); ap.add_argument('--action-steps', type=int, default=10)
+    ap.add_argument('--window-chunks', type=int, default=0,
+                    help='chunks the KV cache holds (attn_window/2); default: the longest padded episode + 4')
+    a = ap.parse_args()
+    from tqdm import tqdm
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed); random.seed(a.seed); np.random.seed(a.seed)
+    os.makedirs(a.out, exist_ok=True)
+    fh = open(os.path.join(a.out, 'train_log.txt'), 'w')
+    T0 = time.time()
+    log(f'train.py {" ".join(sys.argv[1:])}', fh)
+    meta, eps = load_dataset(a.data, a.max_episodes or None)
+    A = meta.get('action_per_frame', 16); F = 2
+    cams = meta['cameras']
+    th, tw = cams[0]['height'], cams[0]['width']
+    if any(c['height'] * 2 != th or c['width'] * 2 != tw for c in cams[1:]):
+        raise ValueError('meta.json cameras: the robotwin layout needs the wrists at half the top size')
+    lat_h, lat_w = th * 3 // 2 // 16, tw // 16
+    peps = [pad_episode(e, A, F) for e in eps]
+    steps = [p['steps'] for p in peps]
+    log(f'[data] {len(eps)} successful episodes from {a.data}; steps min/mean/max {min(steps)}/{np.mean(steps):.0f}/{max(steps)}; '
+        f'chunks per episode up to {max(p["n_chunks"] for p in peps)}; canvas {th*3//2}x{tw} -> latent {lat_h}x{lat_w}', fh)
+    idx = list(range(len(peps)))
+    random.Random(a.seed).shuffle(idx)
+    hold = idx[:a.holdout] if len(idx) > a.holdout + 1 else idx[:1]
+    train_idx = [i for i in idx if i not in hold] or hold
+    used = lb.ROBOTWIN_USED
+    q01, q99, widened = fit_quantiles([peps[i] for i in train_idx], used)
+    log(f'[data] action quantiles fitted on {len(train_idx)} episodes; channels widened to {MIN_QUANTILE_RANGE}: {widened}', fh)
+    n_max = max(p['n_chunks'] for p in peps)
+    win = a.window_chunks or (n_max + 4)
+    run = {'lat_h': lat_h, 'lat_w': lat_w, 'frame_chunk_size': F, 'action_per_frame': A,
+           'video_steps': a.video_steps, 'video_shift': 5.0, 'action_steps': a.action_steps, 'action_shift': 1.0,
+           'guidance': 1.0, 'action_guidance': 1.0, 'attn_window': 2 * win,
+           'used_action_channel_ids': used, 'norm_q01': q01, 'norm_q99': q99}
+    codec = lb.ActionCodec(used, q01, q99)
+
+    # VAE
+    vae_hist = []
+    if a.vae_from:
+        from diffusers import AutoencoderKLWan
+        vae = AutoencoderKLWan.from_pretrained(os.path.join(a.vae_from, 'vae'))
+        log(f'[vae] reused {a.vae_from}/vae', fh)
+    else:
+        vae, vae_hist = train_vae(a, [peps[i] for i in train_idx], fh, tqdm)
+    vae.eval()
+    t1 = time.time()
+    mus = encode_episodes(vae, peps)
+    allmu = torch.cat([m.flatten(1) for m in mus], 1)
+    mean, std = allmu.mean(1), allmu.std(1).clamp_min(1e-3)
+    if not a.vae_from:
+        vae.register_to_config(latents_mean=mean.tolist(), latents_std=std.tolist())
+    else:
+        mean = torch.tensor(vae.config.latents_mean); std = torch.tensor(vae.config.latents_std)
+    with torch.no_grad():
+        hp, wp = episode_pixels(peps[hold[0]])
+        mu, _ = canvas_latents(vae, hp, wp)
+        rec_hold = Fn.mse_loss(vae_decode(vae, mu).clamp(-1, 1), canvas_pixels(hp, wp)).item()
+    log(f'[vae] held-out episode reconstruction mse {rec_hold:.5f} (pixels in [-1,1]); latents encoded in {time.time()-t1:.0f}s', fh)
+    vae.save_pretrained(os.path.join(a.out, 'vae'), safe_serialization=True)
+    lats = [(m - mean.view(-1, 1, 1, 1)) / std.view(-1, 1, 1, 1) for m in mus]
+
+    # text
+    cfg = lb.wan_config(a.heads, a.head_dim, a.layers, a.ffn, a.text_dim, a.freq_dim)
+    gt = torch.Generator().manual_seed(a.seed + 11)
+    text = torch.randn(1, a.text_len, a.text_dim, generator=gt)
+    instruction = ' '.join(meta['instruction'].split())
+    save_file({instruction: text[0].contiguous(), WARM_UP_INSTRUCTION: text[0].clone().contiguous(),
+               '': torch.zeros(1, a.text_dim)}, os.path.join(a.out, 'text_embeddings.safetensors'))
+
+    items = []
+    for p, l in zip(peps, lats):
+        lat, an = episode_tensors(l, p['actions'], codec, A, F)
+        items.append((lat, an, p['n_chunks'], p['actions']))
+    train_items = [items[i] for i in train_idx]
+    hold_items = [items[i] for i in hold]
+    eval_fn = lambda m, tag: evaluate(m, run, text, hold_items, codec, a.seed, fh, tag)
+    model, tf_hist = train_transformer(a, run, cfg, text, train_items, n_max, fh, tqdm, eval_fn)
+    model.save(os.path.join(a.out, 'transformer'))
+    ev = eval_fn(model, 'final')
+    ev_train = evaluate(model, run, text, train_items[:len(hold_items)], codec, a.seed, fh, 'train subset')
+    write_fare_toml(a.out, run, meta, a.text_len, instruction)
+    plot(a.out, vae_hist, tf_hist)
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(a.out) for f in fs)
+    stats = {'command': 'python training/train.py ' + ' '.join(sys.argv[1:]), 'seed': a.seed,
+             'episodes': len(eps), 'train_episodes': len(train_idx), 'holdout_episodes': [peps[i].get('steps') for i in hold],
+             'holdout_files': [eps[i]['file'] for i in hold], 'steps_per_episode': {'min': min(steps), 'mean': float(np.mean(steps)), 'max': max(steps)},
+             'norm_q01': q01, 'norm_q99': q99, 'widened_channels': widened, 'run': run, 'transformer': cfg,
+             'vae_final_rec_mse': float(np.mean([h[1] for h in vae_hist[-20:]])) if vae_hist else None,
+             'vae_holdout_rec_mse': rec_hold,
+             'transformer_final_video_loss': float(np.mean([h[1] for h in tf_hist[-20:]])),
+             'transformer_final_action_loss': float(np.mean([h[2] for h in tf_hist[-20:]])),
+             'transformer_steps': len(tf_hist), 'vae_steps': len(vae_hist),
+             'eval_holdout': ev, 'eval_train_subset': ev_train, 'instruction': instruction,
+             'text_embedding': f'fixed random N(0,1) [{a.text_len},{a.text_dim}] from seed {a.seed + 11}',
+             'train_seconds': time.time() - T0, 'checkpoint_bytes': size}
+    json.dump(stats, open(os.path.join(a.out, 'stats.json'), 'w'), indent=1)
+    json.dump({'vae': vae_hist, 'transformer': tf_hist}, open(os.path.join(a.out, 'loss_history.json'), 'w'))
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(a.out) for f in fs)
+    log(f'[done] {time.time()-T0:.0f}s in all; checkpoint {a.out}: {size/1e6:.1f} MB', fh)
+
+
+if __name__ == '__main__':
+    main()
