@@ -201,7 +201,7 @@ def train_vae(a, eps, fh, tqdm):
     for step in range(a.vae_steps):
         frac = max(step / a.vae_steps, (time.time() - t0) / (60 * a.vae_minutes))
         if frac >= 1: break
-        lr = a.vae_lr * min(1.0, (step + 1) / 50) * 0.5 * (1 + math.cos(math.pi * frac))
+        lr = a.vae_lr * min(1.0, (step + 1) / a.warmup) * 0.5 * (1 + math.cos(math.pi * frac))
         for g in opt.param_groups: g['lr'] = lr
         clips = [sample_clip(eps, rng.choice([1, 2]) if step % 2 else 1, rng) for _ in range(a.vae_batch)]
         T = min(c[0].shape[1] for c in clips)
@@ -345,7 +345,7 @@ def train_transformer(a, run, cfg, text, train_items, n_max, fh, tqdm, eval_fn):
     for step in range(a.steps):
         frac = max(step / a.steps, (time.time() - t0) / (60 * a.minutes))
         if frac >= 1: break
-        lr = a.lr * min(1.0, (step + 1) / 100) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+        lr = a.lr * min(1.0, (step + 1) / a.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
         for g_ in opt.param_groups: g_['lr'] = lr
         items = [train_items[rng.randrange(len(train_items))] for _ in range(a.batch)]
         nb = max(it[2] for it in items)
@@ -444,6 +444,7 @@ def main():
     ap.add_argument('--max-episodes', type=int, default=0)
     ap.add_argument('--holdout', type=int, default=4, help='episodes kept out of training for evaluation')
     ap.add_argument('--threads', type=int, default=2)
+    ap.add_argument('--warmup', type=int, default=50, help='linear learning-rate warm-up steps (both stages)')
     ap.add_argument('--amp', choices=['none', 'bf16'], default='none',
                     help='bf16 autocast (f32 master weights); measured slower than f32 on the loaded 2-core box')
     # VAE
@@ -464,8 +465,8 @@ def main():
     ap.add_argument('--eval-every', type=int, default=0)
     # chunk procedure at inference
     ap.add_argument('--video-steps', type=int, default=8); ap.add_argument('--action-steps', type=int, default=10)
-    ap.add_argument('--window-chunks', type=int, default=0,
-                    help='chunks the KV cache holds (attn_window/2); default: the longest padded episode + 4')
+    ap.add_argument('--window-chunks', type=int, default=24,
+                    help='chunks the KV cache holds (attn_window/2); the bench preset: 24')
     a = ap.parse_args()
     from tqdm import tqdm
     torch.set_num_threads(a.threads)
@@ -493,7 +494,9 @@ def main():
     q01, q99, widened = fit_quantiles([peps[i] for i in train_idx], used)
     log(f'[data] action quantiles fitted on {len(train_idx)} episodes; channels widened to {MIN_QUANTILE_RANGE}: {widened}', fh)
     n_max = max(p['n_chunks'] for p in peps)
-    win = a.window_chunks or (n_max + 4)
+    win = max(a.window_chunks, n_max + 1)
+    if win != a.window_chunks:
+        log(f'[data] episodes need {n_max} chunks: the cache window grows to {win} chunks', fh)
     run = {'lat_h': lat_h, 'lat_w': lat_w, 'frame_chunk_size': F, 'action_per_frame': A,
            'video_steps': a.video_steps, 'video_shift': 5.0, 'action_steps': a.action_steps, 'action_shift': 1.0,
            'guidance': 1.0, 'action_guidance': 1.0, 'attn_window': 2 * win,

@@ -11,6 +11,8 @@ use fare_server::config::{Config, ServeArgs};
 
 /// `config/tiny.toml`: the run settings the `tiny` preset is meant for.
 pub const TINY_TOML: &str = include_str!("../../../config/tiny.toml");
+/// `config/bench.toml`: the run settings the `bench` preset is meant for.
+pub const BENCH_TOML: &str = include_str!("../../../config/bench.toml");
 /// Name of the config file `init-tiny` writes beside the checkpoint.
 pub const CHECKPOINT_CONFIG: &str = "fare.toml";
 
@@ -29,6 +31,7 @@ pub fn init_checkpoint(preset: &str, seed: u64, out: &Path) -> Result<Vec<PathBu
     // small), serving this folder.
     let mut table: toml::Table = match preset {
         "tiny" => TINY_TOML.parse().context("config/tiny.toml")?,
+        "bench" => BENCH_TOML.parse().context("config/bench.toml")?,
         _ => toml::Table::new(),
     };
     let abs = std::fs::canonicalize(out).unwrap_or_else(|_| out.to_path_buf());

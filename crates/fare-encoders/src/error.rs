@@ -110,7 +110,7 @@ pub enum EncoderError {
     #[error("no precomputed embedding for instruction {0:?}")]
     UnknownInstruction(String),
     /// An unknown preset name.
-    #[error("unknown preset `{0}` (expected `tiny` or `small`)")]
+    #[error("unknown preset `{0}` (expected `tiny`, `small` or `bench`)")]
     UnknownPreset(String),
     /// An error from candle (shapes inside the model, device errors).
     #[error("tensor error: {0}")]

@@ -6,13 +6,16 @@
 //! |---|---|---|---|---|
 //! | `tiny` | 4 / 4, 1 | T-shape 64x64 (+2x 32x32), latent 6x4 | 32, 2, 4x8, 64 | 8 |
 //! | `small` | 4 / 4, 2 | RoboTwin 256x320 (+2x 128x160), latent 24x20 | 256, 2, 4x64, 512 | 64 |
+//! | `bench` | 8 / 12, 1 | T-shape 64x64 (+2x 32x32), latent 6x4 | 64, 2, 4x16, 128 | 8 |
 //!
 //! Both keep z_dim 48, patch 2, dim_mult [1,2,4,4], temporal downsampling [false,true,true]
 //! (16x spatial, 4x temporal), so the model sees exactly the real latent geometry. `small`
 //! uses the narrowest widths the architecture allows cheaply (4): at RoboTwin resolution
 //! the cost is dominated by the full-resolution levels, so wider levels cost seconds per
 //! chunk on two cores (see the crate README for measurements). `tiny` text widths match fare-wam's tiny
-//! transformer (text_dim 32, 8 tokens), `small`'s its small transformer (text_dim 256).
+//! transformer (text_dim 32, 8 tokens), `small`'s its small transformer (text_dim 256), `bench`'s
+//! its bench transformer (text_dim 64, 8 tokens). `bench` is the size `training/train.py` trains
+//! the VAE at; the trained model ships precomputed text embeddings instead of a umT5.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -43,6 +46,8 @@ pub enum Preset {
     Tiny,
     /// The embedded default: RoboTwin canvas, small widths.
     Small,
+    /// The size the bench model is trained at (`training/train.py`).
+    Bench,
 }
 
 impl FromStr for Preset {
@@ -51,6 +56,7 @@ impl FromStr for Preset {
         match s {
             "tiny" => Ok(Self::Tiny),
             "small" => Ok(Self::Small),
+            "bench" => Ok(Self::Bench),
             other => Err(EncoderError::UnknownPreset(other.to_string())),
         }
     }
@@ -62,6 +68,7 @@ impl Preset {
         let (base, dec, res) = match self {
             Self::Tiny => (4, 4, 1),
             Self::Small => (4, 4, 2),
+            Self::Bench => (8, 12, 1),
         };
         // Deterministic, non-trivial latent statistics so normalisation is exercised.
         let latents_mean = (0..PRESET_Z_DIM)
@@ -90,7 +97,7 @@ impl Preset {
     /// The camera layout of the preset.
     pub fn camera_layout(self) -> CameraLayout {
         match self {
-            Self::Tiny => CameraLayout::RobotwinTShape {
+            Self::Tiny | Self::Bench => CameraLayout::RobotwinTShape {
                 cameras: ["cam_high", "cam_left_wrist", "cam_right_wrist"].map(String::from),
                 height: 64,
                 width: 64,
@@ -104,6 +111,7 @@ impl Preset {
         let (d_model, layers, heads, d_kv, d_ff) = match self {
             Self::Tiny => (32, 2, 4, 8, 64),
             Self::Small => (256, 2, 4, 64, 512),
+            Self::Bench => (64, 2, 4, 16, 128),
         };
         debug_assert!(preset_vocab_len() <= PRESET_VOCAB_SIZE);
         Umt5Config {
@@ -123,7 +131,7 @@ impl Preset {
     /// Default padded text length (the real model uses 512).
     pub fn default_text_len(self) -> usize {
         match self {
-            Self::Tiny => 8,
+            Self::Tiny | Self::Bench => 8,
             Self::Small => 64,
         }
     }
@@ -218,4 +226,21 @@ pub fn write_checkpoint(preset: Preset, seed: u64, root: &Path) -> Result<()> {
     save(&tensors, &te_dir.join("model.safetensors"))?;
 
     write_tokenizer(&root.join("tokenizer"), preset.default_text_len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::observation::ObservationEncoder;
+
+    #[test]
+    fn bench_preset_tiles_a_6x4_latent_canvas() {
+        let enc = observation_encoder(Preset::Bench, 0, &Device::Cpu).unwrap();
+        assert_eq!(enc.latent_size(), (6, 4));
+        assert_eq!(enc.latent_channels(), PRESET_Z_DIM);
+        let cfg = Preset::Bench.vae_config();
+        assert_eq!((cfg.base_dim, cfg.decoder_base_dim, cfg.num_res_blocks), (8, 12, 1));
+        assert_eq!("bench".parse::<Preset>().unwrap(), Preset::Bench);
+        assert_eq!(Preset::Bench.umt5_config().d_model, 64);
+    }
 }

@@ -160,7 +160,7 @@ pub enum ModelSource {
 pub struct ModelSection {
     /// Preset or folder.
     pub source: ModelSource,
-    /// Preset name (`small` or `tiny`).
+    /// Preset name (`small`, `tiny` or `bench`).
     pub preset: String,
     /// Seed of the preset's weights.
     pub seed: u64,
@@ -188,7 +188,7 @@ impl ModelSection {
 }
 
 /// The presets fare-wam provides.
-pub const PRESETS: [&str; 2] = ["tiny", "small"];
+pub const PRESETS: [&str; 3] = ["tiny", "small", "bench"];
 
 /// `[model.run]`: the chunk procedure. The fields the server itself needs are typed; the
 /// table as a whole is fare-wam's `RunConfig` (any further keys are kept in `extra` and

@@ -6,6 +6,11 @@
 //!   chunk of 2 latent frames × 16 actions, 25 video / 50 action steps, guidance 5, width 256 =
 //!   2 heads × head dim 128 (the real head dim, so the real RoPE split 44/42/42 is exercised),
 //!   4 layers, FFN 1024, text_dim 256.
+//! - `bench`: the size `training/train.py` trains on this machine (issue 13): T-shape canvas
+//!   96x64 pixels (latent 6x4), chunk of 2 latent frames x 16 actions, width 192 = 2 heads x 96
+//!   (RoPE split 32/32/32), 4 layers, FFN 768, text_dim 64 (8 tokens), 8 video / 10 action steps,
+//!   no guidance (one instruction), a cache of 24 chunks. Its random weights are for tests; the
+//!   trained weights come as a checkpoint folder (`training/README.md`).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -29,6 +34,8 @@ pub enum Preset {
     Tiny,
     /// The embedded default: real chunk layout, small width.
     Small,
+    /// The size the bench model is trained at (`training/train.py`).
+    Bench,
 }
 
 impl std::str::FromStr for Preset {
@@ -37,9 +44,10 @@ impl std::str::FromStr for Preset {
         match s {
             "tiny" => Ok(Preset::Tiny),
             "small" => Ok(Preset::Small),
+            "bench" => Ok(Preset::Bench),
             other => Err(WamError::invalid(
                 "preset",
-                format!("unknown preset `{other}` (expected tiny or small)"),
+                format!("unknown preset `{other}` (expected tiny, small or bench)"),
             )),
         }
     }
@@ -51,6 +59,7 @@ impl Preset {
         let (heads, head_dim, text_dim, freq_dim, ffn, layers) = match self {
             Preset::Tiny => (2, 24, 32, 32, 96, 2),
             Preset::Small => (2, 128, 256, 256, 1024, 4),
+            Preset::Bench => (2, 96, 64, 64, 768, 4),
         };
         WanConfig {
             patch_size: [1, 2, 2],
@@ -86,13 +95,25 @@ impl Preset {
                 ..RunConfig::default()
             },
             Preset::Small => RunConfig::default(),
+            Preset::Bench => RunConfig {
+                lat_h: 6,
+                lat_w: 4,
+                frame_chunk_size: 2,
+                action_per_frame: 16,
+                video_steps: 8,
+                action_steps: 10,
+                guidance: 1.0,
+                action_guidance: 1.0,
+                attn_window: 48,
+                ..RunConfig::default()
+            },
         }
     }
 
     /// Text embedding length the preset is meant to be fed (the real model uses 512).
     pub fn text_len(self) -> usize {
         match self {
-            Preset::Tiny => 8,
+            Preset::Tiny | Preset::Bench => 8,
             Preset::Small => 64,
         }
     }
@@ -140,4 +161,25 @@ pub fn write_preset_checkpoint(preset: Preset, seed: u64, dir: &Path) -> Result<
     let tensors = preset_tensors(preset, seed)?;
     candle_core::safetensors::save(&tensors, tdir.join(WEIGHTS_FILE))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_preset_has_the_trained_layout() {
+        let (cfg, run) = (Preset::Bench.config(), Preset::Bench.run_config());
+        cfg.validate("bench").unwrap();
+        run.validate(&cfg).unwrap();
+        assert_eq!("bench".parse::<Preset>().unwrap(), Preset::Bench);
+        assert_eq!((cfg.dim(), cfg.num_layers, cfg.text_dim), (192, 4, 64));
+        let split = cfg.rope_split();
+        assert_eq!((split.f, split.h, split.w), (32, 32, 32));
+        // 2 latent frames of 3x2 tokens, and 2 x 16 actions.
+        assert_eq!(run.video_tokens_per_chunk(&cfg), 12);
+        assert_eq!(run.action_tokens_per_chunk(), 32);
+        assert_eq!(run.cache_capacity_tokens(&cfg), 24 * 44);
+        assert_eq!(run.cache_rows(), 1);
+    }
 }

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Training smoke test, run by hand (CI does not install torch): a few steps on a handful of
+# synthetic episodes; fails unless both losses go down and fare serves the written checkpoint
+# (warm-up runs one whole chunk: encode, generate, decode) and runs a short episode over gRPC.
+#
+#   PYTHON=/work/venv-train/bin/python training/smoke.sh
+#
+# Needs: python with torch, safetensors, numpy, diffusers, tqdm, matplotlib; `cargo build -p fare-cli`
+# (or FARE=path/to/fare). Everything is written under a temporary folder (kept with KEEP=1).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+FARE=${FARE:-target/debug/fare}
+TMP=$(mktemp -d)
+[ "${KEEP:-0}" = 1 ] || trap 'kill ${SERVER:-} 2>/dev/null || true; rm -rf "$TMP"' EXIT
+[ -x "$FARE" ] || { echo "smoke: $FARE missing: cargo build -p fare-cli" >&2; exit 1; }
+
+echo "== checks: parity fixture copy and training sequence == chunk procedure"
+"$PY" training/lingbot_torch.py check-equivalence
+
+echo "== synthetic data and a short training run"
+"$PY" training/synth_data.py --out "$TMP/data" --episodes 5 --seed 1
+"$PY" training/train.py --data "$TMP/data" --out "$TMP/ckpt" --seed 0 --holdout 1 \
+  --vae-base 4 --vae-dec-base 4 --vae-steps 6 --vae-batch 2 --vae-lr 3e-3 \
+  --layers 2 --heads 2 --head-dim 48 --ffn 192 --steps 25 --batch 2 --lr 2e-3 --warmup 1 \
+  --video-steps 2 --action-steps 3
+
+echo "== the losses went down"
+"$PY" - "$TMP/ckpt/loss_history.json" <<'EOF'
+import json, sys
+h = json.load(open(sys.argv[1]))
+def drop(rows, col, k):
+    first = sum(r[col] for r in rows[:k]) / k; last = sum(r[col] for r in rows[-k:]) / k
+    return first, last
+fails = []
+for name, rows, col, k in [('vae reconstruction', h['vae'], 1, 2), ('transformer video', h['transformer'], 1, 5),
+                           ('transformer action', h['transformer'], 2, 5)]:
+    first, last = drop(rows, col, k)
+    print(f'{name}: first {first:.4f} -> last {last:.4f}')
+    if not last < first:
+        fails.append(name)
+sys.exit(f'loss did not go down: {fails}' if fails else 0)
+EOF
+
+echo "== fare serves the checkpoint"
+PORT=$((20000 + RANDOM % 20000))
+"$FARE" serve --config "$TMP/ckpt/fare.toml" --port "$PORT" > "$TMP/serve.log" 2>&1 &
+SERVER=$!
+for _ in $(seq 1 300); do
+  if "$FARE" health --server "http://127.0.0.1:$PORT" > /dev/null 2>&1; then break; fi
+  kill -0 "$SERVER" 2>/dev/null || { cat "$TMP/serve.log"; echo "smoke: fare serve exited" >&2; exit 1; }
+  sleep 1
+done
+"$FARE" health --server "http://127.0.0.1:$PORT"
+INSTR=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['instruction'])" "$TMP/data/meta.json")
+"$FARE" demo --server "http://127.0.0.1:$PORT" --chunks 3 --instruction "$INSTR" --no-fare
+kill "$SERVER"; wait "$SERVER" 2>/dev/null || true
+echo "smoke: ok"
