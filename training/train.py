@@ -227,13 +227,23 @@ def train_vae(a, eps, fh, tqdm):
 
 
 @torch.no_grad()
-def encode_episodes(vae, peps):
+def encode_episodes(vae, peps, batch=16):
     """Unnormalised mu of every padded episode, [48, N, lh, lw], in f32 (as fare encodes)."""
-    out = []
-    for ep in peps:
-        high, wr = episode_pixels(ep)
+    # Episodes are encoded in batches padded at the end with their last frame: the encoder is
+    # causal, so the padding changes no latent that is kept.
+    out = [None] * len(peps)
+    order = sorted(range(len(peps)), key=lambda i: peps[i]['views'][0].shape[0])
+    for s in range(0, len(order), batch):
+        idx = order[s:s + batch]
+        K = max(peps[i]['views'][0].shape[0] for i in idx)
+        pad = lambda v: torch.cat([v, v[-1:].expand(K - v.shape[0], -1, -1, -1)]) if v.shape[0] < K else v
+        high = torch.stack([to_pixels(pad(peps[i]['views'][0])) for i in idx])
+        wr = torch.stack([torch.stack([to_pixels(pad(peps[i]['views'][1])), to_pixels(pad(peps[i]['views'][2]))])
+                          for i in idx])
         mu, _ = canvas_latents(vae, high, wr)
-        out.append(mu[0].float())
+        for b, i in enumerate(idx):
+            n = 1 + (peps[i]['views'][0].shape[0] - 1) // 4
+            out[i] = mu[b, :, :n].float().contiguous()
     return out
 
 
