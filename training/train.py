@@ -203,7 +203,7 @@ def train_vae(a, eps, fh, tqdm):
         if frac >= 1: break
         lr = a.vae_lr * min(1.0, (step + 1) / a.warmup) * 0.5 * (1 + math.cos(math.pi * frac))
         for g in opt.param_groups: g['lr'] = lr
-        clips = [sample_clip(eps, rng.choice([1, 2]) if step % 2 else 1, rng) for _ in range(a.vae_batch)]
+        clips = [sample_clip(eps, 0 if step % 3 == 0 else 1, rng) for _ in range(a.vae_batch)]
         T = min(c[0].shape[1] for c in clips)
         high = torch.stack([c[0][:, :T] for c in clips]); wr = torch.stack([c[1][:, :, :T] for c in clips])
         with torch.autocast('cpu', dtype=torch.bfloat16, enabled=a.amp == 'bf16'):
@@ -465,11 +465,11 @@ def main():
     ap.add_argument('--vae-kl', type=float, default=1e-4); ap.add_argument('--vae-sample', type=float, default=1.0)
     ap.add_argument('--vae-from', help='reuse the vae/ of an earlier checkpoint instead of training one')
     # transformer
-    ap.add_argument('--heads', type=int, default=2); ap.add_argument('--head-dim', type=int, default=96)
-    ap.add_argument('--layers', type=int, default=4); ap.add_argument('--ffn', type=int, default=768)
+    ap.add_argument('--heads', type=int, default=3); ap.add_argument('--head-dim', type=int, default=48)
+    ap.add_argument('--layers', type=int, default=4); ap.add_argument('--ffn', type=int, default=576)
     ap.add_argument('--text-dim', type=int, default=64); ap.add_argument('--text-len', type=int, default=8)
     ap.add_argument('--freq-dim', type=int, default=64)
-    ap.add_argument('--steps', type=int, default=20000); ap.add_argument('--minutes', type=float, default=36)
+    ap.add_argument('--steps', type=int, default=20000); ap.add_argument('--minutes', type=float, default=34)
     ap.add_argument('--batch', type=int, default=8); ap.add_argument('--lr', type=float, default=5e-4)
     ap.add_argument('--action-weight', type=float, default=1.0)
     ap.add_argument('--eval-every', type=int, default=0)
