@@ -7,8 +7,8 @@
 //!   2 heads × head dim 128 (the real head dim, so the real RoPE split 44/42/42 is exercised),
 //!   4 layers, FFN 1024, text_dim 256.
 //! - `bench`: the size `training/train.py` trains on this machine (issue 13): T-shape canvas
-//!   96x64 pixels (latent 6x4), chunk of 2 latent frames x 16 actions, width 192 = 2 heads x 96
-//!   (RoPE split 32/32/32), 4 layers, FFN 768, text_dim 64 (8 tokens), 8 video / 10 action steps,
+//!   96x64 pixels (latent 6x4), chunk of 2 latent frames x 16 actions, width 144 = 3 heads x 48
+//!   (RoPE split 16/16/16), 4 layers, FFN 576, text_dim 64 (8 tokens), 8 video / 10 action steps,
 //!   no guidance (one instruction), a cache of 24 chunks. Its random weights are for tests; the
 //!   trained weights come as a checkpoint folder (`training/README.md`).
 
@@ -59,7 +59,7 @@ impl Preset {
         let (heads, head_dim, text_dim, freq_dim, ffn, layers) = match self {
             Preset::Tiny => (2, 24, 32, 32, 96, 2),
             Preset::Small => (2, 128, 256, 256, 1024, 4),
-            Preset::Bench => (2, 96, 64, 64, 768, 4),
+            Preset::Bench => (3, 48, 64, 64, 576, 4),
         };
         WanConfig {
             patch_size: [1, 2, 2],
@@ -173,9 +173,9 @@ mod tests {
         cfg.validate("bench").unwrap();
         run.validate(&cfg).unwrap();
         assert_eq!("bench".parse::<Preset>().unwrap(), Preset::Bench);
-        assert_eq!((cfg.dim(), cfg.num_layers, cfg.text_dim), (192, 4, 64));
+        assert_eq!((cfg.dim(), cfg.num_layers, cfg.text_dim), (144, 4, 64));
         let split = cfg.rope_split();
-        assert_eq!((split.f, split.h, split.w), (32, 32, 32));
+        assert_eq!((split.f, split.h, split.w), (16, 16, 16));
         // 2 latent frames of 3x2 tokens, and 2 x 16 actions.
         assert_eq!(run.video_tokens_per_chunk(&cfg), 12);
         assert_eq!(run.action_tokens_per_chunk(), 32);
