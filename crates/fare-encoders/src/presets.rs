@@ -239,7 +239,10 @@ mod tests {
         assert_eq!(enc.latent_size(), (6, 4));
         assert_eq!(enc.latent_channels(), PRESET_Z_DIM);
         let cfg = Preset::Bench.vae_config();
-        assert_eq!((cfg.base_dim, cfg.decoder_base_dim, cfg.num_res_blocks), (8, 12, 1));
+        assert_eq!(
+            (cfg.base_dim, cfg.decoder_base_dim, cfg.num_res_blocks),
+            (8, 12, 1)
+        );
         assert_eq!("bench".parse::<Preset>().unwrap(), Preset::Bench);
         assert_eq!(Preset::Bench.umt5_config().d_model, 64);
     }
