@@ -15,7 +15,7 @@ TMP=$(mktemp -d)
 [ "${KEEP:-0}" = 1 ] || trap 'kill ${SERVER:-} 2>/dev/null || true; rm -rf "$TMP"' EXIT
 [ -x "$FARE" ] || { echo "smoke: $FARE missing: cargo build -p fare-cli" >&2; exit 1; }
 
-echo "== checks: parity fixture copy and training sequence == chunk procedure"
+echo "== check: the masked training sequence computes what the cached chunk procedure does"
 "$PY" training/lingbot_torch.py check-equivalence
 
 echo "== synthetic data and a short training run"
