@@ -7,6 +7,7 @@
 #
 #   tests/grpcurl_smoke.sh                                   # target/debug/fare serve (embedded default)
 #   FARE_SERVE_ARGS="--config config/tiny.toml" tests/grpcurl_smoke.sh
+#   FARE_SMOKE_INSTRUCTION="..." (default: put the red block on the green pad)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -67,13 +68,16 @@ check "GetServerInfo cameras" '"name": "cam_high"' "$addr" fare.v1.WorldActionSe
 cp "$tmp/last.json" "$tmp/info.json"
 check "GetServerInfo reports the model ready" '"ready": true' "$addr" fare.v1.WorldActionService/GetServerInfo
 
-sid=$("$G" -plaintext -d '{"instruction":"put the red block on the green pad","seed":7}' "$addr" \
+# A checkpoint with precomputed text embeddings knows only its own instructions.
+instruction=${FARE_SMOKE_INSTRUCTION:-put the red block on the green pad}
+sid=$("$G" -plaintext -d "{\"instruction\":\"$instruction\",\"seed\":7}" "$addr" \
   fare.v1.WorldActionService/CreateSession | sed -n 's/.*"sessionId": "\(.*\)".*/\1/p')
 if [[ -n $sid ]]; then ok "CreateSession"; else bad "CreateSession"; fi
 
 # obs.py INFO SESSION [RESPONSE]: a Step request as JSON. Without RESPONSE: the initial frame
 # (one keyframe, no actions); with it: the observation that response asks for (nextKeyframes
-# keyframes, executed actions of nextActionSteps steps, client progress 0.1). Views are
+# keyframes, the response's own actions as the executed ones (as a robot that tracks them
+# reports; zeros can lie outside a trained model's action range), client progress 0.1). Views are
 # flat-colour PNGs of the sizes GetServerInfo reports, written with the standard library.
 cat >"$tmp/obs.py" <<'PY'
 import base64, json, struct, sys, zlib
@@ -94,7 +98,8 @@ if len(sys.argv) > 3:
     resp = json.load(open(sys.argv[3]))
     steps, channels = resp["nextActionSteps"], len(info["actionLayout"]["channels"])
     obs = {"keyframes": [keyframe(120 + k, 0.1 * (k + 1)) for k in range(resp["nextKeyframes"])],
-           "executed_actions": {"data": [0.0] * (steps * channels), "steps": steps, "channels": channels},
+           "executed_actions": {"data": [float(x) for x in resp["actions"]["data"]][:steps * channels],
+                                "steps": steps, "channels": channels},
            "client_progress": 0.1, "expected_chunk_index": 1}
 print(json.dumps({"session_id": sys.argv[2], "observation": obs}))
 PY
