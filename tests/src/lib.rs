@@ -190,6 +190,22 @@ pub async fn start<E: Engine>(
     Ok(server::start_on(engine, parts, listener).await?)
 }
 
+/// Starts a server over the scripted test-double engine (`small_info`) and scripted progress,
+/// with `auth`, no trace and the embedded default config.
+pub async fn start_scripted(
+    auth: ApiKeyAuth,
+) -> anyhow::Result<RunningServer<fare_server::testing::ScriptedEngine>> {
+    use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+    start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        Arc::new(ScriptedProgressFactory::default()),
+        auth,
+        None,
+        |_| {},
+    )
+    .await
+}
+
 /// Clients of one server.
 #[derive(Debug, Clone)]
 pub struct Clients {

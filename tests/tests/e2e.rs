@@ -16,7 +16,7 @@ use fare_server::auth::ApiKeyAuth;
 use fare_server::engine::EngineInfo;
 use fare_server::engine::{Engine, ProgressFactory};
 use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
-use fare_tests::{connect, create, image, keyframe, observation, start};
+use fare_tests::{connect, create, image, keyframe, observation, start, start_scripted};
 use tokio_stream::StreamExt;
 use tonic::{Code, Request};
 use tonic_health::pb::health_check_response::ServingStatus;
@@ -93,15 +93,7 @@ async fn reflection_lists_the_services_and_serves_descriptors() {
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
     use tonic_reflection::pb::v1::ServerReflectionRequest;
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(None)).await.unwrap();
     let mut c = connect(server.addr).await.unwrap();
     let reqs = [
         MessageRequest::ListServices(String::new()),
@@ -530,15 +522,9 @@ async fn the_recovery_path_reaches_the_client() {
 
 #[tokio::test]
 async fn api_key_auth_guards_the_fare_service_only() {
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(Some("let-me-in".into())),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(Some("let-me-in".into())))
+        .await
+        .unwrap();
     let mut c = connect(server.addr).await.unwrap();
     server.manager.wait_ready().await;
     let e = c
@@ -592,15 +578,7 @@ async fn limits_are_resource_exhausted() {
 
 #[tokio::test]
 async fn shutdown_stops_serving() {
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(None)).await.unwrap();
     let addr = server.addr;
     let mut c = connect(addr).await.unwrap();
     assert!(c

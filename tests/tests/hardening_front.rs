@@ -14,7 +14,7 @@ use fare_server::auth::ApiKeyAuth;
 use fare_server::engine::{Engine, ProgressFactory};
 use fare_server::testing::{small_info, HeldSink, ScriptedEngine, ScriptedProgressFactory};
 use fare_server::trace::TraceSink;
-use fare_tests::{connect, create, observation, start};
+use fare_tests::{connect, create, observation, start, start_scripted};
 use tokio_stream::StreamExt;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use tonic::{Code, Request};
@@ -166,15 +166,7 @@ fn header_value(n: usize) -> tonic::metadata::MetadataValue<tonic::metadata::Asc
 
 #[tokio::test]
 async fn header_lists_over_the_limit_fail_the_call_not_the_server() {
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(None)).await.unwrap();
     server.manager.wait_ready().await;
     let info = server.manager.engine().info().clone();
     let limit = fare_server::server::MAX_HEADER_LIST_BYTES as usize;
@@ -251,15 +243,7 @@ async fn header_lists_over_the_limit_fail_the_call_not_the_server() {
 
 #[tokio::test]
 async fn long_ids_are_invalid_argument_and_never_echoed() {
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(None)).await.unwrap();
     server.manager.wait_ready().await;
     let info = server.manager.engine().info().clone();
     // A client with tonic's default limits.
@@ -317,15 +301,9 @@ async fn long_ids_are_invalid_argument_and_never_echoed() {
 
 #[tokio::test]
 async fn the_api_key_travels_in_any_accepted_form() {
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(Some("k3y".into())),
-        None,
-        |_| {},
-    )
-    .await
-    .unwrap();
+    let server = start_scripted(ApiKeyAuth::new(Some("k3y".into())))
+        .await
+        .unwrap();
     let mut c = connect(server.addr).await.unwrap();
     for (header, value, ok) in [
         ("authorization", "Bearer k3y", true),
