@@ -611,6 +611,7 @@ async fn the_demo_robot_runs_an_episode() {
     server.manager.wait_ready().await;
     let dir = tempfile::tempdir().unwrap();
     let opts = fare_cli::demo::DemoOptions {
+        failures: fare_sim::FailureConfig::none(),
         server: server.addr.to_string(),
         chunks: 3,
         seed: 5,

@@ -587,6 +587,7 @@ async fn the_demo_robot_runs_an_episode_on_the_model() {
     server.manager.wait_ready().await;
     let dir = tempfile::tempdir().unwrap();
     let opts = fare_cli::demo::DemoOptions {
+        failures: fare_sim::FailureConfig::none(),
         server: server.addr.to_string(),
         chunks: 6,
         seed: 5,

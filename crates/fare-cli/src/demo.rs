@@ -4,38 +4,22 @@
 //! session with the goal view, streams one episode over StreamSession (the initial frame,
 //! then per chunk the keyframes captured while the chunk ran, the executed actions and the
 //! oracle progress hop), and prints one table row per chunk: round-trip latency, server
-//! time, p_t, P_t, the trigger and the committed hypothesis.
+//! time, p_t, P_t, the trigger and the committed hypothesis. The episode loop itself is
+//! [`crate::closed_loop`], shared with `fare bench-effect`; the episode ends when the block
+//! rests on the pad.
 
-use std::io::{Cursor, Write};
+use std::io::Write;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use fare_proto::v1::world_action_service_client::WorldActionServiceClient;
-use fare_proto::v1::{self, Hypothesis, TriggerReason};
-use image::RgbImage;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
-use tonic::Request;
+use fare_proto::v1::{self, Hypothesis};
+use fare_sim::FailureConfig;
 
-use fare_sim::{ArmChannels, Sim};
-
-/// Seconds per action step of the synthetic robot (25 Hz control), for capture times.
-pub const ACTION_DT_S: f64 = 0.04;
-
-/// How the demo encodes camera views on the wire.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum WireEncoding {
-    /// Raw RGB8.
-    Rgb8,
-    /// PNG (lossless).
-    Png,
-    /// JPEG (quality 90).
-    Jpeg,
-}
-
-/// JPEG quality of `--image-encoding jpeg`.
-const JPEG_QUALITY: u8 = 90;
+use crate::closed_loop::{
+    deferral, hypothesis_name, run_episode, trigger_name, ChunkOutcome, Connection, EpisodeSpec,
+};
+pub use crate::closed_loop::{WireEncoding, ACTION_DT_S};
 
 /// Demo settings.
 #[derive(Debug, Clone)]
@@ -60,6 +44,8 @@ pub struct DemoOptions {
     pub fare: Option<v1::FareSettings>,
     /// Per-session master switch (None: the server's).
     pub fare_enabled: Option<bool>,
+    /// Execution failures injected into the scene.
+    pub failures: FailureConfig,
 }
 
 /// Parses `KEY=VALUE` FaRe overrides for CreateSession: the switches `trigger`, `prefix`,
@@ -157,143 +143,32 @@ pub struct DemoRow {
     pub cache_chunks: u64,
 }
 
-fn endpoint(server: &str) -> String {
-    if server.contains("://") {
-        server.to_owned()
-    } else {
-        format!("http://{server}")
-    }
-}
-
-fn with_key<T>(msg: T, key: &Option<String>) -> Result<Request<T>> {
-    let mut r = Request::new(msg);
-    if let Some(k) = key {
-        r.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {k}")
-                .parse()
-                .context("API key is not valid header text")?,
-        );
-    }
-    Ok(r)
-}
-
-/// Encodes one view for the wire.
-pub fn encode_view(img: &RgbImage, enc: WireEncoding) -> Result<v1::Image> {
-    let (data, encoding) = match enc {
-        WireEncoding::Rgb8 => (img.as_raw().clone(), v1::ImageEncoding::Rgb8),
-        WireEncoding::Png => {
-            let mut buf = Vec::new();
-            img.write_to(&mut Cursor::new(&mut buf), image::ImageFormat::Png)?;
-            (buf, v1::ImageEncoding::Png)
+impl DemoRow {
+    /// The row of one executed chunk.
+    pub fn from_chunk(c: &ChunkOutcome) -> Self {
+        let d = &c.decision;
+        DemoRow {
+            chunk: c.chunk,
+            rtt_ms: c.rtt.as_secs_f64() * 1e3,
+            server_ms: c.timing.total_ms,
+            progress: d.progress,
+            accumulated: d.accumulated_progress,
+            oracle_phi: c.phi,
+            trigger: trigger_cell(d),
+            triggered: d.triggered,
+            choice: hypothesis_name(d.choice).to_owned(),
+            hypotheses: d.hypotheses.len(),
+            cache_chunks: c.cache_chunks,
         }
-        WireEncoding::Jpeg => {
-            let mut buf = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, JPEG_QUALITY)
-                .encode_image(img)?;
-            (buf, v1::ImageEncoding::Jpeg)
-        }
-    };
-    Ok(v1::Image {
-        width: img.width(),
-        height: img.height(),
-        encoding: encoding as i32,
-        data,
-    })
-}
-
-fn keyframe(views: &[RgbImage], t: f64, enc: WireEncoding) -> Result<v1::Keyframe> {
-    Ok(v1::Keyframe {
-        views: views
-            .iter()
-            .map(|v| encode_view(v, enc))
-            .collect::<Result<_>>()?,
-        capture_time_s: t,
-    })
-}
-
-/// The arm layout as the server describes it (channels grouped by arm and kind).
-pub fn arms_from_layout(layout: &v1::ActionLayout) -> Result<Vec<ArmChannels>> {
-    let mut names: Vec<String> = Vec::new();
-    for c in &layout.channels {
-        if !c.arm.is_empty() && !names.contains(&c.arm) {
-            names.push(c.arm.clone());
-        }
-    }
-    let mut arms = Vec::new();
-    for name in names {
-        let of = |kind: &str| -> Vec<usize> {
-            layout
-                .channels
-                .iter()
-                .enumerate()
-                .filter(|(_, c)| c.arm == name && c.kind == kind)
-                .map(|(i, _)| i)
-                .collect()
-        };
-        let (p, q, g) = (of("position"), of("quaternion"), of("gripper"));
-        if p.len() != 3 || q.len() != 4 || g.len() != 1 {
-            bail!(
-                "arm {name:?}: the demo robot needs 3 position, 4 quaternion and 1 gripper channels, the server has {}, {} and {}",
-                p.len(),
-                q.len(),
-                g.len()
-            );
-        }
-        arms.push(ArmChannels {
-            name,
-            position: [p[0], p[1], p[2]],
-            quaternion: [q[0], q[1], q[2], q[3]],
-            gripper: g[0],
-        });
-    }
-    if arms.is_empty() || arms.len() > 2 {
-        bail!(
-            "the demo robot has one or two arms; the server's layout has {}",
-            arms.len()
-        );
-    }
-    Ok(arms)
-}
-
-fn trigger_name(r: i32) -> String {
-    match TriggerReason::try_from(r).unwrap_or(TriggerReason::None) {
-        TriggerReason::None => "-".into(),
-        TriggerReason::Stagnation => "s_t>=N_s".into(),
-        TriggerReason::PeakStall => "k_t>=N_k".into(),
-        TriggerReason::Both => "s_t&k_t".into(),
-        TriggerReason::Always => "always".into(),
     }
 }
 
 /// The trigger column: the reason when recovery ran, the deferral when stagnation was
 /// detected but recovery skipped, "-" otherwise.
 fn trigger_cell(d: &v1::DecisionRecord) -> String {
-    if d.triggered {
-        return trigger_name(d.trigger_reason);
-    }
-    if d.trigger_reason == TriggerReason::None as i32 {
-        return "-".into();
-    }
-    let why = d
-        .skip_reasons
-        .iter()
-        .find_map(|r| match v1::SkipReason::try_from(*r).ok()? {
-            v1::SkipReason::Inadmissible => Some("grasp"),
-            v1::SkipReason::BudgetSpent => Some("budget"),
-            v1::SkipReason::Cooldown => Some("cool"),
-            _ => None,
-        })
-        .unwrap_or("?");
-    format!("defer:{why}")
-}
-
-fn choice_name(h: i32) -> String {
-    match Hypothesis::try_from(h).unwrap_or(Hypothesis::Unspecified) {
-        Hypothesis::Continue => "continue".into(),
-        Hypothesis::Prefix => "prefix".into(),
-        Hypothesis::Reset => "reset".into(),
-        Hypothesis::Unspecified => "?".into(),
+    match deferral(d) {
+        Some(why) => format!("defer:{why}"),
+        None => trigger_name(d.trigger_reason).to_owned(),
     }
 }
 
@@ -322,154 +197,62 @@ fn format_row(r: &DemoRow) -> String {
 
 /// Runs one demo episode and writes the table to `out`. Returns the rows.
 pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec<DemoRow>> {
-    let addr = endpoint(&opts.server);
-    let channel = Channel::from_shared(addr.clone())
-        .with_context(|| format!("bad server address {addr}"))?
-        .connect_timeout(Duration::from_secs(10))
-        .connect()
-        .await
-        .with_context(|| format!("cannot connect to {addr} (is `fare serve` running?)"))?;
-    let mut client = WorldActionServiceClient::new(channel)
-        .max_decoding_message_size(usize::MAX)
-        .max_encoding_message_size(usize::MAX);
-    let key = &opts.api_key;
-    let info = client
-        .get_server_info(with_key(v1::GetServerInfoRequest {}, key)?)
-        .await
-        .context("GetServerInfo")?
-        .into_inner();
-    let layout = info.action_layout.clone().unwrap_or_default();
+    let mut conn = Connection::connect(&opts.server, opts.api_key.clone()).await?;
+    let info = &conn.info;
     let chunk = info.chunk.unwrap_or_default();
-    let arms = arms_from_layout(&layout)?;
-    let cams: Vec<(u32, u32)> = info.cameras.iter().map(|c| (c.height, c.width)).collect();
-    let mut sim = Sim::new(opts.seed, arms, layout.channels.len());
     writeln!(
         out,
         "fare demo: {} cameras ({}), {} actions x {} channels per chunk, {} keyframes per chunk, model {}",
-        cams.len(),
+        conn.cameras.len(),
         info.cameras.iter().map(|c| format!("{} {}x{}", c.name, c.height, c.width)).collect::<Vec<_>>().join(", "),
         chunk.actions_per_chunk,
-        layout.channels.len(),
+        conn.channels,
         chunk.keyframes_per_chunk,
         info.model.as_ref().map_or("?".into(), |m| m.source.clone()),
     )?;
-    if chunk.actions_per_chunk == 0 || chunk.keyframes_per_chunk == 0 {
-        bail!("the server reports an empty chunk layout");
-    }
     if let Some(dir) = &opts.trace_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let goal = conn
+            .scene(opts.seed, &opts.failures)
+            .goal()
+            .render(&conn.cameras);
+        goal[0].save(dir.join("goal_view0.png"))?;
     }
-    let goal_views = sim.goal().render(&cams);
-    if let Some(dir) = &opts.trace_dir {
-        goal_views[0].save(dir.join("goal_view0.png"))?;
-    }
-    let session = client
-        .create_session(with_key(
-            v1::CreateSessionRequest {
-                instruction: opts.instruction.clone(),
-                seed: opts.seed,
-                goal: Some(keyframe(&goal_views, 0.0, opts.encoding)?),
-                fare: opts.fare.clone(),
-                fare_enabled: opts.fare_enabled,
-            },
-            key,
-        )?)
-        .await
-        .context("CreateSession")?
-        .into_inner();
-    let id = session.session_id.clone();
-    writeln!(out, "session {id}: {:?}", opts.instruction)?;
-    writeln!(out, "{TABLE_HEADER}")?;
-
-    let (tx, rx) = tokio::sync::mpsc::channel::<v1::StreamSessionRequest>(1);
-    let first = v1::StreamSessionRequest {
-        session_id: id.clone(),
-        observation: Some(v1::Observation {
-            keyframes: vec![keyframe(&sim.render(&cams), 0.0, opts.encoding)?],
-            executed_actions: None,
-            client_progress: None,
-            expected_chunk_index: Some(0),
-        }),
+    let spec = EpisodeSpec {
+        seed: opts.seed,
+        instruction: opts.instruction.clone(),
+        failures: opts.failures.clone(),
+        max_chunks: opts.chunks,
+        end_on_success: true,
+        fare: opts.fare.clone(),
+        fare_enabled: opts.fare_enabled,
+        encoding: opts.encoding,
     };
-    tx.send(first).await.context("stream closed")?;
-    let mut responses = client
-        .stream_session(with_key(ReceiverStream::new(rx), key)?)
-        .await
-        .context("StreamSession")?
-        .into_inner();
-
+    writeln!(
+        out,
+        "{:?}, seed {}, failures: {}",
+        opts.instruction,
+        opts.seed,
+        failures_label(&opts.failures)
+    )?;
+    writeln!(out, "{TABLE_HEADER}")?;
     let bar = if opts.progress_bar {
         indicatif::ProgressBar::new(u64::from(opts.chunks))
     } else {
         indicatif::ProgressBar::hidden()
     };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} chunk {pos}/{len} {msg} [{elapsed}]")
+        indicatif::ProgressStyle::with_template("{spinner} chunk {pos}/{len} [{elapsed}]")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.enable_steady_tick(Duration::from_millis(120));
+    let cams = conn.cameras.clone();
     let mut rows = Vec::new();
-    let mut sent_at = Instant::now();
-    for k in 0..u64::from(opts.chunks) {
-        bar.set_message("waiting for the server");
-        let resp = responses
-            .message()
-            .await
-            .with_context(|| format!("chunk {k}"))?
-            .with_context(|| format!("the server ended the stream before chunk {k}"))?;
-        let rtt = sent_at.elapsed();
-        if resp.chunk_index != k {
-            bail!(
-                "expected chunk {k}, the server sent chunk {}",
-                resp.chunk_index
-            );
-        }
-        let actions = resp.actions.clone().unwrap_or_default();
-        let (steps, channels) = (actions.steps as usize, actions.channels as usize);
-        if channels != sim.channels() || steps == 0 || actions.data.len() != steps * channels {
-            bail!(
-                "chunk {k}: actions have shape [{steps}, {channels}] with {} values; the robot has {} channels",
-                actions.data.len(),
-                sim.channels()
-            );
-        }
-        // Execute the chunk (a pinned chunk arrives without its pinned frame's steps),
-        // capturing the keyframes the server asks for, evenly over the steps.
-        let want_keyframes = if resp.next_keyframes > 0 {
-            resp.next_keyframes as usize
-        } else {
-            chunk.keyframes_per_chunk as usize
-        };
-        let per_keyframe = (steps / want_keyframes.max(1)).max(1);
-        bar.set_message("robot executing");
-        let phi_before = sim.phi();
-        let mut executed = Vec::with_capacity(actions.data.len());
-        let mut keyframes = Vec::new();
-        for t in 0..steps {
-            executed.extend(sim.step(&actions.data[t * channels..(t + 1) * channels]));
-            if (t + 1) % per_keyframe == 0 && keyframes.len() < want_keyframes {
-                let time = sim.steps_done() as f64 * ACTION_DT_S;
-                keyframes.push(keyframe(&sim.render(&cams), time, opts.encoding)?);
-            }
-        }
-        let hop = fare_sim::hop(phi_before, sim.phi());
-        let d = resp.decision.clone().unwrap_or_default();
-        let row = DemoRow {
-            chunk: k,
-            rtt_ms: rtt.as_secs_f64() * 1e3,
-            server_ms: resp.timing.as_ref().map_or(0.0, |t| t.total_ms),
-            progress: d.progress,
-            accumulated: d.accumulated_progress,
-            oracle_phi: sim.phi(),
-            trigger: trigger_cell(&d),
-            triggered: d.triggered,
-            choice: choice_name(d.choice),
-            hypotheses: d.hypotheses.len(),
-            cache_chunks: resp.cache_chunks,
-        };
+    let ep = run_episode(&mut conn, &spec, |c, sim| {
+        let row = DemoRow::from_chunk(c);
         bar.suspend(|| writeln!(out, "{}", format_row(&row)))?;
         if let Some(dir) = &opts.trace_dir {
-            sim.render(&cams)[0].save(dir.join(format!("chunk{k:03}_view0.png")))?;
+            sim.render(&cams)[0].save(dir.join(format!("chunk{:03}_view0.png", c.chunk)))?;
             let mut f = std::fs::OpenOptions::new()
                 .create(true)
                 .append(true)
@@ -478,45 +261,47 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
         }
         rows.push(row);
         bar.inc(1);
-        if k + 1 == u64::from(opts.chunks) {
-            break;
-        }
-        let next = v1::StreamSessionRequest {
-            session_id: String::new(),
-            observation: Some(v1::Observation {
-                keyframes,
-                executed_actions: Some(v1::ActionChunk {
-                    data: executed,
-                    steps: steps as u32,
-                    channels: channels as u32,
-                }),
-                client_progress: Some(hop),
-                expected_chunk_index: Some(k + 1),
-            }),
-        };
-        sent_at = Instant::now();
-        tx.send(next)
-            .await
-            .context("the server closed the stream")?;
-    }
+        Ok(())
+    })
+    .await?;
     bar.finish_and_clear();
-    drop(tx);
-    let closed = client
-        .close_session(with_key(v1::CloseSessionRequest { session_id: id }, key)?)
-        .await
-        .context("CloseSession")?
-        .into_inner();
-    let s = closed.session.unwrap_or_default();
     let mean_rtt = rows.iter().map(|r| r.rtt_ms).sum::<f64>() / rows.len().max(1) as f64;
+    let failures: Vec<String> = ep
+        .events
+        .iter()
+        .filter_map(|e| e.kind.failure().map(|k| format!("{k} at step {}", e.step)))
+        .collect();
     writeln!(
         out,
-        "done: {} chunks, mean round trip {mean_rtt:.1} ms, {} triggers, {} interventions, oracle progress {:.3}",
+        "done: {} chunks, mean round trip {mean_rtt:.1} ms, {} triggers, {} interventions, oracle progress {:.3}, {}{}",
         rows.len(),
         rows.iter().filter(|r| r.triggered).count(),
-        s.interventions,
-        sim.phi()
+        ep.interventions,
+        ep.final_phi,
+        match ep.success_step {
+            Some(s) => format!("success at step {s}"),
+            None => format!("no success in {} steps", ep.steps),
+        },
+        if failures.is_empty() { String::new() } else { format!("; injected: {}", failures.join(", ")) },
     )?;
     Ok(rows)
+}
+
+/// A failure configuration's short description.
+pub fn failures_label(f: &FailureConfig) -> String {
+    if f.is_none() {
+        return "none".into();
+    }
+    let on: Vec<String> = [
+        ("grasp_miss", f.grasp_miss.probability),
+        ("slip", f.slip.probability),
+        ("release_nudge", f.release_nudge.probability),
+    ]
+    .iter()
+    .filter(|(_, p)| *p > 0.0)
+    .map(|(k, p)| format!("{k} p={p:.2}"))
+    .collect();
+    on.join(", ")
 }
 
 #[cfg(test)]

@@ -3,14 +3,20 @@
 //! end-to-end tests can drive them.
 //!
 //! # Layout
+//! - [`closed_loop`]: one episode of the simulated robot against a server (demo and bench).
+//! - [`bench_effect`]: `fare bench-effect`, FaRe against the base model in closed loop.
 //! - [`demo`]: `fare demo`, streaming an episode of the simulator (`fare-sim`) to a server.
+//! - [`local`]: a server inside the process (bench-effect, demo --model-dir).
 //! - [`display`]: spinners for `fare serve` (weights, warm-up, steps in flight).
 //! - [`tools`]: `fare init-tiny`, `fare check-parity`, `fare progress-probe`.
 //! - [`replay`](mod@replay): `fare replay`, a trace re-run under another FaRe config.
 //! - [`plot`]: `fare plot`, the paper's Fig. 4 for a traced episode.
 
+pub mod bench_effect;
+pub mod closed_loop;
 pub mod demo;
 pub mod display;
+pub mod local;
 pub mod plot;
 pub mod replay;
 pub mod tools;

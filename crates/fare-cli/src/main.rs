@@ -1,6 +1,6 @@
 //! The `fare` binary: `serve` (the gRPC daemon over the LingBot-VA engine, the FaRe controller
 //! and the progress backends), `demo` (a synthetic robot client), `health` (a health probe
-//! for containers), and the tools `init-tiny` (random-weight checkpoint in the reference
+//! for containers), `bench-effect` (FaRe against the base model in closed loop), and the tools `init-tiny` (random-weight checkpoint in the reference
 //! layout), `check-parity` (model vs a parity fixture), `progress-probe` (one GRM estimate)
 //! `replay` (a trace re-run under another FaRe config) and `plot` (a traced episode as the
 //! paper's Fig. 4).
@@ -45,6 +45,9 @@ enum Command {
     Serve(ServeArgs),
     /// Drive a running server with a synthetic two-arm robot and print a per-chunk table.
     Demo(DemoArgs),
+    /// FaRe against the base model in closed loop on fare-sim with the trained bench model:
+    /// success rates with intervals, paired differences, every ablation of the paper.
+    BenchEffect(fare_cli::bench_effect::BenchEffectArgs),
     /// Ask a server's grpc.health.v1 service; exit 0 when SERVING (for container health checks).
     Health {
         /// Server address.
@@ -97,9 +100,13 @@ struct DemoArgs {
     /// Scene and session seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Instruction.
-    #[arg(long, default_value = "put the red block on the green pad")]
+    /// Instruction (the one the bench model was trained on by default).
+    #[arg(long, default_value = fare_sim::INSTRUCTION)]
     instruction: String,
+    /// Serve this checkpoint folder (with its fare.toml, e.g. models/bench-v1) inside the
+    /// demo instead of connecting to --server.
+    #[arg(long)]
+    model_dir: Option<PathBuf>,
     /// Wire encoding of camera views.
     #[arg(long, value_enum, default_value_t = WireEncoding::Rgb8)]
     image_encoding: WireEncoding,
@@ -113,6 +120,10 @@ struct DemoArgs {
     /// Switch FaRe off for the session (the base model alone).
     #[arg(long)]
     no_fare: bool,
+    /// Execution failures injected into the scene: none, mix (each kind with probability
+    /// 1/3), grasp_miss, slip or release_nudge (that kind, always).
+    #[arg(long, default_value = "none")]
+    failures: fare_sim::FailureConfig,
 }
 
 fn init_tracing(filter: &str) {
@@ -280,6 +291,19 @@ fn main() -> ExitCode {
                 Err(e) => Err(e),
             }
         }
+        Command::BenchEffect(args) => {
+            // The in-process server logs at warn unless asked otherwise: the bars are the
+            // progress display.
+            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
+            runtime().and_then(|rt| {
+                rt.block_on(async {
+                    let mut out = std::io::stdout();
+                    fare_cli::bench_effect::run(&args, &mut out)
+                        .await
+                        .map(|_| ())
+                })
+            })
+        }
         Command::Demo(a) => {
             init_tracing(&cli.log);
             let fare = match demo::fare_overrides(&a.fare) {
@@ -300,11 +324,30 @@ fn main() -> ExitCode {
                 api_key: a.api_key,
                 encoding: a.image_encoding,
                 progress_bar: true,
+                failures: a.failures,
             };
+            let model_dir = a.model_dir;
             runtime().and_then(|rt| {
                 rt.block_on(async {
                     let mut out = std::io::stdout();
-                    demo::run(&opts, &mut out).await.map(|_| ())
+                    let Some(dir) = model_dir else {
+                        return demo::run(&opts, &mut out).await.map(|_| ());
+                    };
+                    let args = ServeArgs {
+                        model_dir: Some(dir.clone()),
+                        ..ServeArgs::default()
+                    };
+                    let cfg = Config::layered(None, &args)
+                        .with_context(|| format!("--model-dir {}", dir.display()))?;
+                    let server = fare_cli::local::LocalServer::start(cfg).await?;
+                    let opts = DemoOptions {
+                        server: server.addr().to_string(),
+                        api_key: None,
+                        ..opts
+                    };
+                    let r = demo::run(&opts, &mut out).await.map(|_| ());
+                    server.shutdown().await?;
+                    r
                 })
             })
         }

@@ -58,7 +58,7 @@ const LEGEND_H: u32 = 46;
 const ROW_H: u32 = 170;
 const J_PANEL_W: u32 = 420;
 const THUMB_H: u32 = 96;
-const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 
 /// What the plot shows, counted where it is drawn.
 #[derive(Debug, Clone, PartialEq)]
@@ -216,7 +216,7 @@ pub fn load(path: &Path) -> Result<TracedEpisode> {
     })
 }
 
-fn register_fonts() {
+pub(crate) fn register_fonts() {
     static FONTS: Once = Once::new();
     FONTS.call_once(|| {
         // The embedded fonts are valid TrueType; a failure would only lose the text.
@@ -893,6 +893,7 @@ mod tests {
         .unwrap();
         running.manager.wait_ready().await;
         let opts = crate::demo::DemoOptions {
+            failures: fare_sim::FailureConfig::none(),
             server: running.addr.to_string(),
             chunks,
             seed: 3,

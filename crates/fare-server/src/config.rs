@@ -246,6 +246,9 @@ impl ModelSection {
 /// chunks would not fit.
 pub const MIN_TRACE_BYTES: u64 = 1 << 20;
 
+/// The config file a trained checkpoint folder carries (see [`Config::layered`]).
+pub const CHECKPOINT_CONFIG: &str = "fare.toml";
+
 /// The presets fare-wam provides.
 pub const PRESETS: [&str; 3] = ["tiny", "small", "bench"];
 
@@ -392,6 +395,32 @@ pub struct OpenAiSection {
     pub extra: toml::Table,
 }
 
+/// Over which frames and action steps the hypotheses of a step are scored (`fare.score_horizon`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScoreHorizon {
+    /// The horizon every hypothesis has (paper §III-C: they differ only in their history):
+    /// p^_q judges the frame at the end of the frames all of them generate, m_q the action
+    /// steps all of them send. A pinned hypothesis (Prefix, Reset) spends latent frame 0 on
+    /// o_t, so with F latent frames per chunk that is F-1 latent frames of Continue's F.
+    #[default]
+    Common,
+    /// Each hypothesis' own last frame and all of its steps.
+    Full,
+}
+
+/// Whether the hypotheses of one step draw the same noise (`fare.hypothesis_noise`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HypothesisNoise {
+    /// One noise per (session seed, chunk index): common random numbers across hypotheses.
+    /// It is the noise Continue always draws, so a step without recovery is unchanged.
+    #[default]
+    Shared,
+    /// Noise keyed by the hypothesis as well.
+    PerHypothesis,
+}
+
 /// `[fare]`: the FaRe settings with every field set (paper defaults in the embedded config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -456,6 +485,10 @@ pub struct FareSettings {
     pub history_capacity: u32,
     /// The controller's pixel MSEs are taken at each camera's size divided by this.
     pub view_downscale: u32,
+    /// The frames and action steps a hypothesis is scored over (server-wide).
+    pub score_horizon: ScoreHorizon,
+    /// Whether the hypotheses of a step share their noise (server-wide).
+    pub hypothesis_noise: HypothesisNoise,
 }
 
 impl FareSettings {
@@ -499,6 +532,8 @@ impl FareSettings {
                 .unwrap_or(self.reference_observations),
             history_capacity: o.history_capacity.unwrap_or(self.history_capacity),
             view_downscale: o.view_downscale.unwrap_or(self.view_downscale),
+            score_horizon: self.score_horizon,
+            hypothesis_noise: self.hypothesis_noise,
         }
     }
 
@@ -551,7 +586,8 @@ pub struct ServeArgs {
     /// Listen port; replaces the port of server.bind.
     #[arg(long, env = "FARE_PORT")]
     pub port: Option<u16>,
-    /// Checkpoint folder; sets model.source = "dir".
+    /// Checkpoint folder; sets model.source = "dir". A folder with its own fare.toml (a
+    /// trained bench checkpoint) is served with it, unless --config is given.
     #[arg(long, env = "FARE_MODEL_DIR")]
     pub model_dir: Option<PathBuf>,
     /// Model preset (tiny or small); sets model.source = "preset".
@@ -677,7 +713,29 @@ impl Config {
     }
 
     /// Reads `file` (or `args.config`) and layers it: default < file < env < flags.
+    ///
+    /// A checkpoint folder written by `training/train.py` carries its own `fare.toml` (the
+    /// run settings, cameras and text embeddings it was trained with). `--model-dir D`
+    /// without a config file layers `D/fare.toml` when there is one, with its checkpoint
+    /// paths taken inside D wherever D is: `model.dir = D`, and a relative
+    /// `model.text_embeddings` becomes the file of that name in D.
     pub fn layered(file: Option<&Path>, args: &ServeArgs) -> Result<Config, ConfigError> {
+        let own = args
+            .model_dir
+            .as_deref()
+            .map(|d| d.join(CHECKPOINT_CONFIG))
+            .filter(|p| file.is_none() && args.config.is_none() && p.is_file());
+        if let (Some(path), Some(dir)) = (own, args.model_dir.as_deref()) {
+            let mut cfg = Self::layered(Some(&path), args)?;
+            let text = &cfg.model.text_embeddings;
+            if !text.as_os_str().is_empty() && text.is_relative() {
+                if let Some(name) = text.file_name() {
+                    cfg.model.text_embeddings = dir.join(name);
+                }
+            }
+            cfg.validate()?;
+            return Ok(cfg);
+        }
         match file.or(args.config.as_deref()) {
             None => Self::from_layers(None, args),
             Some(path) => {

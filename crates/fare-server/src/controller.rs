@@ -528,7 +528,7 @@ impl Controller for FareController {
                 revision: rev,
                 first_frame: Some(working_views(&o.imagined.first, &self.views)?),
                 predicted_progress: o.predicted_progress.value(),
-                actions: actions(&o.summary.actions),
+                actions: actions(&o.summary.scored_actions()),
             });
         }
         if let Err(e) = self.inner.submit_hypotheses(results.clone()) {
@@ -712,6 +712,7 @@ mod tests {
                 },
                 kept_chunks: kept,
                 pinned_steps: 0,
+                scored_steps: 8,
             })
             .collect();
         // Reset imagines the current view exactly; the others drift.
@@ -719,7 +720,7 @@ mod tests {
             .iter()
             .map(|v| ImaginedViews {
                 first: views(&cfg, *v),
-                last: views(&cfg, *v),
+                horizon: views(&cfg, *v),
             })
             .collect();
         let p_hat = [valid(0.0), valid(0.0), valid(0.0)];

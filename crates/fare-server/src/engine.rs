@@ -35,7 +35,7 @@ use fare_proto::domain::{
 };
 use image::RgbImage;
 
-use crate::config::{ArmLayout, Config, FareSettings};
+use crate::config::{ArmLayout, Config, FareSettings, HypothesisNoise};
 use crate::error::EngineError;
 
 /// How GetServerInfo names the architecture.
@@ -248,6 +248,19 @@ pub struct SessionSpec {
     pub fare: FareSettings,
 }
 
+impl HypothesisNoise {
+    /// The noise key of hypothesis `h` at `chunk_index`.
+    pub fn key(self, chunk_index: u64, h: HypothesisKind) -> NoiseKey {
+        NoiseKey {
+            chunk_index,
+            hypothesis: match self {
+                HypothesisNoise::Shared => HypothesisKind::Continue,
+                HypothesisNoise::PerHypothesis => h,
+            },
+        }
+    }
+}
+
 /// Identifies the noise of one generation: same seed and key, same noise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct NoiseKey {
@@ -307,6 +320,20 @@ pub struct CandidateSummary {
     pub kept_chunks: u64,
     /// Steps of the pinned latent frame left out of `actions` (0 when not pinned).
     pub pinned_steps: u32,
+    /// The leading steps of `actions` that m_q is taken over (`fare.score_horizon`).
+    pub scored_steps: u32,
+}
+
+impl CandidateSummary {
+    /// The steps m_q is taken over: the first [`Self::scored_steps`] of `actions`.
+    pub fn scored_actions(&self) -> ActionChunk {
+        let steps = (self.scored_steps as usize).min(self.actions.steps);
+        ActionChunk {
+            data: self.actions.data[..steps * self.actions.channels].to_vec(),
+            steps,
+            channels: self.actions.channels,
+        }
+    }
 }
 
 /// Decoded imagined frames of a candidate, for verification.
@@ -314,8 +341,9 @@ pub struct CandidateSummary {
 pub struct ImaginedViews {
     /// ô_{t,1}: the first imagined frame, one image per camera (for e_q).
     pub first: Vec<RgbImage>,
-    /// ô_{t,H}: the last imagined frame, one image per camera (for p^_q).
-    pub last: Vec<RgbImage>,
+    /// ô_{t,H}: the imagined frame at the scoring horizon (`fare.score_horizon`), one image
+    /// per camera (for p^_q).
+    pub horizon: Vec<RgbImage>,
 }
 
 /// The committed cache after a step.

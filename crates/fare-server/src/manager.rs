@@ -345,6 +345,7 @@ impl<E: Engine> SessionManager<E> {
                 }
             }
         };
+        let hypothesis_noise = spec.fare.hypothesis_noise;
         let shared = Arc::new(SessionShared::new(
             spec,
             SessionStatus {
@@ -366,6 +367,7 @@ impl<E: Engine> SessionManager<E> {
             settings: StepSettings {
                 speculative_continue: self.settings.speculative_continue,
                 progress_timeout: self.settings.progress_timeout,
+                hypothesis_noise,
             },
             trace,
             activity: self.activity.clone(),

@@ -18,6 +18,7 @@ use tokio::time::Instant;
 use tracing::Instrument;
 
 use crate::activity::{Activity, ActivitySink, StepStage};
+use crate::config::HypothesisNoise;
 use crate::engine::{
     CacheStats, CandidateSummary, Controller, Engine, ExecutedQuery, HypothesisOutcome,
     HypothesisPlan, ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan,
@@ -119,6 +120,8 @@ pub(crate) enum Command {
 pub(crate) struct StepSettings {
     pub speculative_continue: bool,
     pub progress_timeout: Duration,
+    /// The session's `fare.hypothesis_noise`.
+    pub hypothesis_noise: HypothesisNoise,
 }
 
 /// One session's actor.
@@ -424,10 +427,8 @@ impl<E: Engine> SessionActor<E> {
             self.progress.start_episode(current.clone());
         }
         self.stage(chunk_index, StepStage::Progress);
-        let noise = |h: HypothesisKind| NoiseKey {
-            chunk_index,
-            hypothesis: h,
-        };
+        let noise_policy = self.settings.hypothesis_noise;
+        let noise = |h: HypothesisKind| noise_policy.key(chunk_index, h);
         let mut speculative = self.settings.speculative_continue.then(|| {
             self.spawn_generate(
                 &branch,
@@ -546,7 +547,7 @@ impl<E: Engine> SessionActor<E> {
                     .map(|(p, _, v)| ImaginedQuery {
                         hypothesis: p.kind(),
                         current: current.clone(),
-                        imagined: Arc::new(v.last.clone()),
+                        imagined: Arc::new(v.horizon.clone()),
                     })
                     .collect::<Vec<_>>();
                 let n = queries.len();

@@ -341,6 +341,7 @@ impl Engine for ScriptedEngine {
                 },
                 kept_chunks: kept.len() as u64,
                 pinned_steps: 0,
+                scored_steps: steps as u32,
             },
             history: kept,
             predicted: FakeSegment {
@@ -349,7 +350,7 @@ impl Engine for ScriptedEngine {
             },
             imagined: ImaginedViews {
                 first: views.clone(),
-                last: views,
+                horizon: views,
             },
         })
     }

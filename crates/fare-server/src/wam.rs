@@ -22,9 +22,15 @@
 //!
 //!   On commit the chosen candidate's cache and VAE stream become the session's; the
 //!   losers are dropped and leave no trace.
-//! - **Noise** is keyed by (session seed, chunk index, hypothesis kind) through a stable
-//!   hash ([`noise_seed`]), so committing the chosen candidate equals regenerating it, and
-//!   no scheduling (speculation, concurrent sessions, hypothesis order) changes an output.
+//! - **Noise** is keyed by the session seed and the [`NoiseKey`] the session asks for (chunk
+//!   index and, with `fare.hypothesis_noise = "per_hypothesis"`, the hypothesis) through a
+//!   stable hash ([`noise_seed`]), so committing the chosen candidate equals regenerating
+//!   it, and no scheduling (speculation, concurrent sessions, hypothesis order) changes an
+//!   output.
+//! - **Scoring horizon**: with `fare.score_horizon = "common"` a candidate's
+//!   `scored_steps` and its imagined horizon frame ([`scored_frames`]) cover what every
+//!   hypothesis generates (F-1 latent frames after o_t), so Continue is not judged further
+//!   out than Prefix and Reset.
 //!
 //! # Pinned chunks and the robot
 //! A pinned chunk's latent frame 0 is the current observation and its first
@@ -59,7 +65,7 @@ use fare_wam::{ChunkRequest, KvCache, NoiseRng, RunConfig, TextCond, WamError, W
 use image::RgbImage;
 
 use crate::activity::{Activity, ActivitySink};
-use crate::config::{Config, ConfigError, ModelSource, RunSettings};
+use crate::config::{Config, ConfigError, ModelSource, RunSettings, ScoreHorizon};
 use crate::controller::{ControllerLayout, FareController};
 use crate::engine::{
     CacheStats, CandidateSummary, Engine, EngineInfo, HypothesisPlan, ImaginedViews,
@@ -170,6 +176,31 @@ pub fn noise_seed(session_seed: u64, key: NoiseKey) -> u64 {
         HypothesisKind::Reset => 3,
     };
     splitmix64(splitmix64(splitmix64(session_seed) ^ key.chunk_index) ^ kind)
+}
+
+/// Which decoded frames of an imagined chunk the verification uses: (the first generated
+/// frame, for e_q; the frame at the scoring horizon, for p^_q), as indices into the `n`
+/// decoded frames of which the first `first_generated` reconstruct o_t.
+///
+/// With [`ScoreHorizon::Common`] an unpinned candidate (Continue, F latent frames) is judged
+/// at the end of its first F-1 latent frames' frames: where a pinned hypothesis, which spends
+/// latent frame 0 on o_t, ends. A pinned candidate, and every candidate with
+/// [`ScoreHorizon::Full`], is judged at its last frame.
+pub fn scored_frames(
+    n: usize,
+    first_generated: usize,
+    pinned: bool,
+    frames_per_chunk: usize,
+    horizon: ScoreHorizon,
+) -> (usize, usize) {
+    let generated = n.saturating_sub(first_generated).max(1);
+    let f = frames_per_chunk.max(1);
+    let scored = match horizon {
+        ScoreHorizon::Full => generated,
+        ScoreHorizon::Common if pinned || f == 1 => generated,
+        ScoreHorizon::Common => (generated * (f - 1) / f).max(1),
+    };
+    (first_generated, first_generated + scored - 1)
 }
 
 /// Where the weights come from.
@@ -612,6 +643,8 @@ struct SentChunk {
 /// A session's committed state.
 pub struct WamSession {
     seed: u64,
+    /// `fare.score_horizon`.
+    horizon: ScoreHorizon,
     text: Arc<TextCond>,
     cache: KvCache,
     stream: ObsStreamState,
@@ -640,6 +673,7 @@ type Restart = Result<(Tensor, ObsStreamState), EngineError>;
 /// The session plus one ingested observation (immutable; hypotheses branch from it).
 pub struct WamBranch {
     seed: u64,
+    horizon: ScoreHorizon,
     text: Arc<TextCond>,
     /// The cache after cache construction of the executed chunk (empty on the first frame).
     cache: KvCache,
@@ -664,6 +698,7 @@ pub struct WamCandidate {
     actions: WamActions,
     pinned: bool,
     decode_context: Option<Tensor>,
+    horizon: ScoreHorizon,
 }
 
 impl WamCandidate {
@@ -736,6 +771,7 @@ impl Engine for WamEngine {
             .map_err(internal("text conditioning"))?;
         Ok(WamSession {
             seed: spec.seed,
+            horizon: spec.fare.score_horizon,
             text: Arc::new(text),
             cache: l
                 .model
@@ -765,6 +801,7 @@ impl Engine for WamEngine {
                 self.check_frames(latent.dim(2).unwrap_or(0), 1, "first observation")?;
                 Ok(WamBranch {
                     seed: s.seed,
+                    horizon: s.horizon,
                     text: s.text.clone(),
                     cache: s.cache.clone(),
                     stream,
@@ -812,6 +849,7 @@ impl Engine for WamEngine {
                     .map_err(candle_internal("last real latent"))?;
                 Ok(WamBranch {
                     seed: s.seed,
+                    horizon: s.horizon,
                     text: s.text.clone(),
                     cache,
                     stream,
@@ -911,17 +949,25 @@ impl Engine for WamEngine {
             )
             .map_err(internal("generation"))?;
         let pinned = first.is_some();
-        let pinned_steps = if pinned {
-            model.run_config().action_per_frame
-        } else {
-            0
+        let run = model.run_config();
+        let pinned_steps = if pinned { run.action_per_frame } else { 0 };
+        let actions = to_domain(&out.actions, pinned_steps);
+        // m_q's steps: with the common horizon, those of the F-1 latent frames a pinned
+        // hypothesis generates (the first steps of an unpinned Continue).
+        let scored_steps = match b.horizon {
+            ScoreHorizon::Full => actions.steps,
+            ScoreHorizon::Common => {
+                let common = run.frame_chunk_size.saturating_sub(1).max(1) * run.action_per_frame;
+                actions.steps.min(common)
+            }
         };
         Ok(WamCandidate {
             summary: CandidateSummary {
                 plan,
-                actions: to_domain(&out.actions, pinned_steps),
+                actions,
                 kept_chunks,
                 pinned_steps: pinned_steps as u32,
+                scored_steps: scored_steps as u32,
             },
             cache,
             stream,
@@ -929,6 +975,7 @@ impl Engine for WamEngine {
             actions: out.actions,
             pinned,
             decode_context: if pinned { None } else { b.last_real.clone() },
+            horizon: b.horizon,
         })
     }
 
@@ -954,13 +1001,11 @@ impl Engine for WamEngine {
                 frames.len()
             )));
         }
-        let last = frames.pop().unwrap_or_default();
-        let first = if frames.len() > first_generated {
-            frames.swap_remove(first_generated)
-        } else {
-            last.clone()
-        };
-        Ok(ImaginedViews { first, last })
+        let f = l.model.run_config().frame_chunk_size;
+        let (first, horizon) = scored_frames(frames.len(), first_generated, c.pinned, f, c.horizon);
+        let horizon = frames[horizon].clone();
+        let first = frames.swap_remove(first);
+        Ok(ImaginedViews { first, horizon })
     }
 
     fn commit(
@@ -1005,7 +1050,7 @@ impl WamEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::ServeArgs;
+    use crate::config::{HypothesisNoise, ServeArgs};
 
     /// `config/tiny.toml` over the embedded default.
     fn tiny_config() -> Config {
@@ -1269,8 +1314,21 @@ mod tests {
             let v = e.imagined_views(c).unwrap();
             let sizes: Vec<(u32, u32)> = v.first.iter().map(|i| i.dimensions()).collect();
             assert_eq!(sizes, vec![(64, 64), (32, 32), (32, 32)]);
-            assert_eq!(v.last.len(), 3);
+            assert_eq!(v.horizon.len(), 3);
         }
+        // The common scoring horizon: m_q over the steps every hypothesis sends (the
+        // pinned ones send one latent frame's steps, Continue two).
+        assert_eq!(cont.summary.actions.steps, 8);
+        assert_eq!(prefix.summary.actions.steps, 4);
+        for c in [&cont, &prefix, &reset] {
+            assert_eq!(c.summary.scored_steps, 4);
+        }
+        let scored = cont.summary.scored_actions();
+        assert_eq!(scored.steps, 4);
+        assert_eq!(
+            scored.data[..],
+            cont.summary.actions.data[..4 * scored.channels]
+        );
         // Committing the Prefix: chunks 0..=0 kept, then the new pinned chunk.
         let stats = e.commit(&mut s, b, prefix).unwrap();
         assert_eq!(stats.chunks, 2);
@@ -1393,6 +1451,53 @@ mod tests {
         e.commit(&mut s, Arc::new(b), p).unwrap();
         run_continue(&e, &mut s, 16, 3);
         assert!(s.cache().records().len() <= limit);
+    }
+
+    #[test]
+    fn hypotheses_are_scored_at_the_common_horizon() {
+        // Decoded frames of a chunk with two latent frames and 4 frames per latent frame.
+        // Continue decoded with context: 8 generated frames [g1..g8]; its common horizon is
+        // g4 (the end of latent frame 1), its full horizon g8.
+        assert_eq!(scored_frames(8, 0, false, 2, ScoreHorizon::Common), (0, 3));
+        assert_eq!(scored_frames(8, 0, false, 2, ScoreHorizon::Full), (0, 7));
+        // Prefix / Reset: o_t reconstructed, then g1..g4: both horizons are g4 (index 4),
+        // e_q's frame is g1 (index 1), never the reconstruction of o_t.
+        for h in [ScoreHorizon::Common, ScoreHorizon::Full] {
+            assert_eq!(scored_frames(5, 1, true, 2, h), (1, 4));
+        }
+        // The same generated frame count from o_t for every hypothesis: g4.
+        let (_, c) = scored_frames(8, 0, false, 2, ScoreHorizon::Common);
+        let (_, p) = scored_frames(5, 1, true, 2, ScoreHorizon::Common);
+        assert_eq!(c + 1, p);
+        // Three latent frames per chunk: Continue 12 frames, common horizon g8.
+        assert_eq!(scored_frames(12, 0, false, 3, ScoreHorizon::Common), (0, 7));
+        // One latent frame per chunk: nothing to shorten.
+        assert_eq!(scored_frames(4, 0, false, 1, ScoreHorizon::Common), (0, 3));
+    }
+
+    #[test]
+    fn shared_noise_keys_every_hypothesis_alike() {
+        for h in [
+            HypothesisKind::Continue,
+            HypothesisKind::Prefix,
+            HypothesisKind::Reset,
+        ] {
+            assert_eq!(
+                HypothesisNoise::Shared.key(5, h),
+                HypothesisNoise::Shared.key(5, HypothesisKind::Continue)
+            );
+            assert_eq!(HypothesisNoise::PerHypothesis.key(5, h).hypothesis, h);
+        }
+        // Continue's noise is the same under both policies (steps without recovery are
+        // unchanged by the choice).
+        assert_eq!(
+            HypothesisNoise::Shared.key(5, HypothesisKind::Continue),
+            HypothesisNoise::PerHypothesis.key(5, HypothesisKind::Continue)
+        );
+        assert_ne!(
+            HypothesisNoise::Shared.key(5, HypothesisKind::Prefix),
+            HypothesisNoise::Shared.key(6, HypothesisKind::Prefix)
+        );
     }
 
     #[test]
