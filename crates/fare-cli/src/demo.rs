@@ -12,8 +12,9 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
-use fare_proto::v1::{self, Hypothesis};
+use anyhow::{Context, Result};
+use fare_proto::overrides::{self, OverrideValue};
+use fare_proto::v1;
 use fare_sim::FailureConfig;
 
 use crate::closed_loop::{
@@ -62,55 +63,8 @@ pub fn fare_overrides(pairs: &[String]) -> Result<Option<v1::FareSettings>> {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--fare {kv:?}: expected KEY=VALUE"))?;
-        let (k, v) = (k.trim(), v.trim());
-        let flag = || -> Result<Option<bool>> {
-            Ok(Some(v.parse().with_context(|| {
-                format!("--fare {k}: expected true or false, got {v:?}")
-            })?))
-        };
-        let num = || -> Result<Option<f32>> {
-            Ok(Some(v.parse().with_context(|| {
-                format!("--fare {k}: expected a number, got {v:?}")
-            })?))
-        };
-        let count = || -> Result<Option<u32>> {
-            Ok(Some(v.parse().with_context(|| {
-                format!("--fare {k}: expected a count, got {v:?}")
-            })?))
-        };
-        match k {
-            "trigger" => f.trigger = flag()?,
-            "prefix" => f.prefix = flag()?,
-            "verification" => f.verification = flag()?,
-            "score_progress" => f.score_progress = flag()?,
-            "score_visual" => f.score_visual = flag()?,
-            "score_motion" => f.score_motion = flag()?,
-            "budget_without_trigger" => f.budget_without_trigger = flag()?,
-            "epsilon_p" => f.epsilon_p = num()?,
-            "tau_a" => f.tau_a = num()?,
-            "tau_g" => f.tau_g = num()?,
-            "tau_v" => f.tau_v = num()?,
-            "lambda_c" => f.lambda_c = num()?,
-            "lambda_m" => f.lambda_m = num()?,
-            "tau_m" => f.tau_m = num()?,
-            "n_s" => f.n_s = count()?,
-            "n_k" => f.n_k = count()?,
-            "r_min" => f.r_min = count()?,
-            "max_interventions" => f.max_interventions = count()?,
-            "cooldown_steps" => f.cooldown_steps = count()?,
-            "hypotheses" => {
-                f.hypotheses = v
-                    .split(',')
-                    .map(|h| match h.trim() {
-                        "continue" => Ok(Hypothesis::Continue as i32),
-                        "prefix" => Ok(Hypothesis::Prefix as i32),
-                        "reset" => Ok(Hypothesis::Reset as i32),
-                        other => bail!("--fare hypotheses: unknown hypothesis {other:?}"),
-                    })
-                    .collect::<Result<_>>()?
-            }
-            other => bail!("--fare: unknown key {other:?}"),
-        }
+        overrides::set(&mut f, k.trim(), &OverrideValue::Text(v.trim().to_owned()))
+            .map_err(|e| anyhow::anyhow!("--fare {e}"))?;
     }
     Ok(Some(f))
 }
@@ -307,6 +261,7 @@ pub fn failures_label(f: &FailureConfig) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fare_proto::v1::Hypothesis;
 
     #[test]
     fn fare_overrides_parse_and_name_bad_keys() {

@@ -103,7 +103,7 @@ struct DemoArgs {
     /// Instruction (the one the bench model was trained on by default).
     #[arg(long, default_value = fare_sim::INSTRUCTION)]
     instruction: String,
-    /// Serve this checkpoint folder (with its fare.toml, e.g. models/bench-v1) inside the
+    /// Serve this checkpoint folder (with its fare.toml, e.g. models/bench-v2) inside the
     /// demo instead of connecting to --server.
     #[arg(long)]
     model_dir: Option<PathBuf>,
@@ -168,6 +168,9 @@ async fn serve(args: ServeArgs) -> Result<bool> {
     };
     let running = server::start(engine, parts).await?;
     println!("fare serve: listening on {}", running.addr);
+    if let Some(ws) = running.ws_addr {
+        println!("fare serve: websocket (LingBot-VA protocol) on {ws}");
+    }
     let ready = tokio::select! {
         r = running.manager.wait_ready() => r,
         () = server::shutdown_signal() => {

@@ -25,6 +25,41 @@ pub const MAX_INSTRUCTION_BYTES: usize = 16 * 1024;
 
 type Result<T> = std::result::Result<T, FieldError>;
 
+/// Largest side of a view accepted at a size other than its camera's
+/// ([`ObservationSpec::any_view_size`]).
+pub const MAX_RESIZED_VIEW_SIDE: u32 = 4096;
+
+/// Decodes and checks one image against the camera it must come from. With `any_size` a view
+/// of another size (1 ..= [`MAX_RESIZED_VIEW_SIDE`] a side) is accepted as it is: the encoder
+/// resizes it to the camera's size (float bilinear, align_corners false, as LingBot-VA does).
+pub fn decode_view(
+    img: &v1::Image,
+    cam: &CameraSpec,
+    field: &str,
+    any_size: bool,
+) -> Result<RgbImage> {
+    if !any_size {
+        return decode_image(img, cam, field);
+    }
+    for (side, v) in [("height", img.height), ("width", img.width)] {
+        if v == 0 || v > MAX_RESIZED_VIEW_SIDE {
+            return Err(FieldError::new(
+                format!("{field}.{side}"),
+                format!(
+                    "is {}x{} (height x width): each side must be in 1..={MAX_RESIZED_VIEW_SIDE}",
+                    img.height, img.width
+                ),
+            ));
+        }
+    }
+    let sized = CameraSpec {
+        name: cam.name.clone(),
+        height: img.height,
+        width: img.width,
+    };
+    decode_image(img, &sized, field)
+}
+
 /// Decodes and checks one image against the camera it must come from.
 pub fn decode_image(img: &v1::Image, cam: &CameraSpec, field: &str) -> Result<RgbImage> {
     if img.height != cam.height {
@@ -209,6 +244,16 @@ pub fn keyframe_from_proto(
     cameras: &[CameraSpec],
     field: &str,
 ) -> Result<Keyframe> {
+    keyframe_from_proto_sized(kf, cameras, field, false)
+}
+
+/// [`keyframe_from_proto`], with views of any size when `any_size` (see [`decode_view`]).
+pub fn keyframe_from_proto_sized(
+    kf: &v1::Keyframe,
+    cameras: &[CameraSpec],
+    field: &str,
+    any_size: bool,
+) -> Result<Keyframe> {
     if kf.views.len() != cameras.len() {
         let names: Vec<&str> = cameras.iter().map(|c| c.name.as_str()).collect();
         return Err(FieldError::new(
@@ -232,7 +277,7 @@ pub fn keyframe_from_proto(
         .iter()
         .zip(cameras)
         .enumerate()
-        .map(|(i, (img, cam))| decode_image(img, cam, &format!("{field}.views[{i}]")))
+        .map(|(i, (img, cam))| decode_view(img, cam, &format!("{field}.views[{i}]"), any_size))
         .collect::<Result<Vec<_>>>()?;
     Ok(Keyframe {
         views,
@@ -348,7 +393,7 @@ pub fn observation_from_proto(
     let mut keyframes = Vec::with_capacity(obs.keyframes.len());
     for (i, kf) in obs.keyframes.iter().enumerate() {
         let kf_field = format!("{field}.keyframes[{i}]");
-        let k = keyframe_from_proto(kf, &spec.cameras, &kf_field)?;
+        let k = keyframe_from_proto_sized(kf, &spec.cameras, &kf_field, spec.any_view_size)?;
         if k.capture_time_s < prev_time {
             return Err(FieldError::new(
                 format!("{kf_field}.capture_time_s"),
@@ -633,6 +678,7 @@ pub fn session_from_proto(
         goal,
         fare,
         fare_enabled: req.fare_enabled,
+        any_view_size: false,
     })
 }
 
@@ -890,6 +936,7 @@ mod tests {
             keyframes_per_chunk: 3,
             actions_per_chunk: 4,
             action_channels: 2,
+            any_view_size: false,
         }
     }
 

@@ -62,6 +62,10 @@ pub struct ObservationSpec {
     pub actions_per_chunk: usize,
     /// C of every action chunk.
     pub action_channels: usize,
+    /// Accept views at other sizes than their camera's (the encoder resizes them as
+    /// LingBot-VA does); the websocket front end's sessions, whose clients send the
+    /// simulator's size.
+    pub any_view_size: bool,
 }
 
 /// Which observation of an episode is being validated: the initial frame has one keyframe
@@ -277,6 +281,8 @@ pub struct SessionRequest {
     pub fare: FareOverrides,
     /// Per-session master switch (None: the server's setting).
     pub fare_enabled: Option<bool>,
+    /// Views of any size (see [`ObservationSpec::any_view_size`]).
+    pub any_view_size: bool,
 }
 
 /// Why the trigger fired.
@@ -502,6 +508,11 @@ pub struct StepOutput {
     pub cache_bytes: u64,
     /// Steps of the pinned latent frame left out of `actions`.
     pub pinned_steps: u32,
+    /// The pinned frame's steps as the model holds them (robot units, `pinned_steps` x
+    /// channels; empty when not pinned): not actions to execute. LingBot-VA's websocket
+    /// replies carry them as latent frame 0 of the first chunk.
+    #[serde(default)]
+    pub pinned_actions: Vec<f32>,
     /// Keyframes the next observation must carry.
     pub next_keyframes: u32,
     /// Executed-action steps the next observation must carry.

@@ -10,9 +10,11 @@
 //! - [`domain`]: validated types the server works with (decoded images, action chunks,
 //!   FaRe overrides, decision records, timing).
 //! - [`convert`]: wire -> domain validation and domain -> wire conversion.
+//! - [`overrides`]: per-session FaRe overrides by key name (demo flags, websocket reset).
 
 pub mod convert;
 pub mod domain;
+pub mod overrides;
 
 /// Generated code of package `fare.v1`.
 #[allow(missing_docs, clippy::all)]

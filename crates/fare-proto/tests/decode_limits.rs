@@ -138,6 +138,7 @@ fn observation_keyframes_go_through_the_limits() {
         keyframes_per_chunk: 1,
         actions_per_chunk: 1,
         action_channels: 1,
+        any_view_size: false,
     };
     let bomb = insert_after_ihdr(&big_png(), &iccp_chunk(BOMB_BYTES));
     let obs = v1::Observation {

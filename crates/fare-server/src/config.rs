@@ -63,6 +63,8 @@ pub struct Config {
     pub server: ServerSection,
     /// Prometheus exporter.
     pub metrics: MetricsSection,
+    /// The websocket front end.
+    pub websocket: WebsocketSection,
     /// Per-session traces.
     pub trace: TraceSection,
     /// The model and its chunk procedure.
@@ -153,6 +155,31 @@ impl Default for DecodeSection {
         Self {
             max_concurrent: DEFAULT_MAX_CONCURRENT_DECODES,
         }
+    }
+}
+
+/// `[websocket]`: the LingBot-VA / openpi front end.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WebsocketSection {
+    /// Listen address; empty: off.
+    pub bind: String,
+    /// Largest message (and frame) accepted, bytes.
+    pub max_message_bytes: usize,
+}
+
+impl WebsocketSection {
+    /// The listen address when the front end is on; the error names the key.
+    pub fn addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
+        if self.bind.trim().is_empty() {
+            return Ok(None);
+        }
+        self.bind.trim().parse().map(Some).map_err(|e| {
+            invalid(
+                "websocket.bind",
+                format!("{:?} is not host:port: {e}", self.bind),
+            )
+        })
     }
 }
 
@@ -340,6 +367,9 @@ pub struct ActionsSection {
     /// `(x - q01) / (q99 - q01 + 1e-6) * 2 - 1` (the q01..q99 range is -1..1). An observation
     /// with a value beyond it is INVALID_ARGUMENT.
     pub max_normalized_abs: f32,
+    /// The frame of the action channels (reported, not interpreted): how the checkpoint was
+    /// trained, e.g. `offset_from_initial_pose` (LingBot-VA RoboTwin) or `absolute`.
+    pub frame: String,
 }
 
 /// A progress backend.
@@ -617,6 +647,9 @@ pub struct ServeArgs {
     /// Server private key, PEM (server.tls.key).
     #[arg(long, env = "FARE_TLS_KEY")]
     pub tls_key: Option<PathBuf>,
+    /// Serve LingBot-VA's websocket protocol here too (websocket.bind).
+    #[arg(long, env = "FARE_WS_BIND")]
+    pub ws_bind: Option<SocketAddr>,
 }
 
 impl ServeArgs {
@@ -660,6 +693,9 @@ impl ServeArgs {
         }
         if let Some(k) = &self.tls_key {
             cfg.server.tls.key = k.clone();
+        }
+        if let Some(w) = self.ws_bind {
+            cfg.websocket.bind = w.to_string();
         }
     }
 }
@@ -755,6 +791,13 @@ impl Config {
 
     /// Checks ranges and consistency; the error names the key.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.websocket.addr()?;
+        if self.websocket.max_message_bytes < 1024 {
+            return Err(invalid(
+                "websocket.max_message_bytes",
+                format!("must be >= 1024, got {}", self.websocket.max_message_bytes),
+            ));
+        }
         let s = &self.server;
         if s.max_sessions == 0 {
             return Err(invalid("server.max_sessions", "must be >= 1"));

@@ -713,6 +713,7 @@ mod tests {
                 kept_chunks: kept,
                 pinned_steps: 0,
                 scored_steps: 8,
+                pinned_actions: Vec::new(),
             })
             .collect();
         // Reset imagines the current view exactly; the others drift.

@@ -197,6 +197,7 @@ impl EngineInfo {
             keyframes_per_chunk: self.keyframes_per_chunk as usize,
             actions_per_chunk: self.actions_per_chunk(),
             action_channels: self.channels.len(),
+            any_view_size: false,
         }
     }
 
@@ -322,6 +323,9 @@ pub struct CandidateSummary {
     pub pinned_steps: u32,
     /// The leading steps of `actions` that m_q is taken over (`fare.score_horizon`).
     pub scored_steps: u32,
+    /// The pinned frame's steps in robot units (`pinned_steps` x channels; empty when not
+    /// pinned): not for the robot; see [`fare_proto::domain::StepOutput::pinned_actions`].
+    pub pinned_actions: Vec<f32>,
 }
 
 impl CandidateSummary {

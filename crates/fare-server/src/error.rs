@@ -122,6 +122,17 @@ impl From<ServerError> for Status {
     }
 }
 
+impl ServerError {
+    /// The message a non-gRPC front end (the websocket) sends its client: the gRPC code's
+    /// name, then the message, bounded as a Status message is.
+    pub fn client_message(&self) -> String {
+        bounded_message(
+            format!("{:?}: {self}", self.code()),
+            MAX_STATUS_MESSAGE_BYTES,
+        )
+    }
+}
+
 /// The start of tonic's message for a request over `max_decoding_message_size`.
 const TONIC_OVERSIZE: &str = "Error, decoded message length too large";
 

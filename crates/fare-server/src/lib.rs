@@ -23,6 +23,7 @@
 //! - [`metrics`]: the `fare_*` Prometheus metrics and their exporter.
 //! - [`error`]: `ServerError`, `EngineError` and the one `From<ServerError> for Status`.
 //! - [`activity`]: warm-up and step stages reported to progress displays.
+//! - [`ws`]: the websocket front end (LingBot-VA's / openpi's msgpack protocol).
 //! - [`wam`]: the model engine (`impl Engine` over fare-wam + fare-encoders).
 //! - [`controller`]: the FaRe controller (`impl Controller` over fare-controller) and the
 //!   decision-record conversion.
@@ -46,6 +47,7 @@ pub mod session;
 pub mod testing;
 pub mod trace;
 pub mod wam;
+pub mod ws;
 
 #[cfg(test)]
 mod tests;

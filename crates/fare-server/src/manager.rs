@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use fare_proto::domain::{Keyframe, SessionRequest, StepOutput};
+use fare_proto::domain::{Keyframe, ObservationSpec, SessionRequest, StepOutput};
 use fare_proto::v1;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::time::Instant;
@@ -284,6 +284,7 @@ impl<E: Engine> SessionManager<E> {
     }
 
     async fn open(&self, req: SessionRequest) -> Result<(Handle, Arc<SessionShared>), ServerError> {
+        let req_any_view_size = req.any_view_size;
         let fare = self
             .settings
             .fare
@@ -346,6 +347,7 @@ impl<E: Engine> SessionManager<E> {
             }
         };
         let hypothesis_noise = spec.fare.hypothesis_noise;
+        let any_view_size = req_any_view_size;
         let shared = Arc::new(SessionShared::new(
             spec,
             SessionStatus {
@@ -363,7 +365,10 @@ impl<E: Engine> SessionManager<E> {
             session: Arc::new(Mutex::new(session)),
             controller,
             shared: shared.clone(),
-            obs_spec: self.engine.info().observation_spec(),
+            obs_spec: ObservationSpec {
+                any_view_size,
+                ..self.engine.info().observation_spec()
+            },
             settings: StepSettings {
                 speculative_continue: self.settings.speculative_continue,
                 progress_timeout: self.settings.progress_timeout,
@@ -553,6 +558,7 @@ mod tests {
             goal: None,
             fare: FareOverrides::default(),
             fare_enabled: None,
+            any_view_size: false,
         }
     }
 

@@ -31,6 +31,7 @@ use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
 use crate::service::{FareService, ServiceInfo};
 use crate::trace::{JsonlTraceSink, TraceSink};
+use crate::ws;
 
 /// The health-check name of the whole server (the empty service name).
 const OVERALL: &str = "";
@@ -167,6 +168,8 @@ pub struct RunningServer<E: Engine> {
     pub addr: SocketAddr,
     /// Its session manager (tests inspect sessions through it).
     pub manager: Arc<SessionManager<E>>,
+    /// Where the websocket front end listens, when it is on.
+    pub ws_addr: Option<SocketAddr>,
     shutdown: Option<oneshot::Sender<()>>,
     join: JoinHandle<Result<(), ServerError>>,
 }
@@ -216,6 +219,57 @@ fn progress_info(cfg: &Config) -> fare_proto::v1::ProgressInfo {
             String::new()
         },
     }
+}
+
+/// Capture-time spacing the websocket front end gives keyframes (its clients send none):
+/// one keyframe per 4 action steps at 25 Hz. Only their order is checked.
+pub const KEYFRAME_INTERVAL_S: f64 = 0.16;
+
+/// What gives FaRe its progress signal on websocket connections, whose clients send neither
+/// progress nor a goal image.
+fn ws_progress_note(cfg: &Config) -> String {
+    match cfg.progress.executed {
+        ProgressBackend::Openai => format!(
+            "p_t from the openai endpoint {} ({}): FaRe can trigger",
+            cfg.progress.openai.base_url, cfg.progress.openai.model
+        ),
+        ProgressBackend::Goal => "p_t from the goal backend, which needs a goal image on reset \
+            (LingBot-VA's clients send none): without one FaRe never triggers and fare serves \
+            the base model"
+            .into(),
+        ProgressBackend::Client => "p_t from client_progress on compute_kv_cache (LingBot-VA's \
+            clients send none): without it FaRe never triggers and fare serves the base model"
+            .into(),
+        ProgressBackend::None => {
+            "progress off: FaRe never triggers; fare serves the base model".into()
+        }
+    }
+}
+
+/// The websocket handshake's metadata: fare's server info as a plain map.
+fn ws_metadata(
+    cfg: &Config,
+    info: &crate::engine::EngineInfo,
+    s: &ws::WsSettings,
+) -> serde_json::Value {
+    serde_json::json!({
+        "server": "fare",
+        "version": env!("CARGO_PKG_VERSION"),
+        "model": cfg.model.source_label(),
+        "cameras": info.cameras.iter().map(|c| serde_json::json!({
+            "name": c.name, "height": c.height, "width": c.width,
+            "key": format!("observation.images.{}", c.name),
+        })).collect::<Vec<_>>(),
+        "action_channels": info.channels.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "action_frame": cfg.actions.frame,
+        "frame_chunk_size": info.frame_chunk_size,
+        "action_per_frame": info.action_per_frame,
+        "keyframes_per_chunk": info.keyframes_per_chunk,
+        "fare_enabled": cfg.fare.enabled,
+        "progress": s.progress_note,
+        "max_message_bytes": s.max_message_bytes,
+        "one_session_per_connection": true,
+    })
 }
 
 /// Binds `config.server.bind` and starts the server (see [`start_on`]).
@@ -279,6 +333,7 @@ pub async fn start_on<E: Engine>(
         auth_required: parts.auth.enabled(),
         session_idle_timeout_s: cfg.server.session_idle_timeout_s,
         decode_limit: Arc::new(Semaphore::new(cfg.server.decode.max_concurrent)),
+        action_frame: cfg.actions.frame.clone(),
     };
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -337,6 +392,37 @@ pub async fn start_on<E: Engine>(
 
     let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
     let (stopping_tx, mut stopping_rx) = watch::channel(false);
+    let ws_addr = match cfg
+        .websocket
+        .addr()
+        .map_err(|e| ServerError::Unavailable(e.to_string()))?
+    {
+        None => None,
+        Some(bind) => {
+            let l = TcpListener::bind(bind).await.map_err(|e| {
+                ServerError::Unavailable(format!("cannot listen on {bind} (websocket.bind): {e}"))
+            })?;
+            let at = l
+                .local_addr()
+                .map_err(|e| ServerError::Internal(format!("listener has no address: {e}")))?;
+            let settings = ws::WsSettings {
+                max_message_bytes: cfg.websocket.max_message_bytes,
+                progress_note: ws_progress_note(&cfg),
+                keyframe_interval_s: KEYFRAME_INTERVAL_S,
+            };
+            let metadata = ws::codec::from_json(&ws_metadata(&cfg, engine.info(), &settings));
+            tokio::spawn(ws::serve(
+                l,
+                manager.clone(),
+                parts.auth.clone(),
+                settings,
+                metadata,
+                stopping_rx.clone(),
+            ));
+            tracing::info!(addr = %at, "websocket front end (LingBot-VA protocol) listening");
+            Some(at)
+        }
+    };
     let grace = Duration::from_secs(cfg.server.shutdown_grace_s);
     let health_on_stop = health.clone();
     let signal = async move {
@@ -402,6 +488,7 @@ pub async fn start_on<E: Engine>(
     Ok(RunningServer {
         addr,
         manager,
+        ws_addr,
         shutdown: Some(shutdown_tx),
         join,
     })

@@ -35,6 +35,8 @@ pub struct ServiceInfo {
     pub session_idle_timeout_s: u64,
     /// Permits for image decodes at once, server-wide (`server.decode.max_concurrent`).
     pub decode_limit: Arc<Semaphore>,
+    /// The frame of the action channels (`actions.frame`).
+    pub action_frame: String,
 }
 
 /// The service.
@@ -111,6 +113,7 @@ pub fn server_info(
                     kind: c.kind.clone(),
                 })
                 .collect(),
+            frame: svc.action_frame.clone(),
         }),
         chunk: Some(v1::ChunkLayout {
             frame_chunk_size: info.frame_chunk_size,
@@ -369,6 +372,7 @@ mod tests {
                 auth_required: false,
                 session_idle_timeout_s: 0,
                 decode_limit: Arc::new(Semaphore::new(decodes)),
+                action_frame: "absolute".into(),
             },
         )
     }

@@ -595,6 +595,7 @@ impl<E: Engine> SessionActor<E> {
         let summary = self.engine.summary(&candidate);
         let actions = summary.actions.clone();
         let pinned_steps = summary.pinned_steps;
+        let pinned_actions = summary.pinned_actions.clone();
 
         // 6. Commit.
         self.stage(chunk_index, StepStage::Commit);
@@ -652,6 +653,7 @@ impl<E: Engine> SessionActor<E> {
             cache_chunks: stats.chunks,
             cache_bytes: stats.bytes,
             pinned_steps,
+            pinned_actions,
             next_keyframes: next.keyframes as u32,
             next_action_steps: next.action_steps as u32,
             replayed: false,

@@ -342,6 +342,7 @@ impl Engine for ScriptedEngine {
                 kept_chunks: kept.len() as u64,
                 pinned_steps: 0,
                 scored_steps: steps as u32,
+                pinned_actions: Vec::new(),
             },
             history: kept,
             predicted: FakeSegment {

@@ -67,6 +67,7 @@ fn request(seed: u64) -> SessionRequest {
         goal: None,
         fare: FareOverrides::default(),
         fare_enabled: None,
+        any_view_size: false,
     }
 }
 

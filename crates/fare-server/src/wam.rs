@@ -952,6 +952,7 @@ impl Engine for WamEngine {
         let run = model.run_config();
         let pinned_steps = if pinned { run.action_per_frame } else { 0 };
         let actions = to_domain(&out.actions, pinned_steps);
+        let pinned_actions = out.actions.data[..pinned_steps * out.actions.channels].to_vec();
         // m_q's steps: with the common horizon, those of the F-1 latent frames a pinned
         // hypothesis generates (the first steps of an unpinned Continue).
         let scored_steps = match b.horizon {
@@ -968,6 +969,7 @@ impl Engine for WamEngine {
                 kept_chunks,
                 pinned_steps: pinned_steps as u32,
                 scored_steps: scored_steps as u32,
+                pinned_actions,
             },
             cache,
             stream,

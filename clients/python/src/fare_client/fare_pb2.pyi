@@ -225,10 +225,12 @@ class ActionChannel(_message.Message):
     def __init__(self, name: _Optional[str] = ..., arm: _Optional[str] = ..., kind: _Optional[str] = ...) -> None: ...
 
 class ActionLayout(_message.Message):
-    __slots__ = ("channels",)
+    __slots__ = ("channels", "frame")
     CHANNELS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
     channels: _containers.RepeatedCompositeFieldContainer[ActionChannel]
-    def __init__(self, channels: _Optional[_Iterable[_Union[ActionChannel, _Mapping]]] = ...) -> None: ...
+    frame: str
+    def __init__(self, channels: _Optional[_Iterable[_Union[ActionChannel, _Mapping]]] = ..., frame: _Optional[str] = ...) -> None: ...
 
 class ChunkLayout(_message.Message):
     __slots__ = ("frame_chunk_size", "action_per_frame", "actions_per_chunk", "keyframes_per_chunk", "keyframes_after_pinned_chunk", "pinned_action_steps")
