@@ -1,8 +1,8 @@
 """Trains the `bench` LingBot-VA (the real architecture at small sizes) on successful demos and
 writes a checkpoint folder fare serves through the same loader as the released one:
 
-    python training/train.py --data /work/data/bench-v1 --out /work/ckpt/bench-v1 --seed 0
-    fare serve --config /work/ckpt/bench-v1/fare.toml
+    python training/train.py --data /work/data/bench-v2 --out /work/ckpt/bench-v2 --seed 0
+    fare serve --config /work/ckpt/bench-v2/fare.toml
 
 Stages (each logged, with a tqdm bar):
 1. action statistics: per canonical channel q01/q99 of the executed actions (fare's quantile
@@ -423,6 +423,10 @@ temporal_compression = 4
 views = [
 {views},
 ]
+
+[actions]
+# fare-sim's expert acts in absolute end-effector poses (no initial-pose offsets).
+frame = "absolute"
 
 [progress.goal]
 height = 16

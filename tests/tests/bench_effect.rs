@@ -17,6 +17,7 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         seed: 3,
         max_chunks: 4,
         trace_dir: None,
+        fare: Vec::new(),
         progress_bars: false,
     }
 }

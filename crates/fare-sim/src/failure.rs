@@ -74,7 +74,7 @@ impl Default for GraspMissConfig {
     fn default() -> Self {
         Self {
             probability: 0.0,
-            offset_m: [0.04, 0.06],
+            offset_m: [0.05, 0.07],
             max_per_episode: 1,
         }
     }
@@ -299,6 +299,17 @@ pub enum EventKind {
     },
     /// The block came to rest on the pad (the first time).
     Success,
+    /// A gripper closed while the block rested out of its reach: the policy's own miss,
+    /// not an injected failure. `distance` is horizontal (metres), `height` the end
+    /// effector's z.
+    ClosedAway {
+        /// The arm.
+        arm: usize,
+        /// Horizontal distance to the block's centre.
+        distance: f32,
+        /// End-effector height.
+        height: f32,
+    },
 }
 
 impl EventKind {
@@ -536,7 +547,7 @@ mod tests {
         assert!((4..=28).contains(&misses), "{misses} of 32 at p = 0.5");
         for m in xs.iter().flatten() {
             let len = (m[0] * m[0] + m[1] * m[1]).sqrt();
-            assert!((0.04 - 1e-6..=0.06 + 1e-6).contains(&len), "{len}");
+            assert!((0.05 - 1e-6..=0.07 + 1e-6).contains(&len), "{len}");
         }
     }
 

@@ -31,7 +31,7 @@ pub const MAX_STEP_M: f32 = 0.01;
 /// A gripper command below this is "closed".
 pub const GRIPPER_CLOSED_BELOW: f32 = 0.5;
 /// A closing gripper catches the block within this horizontal distance (metres)...
-pub const GRASP_RADIUS_M: f32 = 0.03;
+pub const GRASP_RADIUS_M: f32 = 0.04;
 /// ...when the end effector is at most this high above the table (metres).
 pub const GRASP_HEIGHT_M: f32 = 0.06;
 /// Side of the (cubic) block (metres).
@@ -72,8 +72,16 @@ pub const WORKSPACE: Workspace = Workspace {
 /// The table top's x-y extent (inside the workspace).
 pub const TABLE: ((f32, f32), (f32, f32)) = ((-0.38, 0.38), (-0.08, 0.43));
 
-/// Where blocks and pads are placed (x range, y range).
-pub const SPAWN: ((f32, f32), (f32, f32)) = ((-0.25, 0.25), (0.08, 0.36));
+/// Where blocks are placed (x range, y range): a 16 x 16 cm square on the right arm's side.
+///
+/// The bench task's difficulty is set here. A first version spawned block and pad anywhere in
+/// 50 x 28 cm (either arm could do the work): the bench model trained on 400 such expert
+/// episodes (one hour on two cores) reached for the block but closed its gripper a median
+/// 12.8 cm from it and succeeded in 0 of 20 nominal episodes (see models/README.md). The
+/// block now starts on one side and the pad on the other, each in a 16 x 16 cm square.
+pub const SPAWN_BLOCK: ((f32, f32), (f32, f32)) = ((0.04, 0.20), (0.12, 0.28));
+/// Where pads are placed (x range, y range): a 16 x 16 cm square on the left.
+pub const SPAWN_PAD: ((f32, f32), (f32, f32)) = ((-0.20, -0.04), (0.12, 0.28));
 
 /// Where one arm's channels sit in an action step.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -275,16 +283,16 @@ impl Sim {
     /// A scene from `seed` with the given arm layout and channel count, without failures.
     pub fn new(seed: u64, layout: Vec<ArmChannels>, channels: usize) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let pick = |r: &mut ChaCha8Rng| {
+        let pick = |r: &mut ChaCha8Rng, area: ((f32, f32), (f32, f32))| {
             [
-                r.random_range(SPAWN.0 .0..SPAWN.0 .1),
-                r.random_range(SPAWN.1 .0..SPAWN.1 .1),
+                r.random_range(area.0 .0..area.0 .1),
+                r.random_range(area.1 .0..area.1 .1),
             ]
         };
-        let block = pick(&mut rng);
-        let mut target = pick(&mut rng);
+        let block = pick(&mut rng, SPAWN_BLOCK);
+        let mut target = pick(&mut rng, SPAWN_PAD);
         while dist2(block, target) < MIN_START_DISTANCE_M {
-            target = pick(&mut rng);
+            target = pick(&mut rng, SPAWN_PAD);
         }
         let yaw = rng.random_range(-std::f32::consts::FRAC_PI_4..std::f32::consts::FRAC_PI_4);
         let n = layout.len();
@@ -553,7 +561,19 @@ impl Sim {
                 for (i, &closed_before) in was_closed.iter().enumerate() {
                     let arm = self.arms[i];
                     let closing = !closed_before && arm.closed();
-                    if !closing || !self.can_grasp(&arm) {
+                    if !closing {
+                        continue;
+                    }
+                    if !self.can_grasp(&arm) {
+                        // The policy's own miss (not an injected failure): where it closed.
+                        if self.block_resting() {
+                            let distance = dist2(xy(arm.pos), xy(self.block.pos));
+                            self.log_event(EventKind::ClosedAway {
+                                arm: i,
+                                distance,
+                                height: arm.pos[2],
+                            });
+                        }
                         continue;
                     }
                     match self.injector.on_grasp() {

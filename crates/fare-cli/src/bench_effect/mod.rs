@@ -41,7 +41,7 @@ use crate::local::LocalServer;
 pub fn default_model_dir() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../models/bench-v1"
+        "/../../models/bench-v2"
     ))
 }
 
@@ -257,6 +257,10 @@ pub struct BenchEffectArgs {
     /// Record server traces of every session here (for `fare plot`).
     #[arg(long)]
     pub trace_dir: Option<PathBuf>,
+    /// A FaRe override applied to every variant with FaRe on, on top of its row (for sweeps,
+    /// e.g. `--fare tau_g=0.05`; repeatable). The default is none: the paper's values.
+    #[arg(long = "fare", value_name = "KEY=VALUE")]
+    pub fare: Vec<String>,
     /// Show a progress bar per variant on stderr.
     #[arg(skip = true)]
     pub progress_bars: bool,
@@ -288,6 +292,11 @@ pub struct EpisodeRecord {
     pub deferrals: BTreeMap<String, usize>,
     /// Oracle progress Φ at the end.
     pub final_phi: f32,
+    /// Whether an arm ever caught the block.
+    pub grasped: bool,
+    /// The policy's own misses: (action step, horizontal distance to the block, height) of
+    /// each gripper closing with the block out of reach.
+    pub closed_away: Vec<(u64, f32, f32)>,
     /// Server time per chunk (ms).
     pub chunk_ms: Vec<f64>,
     /// Engine time of the episode (encode + model, ms).
@@ -328,6 +337,20 @@ impl EpisodeRecord {
             recovery_steps,
             deferrals,
             final_phi: ep.final_phi,
+            grasped: ep
+                .events
+                .iter()
+                .any(|e| matches!(e.kind, fare_sim::EventKind::Grasp { .. })),
+            closed_away: ep
+                .events
+                .iter()
+                .filter_map(|e| match e.kind {
+                    fare_sim::EventKind::ClosedAway {
+                        distance, height, ..
+                    } => Some((e.step, distance, height)),
+                    _ => None,
+                })
+                .collect(),
             chunk_ms: ep.chunks.iter().map(|c| c.timing.total_ms).collect(),
             model_ms: ep
                 .chunks
@@ -423,7 +446,20 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
     .progress_chars("=> ");
     for &variant in &args.variants {
-        let (fare_enabled, fare) = variant.session_settings();
+        let (fare_enabled, mut fare) = variant.session_settings();
+        if let Some(f) = fare.as_mut() {
+            for kv in &args.fare {
+                let (k, v) = kv
+                    .split_once('=')
+                    .with_context(|| format!("--fare {kv:?}: expected KEY=VALUE"))?;
+                fare_proto::overrides::set(
+                    f,
+                    k.trim(),
+                    &fare_proto::overrides::OverrideValue::Text(v.trim().to_owned()),
+                )
+                .map_err(|e| anyhow::anyhow!("--fare {e}"))?;
+            }
+        }
         let bar = if args.progress_bars {
             indicatif::ProgressBar::new(u64::from(args.episodes))
         } else {

@@ -84,6 +84,16 @@ pub struct VariantSummary {
     pub model_ms_per_episode: f64,
     /// Mean chunks per episode.
     pub chunks_per_episode: f64,
+    /// Episodes in which an arm ever caught the block.
+    pub grasped_rate: f64,
+    /// The policy's own misses (a gripper closed with the block out of reach) per episode.
+    pub closed_away_per_episode: f64,
+    /// Median horizontal distance of those misses to the block (metres; 0 without any).
+    pub closed_away_distance_p50_m: f64,
+    /// Median end-effector height at those misses (metres).
+    pub closed_away_height_p50_m: f64,
+    /// Mean oracle progress Φ at the end of an episode.
+    pub final_phi_mean: f64,
 }
 
 impl VariantSummary {
@@ -140,6 +150,22 @@ impl VariantSummary {
             chunk_ms_p95: stats::quantile(&chunk_ms, 0.95),
             model_ms_per_episode: eps.iter().map(|e| e.model_ms).sum::<f64>() / nf,
             chunks_per_episode: eps.iter().map(|e| e.chunks as f64).sum::<f64>() / nf,
+            grasped_rate: eps.iter().filter(|e| e.grasped).count() as f64 / nf,
+            closed_away_per_episode: eps.iter().map(|e| e.closed_away.len() as f64).sum::<f64>()
+                / nf,
+            closed_away_distance_p50_m: stats::quantile(
+                &eps.iter()
+                    .flat_map(|e| e.closed_away.iter().map(|c| f64::from(c.1)))
+                    .collect::<Vec<_>>(),
+                0.5,
+            ),
+            closed_away_height_p50_m: stats::quantile(
+                &eps.iter()
+                    .flat_map(|e| e.closed_away.iter().map(|c| f64::from(c.2)))
+                    .collect::<Vec<_>>(),
+                0.5,
+            ),
+            final_phi_mean: eps.iter().map(|e| f64::from(e.final_phi)).sum::<f64>() / nf,
         }
     }
 }
@@ -166,6 +192,8 @@ pub struct Report {
     /// Per variant other than `base`, against `base` on the same seeds (present when
     /// `base` ran).
     pub paired: BTreeMap<String, Paired>,
+    /// FaRe overrides on top of every variant's row (`--fare`; empty: the paper's values).
+    pub overrides: Vec<String>,
     /// Wall time of the run (s).
     pub wall_s: f64,
 }
@@ -203,6 +231,7 @@ impl Report {
             order: args.variants.iter().map(|v| v.name().to_owned()).collect(),
             variants,
             paired,
+            overrides: args.fare.clone(),
             wall_s: run.wall.as_secs_f64(),
         }
     }
@@ -231,6 +260,12 @@ pub fn markdown(r: &Report) -> String {
         r.model,
         r.wall_s
     );
+    if !r.overrides.is_empty() {
+        s.push_str(&format!(
+            "FaRe overrides on every variant with FaRe on: {} (not the paper's defaults)\n\n",
+            r.overrides.join(", ")
+        ));
+    }
     s.push_str("| variant | success | 95% CI | vs base (95% CI) | wins/losses, McNemar p | recoveries/ep | chosen | triggers | deferred | after failure / without | chunk ms p50 / p95 | model s/ep |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for name in &r.order {
@@ -262,6 +297,19 @@ pub fn markdown(r: &Report) -> String {
             v.chunk_ms_p50,
             v.chunk_ms_p95,
             v.model_ms_per_episode / 1e3,
+        ));
+    }
+    s.push_str("\nWhat the policy did (ground truth from the simulator):\n\n| variant | grasped | own misses/ep | miss distance p50 (cm) | miss height p50 (cm) | final Φ mean | chunks/ep |\n|---|---|---|---|---|---|---|\n");
+    for name in &r.order {
+        let v = &r.variants[name];
+        s.push_str(&format!(
+            "| {name} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} | {:.1} |\n",
+            v.grasped_rate,
+            v.closed_away_per_episode,
+            v.closed_away_distance_p50_m * 100.0,
+            v.closed_away_height_p50_m * 100.0,
+            v.final_phi_mean,
+            v.chunks_per_episode
         ));
     }
     let kinds: Vec<&str> = FailureKind::ALL.iter().map(|k| k.name()).collect();
