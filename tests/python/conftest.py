@@ -24,12 +24,13 @@ START_TIMEOUT_S = 60
 WARM_TIMEOUT_S = float(os.environ.get("FARE_WARM_TIMEOUT_S", "900"))
 
 
-def start_server(extra_env=None):
-    """Starts `fare serve` on a free port; returns (process, "127.0.0.1:PORT")."""
+def start_server(extra_env=None, extra_args=(), pattern=r"listening on ([0-9.]+:[0-9]+)"):
+    """Starts `fare serve` on a free port with `extra_args`; returns (process, the first match
+    of `pattern` in its stdout: by default the gRPC "127.0.0.1:PORT")."""
     cmd = shlex.split(os.environ.get("FARE_SERVE_CMD", str(REPO / "target/debug/fare") + " serve"))
     env = {k: v for k, v in os.environ.items() if k != "FARE_API_KEY"}
     env.update(extra_env or {})
-    proc = subprocess.Popen(cmd + ["--bind", "127.0.0.1:0"], stdout=subprocess.PIPE,
+    proc = subprocess.Popen(cmd + ["--bind", "127.0.0.1:0", *extra_args], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True, env=env)
     addr = None
     deadline = time.monotonic() + START_TIMEOUT_S
@@ -37,7 +38,7 @@ def start_server(extra_env=None):
         line = proc.stdout.readline()
         if not line:
             break
-        m = re.search(r"listening on ([0-9.]+:[0-9]+)", line)
+        m = re.search(pattern, line)
         if m:
             addr = m.group(1)
     if addr is None:

@@ -8,10 +8,6 @@ written here too (bin keys, as openpi's ``msgpack_numpy.py``). The server is the
 ``fare serve --ws-bind`` on the committed bench checkpoint.
 """
 
-import os
-import re
-import shlex
-import subprocess
 import threading
 import time
 import urllib.error
@@ -23,7 +19,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from conftest import REPO, START_TIMEOUT_S, WARM_TIMEOUT_S, stop_server
+from conftest import REPO, WARM_TIMEOUT_S, start_server, stop_server
 
 PROMPT = "pick up the red block and place it on the green pad"
 CAMS = ["cam_high", "cam_left_wrist", "cam_right_wrist"]
@@ -58,25 +54,9 @@ def unpackb(b):
 
 
 def start_ws_server():
-    cmd = shlex.split(os.environ.get("FARE_SERVE_CMD", str(REPO / "target/debug/fare") + " serve"))
-    cmd += ["--bind", "127.0.0.1:0", "--ws-bind", "127.0.0.1:0",
-            "--model-dir", str(REPO / "models/bench-v2")]
-    env = {k: v for k, v in os.environ.items() if k != "FARE_API_KEY"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env=env)
-    ws = None
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < deadline and ws is None:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        m = re.search(r"websocket \(LingBot-VA protocol\) on ([0-9.]+:[0-9]+)", line)
-        if m:
-            ws = m.group(1)
-    if ws is None:
-        proc.kill()
-        pytest.fail(f"websocket server did not start: {cmd}")
-    return proc, ws
+    return start_server(
+        extra_args=["--ws-bind", "127.0.0.1:0", "--model-dir", str(REPO / "models/bench-v2")],
+        pattern=r"websocket \(LingBot-VA protocol\) on ([0-9.]+:[0-9]+)")
 
 
 def healthz(addr):
