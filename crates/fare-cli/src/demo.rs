@@ -59,14 +59,20 @@ pub fn fare_overrides(pairs: &[String]) -> Result<Option<v1::FareSettings>> {
         return Ok(None);
     }
     let mut f = v1::FareSettings::default();
+    apply_fare_overrides(&mut f, pairs)?;
+    Ok(Some(f))
+}
+
+/// Sets each `KEY=VALUE` of `pairs` in `f` (on top of what it holds); errors name the key.
+pub fn apply_fare_overrides(f: &mut v1::FareSettings, pairs: &[String]) -> Result<()> {
     for kv in pairs {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--fare {kv:?}: expected KEY=VALUE"))?;
-        overrides::set(&mut f, k.trim(), &OverrideValue::Text(v.trim().to_owned()))
+        overrides::set(f, k.trim(), &OverrideValue::Text(v.trim().to_owned()))
             .map_err(|e| anyhow::anyhow!("--fare {e}"))?;
     }
-    Ok(Some(f))
+    Ok(())
 }
 
 /// One printed row.

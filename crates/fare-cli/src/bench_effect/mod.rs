@@ -448,17 +448,7 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
     for &variant in &args.variants {
         let (fare_enabled, mut fare) = variant.session_settings();
         if let Some(f) = fare.as_mut() {
-            for kv in &args.fare {
-                let (k, v) = kv
-                    .split_once('=')
-                    .with_context(|| format!("--fare {kv:?}: expected KEY=VALUE"))?;
-                fare_proto::overrides::set(
-                    f,
-                    k.trim(),
-                    &fare_proto::overrides::OverrideValue::Text(v.trim().to_owned()),
-                )
-                .map_err(|e| anyhow::anyhow!("--fare {e}"))?;
-            }
+            crate::demo::apply_fare_overrides(f, &args.fare)?;
         }
         let bar = if args.progress_bars {
             indicatif::ProgressBar::new(u64::from(args.episodes))

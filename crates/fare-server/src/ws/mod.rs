@@ -278,6 +278,11 @@ struct Conn<E: Engine> {
     oversized: bool,
 }
 
+/// A domain record (decision, timing) as a msgpack map, through its serde form.
+fn to_msgpack<T: serde::Serialize>(v: &T) -> Value {
+    codec::from_json(&serde_json::to_value(v).unwrap_or(serde_json::Value::Null))
+}
+
 fn bad(field: &str, msg: impl Into<String>) -> ServerError {
     ServerError::InvalidArgument(FieldError::new(field, msg))
 }
@@ -595,7 +600,6 @@ impl<E: Engine> Conn<E> {
             padded,
             chunk_index: out.chunk_index,
         });
-        let json = |v: &dyn erased::Json| codec::from_json(&v.json());
         Value::Map(vec![
             (
                 "action".into(),
@@ -609,8 +613,8 @@ impl<E: Engine> Conn<E> {
                 "pinned_steps".into(),
                 Value::Int(i128::from(out.pinned_steps)),
             ),
-            ("fare".into(), json(&out.decision)),
-            ("timing".into(), json(&out.timing)),
+            ("fare".into(), to_msgpack(&out.decision)),
+            ("timing".into(), to_msgpack(&out.timing)),
         ])
     }
 
@@ -705,18 +709,5 @@ impl<E: Engine> Conn<E> {
             .await?;
         self.pending = Some(out);
         Ok(Value::Map(Vec::new()))
-    }
-}
-
-/// Serialising domain records as JSON values without naming each type.
-mod erased {
-    /// A serde value.
-    pub trait Json {
-        fn json(&self) -> serde_json::Value;
-    }
-    impl<T: serde::Serialize> Json for T {
-        fn json(&self) -> serde_json::Value {
-            serde_json::to_value(self).unwrap_or(serde_json::Value::Null)
-        }
     }
 }
