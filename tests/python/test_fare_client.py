@@ -203,7 +203,18 @@ def test_a_wrong_view_size_names_the_field_and_changes_nothing(serving):
             with pytest.raises(FareError) as e:
                 s.step([views], np.zeros((16, 16)))
             assert e.value.field == "observation.executed_actions", e.value.details
-            assert s.step([views], None).chunk_index == 0 and s.next_chunk_index == 1
+            r = s.step([views], None)
+            assert r.chunk_index == 0 and s.next_chunk_index == 1
+            # The measured robot state must have the executed actions' shape.
+            keyframes = [views] * r.next_keyframes
+            executed = r.actions
+            with pytest.raises(FareError) as e:
+                s.step(keyframes, executed, robot_state=executed[:-1])
+            assert e.value.field == "observation.robot_state.steps", e.value.details
+            assert s.refresh().next_chunk_index == 1
+            with pytest.raises(ValueError, match=r"^robot_state: expected a float array"):
+                s.step(keyframes, executed, robot_state=executed[0])
+            assert s.step(keyframes, executed, robot_state=executed).chunk_index == 1
 
 
 def test_api_key_is_sent_as_bearer():

@@ -104,8 +104,9 @@ class Client:
         self.ws.close()
 
 
-def episode(addr, fare=None, progress=None, seed_images=0):
-    """LingBot-VA's evaluation loop for CHUNKS chunks; returns (reset reply, replies, frames)."""
+def episode(addr, fare=None, progress=None, seed_images=0, robot_state=False):
+    """LingBot-VA's evaluation loop for CHUNKS chunks; returns (reset reply, replies, frames).
+    ``robot_state``: also send fare's ``robot_state`` extension (here the executed array)."""
     rng = np.random.default_rng(seed_images)
     c = Client(addr)
     reset = {"reset": True, "prompt": PROMPT}
@@ -140,6 +141,8 @@ def episode(addr, fare=None, progress=None, seed_images=0):
         msg = {"obs": key_frames, "compute_kv_cache": True, "imagine": False, "state": action}
         if progress is not None:
             msg["client_progress"] = progress
+        if robot_state:
+            msg["robot_state"] = action
         kv = c.infer(msg)
         assert set(kv) == {"server_timing"}, kv
     c.close()
@@ -261,6 +264,18 @@ def test_bad_frames_get_a_message_and_close_1011(ws_server):
     # The other connection's episode ran through.
     _, replies, frames = good["r"]
     assert len(replies) == CHUNKS and frames[0] == 2
+
+
+def test_robot_state_is_taken_and_checked(ws_server):
+    _, replies, _ = episode(ws_server, robot_state=True)
+    assert len(replies) == CHUNKS
+    rng = np.random.default_rng(3)
+    c = Client(ws_server)
+    c.infer({"reset": True, "prompt": PROMPT})
+    action = c.infer({"obs": observation(rng)})["action"]
+    msg = expect_error(c, {"obs": [observation(rng)] * 4, "compute_kv_cache": True,
+                           "state": action, "robot_state": np.zeros((16, 3), np.float32)})
+    assert "robot_state: must be [16, F, 16]" in msg, msg
 
 
 def test_healthz(ws_server):

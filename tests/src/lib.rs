@@ -289,6 +289,7 @@ pub fn observation(info: &EngineInfo, k: u64, v: u8, p: Option<f32>) -> v1::Obse
             steps: steps as u32,
             channels: channels as u32,
         }),
+        robot_state: None,
         client_progress: p,
         expected_chunk_index: Some(k),
     }
@@ -341,6 +342,7 @@ pub fn observation_for(
             steps,
             channels,
         }),
+        robot_state: None,
         client_progress: p,
         expected_chunk_index: Some(k),
     }

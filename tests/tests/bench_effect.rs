@@ -18,6 +18,7 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         max_chunks: 4,
         trace_dir: None,
         fare: Vec::new(),
+        without_robot_state: false,
         progress_bars: false,
     }
 }

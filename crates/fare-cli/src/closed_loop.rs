@@ -225,6 +225,9 @@ pub struct EpisodeSpec {
     pub fare_enabled: Option<bool>,
     /// Wire encoding of views.
     pub encoding: WireEncoding,
+    /// Send the simulator's measured state (pose reached, finger opening) per executed step
+    /// as `Observation.robot_state`.
+    pub robot_state: bool,
 }
 
 /// One chunk of an episode as the client saw it.
@@ -374,6 +377,7 @@ async fn stream_episode(
         observation: Some(v1::Observation {
             keyframes: vec![keyframe(&sim.render(&cams), 0.0, spec.encoding)?],
             executed_actions: None,
+            robot_state: None,
             client_progress: None,
             expected_chunk_index: Some(0),
         }),
@@ -419,10 +423,14 @@ async fn stream_episode(
         let per_keyframe = (steps / want_keyframes.max(1)).max(1);
         let phi_before = sim.phi();
         let mut executed = Vec::with_capacity(actions.data.len());
+        let mut measured = Vec::with_capacity(actions.data.len());
         let mut keyframes = Vec::new();
         let mut done = 0;
         for t in 0..steps {
             executed.extend(sim.step(&actions.data[t * channels..(t + 1) * channels]));
+            if spec.robot_state {
+                measured.extend(sim.measured_state());
+            }
             done = t + 1;
             if spec.end_on_success && sim.succeeded() {
                 break;
@@ -453,6 +461,11 @@ async fn stream_episode(
                 keyframes,
                 executed_actions: Some(v1::ActionChunk {
                     data: executed,
+                    steps: steps as u32,
+                    channels: channels as u32,
+                }),
+                robot_state: spec.robot_state.then_some(v1::ActionChunk {
+                    data: measured,
                     steps: steps as u32,
                     channels: channels as u32,
                 }),

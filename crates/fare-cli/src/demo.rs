@@ -187,6 +187,7 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
         fare: opts.fare.clone(),
         fare_enabled: opts.fare_enabled,
         encoding: opts.encoding,
+        robot_state: true,
     };
     writeln!(
         out,

@@ -36,6 +36,7 @@ fn actions(dx: f32) -> ActionChunk {
 fn input(cfg: &FareConfig, v: f32, p: f32) -> StepInput {
     StepInput {
         executed_actions: actions(0.05),
+        robot_state: None,
         observation: obs(cfg, v),
         progress: Some(p),
     }

@@ -52,11 +52,14 @@
 //!   anchor `i*` the discarded suffix is gone from the cache and cannot be an anchor, the
 //!   new chunk is position `i* + 1`, and "`r_min` chunks back" counts retained chunks, so it
 //!   always leaves at least one chunk of history to drop.
-//! - **Motion from commanded actions**: the paper measures `M_{t,b}`, `G_{t,b}` "from the
-//!   recent proprioceptive dynamics of the arm and gripper" and `m_q` over "the predicted
-//!   action chunk". The controller measures both on action chunks in the action layout:
-//!   the executed chunk `a_{t-1}` the client reports (what the robot was commanded and ran
-//!   after its own limits) stands in for the proprioceptive trace.
+//! - **Motion from proprioception, else from commanded actions**: the paper measures
+//!   `M_{t,b}`, `G_{t,b}` "from the recent proprioceptive dynamics of the arm and gripper"
+//!   and `m_q` over "the predicted action chunk". The controller measures both on chunks in
+//!   the action layout: the gate on the measured robot state over `a_{t-1}` when the step
+//!   input carries it ([`crate::StepInput::robot_state`]), else on the executed chunk the
+//!   client reports (what the robot was commanded and ran after its own limits); `m_q` on
+//!   the predicted chunk, measured from the last measured pose when there is one (so a chunk
+//!   that starts away from the arm counts that jump), else from its own first step.
 //! - **`ō_t`** uses the latest real observations whatever the cache holds (they are the
 //!   physical state); [`AnchorConfig::reference_observations`] = 2 as in §IV-B.
 //! - **Working resolution** ([`ObservationConfig::views`]): the paper does not say at

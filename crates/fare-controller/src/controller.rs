@@ -21,7 +21,7 @@ use crate::config::{
     CounterPolicy, FareConfig, PeakPolicy, PrefixProgressPolicy, ResetProgressPolicy,
 };
 use crate::error::{Error, Phase};
-use crate::motion::{admissibility, arm_motions, max_arm_displacement};
+use crate::motion::{admissibility, arm_motions, from_origin, max_arm_displacement};
 use crate::record::{
     ChoiceBasis, DecisionRecord, HypothesisScore, PostCommit, SkipReason, TermStatus, TermStatuses,
     TriggerCause, VerificationRecord,
@@ -112,6 +112,9 @@ struct Pending {
     entry: HistoryEntry,
     /// `o_t`.
     observation: Arc<Observation>,
+    /// The last row of the measured robot state, when the step input had one: the origin
+    /// `m_q` is measured from.
+    measured_pose: Option<Vec<f32>>,
     /// The hypotheses asked for (empty unless `Verify`).
     requested: Vec<Revision>,
     /// The record, `choice` and `after` final once committed.
@@ -236,6 +239,13 @@ impl Controller {
             cfg.motion.action_steps,
             "executed_actions",
         )?;
+        if let Some(state) = &input.robot_state {
+            state.check(
+                layout.channels,
+                Some(input.executed_actions.steps),
+                "robot_state",
+            )?;
+        }
         check_observation(&input.observation, &cfg.observation.views, "observation")?;
         let p = check_progress(input.progress, "progress")?;
 
@@ -256,9 +266,10 @@ impl Controller {
                 },
             ),
         };
-        // Admissibility g_t over the executed chunk a_{t-1}.
+        // Admissibility g_t over the measured state during a_{t-1}, else over a_{t-1}.
+        let measured = input.robot_state.as_ref();
         let arms = arm_motions(
-            &input.executed_actions,
+            measured.unwrap_or(&input.executed_actions),
             layout,
             cfg.motion.displacement,
             cfg.motion.gripper,
@@ -301,6 +312,7 @@ impl Controller {
         let triggered = !causes.is_empty() && skips.is_empty();
 
         let step = ep.next_step;
+        let measured_pose = measured.map(|s| s.data[(s.steps - 1) * s.channels..].to_vec());
         let observation = Arc::new(input.observation);
         let entry = HistoryEntry {
             position: ep.cache_chunks - 1,
@@ -406,6 +418,7 @@ impl Controller {
             trigger,
             entry,
             observation,
+            measured_pose,
             requested,
             record,
         }));
@@ -457,9 +470,14 @@ impl Controller {
                 }
                 None => None,
             };
-            // m_q: maximum arm displacement within the predicted chunk.
+            // m_q: maximum arm displacement within the predicted chunk, from the measured
+            // pose when there is one.
+            let path = pending
+                .measured_pose
+                .as_deref()
+                .map(|origin| from_origin(origin, &r.actions));
             let m = max_arm_displacement(&arm_motions(
-                &r.actions,
+                path.as_ref().unwrap_or(&r.actions),
                 layout,
                 cfg.motion.displacement,
                 cfg.motion.gripper,

@@ -240,6 +240,23 @@ pub fn max_arm_displacement(motions: &[ArmMotion]) -> f64 {
     motions.iter().map(|m| m.displacement).fold(0.0, f64::max)
 }
 
+/// A validated chunk with `origin` (one row of `chunk.channels` values, e.g. the last
+/// measured robot state) in front: the path the arm takes from where it is through the
+/// chunk's steps, so that a predicted chunk is measured from the measured pose rather than
+/// from its own first step. Panics only if `origin` has the wrong length, which callers
+/// exclude by validating it as a chunk of the same layout.
+pub fn from_origin(origin: &[f32], chunk: &ActionChunk) -> ActionChunk {
+    assert_eq!(
+        origin.len(),
+        chunk.channels,
+        "origin row of the wrong width"
+    );
+    let mut data = Vec::with_capacity(origin.len() + chunk.data.len());
+    data.extend_from_slice(origin);
+    data.extend_from_slice(&chunk.data);
+    ActionChunk::new(chunk.steps + 1, chunk.channels, data)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -352,6 +352,14 @@ pub(crate) fn check_progress(value: Option<f32>, field: &str) -> Result<Option<f
 pub struct StepInput {
     /// `a_{n-1}`: the chunk the robot just executed, in robot units, `[T, C]`.
     pub executed_actions: ActionChunk,
+    /// The measured robot state over that chunk (proprioception), one row per executed
+    /// step in the action layout, `[T, C]`; `None` when the robot does not report it.
+    /// When present, the admissibility gate's `M_b`, `G_b` are measured on it (the paper's
+    /// "recent proprioceptive dynamics of the arm and gripper", §III-A) and `m_q` measures
+    /// each predicted chunk from its last row (where the arm is); when absent,
+    /// `executed_actions` stands in for both.
+    #[serde(default)]
+    pub robot_state: Option<ActionChunk>,
     /// `o_n`: the new real observation (its last keyframe) at the working resolution.
     pub observation: Observation,
     /// `p_{n-1} = R(o_{n-1}, o_n, l)` in `[-1, 1]`; `None` when the progress model

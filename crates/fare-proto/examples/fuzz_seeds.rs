@@ -80,6 +80,11 @@ fn main() {
             steps: 4,
             channels: 2,
         }),
+        robot_state: Some(v1::ActionChunk {
+            data: (0..8).map(|i| i as f32 * 0.1 + 0.01).collect(),
+            steps: 4,
+            channels: 2,
+        }),
         client_progress: Some(0.25),
         expected_chunk_index: Some(1),
     };

@@ -375,6 +375,21 @@ pub fn observation_from_proto(
             &format!("{field}.executed_actions"),
         )?),
     };
+    let robot_state = match (&obs.robot_state, &executed_actions) {
+        (None, _) => None,
+        (Some(_), None) => {
+            return Err(FieldError::new(
+                format!("{field}.robot_state"),
+                "must be absent on the first observation (nothing was executed yet)",
+            ))
+        }
+        (Some(s), Some(a)) => Some(actions_from_proto(
+            s,
+            a.steps,
+            spec.action_channels,
+            &format!("{field}.robot_state"),
+        )?),
+    };
     if let Some(p) = obs.client_progress {
         if kind == ObservationKind::Initial {
             return Err(FieldError::new(
@@ -409,6 +424,7 @@ pub fn observation_from_proto(
     Ok(Observation {
         keyframes: Arc::new(keyframes),
         executed_actions,
+        robot_state,
         client_progress: obs.client_progress,
         expected_chunk_index: obs.expected_chunk_index,
     })
@@ -966,6 +982,7 @@ mod tests {
             }),
             client_progress: Some(0.5),
             expected_chunk_index: None,
+            robot_state: None,
         }
     }
 
@@ -1073,6 +1090,50 @@ mod tests {
         with_progress.client_progress = Some(0.1);
         assert!(err(&with_progress, ObservationKind::Initial)
             .starts_with("observation.client_progress: must be absent"));
+    }
+
+    #[test]
+    fn robot_state_has_the_shape_of_the_executed_actions() {
+        let state = |steps: u32, data: Vec<f32>| v1::ActionChunk {
+            data,
+            steps,
+            channels: 2,
+        };
+        let mut o = chunk_obs();
+        o.robot_state = Some(state(4, (0..8).map(|i| i as f32).collect()));
+        let d = observation_from_proto(&o, &spec(), ObservationKind::ChunkBoundary, "observation")
+            .unwrap();
+        assert_eq!(d.robot_state.unwrap().step(3), &[6.0, 7.0]);
+        assert_eq!(
+            observation_from_proto(
+                &chunk_obs(),
+                &spec(),
+                ObservationKind::ChunkBoundary,
+                "observation"
+            )
+            .unwrap()
+            .robot_state,
+            None
+        );
+        o.robot_state = Some(state(3, vec![0.0; 6]));
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.robot_state.steps: expected 4, got 3"
+        );
+        let mut bad = vec![0.0; 8];
+        bad[7] = f32::INFINITY;
+        o.robot_state = Some(state(4, bad));
+        assert_eq!(
+            err(&o, ObservationKind::ChunkBoundary),
+            "observation.robot_state.data[7]: must be finite, got inf"
+        );
+        let first = v1::Observation {
+            keyframes: vec![keyframe(0.0)],
+            robot_state: Some(state(4, vec![0.0; 8])),
+            ..Default::default()
+        };
+        assert!(err(&first, ObservationKind::Initial)
+            .starts_with("observation.robot_state: must be absent on the first observation"));
     }
 
     #[test]

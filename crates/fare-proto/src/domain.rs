@@ -114,6 +114,10 @@ pub struct Observation {
     pub keyframes: Arc<Vec<Keyframe>>,
     /// What the robot executed for the previous chunk (None on the initial frame).
     pub executed_actions: Option<ActionChunk>,
+    /// The measured robot state over the previous chunk (one row per executed step, in the
+    /// action layout), if the client sent it; FaRe's motion measures read it instead of
+    /// `executed_actions` when present.
+    pub robot_state: Option<ActionChunk>,
     /// Client-reported progress p_t in [-1, 1], if any.
     pub client_progress: Option<f32>,
     /// The chunk index the client expects the response to carry, if it said.

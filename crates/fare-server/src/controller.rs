@@ -483,6 +483,7 @@ impl Controller for FareController {
         })?;
         let step_input = fare_controller::StepInput {
             executed_actions: actions(executed),
+            robot_state: input.observation.robot_state.as_ref().map(actions),
             observation: o_t,
             progress: input.progress.value(),
         };
@@ -596,6 +597,7 @@ mod tests {
                 steps,
                 channels: 16,
             }),
+            robot_state: None,
             client_progress: None,
             expected_chunk_index: None,
         }

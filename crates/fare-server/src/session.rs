@@ -191,6 +191,17 @@ pub fn observation_digest(o: &v1::Observation) -> [u8; 32] {
             h.update(p.to_bits().to_le_bytes());
         }
     }
+    // Appended last, and only when present, so digests of observations without it are as
+    // before.
+    if let Some(s) = &o.robot_state {
+        h.update([1u8]);
+        h.update(s.steps.to_le_bytes());
+        h.update(s.channels.to_le_bytes());
+        h.update((s.data.len() as u64).to_le_bytes());
+        for x in &s.data {
+            h.update(x.to_bits().to_le_bytes());
+        }
+    }
     h.finalize().into()
 }
 
@@ -666,6 +677,7 @@ impl<E: Engine> SessionActor<E> {
             chunk_index,
             keyframes: obs.keyframes.clone(),
             executed_actions: obs.executed_actions.clone(),
+            robot_state: obs.robot_state.clone(),
             client_progress: obs.client_progress,
             progress,
             decision,

@@ -111,6 +111,7 @@ fn observation(info: &EngineInfo, k: u64, v: u8, progress: Option<f32>) -> v1::O
             steps: steps as u32,
             channels: channels as u32,
         }),
+        robot_state: None,
         client_progress: progress,
         expected_chunk_index: None,
     }

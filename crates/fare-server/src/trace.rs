@@ -60,6 +60,8 @@ pub struct ChunkTrace {
     pub keyframes: Arc<Vec<Keyframe>>,
     /// Executed actions it carried.
     pub executed_actions: Option<ActionChunk>,
+    /// Measured robot state it carried.
+    pub robot_state: Option<ActionChunk>,
     /// Client-reported progress it carried.
     pub client_progress: Option<f32>,
     /// p_t as estimated.
@@ -317,6 +319,8 @@ enum Line<'a> {
         chunk_index: u64,
         keyframes: Vec<KeyframeRef<'a>>,
         executed_actions: &'a Option<ActionChunk>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        robot_state: &'a Option<ActionChunk>,
         client_progress: Option<f32>,
         progress: &'a ProgressEstimate,
         decision: &'a DecisionRecord,
@@ -457,6 +461,7 @@ impl SessionTrace for JsonlSessionTrace {
             chunk_index: c.chunk_index,
             keyframes,
             executed_actions: &c.executed_actions,
+            robot_state: &c.robot_state,
             client_progress: c.client_progress,
             progress: &c.progress,
             decision: &c.decision,
@@ -640,6 +645,7 @@ mod tests {
                 chunk_index: i,
                 keyframes: Arc::new(vec![kf(1), kf(1)]),
                 executed_actions: None,
+                robot_state: None,
                 client_progress: None,
                 progress: ProgressEstimate::invalid("client", "first observation"),
                 decision: DecisionRecord::continue_only(
@@ -696,6 +702,7 @@ mod tests {
             chunk_index: i,
             keyframes: Arc::new(vec![kf(i as u8)]),
             executed_actions: None,
+            robot_state: None,
             client_progress: None,
             progress: ProgressEstimate::invalid("client", "first observation"),
             decision: DecisionRecord::continue_only("client", vec![]),

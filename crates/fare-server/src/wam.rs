@@ -561,6 +561,7 @@ impl WamEngine {
                 capture_time_s: 0.0,
             }]),
             executed_actions: None,
+            robot_state: None,
             client_progress: None,
             expected_chunk_index: None,
         };
@@ -1103,6 +1104,7 @@ mod tests {
                 steps: next.action_steps,
                 channels,
             }),
+            robot_state: None,
             client_progress: None,
             expected_chunk_index: None,
         }

@@ -26,6 +26,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::failure::{Event, EventKind, FailureConfig, Injector};
 
+/// Finger span of a fully open gripper (metres): opening 1 is this wide, 0 is shut.
+pub const GRIPPER_SPAN_M: f32 = 0.125;
+/// The finger opening a held block stops the fingers at (its side over the span).
+pub const HELD_OPENING: f32 = BLOCK_SIDE_M / GRIPPER_SPAN_M;
 /// Largest end-effector displacement per action step (metres).
 pub const MAX_STEP_M: f32 = 0.01;
 /// A gripper command below this is "closed".
@@ -474,6 +478,21 @@ impl Sim {
         a
     }
 
+    /// The robot's measured state (proprioception) as an action step: the pose reached and,
+    /// per arm, the fingers' measured opening. The fingers follow the gripper command,
+    /// except that a held block stops them at [`HELD_OPENING`] (they cannot close through
+    /// it): a gripper squeezing a block reads steady whatever it is commanded below that.
+    /// The grasp logic reads the command; this is only what a sensor would report.
+    pub fn measured_state(&self) -> Vec<f32> {
+        let mut s = self.pose_action();
+        for (i, (arm, ch)) in self.arms.iter().zip(&self.layout).enumerate() {
+            if self.held_by == Some(i) {
+                s[ch.gripper] = arm.gripper.max(HELD_OPENING);
+            }
+        }
+        s
+    }
+
     /// Executes one action step and returns what was actually executed (after limits).
     /// Commands shorter than the channel count leave the missing channels unchanged.
     pub fn step(&mut self, action: &[f32]) -> Vec<f32> {
@@ -661,6 +680,34 @@ mod tests {
         for _ in 0..100 {
             s.step(&a);
         }
+    }
+
+    #[test]
+    fn a_held_block_stops_the_measured_fingers() {
+        let mut s = Sim::robotwin(3);
+        let b = s.block.pos;
+        goto(&mut s, b[0], b[1], BLOCK_REST_Z, 1.0);
+        // Free fingers read what they were commanded.
+        assert_eq!(s.measured_state(), s.pose_action());
+        goto(&mut s, b[0], b[1], 0.15, 1.0);
+        goto(&mut s, b[0], b[1], 0.15, 0.2);
+        assert_eq!(s.held_by, None, "closed in the air");
+        assert_eq!(s.measured_state()[7], 0.2);
+        goto(&mut s, b[0], b[1], 0.15, 1.0);
+        goto(&mut s, b[0], b[1], BLOCK_REST_Z, 1.0);
+        // Closing on the block: the command goes to 0, the fingers stop on the block, and
+        // a command jittering below the block's width reads steady.
+        for g in [0.0, 0.3, 0.1, 0.25] {
+            let mut a = s.pose_action();
+            a[7] = g;
+            s.step(&a);
+            assert_eq!(s.held_by, Some(0));
+            let m = s.measured_state();
+            assert_eq!(m[7], HELD_OPENING, "command {g}");
+            assert_eq!(m[..7], s.pose_action()[..7]);
+            assert_eq!(m[8..], s.pose_action()[8..]);
+        }
+        const { assert!(HELD_OPENING < GRIPPER_CLOSED_BELOW) };
     }
 
     #[test]

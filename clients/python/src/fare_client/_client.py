@@ -398,10 +398,10 @@ class FareClient:
         return pb.Keyframe(views=images, capture_time_s=float(capture_time_s))
 
 
-def _action_chunk(actions: Any) -> pb.ActionChunk:
+def _action_chunk(actions: Any, field: str = "executed_actions") -> pb.ActionChunk:
     a = np.asarray(actions)
     if a.ndim != 2 or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"executed_actions: expected a float array [steps, channels], got dtype={a.dtype} "
+        raise ValueError(f"{field}: expected a float array [steps, channels], got dtype={a.dtype} "
                          f"shape={a.shape}")
     a = a.astype(np.float32, copy=False)
     return pb.ActionChunk(data=a.ravel().tolist(), steps=a.shape[0], channels=a.shape[1])
@@ -445,6 +445,7 @@ class Session:
         client_progress: float | None = None,
         *,
         capture_times: Sequence[float] | None = None,
+        robot_state: Any = None,
     ) -> StepResult:
         """Sends one observation and returns the next action chunk.
 
@@ -453,6 +454,9 @@ class Session:
         (or a dict by camera name). ``executed_actions``: what the robot executed for the
         previous chunk, [steps, channels] (None for the initial frame). ``client_progress``:
         optional p_t in [-1, 1]. ``capture_times``: optional seconds per keyframe (default 0).
+        ``robot_state``: optional measured state after each executed step (end-effector pose
+        and gripper opening in the action layout), the shape of ``executed_actions``; FaRe's
+        motion gate reads it instead of the commands when given.
 
         The request always carries ``expected_chunk_index``. After a dropped connection
         (UNAVAILABLE) it reconnects and sends the same request again: a server that replays
@@ -477,6 +481,8 @@ class Session:
         )
         if executed_actions is not None:
             obs.executed_actions.CopyFrom(_action_chunk(executed_actions))
+        if robot_state is not None:
+            obs.robot_state.CopyFrom(_action_chunk(robot_state, "robot_state"))
         if client_progress is not None:
             obs.client_progress = float(client_progress)
         resp, attempts = self._send(pb.StepRequest(session_id=self.id, observation=obs))

@@ -189,16 +189,18 @@ class ActionChunk(_message.Message):
     def __init__(self, data: _Optional[_Iterable[float]] = ..., steps: _Optional[int] = ..., channels: _Optional[int] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("keyframes", "executed_actions", "client_progress", "expected_chunk_index")
+    __slots__ = ("keyframes", "executed_actions", "client_progress", "expected_chunk_index", "robot_state")
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     EXECUTED_ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CLIENT_PROGRESS_FIELD_NUMBER: _ClassVar[int]
     EXPECTED_CHUNK_INDEX_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_STATE_FIELD_NUMBER: _ClassVar[int]
     keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
     executed_actions: ActionChunk
     client_progress: float
     expected_chunk_index: int
-    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., executed_actions: _Optional[_Union[ActionChunk, _Mapping]] = ..., client_progress: _Optional[float] = ..., expected_chunk_index: _Optional[int] = ...) -> None: ...
+    robot_state: ActionChunk
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., executed_actions: _Optional[_Union[ActionChunk, _Mapping]] = ..., client_progress: _Optional[float] = ..., expected_chunk_index: _Optional[int] = ..., robot_state: _Optional[_Union[ActionChunk, _Mapping]] = ...) -> None: ...
 
 class GetServerInfoRequest(_message.Message):
     __slots__ = ()

@@ -261,6 +261,11 @@ pub struct BenchEffectArgs {
     /// e.g. `--fare tau_g=0.05`; repeatable). The default is none: the paper's values.
     #[arg(long = "fare", value_name = "KEY=VALUE")]
     pub fare: Vec<String>,
+    /// Do not send the simulator's measured robot state (`Observation.robot_state`): FaRe's
+    /// gate and `m_q` then read the executed actions instead (the ablation of
+    /// proprioception).
+    #[arg(long)]
+    pub without_robot_state: bool,
     /// Show a progress bar per variant on stderr.
     #[arg(skip = true)]
     pub progress_bars: bool,
@@ -469,6 +474,7 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
                 fare: fare.clone(),
                 fare_enabled,
                 encoding: WireEncoding::Rgb8,
+                robot_state: !args.without_robot_state,
             };
             let ep = run_episode(&mut conn, &spec, |_, _| Ok(()))
                 .await

@@ -194,6 +194,9 @@ pub struct Report {
     pub paired: BTreeMap<String, Paired>,
     /// FaRe overrides on top of every variant's row (`--fare`; empty: the paper's values).
     pub overrides: Vec<String>,
+    /// Whether the clients sent the measured robot state (else FaRe's motion measures read
+    /// the executed actions).
+    pub robot_state: bool,
     /// Wall time of the run (s).
     pub wall_s: f64,
 }
@@ -232,6 +235,7 @@ impl Report {
             variants,
             paired,
             overrides: args.fare.clone(),
+            robot_state: !args.without_robot_state,
             wall_s: run.wall.as_secs_f64(),
         }
     }
@@ -250,13 +254,14 @@ fn counts(m: &BTreeMap<String, usize>) -> String {
 /// The markdown table of a report.
 pub fn markdown(r: &Report) -> String {
     let mut s = format!(
-        "fare bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{}, at most {} chunks, model {}, {:.0} s\n\n",
+        "fare bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{}, at most {} chunks, robot state {}, model {}, {:.0} s\n\n",
         r.episodes,
         r.progress,
         r.failures,
         r.seed,
         r.seed + u64::from(r.episodes),
         r.max_chunks,
+        if r.robot_state { "sent" } else { "not sent" },
         r.model,
         r.wall_s
     );

@@ -70,6 +70,7 @@ pub fn grasping() -> ActionChunk {
 pub fn input(actions: ActionChunk, observation: Observation, p: Option<f32>) -> StepInput {
     StepInput {
         executed_actions: actions,
+        robot_state: None,
         observation,
         progress: p,
     }

@@ -23,8 +23,9 @@
 //!   client skips it); a chunk after a committed Prefix or Reset has F = 1 (its pinned frame
 //!   is left out, so the unmodified client executes exactly the steps fare needs).
 //! - `{obs: [OBS, ...], compute_kv_cache: true, state: <the action array it got>,
-//!   [client_progress]}`: the keyframes captured while the chunk ran and the chunk echoed back.
-//!   fare runs the whole step here (cache construction, FaRe, the next chunk) and answers `{}`.
+//!   [client_progress], [robot_state]}`: the keyframes captured while the chunk ran and the
+//!   chunk echoed back; fare's optional extensions are the progress hop and the measured robot
+//!   state in the action array's shape (see `Observation.robot_state` in the proto). fare runs the whole step here (cache construction, FaRe, the next chunk) and answers `{}`.
 //! - Every answer carries `server_timing: {infer_ms, prev_total_ms}`; action answers also
 //!   `fare` (the decision record) and `timing` (fare's breakdown). Errors: one text frame with
 //!   the field-named message, then close 1011.
@@ -281,6 +282,56 @@ struct Conn<E: Engine> {
 /// A domain record (decision, timing) as a msgpack map, through its serde form.
 fn to_msgpack<T: serde::Serialize>(v: &T) -> Value {
     codec::from_json(&serde_json::to_value(v).unwrap_or(serde_json::Value::Null))
+}
+
+impl<E: Engine> Conn<E> {
+    /// An array in LingBot-VA's action shape `[C, F, A]` (channel x frame x step) under
+    /// `key`, as time-major rows without the padded pinned frame: `(data, steps)`. `None`
+    /// when the key is absent or nil.
+    fn action_array(
+        &self,
+        key: &str,
+        v: Option<&Value>,
+        padded: bool,
+    ) -> Result<Option<(Vec<f32>, usize)>, ServerError> {
+        let arr = match v {
+            None | Some(Value::Nil) => return Ok(None),
+            Some(Value::Array(a)) => a,
+            Some(o) => {
+                return Err(bad(
+                    key,
+                    format!("must be an action array, got {}", o.kind()),
+                ))
+            }
+        };
+        let info = self.manager.engine().info();
+        let c = info.channels.len();
+        if arr.shape.len() != 3
+            || arr.shape[0] != c
+            || arr.shape[2] != info.action_per_frame as usize
+        {
+            return Err(bad(
+                key,
+                format!(
+                    "must be [{c}, F, {}] (channel x frame x step), got {:?}",
+                    info.action_per_frame, arr.shape
+                ),
+            ));
+        }
+        let (f, a) = (arr.shape[1], arr.shape[2]);
+        let values = arr.to_f64();
+        let skip = usize::from(padded);
+        if f <= skip {
+            return Err(bad(key, format!("has {f} frames: nothing executed")));
+        }
+        let mut rows = Vec::with_capacity((f - skip) * a * c);
+        for t in skip * a..f * a {
+            for ch in 0..c {
+                rows.push(values[ch * f * a + t] as f32);
+            }
+        }
+        Ok(Some((rows, (f - skip) * a)))
+    }
 }
 
 fn bad(field: &str, msg: impl Into<String>) -> ServerError {
@@ -559,6 +610,9 @@ impl<E: Engine> Conn<E> {
             let observation = v1::Observation {
                 keyframes: vec![kf],
                 executed_actions: None,
+                // LingBot-VA's protocol has no proprioception field ("state" is the echo
+                // of the executed actions).
+                robot_state: None,
                 client_progress: None,
                 expected_chunk_index: Some(0),
             };
@@ -642,48 +696,23 @@ impl<E: Engine> Conn<E> {
         for (i, o) in list.into_iter().enumerate() {
             keyframes.push(self.keyframe(o, &format!("obs[{i}]"))?);
         }
-        let state = match req.get("state") {
-            Some(Value::Array(s)) => s,
-            Some(o) => {
-                return Err(bad(
-                    "state",
-                    format!("must be the action array, got {}", o.kind()),
-                ))
-            }
-            None => {
-                return Err(bad(
+        let padded = sent.padded;
+        let c = self.manager.engine().info().channels.len();
+        let (executed, steps) = self
+            .action_array("state", req.get("state"), padded)?
+            .ok_or_else(|| {
+                bad(
                     "state",
                     "required with compute_kv_cache (the action array, echoed)",
-                ))
-            }
-        };
-        let info = self.manager.engine().info();
-        let c = info.channels.len();
-        if state.shape.len() != 3
-            || state.shape[0] != c
-            || state.shape[2] != info.action_per_frame as usize
-        {
-            return Err(bad(
-                "state",
-                format!(
-                    "must be [{c}, F, {}] (channel x frame x step), got {:?}",
-                    info.action_per_frame, state.shape
-                ),
-            ));
-        }
-        let (f, a) = (state.shape[1], state.shape[2]);
-        let values = state.to_f64();
-        let skip = usize::from(sent.padded);
-        if f <= skip {
-            return Err(bad("state", format!("has {f} frames: nothing executed")));
-        }
-        let steps = (f - skip) * a;
-        let mut executed = Vec::with_capacity(steps * c);
-        for t in skip * a..f * a {
-            for ch in 0..c {
-                executed.push(values[ch * f * a + t] as f32);
-            }
-        }
+                )
+            })?;
+        let robot_state = self
+            .action_array("robot_state", req.get("robot_state"), padded)?
+            .map(|(data, steps)| v1::ActionChunk {
+                data,
+                steps: steps as u32,
+                channels: c as u32,
+            });
         let client_progress = match req.get("client_progress") {
             None | Some(Value::Nil) => None,
             Some(v) => Some(v.as_f64().ok_or_else(|| {
@@ -700,6 +729,7 @@ impl<E: Engine> Conn<E> {
                 steps: steps as u32,
                 channels: c as u32,
             }),
+            robot_state,
             client_progress,
             expected_chunk_index: Some(sent.chunk_index + 1),
         };
