@@ -25,7 +25,8 @@
 //! - `{obs: [OBS, ...], compute_kv_cache: true, state: <the action array it got>,
 //!   [client_progress], [robot_state]}`: the keyframes captured while the chunk ran and the
 //!   chunk echoed back; fare's optional extensions are the progress hop and the measured robot
-//!   state in the action array's shape (see `Observation.robot_state` in the proto). fare runs the whole step here (cache construction, FaRe, the next chunk) and answers `{}`.
+//!   state in the action array's shape (see `Observation.robot_state` in the proto). fare
+//!   runs the whole step here (cache construction, FaRe, the next chunk) and answers `{}`.
 //! - Every answer carries `server_timing: {infer_ms, prev_total_ms}`; action answers also
 //!   `fare` (the decision record) and `timing` (fare's breakdown). Errors: one text frame with
 //!   the field-named message, then close 1011.
