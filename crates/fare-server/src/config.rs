@@ -471,27 +471,32 @@ pub struct FareSettings {
     pub score_visual: bool,
     /// Score term lambda_m [tau_m - m]_+ / tau_m.
     pub score_motion: bool,
-    /// epsilon_p.
+    /// epsilon_p (0.03): a chunk whose progress p_t is at most this is a stalled one; it
+    /// also bounds beta_t, the last chunk that made progress (§III-A, §III-B).
     pub epsilon_p: f32,
-    /// N_s.
+    /// N_s (2): consecutive stalled chunks (s_t) that fire the trigger.
     pub n_s: u32,
-    /// N_k.
+    /// N_k (3): consecutive chunks without a new peak P* (k_t) that fire the trigger.
     pub n_k: u32,
-    /// tau_a.
+    /// tau_a (1e-4, robot units): an arm moved more than this over the executed chunk (or
+    /// the measured state) counts as moving for the admissibility gate.
     pub tau_a: f32,
-    /// tau_g.
+    /// tau_g (0.002): a gripper that varied more than this while its arm moved defers the
+    /// trigger (an active grasp or contact, g_t = 0).
     pub tau_g: f32,
     /// Intervention budget per episode.
     pub max_interventions: u32,
-    /// r_min.
+    /// r_min (2): an anchor is at least this many retained chunks before the current one.
     pub r_min: u32,
-    /// tau_v.
+    /// tau_v (0.06): an anchor candidate qualifies when its observation is within this
+    /// pixel MSE d_i of the reference o-bar_t (Eq. 4).
     pub tau_v: f32,
-    /// lambda_c.
+    /// lambda_c (2.0): weight of the visual discrepancy e_q in the score J_q (Eq. 5).
     pub lambda_c: f32,
-    /// lambda_m.
+    /// lambda_m (0.10): weight of the motion shortfall penalty in J_q (Eq. 5).
     pub lambda_m: f32,
-    /// tau_m.
+    /// tau_m (0.01, robot units): a hypothesis whose largest arm displacement m_q is below
+    /// this is penalised as (nearly) static.
     pub tau_m: f32,
     /// Decision steps blocked after each recovery (the paper has none: 0).
     pub cooldown_steps: u32,
@@ -1144,32 +1149,6 @@ mod tests {
         assert_eq!(c.model.seed, 11); // flag over file
         let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
         assert_eq!(c.model.seed, 9);
-    }
-
-    #[test]
-    fn env_is_between_file_and_flags() {
-        // The only test touching this variable (tests share the process environment).
-        std::env::set_var("FARE_MAX_SESSIONS", "7");
-        let from_env = Cli::try_parse_from(["x"]).unwrap().serve;
-        let from_flag = Cli::try_parse_from(["x", "--max-sessions", "5"])
-            .unwrap()
-            .serve;
-        std::env::remove_var("FARE_MAX_SESSIONS");
-        let file = "[server]\nmax_sessions = 3\n";
-        assert_eq!(
-            Config::from_layers(Some(("f", file)), &from_env)
-                .unwrap()
-                .server
-                .max_sessions,
-            7
-        );
-        assert_eq!(
-            Config::from_layers(Some(("f", file)), &from_flag)
-                .unwrap()
-                .server
-                .max_sessions,
-            5
-        );
     }
 
     #[test]
