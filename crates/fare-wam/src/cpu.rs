@@ -64,21 +64,59 @@ pub mod profile {
     use std::sync::OnceLock;
     use std::time::Instant;
 
-    /// The kinds of work timed.
-    pub const KINDS: [&str; 7] = [
-        "linear",
-        "attention",
-        "cross-attention",
-        "norms",
-        "rope",
-        "other",
-        "kv packing",
-    ];
+    /// What a timed span was spent on: the kernel kinds, then whole passes by mode (which
+    /// overlap the kernels they run).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Kind {
+        /// Linear layers (projections, FFN).
+        Linear,
+        /// Self-attention over the cache.
+        Attention,
+        /// Cross-attention to the text.
+        CrossAttention,
+        /// Layer and RMS norms, modulation.
+        Norms,
+        /// Rotary position embeddings.
+        Rope,
+        /// Everything else (activations).
+        Other,
+        /// Packing K/V for the cache.
+        KvPacking,
+        /// A whole video pass.
+        VideoPass,
+        /// A whole action pass.
+        ActionPass,
+    }
+
+    impl Kind {
+        /// The kernel kinds, in report order.
+        pub const KERNELS: [Kind; 7] = [
+            Kind::Linear,
+            Kind::Attention,
+            Kind::CrossAttention,
+            Kind::Norms,
+            Kind::Rope,
+            Kind::Other,
+            Kind::KvPacking,
+        ];
+
+        /// Its name in the benchmark's breakdown.
+        pub fn name(self) -> &'static str {
+            match self {
+                Kind::Linear => "linear",
+                Kind::Attention => "attention",
+                Kind::CrossAttention => "cross-attention",
+                Kind::Norms => "norms",
+                Kind::Rope => "rope",
+                Kind::Other => "other",
+                Kind::KvPacking => "kv packing",
+                Kind::VideoPass => "video passes",
+                Kind::ActionPass => "action passes",
+            }
+        }
+    }
+
     static TOTALS: [AtomicU64; 9] = [const { AtomicU64::new(0) }; 9];
-    /// Whole passes by mode (overlapping the kinds above): video.
-    pub const VIDEO_PASSES: usize = 7;
-    /// Whole passes by mode: action.
-    pub const ACTION_PASSES: usize = 8;
     static ON: OnceLock<AtomicBool> = OnceLock::new();
 
     fn on() -> bool {
@@ -88,22 +126,31 @@ pub mod profile {
 
     /// Times `f` under kind `k` when profiling is on.
     #[inline]
-    pub(crate) fn time<R>(k: usize, f: impl FnOnce() -> R) -> R {
+    pub(crate) fn time<R>(k: Kind, f: impl FnOnce() -> R) -> R {
         if !on() {
             return f();
         }
         let t = Instant::now();
         let r = f();
-        TOTALS[k].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        TOTALS[k as usize].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
         r
     }
 
     static FLOPS: [AtomicU64; 2] = [const { AtomicU64::new(0) }; 2];
 
-    /// Counts floating-point operations of linear layers (0) or attention (1); always on.
+    /// What executed FLOPs are counted under.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub(crate) enum Flops {
+        /// Linear layers.
+        Linear,
+        /// Attention (self and cross).
+        Attention,
+    }
+
+    /// Counts floating-point operations of `kind`; always on.
     #[inline]
-    pub(crate) fn flops(kind: usize, n: u64) {
-        FLOPS[kind].fetch_add(n, Ordering::Relaxed);
+    pub(crate) fn flops(kind: Flops, n: u64) {
+        FLOPS[kind as usize].fetch_add(n, Ordering::Relaxed);
     }
 
     /// (linear, attention) FLOPs executed since the last call, and resets them.
@@ -117,13 +164,9 @@ pub mod profile {
     /// Accumulated seconds per kind since the last call, and resets them; then the seconds
     /// spent in whole video passes and whole action passes.
     pub fn take() -> (Vec<(&'static str, f64)>, [f64; 2]) {
-        let kinds = KINDS
-            .iter()
-            .zip(&TOTALS)
-            .map(|(k, t)| (*k, t.swap(0, Ordering::Relaxed) as f64 * 1e-9))
-            .collect();
-        let pass = |i: usize| TOTALS[i].swap(0, Ordering::Relaxed) as f64 * 1e-9;
-        (kinds, [pass(VIDEO_PASSES), pass(ACTION_PASSES)])
+        let secs = |k: Kind| TOTALS[k as usize].swap(0, Ordering::Relaxed) as f64 * 1e-9;
+        let kinds = Kind::KERNELS.iter().map(|&k| (k.name(), secs(k))).collect();
+        (kinds, [secs(Kind::VideoPass), secs(Kind::ActionPass)])
     }
 }
 
@@ -225,8 +268,8 @@ fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Buf> {
     let w = Host::new(&l.weight)?;
     let b = Host::new(&l.bias)?;
     let mut out = Buf::take(rows * out_dim);
-    profile::flops(0, 2 * (rows * in_dim * out_dim) as u64);
-    profile::time(0, || match &l.packed {
+    profile::flops(profile::Flops::Linear, 2 * (rows * in_dim * out_dim) as u64);
+    profile::time(profile::Kind::Linear, || match &l.packed {
         Some(p) => p.forward(x, rows, &mut out),
         None => fare_kernels::linear(x, rows, in_dim, w.slice(), Some(b.slice()), &mut out),
     })
@@ -237,7 +280,7 @@ fn linear(x: &[f32], rows: usize, l: &Linear) -> Result<Buf> {
 fn rms_norm_inplace(x: &mut Buf, rows: usize, width: usize, w: &Tensor, eps: f32) -> Result<()> {
     let w = Host::new(w)?;
     let mut out = Buf::take(x.len());
-    profile::time(3, || {
+    profile::time(profile::Kind::Norms, || {
         fare_kernels::rms_norm(x, rows, width, eps, w.slice(), &mut out)
     })
     .map_err(kernel)?;
@@ -277,7 +320,7 @@ fn attend(
     c: usize,
     heads: usize,
     out: &mut [f32],
-    kind: usize,
+    kind: profile::Kind,
 ) -> Result<()> {
     let hd = c / heads;
     let scale = 1.0 / (hd as f32).sqrt();
@@ -288,7 +331,7 @@ fn attend(
             KvSegment::Plain(b) => b.len,
         })
         .sum();
-    profile::flops(1, 4 * (seq * keys * c) as u64);
+    profile::flops(profile::Flops::Attention, 4 * (seq * keys * c) as u64);
     let mut jobs = [PackedAttentionJob {
         q,
         q_len: seq,
@@ -413,14 +456,14 @@ fn project_qkv(
         eps,
     } = g;
     let mut h = Buf::take(seq * c);
-    profile::time(3, || {
+    profile::time(profile::Kind::Norms, || {
         fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[0], &m[1], row_group, &mut h)
     })
     .map_err(kernel)?;
     let rotated = |lin: &Linear, norm: &Tensor| -> Result<Buf> {
         let mut y = linear(&h, seq, lin)?;
         rms_norm_inplace(&mut y, seq, c, norm, eps)?;
-        profile::time(4, || {
+        profile::time(profile::Kind::Rope, || {
             fare_kernels::rope_interleaved_inplace(&mut y, seq, c, heads, hd, cos, sin)
         })
         .map_err(kernel)?;
@@ -446,7 +489,10 @@ fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<PackedKv> {
     let b = ctx.block;
     let m = ctx.m;
     let pack = |k: &[f32], v: &[f32]| -> Result<PackedKv> {
-        profile::time(6, || PackedKv::new(k, v, seq, c, heads, hd)).map_err(kernel)
+        profile::time(profile::Kind::KvPacking, || {
+            PackedKv::new(k, v, seq, c, heads, hd)
+        })
+        .map_err(kernel)
     };
     // 1. self-attention over the row's cache and the pass's own tokens
     let q_own;
@@ -490,7 +536,15 @@ fn finish_layer(
     let b = ctx.block;
     let m = ctx.m;
     let mut attn = Buf::take(seq * c);
-    attend(q, segments, seq, c, heads, &mut attn, 1)?;
+    attend(
+        q,
+        segments,
+        seq,
+        c,
+        heads,
+        &mut attn,
+        profile::Kind::Attention,
+    )?;
     let o = linear(&attn, seq, &b.attn1.to_out)?;
     fare_kernels::gated_residual_add(x, &o, seq, c, &m[2], row_group).map_err(kernel)?;
 
@@ -516,19 +570,29 @@ fn finish_layer(
             ),
         )
     })?;
-    attend(&q2, &[text], seq, c, heads, &mut attn, 2)?;
+    attend(
+        &q2,
+        &[text],
+        seq,
+        c,
+        heads,
+        &mut attn,
+        profile::Kind::CrossAttention,
+    )?;
     let o = linear(&attn, seq, &b.attn2.to_out)?;
     for (xi, oi) in x.iter_mut().zip(o.iter()) {
         *xi += oi;
     }
 
     // 3. feed-forward
-    profile::time(3, || {
+    profile::time(profile::Kind::Norms, || {
         fare_kernels::layer_norm_modulate(x, seq, c, eps, &m[3], &m[4], row_group, &mut h)
     })
     .map_err(kernel)?;
     let mut f = linear(&h, seq, &b.ffn_in)?;
-    profile::time(5, || fare_kernels::gelu_tanh_inplace(&mut f));
+    profile::time(profile::Kind::Other, || {
+        fare_kernels::gelu_tanh_inplace(&mut f)
+    });
     let f = linear(&f, seq, &b.ffn_out)?;
     fare_kernels::gated_residual_add(x, &f, seq, c, &m[5], row_group).map_err(kernel)?;
     Ok(())
@@ -574,7 +638,10 @@ fn layer_split(ctx: &LayerCtx<'_>, x: &mut [f32]) -> Result<PackedKv> {
     k[half * c..].copy_from_slice(&kb);
     v[..half * c].copy_from_slice(&va);
     v[half * c..].copy_from_slice(&vb);
-    let own = profile::time(6, || PackedKv::new(&k, &v, seq, c, heads, hd)).map_err(kernel)?;
+    let own = profile::time(profile::Kind::KvPacking, || {
+        PackedKv::new(&k, &v, seq, c, heads, hd)
+    })
+    .map_err(kernel)?;
     if ctx.kv_only {
         return Ok(own);
     }
@@ -603,8 +670,8 @@ impl Transformer {
         pass: Pass,
     ) -> Result<Option<Tensor>> {
         let kind = match pass.mode {
-            crate::cache::Modality::Video => profile::VIDEO_PASSES,
-            crate::cache::Modality::Action => profile::ACTION_PASSES,
+            crate::cache::Modality::Video => profile::Kind::VideoPass,
+            crate::cache::Modality::Action => profile::Kind::ActionPass,
         };
         // The whole pass runs on a rayon worker: its kernels' splits then go through the
         // worker's own deque instead of each being injected from outside the pool and waited
