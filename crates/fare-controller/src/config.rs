@@ -79,9 +79,9 @@ use serde::{Deserialize, Serialize};
 
 /// §IV-B: `epsilon_p`, the progress margin of `s_t`, `k_t` and `beta_t`.
 pub const EPSILON_P: f64 = 0.03;
-/// §IV-B: `N_s`.
+/// §IV-B: `N_s`, the stalled chunks in a row (`s_t`) that fire the trigger.
 pub const N_S: u32 = 2;
-/// §IV-B: `N_k`.
+/// §IV-B: `N_k`, the chunks in a row without a new peak `P*` (`k_t`) that fire the trigger.
 pub const N_K: u32 = 3;
 /// §IV-B: `tau_a`, arm-motion threshold of the admissibility gate.
 pub const TAU_A: f64 = 1e-4;
