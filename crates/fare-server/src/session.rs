@@ -155,10 +155,19 @@ pub(crate) struct LastResponse {
 
 /// SHA-256 over every field of a wire observation except `expected_chunk_index`, each
 /// length-prefixed, so two observations have the same digest exactly when they carry the
-/// same keyframes (views, encodings, bytes, capture times), executed actions and client
-/// progress.
+/// same keyframes (views, encodings, bytes, capture times), executed actions, client
+/// progress and robot state.
 pub fn observation_digest(o: &v1::Observation) -> [u8; 32] {
     use sha2::{Digest, Sha256};
+    fn chunk(h: &mut Sha256, a: &v1::ActionChunk) {
+        h.update([1u8]);
+        h.update(a.steps.to_le_bytes());
+        h.update(a.channels.to_le_bytes());
+        h.update((a.data.len() as u64).to_le_bytes());
+        for x in &a.data {
+            h.update(x.to_bits().to_le_bytes());
+        }
+    }
     let mut h = Sha256::new();
     h.update((o.keyframes.len() as u64).to_le_bytes());
     for k in &o.keyframes {
@@ -174,15 +183,7 @@ pub fn observation_digest(o: &v1::Observation) -> [u8; 32] {
     }
     match &o.executed_actions {
         None => h.update([0u8]),
-        Some(a) => {
-            h.update([1u8]);
-            h.update(a.steps.to_le_bytes());
-            h.update(a.channels.to_le_bytes());
-            h.update((a.data.len() as u64).to_le_bytes());
-            for x in &a.data {
-                h.update(x.to_bits().to_le_bytes());
-            }
-        }
+        Some(a) => chunk(&mut h, a),
     }
     match o.client_progress {
         None => h.update([0u8]),
@@ -194,13 +195,7 @@ pub fn observation_digest(o: &v1::Observation) -> [u8; 32] {
     // Appended last, and only when present, so digests of observations without it are as
     // before.
     if let Some(s) = &o.robot_state {
-        h.update([1u8]);
-        h.update(s.steps.to_le_bytes());
-        h.update(s.channels.to_le_bytes());
-        h.update((s.data.len() as u64).to_le_bytes());
-        for x in &s.data {
-            h.update(x.to_bits().to_le_bytes());
-        }
+        chunk(&mut h, s);
     }
     h.finalize().into()
 }

@@ -828,8 +828,16 @@ fn the_observation_digest_covers_every_field_but_the_guard() {
     let mut o = base.clone();
     o.keyframes.pop();
     variants.push(o);
-    for v in &variants {
+    let mut o = base.clone();
+    o.robot_state = o.executed_actions.clone();
+    variants.push(o.clone());
+    o.robot_state.as_mut().unwrap().data[1] = 0.25;
+    variants.push(o);
+    for (i, v) in variants.iter().enumerate() {
         assert_ne!(observation_digest(v), d);
+        for w in &variants[i + 1..] {
+            assert_ne!(observation_digest(v), observation_digest(w));
+        }
     }
 }
 
