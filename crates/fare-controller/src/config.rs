@@ -263,6 +263,20 @@ impl Default for VerificationConfig {
     }
 }
 
+/// Over which frames and action steps the hypotheses of a step are scored (`fare.score_horizon`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScoreHorizon {
+    /// The horizon every hypothesis has (paper §III-C: they differ only in their history):
+    /// p^_q judges the frame at the end of the frames all of them generate, m_q the action
+    /// steps all of them send. A pinned hypothesis (Prefix, Reset) spends latent frame 0 on
+    /// o_t, so with F latent frames per chunk that is F-1 latent frames of Continue's F.
+    #[default]
+    Common,
+    /// Each hypothesis' own last frame and all of its steps.
+    Full,
+}
+
 /// What happens to `s` and `k` after a recovery step (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

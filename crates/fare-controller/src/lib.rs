@@ -77,7 +77,7 @@ pub mod vision;
 pub use config::{
     Ablation, AfterRecoveryConfig, AnchorConfig, CounterPolicy, FareConfig, HypothesisSet,
     MotionConfig, ObservationConfig, PeakPolicy, PrefixProgressPolicy, ResetProgressPolicy,
-    ScoreTerms, TriggerConfig, VerificationConfig,
+    ScoreHorizon, ScoreTerms, TriggerConfig, VerificationConfig,
 };
 pub use controller::{Controller, PlanAction, StepPlan, Verdict};
 pub use error::{ConfigError, Error, Phase};

@@ -55,7 +55,93 @@ pub enum CameraLayout {
     },
 }
 
+/// The Wan2.2 VAE's spatial compression: a latent pixel covers this many image pixels per
+/// side (its patch size 2 times 2^3 downsampling levels).
+pub const WAN22_SPATIAL_FACTOR: usize = 16;
+
+/// Which input of [`CameraLayout::for_canvas`] is at fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CanvasInput {
+    /// The layout's name.
+    Kind,
+    /// The camera list.
+    Cameras,
+    /// The canvas height in latents.
+    LatH,
+    /// The canvas width in latents.
+    LatW,
+}
+
+/// A layout that cannot tile the latent canvas; `input` says which argument is wrong.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct CanvasError {
+    /// The argument at fault.
+    pub input: CanvasInput,
+    /// Why.
+    pub message: String,
+}
+
 impl CameraLayout {
+    /// The layout `kind` (`robotwin` or `side_by_side`) of `cameras` whose views tile a
+    /// `lat_h x lat_w` latent canvas at `spatial_factor` pixels per latent: the views are
+    /// resized (bilinearly, as the reference does) to these sizes, so the client may send any.
+    /// RoboTwin: cam_high takes 2/3 of the canvas height, each wrist half its size, side by
+    /// side above it. Side by side: every camera an equal share of the width.
+    pub fn for_canvas(
+        kind: &str,
+        cameras: Vec<String>,
+        lat_h: usize,
+        lat_w: usize,
+        spatial_factor: usize,
+    ) -> std::result::Result<Self, CanvasError> {
+        let fail = |input, message: String| Err(CanvasError { input, message });
+        let f = spatial_factor;
+        match kind {
+            "robotwin" => {
+                let n = cameras.len();
+                let Ok(cameras) = <[String; 3]>::try_from(cameras) else {
+                    return fail(
+                        CanvasInput::Cameras,
+                        format!(
+                            "the robotwin layout needs exactly 3 cameras (high, left wrist, \
+                             right wrist), got {n}"
+                        ),
+                    );
+                };
+                if lat_h % 3 != 0 || lat_w % 2 != 0 {
+                    return fail(
+                        CanvasInput::LatH,
+                        format!(
+                            "the robotwin layout needs lat_h divisible by 3 and lat_w even, got \
+                             {lat_h} x {lat_w}"
+                        ),
+                    );
+                }
+                Ok(Self::RobotwinTShape {
+                    cameras,
+                    height: lat_h * 2 / 3 * f,
+                    width: lat_w * f,
+                })
+            }
+            "side_by_side" => {
+                let n = cameras.len();
+                if n == 0 || lat_w % n != 0 {
+                    return fail(
+                        CanvasInput::LatW,
+                        format!("side_by_side needs lat_w ({lat_w}) divisible by the {n} cameras"),
+                    );
+                }
+                Ok(Self::SideBySide {
+                    cameras,
+                    height: lat_h * f,
+                    width: lat_w / n * f,
+                })
+            }
+            other => fail(CanvasInput::Kind, format!("unknown layout {other:?}")),
+        }
+    }
+
     /// The RoboTwin layout: cam_high 256x320 and the two wrists at 128x160 (canvas 384x320).
     pub fn robotwin() -> Self {
         Self::RobotwinTShape {

@@ -159,6 +159,16 @@ impl HypothesisKind {
     }
 }
 
+impl From<fare_controller::Revision> for HypothesisKind {
+    fn from(r: fare_controller::Revision) -> Self {
+        match r {
+            fare_controller::Revision::Continue => Self::Continue,
+            fare_controller::Revision::Prefix { .. } => Self::Prefix,
+            fare_controller::Revision::Reset => Self::Reset,
+        }
+    }
+}
+
 impl fmt::Display for HypothesisKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())

@@ -483,6 +483,19 @@ impl RunConfig {
     pub fn actions_per_chunk(&self) -> usize {
         self.frame_chunk_size * self.action_per_frame
     }
+
+    /// Bytes of K/V one completed chunk adds to a cache: layers × 2 (K and V) × tokens ×
+    /// width × 4 B (f32) × batch rows.
+    pub fn kv_bytes_per_chunk(&self, model: &WanConfig) -> usize {
+        let tokens = self.video_tokens_per_chunk(model) + self.action_tokens_per_chunk();
+        model.num_layers * 2 * tokens * model.dim() * 4 * self.cache_rows()
+    }
+
+    /// Chunks' worth of tokens the cache holds (its attention window), rounded up.
+    pub fn window_chunks(&self, model: &WanConfig) -> usize {
+        let tokens = self.video_tokens_per_chunk(model) + self.action_tokens_per_chunk();
+        self.cache_capacity_tokens(model).div_ceil(tokens.max(1))
+    }
 }
 
 #[cfg(test)]

@@ -46,10 +46,20 @@ pub use cache::{ChunkRecord, EntryKind, KvCache, KvStore, Modality};
 pub use config::{RunConfig, WanConfig};
 pub use error::{Result, WamError};
 pub use model::{TextCond, Transformer};
-pub use noise::{ChunkNoise, NoiseRng};
+pub use noise::{chunk_seed, ChunkNoise, NoiseRng};
 pub use parity::{check_parity, ParityReport, TensorError};
 pub use preset::{write_preset_checkpoint, Preset};
 pub use sampler::{ChunkOutput, ChunkRequest};
+
+/// The transformer folder of a checkpoint: `dir/transformer` when it holds a `config.json`
+/// (a diffusers model folder), else `dir` itself (the `transformer/` folder given directly).
+pub fn transformer_dir(dir: &Path) -> std::path::PathBuf {
+    if dir.join("transformer").join("config.json").is_file() {
+        dir.join("transformer")
+    } else {
+        dir.to_path_buf()
+    }
+}
 
 /// The world-action model: transformer weights, run config and action codec. Shared by all
 /// sessions.
@@ -86,11 +96,7 @@ impl WorldActionModel {
     /// Loads a checkpoint: `dir` is either a diffusers model folder holding `transformer/`, or
     /// the `transformer/` folder itself.
     pub fn load(dir: &Path, run: RunConfig, device: &Device) -> Result<Self> {
-        let tdir = if dir.join("transformer").join("config.json").is_file() {
-            dir.join("transformer")
-        } else {
-            dir.to_path_buf()
-        };
+        let tdir = transformer_dir(dir);
         let cfg = WanConfig::from_file(&tdir.join("config.json"))?;
         let src = weights::TensorSource::from_dir(&tdir)?;
         Self::new(Transformer::load(&cfg, &src, device)?, run)
@@ -152,11 +158,8 @@ impl WorldActionModel {
         self.transformer.prepare_text(cond, uncond)
     }
 
-    /// Bytes of K/V one completed chunk adds to a cache: layers × 2 (K and V) × tokens ×
-    /// width × 4 B × batch rows.
+    /// Bytes of K/V one completed chunk adds to a cache ([`RunConfig::kv_bytes_per_chunk`]).
     pub fn kv_bytes_per_chunk(&self) -> usize {
-        let cfg = self.config();
-        let tokens = self.run.video_tokens_per_chunk(cfg) + self.run.action_tokens_per_chunk();
-        cfg.num_layers * 2 * tokens * cfg.dim() * 4 * self.run.cache_rows()
+        self.run.kv_bytes_per_chunk(self.config())
     }
 }
