@@ -20,8 +20,8 @@ use fare_server::activity::ActivitySink;
 use fare_server::auth::ApiKeyAuth;
 use fare_server::config::{Config, ServeArgs};
 use fare_server::engine::{
-    CacheStats, CandidateSummary, Engine, EngineInfo, HypothesisPlan, ImaginedViews,
-    NextObservation, NoiseKey, ProgressFactory, SessionSpec,
+    CacheStats, CandidateSummary, Engine, EngineInfo, ImaginedViews, NextObservation, NoiseKey,
+    ProgressFactory, Revision, SessionSpec,
 };
 use fare_server::error::EngineError;
 use fare_server::progress::ModelProgressFactory;
@@ -136,7 +136,7 @@ impl<E: Engine> Engine for GatedEngine<E> {
     fn generate(
         &self,
         b: &Self::Branch,
-        plan: HypothesisPlan,
+        plan: Revision,
         noise: NoiseKey,
     ) -> Result<Self::Candidate, EngineError> {
         self.inner.generate(b, plan, noise)

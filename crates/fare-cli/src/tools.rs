@@ -142,7 +142,7 @@ pub async fn probe(args: &ProbeArgs, out: &mut dyn Write) -> Result<ProbeResult>
     if let Some(m) = &args.model {
         section.openai.model = m.clone();
     }
-    let pc = fare_server::progress::progress_config(&section)?;
+    let pc = fare_server::config::progress_config(&section)?;
     let fare_progress::BackendConfig::Openai(mut openai) = pc.executed else {
         bail!("internal: the executed role is not openai");
     };

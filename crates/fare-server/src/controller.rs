@@ -28,9 +28,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::config::{CamerasSection, Config, FareSettings};
-use crate::engine::{
-    Controller, HypothesisOutcome, HypothesisPlan, Plan, ProgressEstimate, StepInput,
-};
+use crate::engine::{Controller, HypothesisOutcome, Plan, ProgressEstimate, StepInput};
 use crate::error::EngineError;
 
 /// Channels of an RGB view.
@@ -203,28 +201,8 @@ fn actions(a: &ActionChunk) -> fare_controller::ActionChunk {
     fare_controller::ActionChunk::new(a.steps, a.channels, a.data.clone())
 }
 
-fn revision(plan: HypothesisPlan) -> Revision {
-    match plan {
-        HypothesisPlan::Continue => Revision::Continue,
-        HypothesisPlan::Prefix { anchor } => Revision::Prefix {
-            anchor: usize::try_from(anchor).unwrap_or(usize::MAX),
-        },
-        HypothesisPlan::Reset => Revision::Reset,
-    }
-}
-
-fn plan(r: Revision) -> HypothesisPlan {
-    match r {
-        Revision::Continue => HypothesisPlan::Continue,
-        Revision::Prefix { anchor } => HypothesisPlan::Prefix {
-            anchor: anchor as u64,
-        },
-        Revision::Reset => HypothesisPlan::Reset,
-    }
-}
-
 fn kind(r: Revision) -> HypothesisKind {
-    plan(r).kind()
+    r.into()
 }
 
 fn opt32(v: Option<f64>) -> Option<f32> {
@@ -501,11 +479,11 @@ impl Controller for FareController {
                 let committed = self.finish(pending, Vec::new(), &[])?;
                 Ok(match committed {
                     Revision::Continue => Plan::Continue,
-                    other => Plan::Commit(plan(other)),
+                    other => Plan::Commit(other),
                 })
             }
             PlanAction::Verify(list) => {
-                let plans = list.iter().map(|r| plan(*r)).collect();
+                let plans = list.clone();
                 self.pending = Some(pending);
                 Ok(Plan::Verify(plans))
             }
@@ -523,7 +501,7 @@ impl Controller for FareController {
         let mut results = Vec::with_capacity(outcomes.len());
         let mut kept = Vec::with_capacity(outcomes.len());
         for o in outcomes {
-            let rev = revision(o.summary.plan);
+            let rev = o.summary.plan;
             kept.push((rev, o.summary.kept_chunks));
             results.push(HypothesisResult {
                 revision: rev,
@@ -539,7 +517,7 @@ impl Controller for FareController {
         let choice = self.finish(pending, results, &kept)?;
         outcomes
             .iter()
-            .position(|o| revision(o.summary.plan) == choice)
+            .position(|o| o.summary.plan == choice)
             .ok_or_else(|| {
                 EngineError::Internal(format!("the controller chose {choice}, not generated"))
             })
@@ -697,9 +675,9 @@ mod tests {
         assert_eq!(
             plans,
             vec![
-                HypothesisPlan::Continue,
-                HypothesisPlan::Prefix { anchor: 1 },
-                HypothesisPlan::Reset
+                Revision::Continue,
+                Revision::Prefix { anchor: 1 },
+                Revision::Reset
             ]
         );
         let summaries: Vec<CandidateSummary> = plans
@@ -816,7 +794,7 @@ mod tests {
         s.verification = false;
         let mut c = FareController::new(&s, &layout).unwrap();
         let plan = drive(&mut c, &cfg, &[0.3, 0.3, 0.0, 0.0]);
-        assert_eq!(plan, Plan::Commit(HypothesisPlan::Prefix { anchor: 1 }));
+        assert_eq!(plan, Plan::Commit(Revision::Prefix { anchor: 1 }));
         let r = c.record();
         assert_eq!(
             (r.choice, r.choice_basis),
@@ -826,7 +804,7 @@ mod tests {
         s.hypotheses = vec![HypothesisKind::Continue, HypothesisKind::Reset];
         let mut c = FareController::new(&s, &layout).unwrap();
         let plan = drive(&mut c, &cfg, &[0.3, 0.3, 0.0, 0.0]);
-        assert_eq!(plan, Plan::Commit(HypothesisPlan::Reset));
+        assert_eq!(plan, Plan::Commit(Revision::Reset));
         // FaRe off: Continue forever, recorded as disabled.
         let mut s = cfg.fare.clone();
         s.enabled = false;

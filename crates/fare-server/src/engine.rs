@@ -19,7 +19,7 @@
 //!    exactly as it was;
 //! 7. respond with the actions and [`Controller::record`], and with what the next
 //!    observation must carry ([`Engine::next_observation`]: after a pinned chunk, one latent
-//!    frame fewer of keyframes and executed steps; see `wam.rs`).
+//!    frame fewer of keyframes and executed steps; see fare-episode).
 //!
 //! # Determinism
 //! Noise must be a function of the session seed and a [`NoiseKey`] (chunk index, hypothesis),
@@ -271,31 +271,8 @@ pub struct NoiseKey {
     pub hypothesis: HypothesisKind,
 }
 
-/// Which cache a hypothesis generates from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum HypothesisPlan {
-    /// The full cache after cache construction with the latest observation.
-    Continue,
-    /// The history through o_{anchor+1} and a_anchor, then o_t pinned as the first frame of
-    /// the next chunk at the position right after the kept prefix.
-    Prefix {
-        /// i*: the anchor chunk index.
-        anchor: u64,
-    },
-    /// An empty cache with o_t as the first frame (the chunk-0 path, VAE stream restarted).
-    Reset,
-}
-
-impl HypothesisPlan {
-    /// The hypothesis kind.
-    pub fn kind(&self) -> HypothesisKind {
-        match self {
-            Self::Continue => HypothesisKind::Continue,
-            Self::Prefix { .. } => HypothesisKind::Prefix,
-            Self::Reset => HypothesisKind::Reset,
-        }
-    }
-}
+/// Which cache a hypothesis generates from: FaRe's revision of the causal history.
+pub use fare_controller::Revision;
 
 /// What the controller decided for this step.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -303,17 +280,17 @@ pub enum Plan {
     /// No recovery: commit Continue.
     Continue,
     /// Commit this hypothesis without verification (the "w/o verification" ablation).
-    Commit(HypothesisPlan),
+    Commit(Revision),
     /// Generate every listed hypothesis from the same branch, score them, commit the best.
     /// Always lists Continue first.
-    Verify(Vec<HypothesisPlan>),
+    Verify(Vec<Revision>),
 }
 
 /// What a generated hypothesis looks like to the controller and the client.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CandidateSummary {
     /// Which hypothesis.
-    pub plan: HypothesisPlan,
+    pub plan: Revision,
     /// The action chunk for the robot, [steps, channels], robot units: the chunk without
     /// its pinned latent frame's steps when the chunk is pinned.
     pub actions: ActionChunk,
@@ -394,7 +371,7 @@ pub trait Engine: Send + Sync + 'static {
     fn generate(
         &self,
         branch: &Self::Branch,
-        plan: HypothesisPlan,
+        plan: Revision,
         noise: NoiseKey,
     ) -> Result<Self::Candidate, EngineError>;
     /// The candidate's actions and cache shape.

@@ -3,7 +3,7 @@
 //!
 //! - `[progress]` of fare's TOML names a backend per role (`executed`, `imagined`) and keeps
 //!   the backends' settings in `[progress.openai]` and `[progress.goal]`;
-//!   [`progress_config`] turns that into fare-progress's [`ProgressConfig`] (unknown keys
+//!   [`crate::config::progress_config`] turns that into fare-progress's [`ProgressConfig`] (unknown keys
 //!   are rejected and named).
 //! - A session's context (instruction, first observation o_0, optional goal) is created
 //!   when the actor reports o_0 ([`ProgressSource::start_episode`]); GRM's "reference start"
@@ -16,12 +16,9 @@
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use fare_progress::{
-    BackendConfig, EpisodeContext, GoalConfig, OpenAiConfig, ProgressConfig, ProgressError,
-    ProgressModels,
-};
+use fare_progress::{EpisodeContext, ProgressError, ProgressModels};
 
-use crate::config::{Config, ConfigError, ProgressBackend, ProgressSection};
+use crate::config::{progress_config, Config, ConfigError, ProgressBackend};
 use crate::engine::{
     BoxFuture, ExecutedQuery, ImaginedQuery, ProgressEstimate, ProgressFactory, ProgressSource,
     SessionSpec,
@@ -32,87 +29,6 @@ use fare_proto::domain::{FieldError, Keyframe};
 /// Prefix of the reason of an estimate that is invalid because progress is switched off for
 /// the role (not a failure).
 pub const PROGRESS_OFF: &str = "progress off";
-
-fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid {
-        key: key.to_owned(),
-        message: message.into(),
-    }
-}
-
-fn backend_config(
-    kind: ProgressBackend,
-    section: &ProgressSection,
-) -> Result<BackendConfig, ConfigError> {
-    Ok(match kind {
-        ProgressBackend::Openai => {
-            let mut t = section.openai.extra.clone();
-            t.insert("base_url".into(), section.openai.base_url.clone().into());
-            t.insert("model".into(), section.openai.model.clone().into());
-            let c: OpenAiConfig = toml::Value::Table(t)
-                .try_into()
-                .map_err(|e: toml::de::Error| invalid("progress.openai", e.message()))?;
-            BackendConfig::Openai(c)
-        }
-        ProgressBackend::Goal => {
-            let c: GoalConfig = toml::Value::Table(section.goal.clone())
-                .try_into()
-                .map_err(|e: toml::de::Error| invalid("progress.goal", e.message()))?;
-            BackendConfig::Goal(c)
-        }
-        ProgressBackend::Client => BackendConfig::Client {},
-        ProgressBackend::None => BackendConfig::None {},
-    })
-}
-
-/// fare-progress's config for `[progress]`. The errors name the key.
-pub fn progress_config(section: &ProgressSection) -> Result<ProgressConfig, ConfigError> {
-    let cfg = ProgressConfig {
-        executed: backend_config(section.executed, section)?,
-        imagined: backend_config(section.imagined, section)?,
-    };
-    cfg.validate("progress").map_err(|e| match e {
-        fare_progress::ConfigError::Invalid { field, reason } => ConfigError::Invalid {
-            // fare-progress names the role (`progress.executed.timeout_ms`); our file keeps
-            // the settings per backend (`progress.openai.timeout_ms`).
-            key: rename_role_key(&field, section),
-            message: reason,
-        },
-        other => invalid("progress", other.to_string()),
-    })?;
-    Ok(cfg)
-}
-
-/// Checks that every `openai` role's per-request timeout, retries and backoff fit inside the
-/// server's progress deadline (`server.progress_timeout_ms`), so the client's own timeout, not
-/// the server's cancellation, ends a hung request and the circuit breaker counts it. The
-/// arithmetic is fare-progress's ([`OpenAiConfig::worst_case_latency`]).
-pub fn check_deadline_fit(section: &ProgressSection, deadline_ms: u64) -> Result<(), ConfigError> {
-    progress_config(section)?
-        .check_deadline("progress", Duration::from_millis(deadline_ms))
-        .map_err(|e| match e {
-            fare_progress::ConfigError::Invalid { field, reason } => ConfigError::Invalid {
-                key: rename_role_key(&field, section),
-                message: format!(
-                    "{reason} (the deadline is server.progress_timeout_ms = {deadline_ms}; \
-                     backoff_max_ms bounds the backoff)"
-                ),
-            },
-            other => invalid("progress", other.to_string()),
-        })
-}
-
-fn rename_role_key(field: &str, section: &ProgressSection) -> String {
-    for (role, kind) in [
-        ("progress.executed.", section.executed),
-        ("progress.imagined.", section.imagined),
-    ] {
-        if let Some(rest) = field.strip_prefix(role) {
-            return format!("progress.{}.{rest}", kind.as_str());
-        }
-    }
-    field.to_owned()
-}
 
 /// The `fare serve` progress factory over fare-progress.
 #[derive(Debug, Clone)]
@@ -127,12 +43,11 @@ impl ModelProgressFactory {
     /// From `[progress]` and the server's progress deadline.
     pub fn from_config(cfg: &Config) -> Result<Self, ConfigError> {
         let pc = progress_config(&cfg.progress)?;
-        let models = ProgressModels::from_config(&pc, "progress").map_err(|e| {
-            invalid(
-                "progress",
-                format!("cannot build the progress backends: {e}"),
-            )
-        })?;
+        let models =
+            ProgressModels::from_config(&pc, "progress").map_err(|e| ConfigError::Invalid {
+                key: "progress".into(),
+                message: format!("cannot build the progress backends: {e}"),
+            })?;
         Ok(Self {
             models,
             executed: cfg.progress.executed,
@@ -302,6 +217,7 @@ impl ProgressSource for SessionProgress {
 mod tests {
     use super::*;
     use crate::config::ServeArgs;
+    use fare_progress::{BackendConfig, GoalConfig};
     use fare_proto::domain::HypothesisKind;
     use image::RgbImage;
 

@@ -21,8 +21,8 @@ use crate::activity::{Activity, ActivitySink, StepStage};
 use crate::config::HypothesisNoise;
 use crate::engine::{
     CacheStats, CandidateSummary, Controller, Engine, ExecutedQuery, HypothesisOutcome,
-    HypothesisPlan, ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan,
-    ProgressEstimate, ProgressSource, SessionSpec, StepInput,
+    ImaginedQuery, ImaginedViews, NextObservation, NoiseKey, Plan, ProgressEstimate,
+    ProgressSource, Revision, SessionSpec, StepInput,
 };
 use crate::error::{EngineError, ServerError};
 use crate::pool::EnginePool;
@@ -324,7 +324,7 @@ impl<E: Engine> SessionActor<E> {
     fn spawn_generate(
         &self,
         branch: &Arc<E::Branch>,
-        plan: HypothesisPlan,
+        plan: Revision,
         noise: NoiseKey,
         decode: bool,
     ) -> tokio::task::JoinHandle<GenResult<E::Candidate>> {
@@ -438,7 +438,7 @@ impl<E: Engine> SessionActor<E> {
         let mut speculative = self.settings.speculative_continue.then(|| {
             self.spawn_generate(
                 &branch,
-                HypothesisPlan::Continue,
+                Revision::Continue,
                 noise(HypothesisKind::Continue),
                 false,
             )
@@ -489,12 +489,12 @@ impl<E: Engine> SessionActor<E> {
             },
         );
         let candidate = match plan {
-            Plan::Continue | Plan::Commit(HypothesisPlan::Continue) => match speculative.take() {
+            Plan::Continue | Plan::Commit(Revision::Continue) => match speculative.take() {
                 Some(h) => Self::join(h).await?.0,
                 None => {
                     let h = self.spawn_generate(
                         &branch,
-                        HypothesisPlan::Continue,
+                        Revision::Continue,
                         noise(HypothesisKind::Continue),
                         false,
                     );
@@ -502,7 +502,7 @@ impl<E: Engine> SessionActor<E> {
                 }
             },
             Plan::Commit(p) => {
-                let h = self.spawn_generate(&branch, p, noise(p.kind()), false);
+                let h = self.spawn_generate(&branch, p, noise(HypothesisKind::from(p)), false);
                 Self::join(h).await?.0
             }
             Plan::Verify(plans) => {
@@ -516,13 +516,14 @@ impl<E: Engine> SessionActor<E> {
                 // Continue is reused; it only lacks its decoded frames.
                 let mut jobs = Vec::with_capacity(plans.len());
                 for p in &plans {
-                    let reused = if *p == HypothesisPlan::Continue {
+                    let reused = if *p == Revision::Continue {
                         speculative.take()
                     } else {
                         None
                     };
-                    let h = reused
-                        .unwrap_or_else(|| self.spawn_generate(&branch, *p, noise(p.kind()), true));
+                    let h = reused.unwrap_or_else(|| {
+                        self.spawn_generate(&branch, *p, noise(HypothesisKind::from(*p)), true)
+                    });
                     jobs.push((*p, h));
                 }
                 let mut cands = Vec::with_capacity(jobs.len());
@@ -551,7 +552,7 @@ impl<E: Engine> SessionActor<E> {
                 let queries = cands
                     .iter()
                     .map(|(p, _, v)| ImaginedQuery {
-                        hypothesis: p.kind(),
+                        hypothesis: HypothesisKind::from(*p),
                         current: current.clone(),
                         imagined: Arc::new(v.horizon.clone()),
                     })

@@ -31,8 +31,8 @@ use tokio::sync::Notify;
 use crate::config::ArmLayout;
 use crate::engine::{
     BoxFuture, CacheStats, CandidateSummary, Controller, Engine, EngineInfo, ExecutedQuery,
-    HypothesisOutcome, HypothesisPlan, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey,
-    Plan, ProgressEstimate, ProgressFactory, ProgressSource, SessionSpec, StepInput,
+    HypothesisOutcome, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey, Plan,
+    ProgressEstimate, ProgressFactory, ProgressSource, Revision, SessionSpec, StepInput,
 };
 use crate::error::EngineError;
 
@@ -274,27 +274,31 @@ impl Engine for ScriptedEngine {
     fn generate(
         &self,
         b: &FakeBranch,
-        plan: HypothesisPlan,
+        plan: Revision,
         noise: NoiseKey,
     ) -> Result<FakeCandidate, EngineError> {
-        self.push(format!("generate {} {}", noise.chunk_index, plan.kind()));
+        self.push(format!(
+            "generate {} {}",
+            noise.chunk_index,
+            HypothesisKind::from(plan)
+        ));
         self.generations.fetch_add(1, Ordering::SeqCst);
         self.generated.notify_waiters();
         {
             let mut f = self.fail_generate.lock().unwrap();
-            if *f == Some((noise.chunk_index, plan.kind())) {
+            if *f == Some((noise.chunk_index, HypothesisKind::from(plan))) {
                 *f = None;
                 return Err(EngineError::Internal(format!(
                     "injected failure generating {} for chunk {}",
-                    plan.kind(),
+                    HypothesisKind::from(plan),
                     noise.chunk_index
                 )));
             }
         }
         let kept: Vec<FakeSegment> = match plan {
-            HypothesisPlan::Continue => b.history.clone(),
-            HypothesisPlan::Prefix { anchor } => {
-                let keep = (anchor + 1) as usize;
+            Revision::Continue => b.history.clone(),
+            Revision::Prefix { anchor } => {
+                let keep = anchor + 1;
                 if keep > b.history.len() {
                     return Err(EngineError::FailedPrecondition(format!(
                         "prefix anchor {anchor} is beyond the {} chunks of history",
@@ -303,7 +307,7 @@ impl Engine for ScriptedEngine {
                 }
                 b.history[..keep].to_vec()
             }
-            HypothesisPlan::Reset => Vec::new(),
+            Revision::Reset => Vec::new(),
         };
         let history_sum: f32 = kept.iter().map(|s| s.mean_pixel).sum();
         let mix = b.seed
@@ -318,12 +322,12 @@ impl Engine for ScriptedEngine {
             .collect();
         {
             let mut p = self.poison_generate.lock().unwrap();
-            if *p == Some((noise.chunk_index, plan.kind())) {
+            if *p == Some((noise.chunk_index, HypothesisKind::from(plan))) {
                 *p = None;
                 data[channels + 1] = f32::NAN;
             }
         }
-        let shift = (kind_code(plan.kind()) * 10) as u8;
+        let shift = (kind_code(HypothesisKind::from(plan)) * 10) as u8;
         let shade = |img: &RgbImage| {
             let mut o = img.clone();
             o.pixels_mut()
@@ -361,7 +365,7 @@ impl Engine for ScriptedEngine {
     }
 
     fn imagined_views(&self, c: &FakeCandidate) -> Result<ImaginedViews, EngineError> {
-        self.push(format!("decode {}", c.summary.plan.kind()));
+        self.push(format!("decode {}", HypothesisKind::from(c.summary.plan)));
         Ok(c.imagined.clone())
     }
 
@@ -374,7 +378,7 @@ impl Engine for ScriptedEngine {
         self.push(format!(
             "commit {} {}",
             c.predicted.chunk_index,
-            c.summary.plan.kind()
+            HypothesisKind::from(c.summary.plan)
         ));
         s.segments = c.history;
         s.predicted = Some(c.predicted);
@@ -474,9 +478,9 @@ impl Controller for ScriptedController {
             .hypotheses
             .iter()
             .filter_map(|h| match h {
-                HypothesisKind::Continue => Some(HypothesisPlan::Continue),
-                HypothesisKind::Prefix => anchor.map(|a| HypothesisPlan::Prefix { anchor: a }),
-                HypothesisKind::Reset => Some(HypothesisPlan::Reset),
+                HypothesisKind::Continue => Some(Revision::Continue),
+                HypothesisKind::Prefix => anchor.map(|a| Revision::Prefix { anchor: a as usize }),
+                HypothesisKind::Reset => Some(Revision::Reset),
             })
             .collect();
         self.record = rec;
@@ -495,7 +499,7 @@ impl Controller for ScriptedController {
             let p = o.predicted_progress.value();
             let score = p.unwrap_or(0.0) - e;
             self.record.hypotheses.push(HypothesisScore {
-                hypothesis: o.summary.plan.kind(),
+                hypothesis: HypothesisKind::from(o.summary.plan),
                 predicted_progress: p,
                 visual_discrepancy: Some(e),
                 motion: 0.0,
@@ -511,7 +515,7 @@ impl Controller for ScriptedController {
         }
         let choice = outcomes
             .get(best.0)
-            .map(|o| o.summary.plan.kind())
+            .map(|o| HypothesisKind::from(o.summary.plan))
             .ok_or_else(|| EngineError::Internal("no outcome to choose from".into()))?;
         self.record.choice = choice;
         if choice != HypothesisKind::Continue {

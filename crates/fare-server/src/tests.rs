@@ -979,7 +979,7 @@ fn progress_settings_that_cannot_fit_the_server_deadline_are_rejected() {
     // The defaults fit, for both roles, and so does the RoboTwin config.
     let text = "[progress]\nexecuted = \"openai\"\nimagined = \"openai\"\n";
     let c = Config::from_layers(Some(("f", text)), &args).unwrap();
-    let pc = crate::progress::progress_config(&c.progress).unwrap();
+    let pc = crate::config::progress_config(&c.progress).unwrap();
     match pc.executed {
         fare_progress::BackendConfig::Openai(o) => {
             assert!(

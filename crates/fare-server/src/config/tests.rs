@@ -1,0 +1,218 @@
+use super::*;
+use clap::Parser;
+use fare_encoders::observation::CameraLayout;
+use fare_wam::RunConfig;
+
+#[derive(Parser)]
+struct Cli {
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+#[test]
+fn embedded_default_is_valid_and_has_the_documented_values() {
+    let c = Config::embedded().unwrap();
+    assert_eq!(c.server.bind, "127.0.0.1:50051".parse().unwrap());
+    assert_eq!(c.model.source, ModelSource::Preset);
+    assert_eq!(c.model.preset, "small");
+    assert_eq!(c.progress.executed, ProgressBackend::Client);
+    assert_eq!(c.progress.imagined, ProgressBackend::Goal);
+    assert_eq!(c.keyframes_per_chunk(), 8);
+    assert_eq!(c.model.run.actions_per_chunk(), 32);
+    assert_eq!(c.cameras.views.len(), 3);
+    assert_eq!(
+        (c.cameras.views[1].height, c.cameras.views[1].width),
+        (128, 160)
+    );
+    // The paper's defaults (§IV-B).
+    let f = &c.fare;
+    assert_eq!((f.epsilon_p, f.n_s, f.n_k), (0.03, 2, 3));
+    assert_eq!((f.tau_a, f.tau_g, f.max_interventions), (1e-4, 0.002, 5));
+    assert_eq!((f.r_min, f.tau_v), (2, 0.06));
+    assert_eq!((f.lambda_c, f.lambda_m, f.tau_m), (2.0, 0.10, 0.01));
+    assert!(!c.metrics.enabled);
+    assert!(c.trace.dir().is_none());
+}
+
+#[test]
+fn robotwin_file_layers_over_the_default() {
+    let text = include_str!("../../../../config/lingbot-va-robotwin.toml");
+    let c = Config::from_layers(Some(("robotwin", text)), &ServeArgs::default()).unwrap();
+    assert_eq!(c.model.source, ModelSource::Dir);
+    assert_eq!(c.model.device, "cuda:0");
+    assert_eq!(c.progress.executed, ProgressBackend::Openai);
+    assert_eq!(c.server.max_sessions, 4);
+    // Inherited from the default.
+    assert_eq!(c.server.bind.port(), 50051);
+    assert_eq!(c.fare.tau_v, 0.06);
+    assert_eq!(c.model.run.used_action_channel_ids.len(), 16);
+}
+
+#[test]
+fn flags_beat_file_beat_default() {
+    let file = "[server]\nmax_sessions = 3\nbind = \"127.0.0.1:7000\"\n[model]\nseed = 9\n";
+    let args = Cli::try_parse_from(["x", "--port", "7100", "--model-seed", "11"])
+        .unwrap()
+        .serve;
+    let c = Config::from_layers(Some(("f.toml", file)), &args).unwrap();
+    assert_eq!(c.server.max_sessions, 3); // file over default (16)
+    assert_eq!(c.server.bind, "127.0.0.1:7100".parse().unwrap()); // flag over file
+    assert_eq!(c.model.seed, 11); // flag over file
+    let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
+    assert_eq!(c.model.seed, 9);
+}
+
+#[test]
+fn bad_values_name_their_key() {
+    let cases = [
+        ("[server]\nmax_sessions = 0\n", "config key server.max_sessions: must be >= 1"),
+        ("[model]\npreset = \"huge\"\n", "config key model.preset: unknown preset"),
+        ("[model]\nsource = \"dir\"\n", "config key model.dir: must be set"),
+        ("[model]\ndevice = \"tpu\"\n", "config key model.device: expected"),
+        ("[progress]\nimagined = \"client\"\n", "config key progress.imagined:"),
+        ("[fare]\nhypotheses = [\"prefix\"]\n", "config key fare.hypotheses: must contain"),
+        ("[fare]\nepsilon_p = 2.0\n", "config key fare.epsilon_p: must be in [0, 1]"),
+        ("[fare]\ntau_m = 0.0\n", "config key fare.tau_m: must be finite and > 0"),
+        (
+            "[actions]\narms = [{ name = \"l\", position = [0, 1, 2], quaternion = [3, 4, 5, 6], gripper = 2 }]\n",
+            "config key actions.arms[0]: channel 2 is used twice",
+        ),
+        (
+            "[cameras]\nviews = [{ name = \"a\", height = 0, width = 3 }]\n",
+            "config key cameras.views[0]: size 0x3 must be positive",
+        ),
+    ];
+    for (text, want) in cases {
+        let e = Config::from_layers(Some(("f", text)), &ServeArgs::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with(want), "{text:?}: got {e:?}");
+    }
+    let e = Config::from_layers(
+        Some(("f.toml", "[server]\nbnid = 1\n")),
+        &ServeArgs::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.starts_with("config f.toml:") && e.contains("bnid"), "{e}");
+}
+
+#[test]
+fn tls_and_decode_keys() {
+    let c = Config::embedded().unwrap();
+    assert!(!c.server.tls.enabled());
+    assert_eq!(
+        c.server.decode.max_concurrent,
+        DEFAULT_MAX_CONCURRENT_DECODES
+    );
+    let file = "[server.tls]\ncert = \"/etc/fare/cert.pem\"\nkey = \"/etc/fare/key.pem\"\n[server.decode]\nmax_concurrent = 5\n";
+    let c = Config::from_layers(Some(("f", file)), &ServeArgs::default()).unwrap();
+    assert!(c.server.tls.enabled());
+    assert_eq!(c.server.tls.key, PathBuf::from("/etc/fare/key.pem"));
+    assert_eq!(c.server.decode.max_concurrent, 5);
+    let args = Cli::try_parse_from(["x", "--tls-cert", "/a.pem", "--tls-key", "/b.pem"])
+        .unwrap()
+        .serve;
+    let c = Config::from_layers(Some(("f", file)), &args).unwrap();
+    assert_eq!(c.server.tls.cert, PathBuf::from("/a.pem"));
+    assert_eq!(c.server.tls.key, PathBuf::from("/b.pem"));
+    for (text, want) in [
+        (
+            "[server.tls]\ncert = \"/c.pem\"\n",
+            "config key server.tls.key: must be set",
+        ),
+        (
+            "[server.tls]\nkey = \"/k.pem\"\n",
+            "config key server.tls.cert: must be set",
+        ),
+        (
+            "[server.decode]\nmax_concurrent = 0\n",
+            "config key server.decode.max_concurrent: must be >= 1",
+        ),
+    ] {
+        let e = Config::from_layers(Some(("f", text)), &ServeArgs::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with(want), "{text:?}: got {e:?}");
+    }
+    let e = Config::from_layers(
+        Some(("f", "[server.tls]\ncrt = \"/c.pem\"\n")),
+        &ServeArgs::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("crt"), "{e}");
+}
+
+#[test]
+fn overrides_apply_on_top_of_settings() {
+    let base = Config::embedded().unwrap().fare;
+    let o = FareOverrides {
+        trigger: Some(false),
+        hypotheses: Some(vec![HypothesisKind::Continue, HypothesisKind::Reset]),
+        tau_v: Some(0.1),
+        ..Default::default()
+    };
+    let s = base.with_overrides(&o, Some(false));
+    assert!(!s.enabled && !s.trigger && s.prefix);
+    assert_eq!(s.tau_v, 0.1);
+    assert_eq!(s.n_s, base.n_s);
+    assert_eq!(s.hypotheses.len(), 2);
+    assert_eq!(
+        base.with_overrides(&s.as_overrides(), None)
+            .hypotheses
+            .len(),
+        2
+    );
+}
+
+#[test]
+fn robotwin_layout_tiles_the_latent_canvas() {
+    let cfg = Config::embedded().unwrap();
+    match camera_layout(&cfg).unwrap() {
+        CameraLayout::RobotwinTShape {
+            cameras,
+            height,
+            width,
+        } => {
+            assert_eq!(cameras[0], "cam_high");
+            assert_eq!((height, width), (256, 320));
+        }
+        other => panic!("{other:?}"),
+    }
+    let mut bad = cfg.clone();
+    bad.model.run.lat_h = 25;
+    assert!(camera_layout(&bad)
+        .unwrap_err()
+        .to_string()
+        .starts_with("config key model.run.lat_h:"));
+    bad = cfg.clone();
+    bad.cameras.views.pop();
+    assert!(camera_layout(&bad)
+        .unwrap_err()
+        .to_string()
+        .starts_with("config key cameras.views:"));
+    bad = cfg;
+    bad.cameras.layout = "side_by_side".into();
+    bad.model.run.lat_w = 20;
+    assert!(camera_layout(&bad)
+        .unwrap_err()
+        .to_string()
+        .starts_with("config key model.run.lat_w:"));
+}
+
+#[test]
+fn run_config_hands_every_key_over_and_names_unknown_ones() {
+    let cfg = Config::embedded().unwrap();
+    let run = run_config(&cfg.model.run).unwrap();
+    assert_eq!(run, RunConfig::default());
+    let mut settings = cfg.model.run.clone();
+    settings
+        .extra
+        .insert("attn_windw".into(), toml::Value::Integer(3));
+    let e = run_config(&settings).unwrap_err().to_string();
+    assert!(
+        e.starts_with("config key model.run:") && e.contains("attn_windw"),
+        "{e}"
+    );
+}

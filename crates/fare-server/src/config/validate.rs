@@ -1,0 +1,297 @@
+//! [`Config::validate`]: ranges and consistency, every error naming its key.
+
+use super::*;
+
+impl Config {
+    /// Checks ranges and consistency; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.websocket.addr()?;
+        if self.websocket.max_message_bytes < 1024 {
+            return Err(invalid(
+                "websocket.max_message_bytes",
+                format!("must be >= 1024, got {}", self.websocket.max_message_bytes),
+            ));
+        }
+        let s = &self.server;
+        if s.max_sessions == 0 {
+            return Err(invalid("server.max_sessions", "must be >= 1"));
+        }
+        if s.session_queue_depth == 0 {
+            return Err(invalid("server.session_queue_depth", "must be >= 1"));
+        }
+        if s.engine_workers == 0 {
+            return Err(invalid("server.engine_workers", "must be >= 1"));
+        }
+        if s.max_message_bytes < 1024 {
+            return Err(invalid("server.max_message_bytes", "must be >= 1024"));
+        }
+        if s.progress_timeout_ms == 0 {
+            return Err(invalid("server.progress_timeout_ms", "must be >= 1"));
+        }
+        if self.trace.queue_depth == 0 {
+            return Err(invalid("trace.queue_depth", "must be >= 1"));
+        }
+        if self.trace.max_bytes != 0 && self.trace.max_bytes < MIN_TRACE_BYTES {
+            return Err(invalid(
+                "trace.max_bytes",
+                format!(
+                    "must be 0 (no cap) or >= {MIN_TRACE_BYTES}, got {}",
+                    self.trace.max_bytes
+                ),
+            ));
+        }
+        self.validate_front()?;
+        let m = &self.model;
+        match m.source {
+            ModelSource::Preset if !PRESETS.contains(&m.preset.as_str()) => {
+                return Err(invalid(
+                    "model.preset",
+                    format!("unknown preset {:?}: expected one of {PRESETS:?}", m.preset),
+                ))
+            }
+            ModelSource::Dir if m.dir.as_os_str().is_empty() => {
+                return Err(invalid(
+                    "model.dir",
+                    "must be set when model.source = \"dir\" (or pass --model-dir)",
+                ))
+            }
+            _ => {}
+        }
+        if !(m.device == "cpu"
+            || m.device
+                .strip_prefix("cuda:")
+                .is_some_and(|n| n.parse::<u32>().is_ok()))
+        {
+            return Err(invalid(
+                "model.device",
+                format!("expected \"cpu\" or \"cuda:N\", got {:?}", m.device),
+            ));
+        }
+        let r = &m.run;
+        for (key, v) in [
+            ("model.run.lat_h", r.lat_h),
+            ("model.run.lat_w", r.lat_w),
+            ("model.run.frame_chunk_size", r.frame_chunk_size),
+            ("model.run.action_per_frame", r.action_per_frame),
+            ("model.run.video_steps", r.video_steps),
+            ("model.run.action_steps", r.action_steps),
+            ("model.run.attn_window", r.attn_window),
+            ("model.run.text_len", r.text_len),
+        ] {
+            if v == 0 {
+                return Err(invalid(key, "must be >= 1"));
+            }
+        }
+        if r.used_action_channel_ids.len() != self.actions.channels {
+            return Err(invalid(
+                "model.run.used_action_channel_ids",
+                format!(
+                    "has {} entries but actions.channels is {}",
+                    r.used_action_channel_ids.len(),
+                    self.actions.channels
+                ),
+            ));
+        }
+        if r.norm_q01.len() != r.norm_q99.len() {
+            return Err(invalid(
+                "model.run.norm_q99",
+                format!(
+                    "has {} entries but norm_q01 has {}",
+                    r.norm_q99.len(),
+                    r.norm_q01.len()
+                ),
+            ));
+        }
+        if let Some(bad) = r
+            .used_action_channel_ids
+            .iter()
+            .find(|&&c| c as usize >= r.norm_q01.len())
+        {
+            return Err(invalid(
+                "model.run.used_action_channel_ids",
+                format!(
+                    "channel {bad} is outside the {} canonical channels of norm_q01",
+                    r.norm_q01.len()
+                ),
+            ));
+        }
+        let c = &self.cameras;
+        if !CAMERA_LAYOUTS.contains(&c.layout.as_str()) {
+            return Err(invalid(
+                "cameras.layout",
+                format!(
+                    "unknown layout {:?}: expected one of {CAMERA_LAYOUTS:?}",
+                    c.layout
+                ),
+            ));
+        }
+        if c.temporal_compression == 0 {
+            return Err(invalid("cameras.temporal_compression", "must be >= 1"));
+        }
+        if c.views.is_empty() {
+            return Err(invalid("cameras.views", "needs at least one camera"));
+        }
+        for (i, v) in c.views.iter().enumerate() {
+            if v.name.is_empty() {
+                return Err(invalid(
+                    &format!("cameras.views[{i}].name"),
+                    "must not be empty",
+                ));
+            }
+            if v.height == 0 || v.width == 0 {
+                return Err(invalid(
+                    &format!("cameras.views[{i}]"),
+                    format!("size {}x{} must be positive", v.height, v.width),
+                ));
+            }
+            if c.views[..i].iter().any(|o| o.name == v.name) {
+                return Err(invalid(
+                    &format!("cameras.views[{i}].name"),
+                    format!("duplicate camera {:?}", v.name),
+                ));
+            }
+        }
+        let a = &self.actions;
+        let mut seen = vec![false; a.channels];
+        for (i, arm) in a.arms.iter().enumerate() {
+            let chans = arm
+                .position
+                .iter()
+                .chain(&arm.quaternion)
+                .chain(std::iter::once(&arm.gripper));
+            for &ch in chans {
+                let key = format!("actions.arms[{i}]");
+                if ch >= a.channels {
+                    return Err(invalid(
+                        &key,
+                        format!("channel {ch} is outside actions.channels = {}", a.channels),
+                    ));
+                }
+                if std::mem::replace(&mut seen[ch], true) {
+                    return Err(invalid(&key, format!("channel {ch} is used twice")));
+                }
+            }
+        }
+        super::run_config(&self.model.run)?;
+        super::camera_layout(self)?;
+        let p = &self.progress;
+        if p.imagined == ProgressBackend::Client {
+            return Err(invalid(
+                "progress.imagined",
+                "`client` cannot judge imagined frames (nobody can report their progress): use openai, goal or none",
+            ));
+        }
+        if (p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai)
+            && (p.openai.base_url.is_empty() || p.openai.model.is_empty())
+        {
+            return Err(invalid(
+                "progress.openai",
+                "base_url and model must be set when a role uses `openai`",
+            ));
+        }
+        super::progress_config(p)?;
+        super::check_deadline_fit(p, s.progress_timeout_ms)?;
+        if !(a.max_normalized_abs.is_finite() && a.max_normalized_abs >= 1.0) {
+            return Err(invalid(
+                "actions.max_normalized_abs",
+                format!(
+                    "must be finite and >= 1 (the q01..q99 range), got {}",
+                    a.max_normalized_abs
+                ),
+            ));
+        }
+        self.validate_fare()
+    }
+
+    /// `[server.tls]` and `[server.decode]` (the files themselves are read at start-up).
+    fn validate_front(&self) -> Result<(), ConfigError> {
+        let s = &self.server;
+        if s.decode.max_concurrent == 0 {
+            return Err(invalid("server.decode.max_concurrent", "must be >= 1"));
+        }
+        let t = &s.tls;
+        match (t.cert.as_os_str().is_empty(), t.key.as_os_str().is_empty()) {
+            (false, true) => Err(invalid(
+                "server.tls.key",
+                "must be set when server.tls.cert is (or pass --tls-key)",
+            )),
+            (true, false) => Err(invalid(
+                "server.tls.cert",
+                "must be set when server.tls.key is (or pass --tls-cert)",
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    fn validate_fare(&self) -> Result<(), ConfigError> {
+        self.fare.check("fare")
+    }
+}
+
+/// Upper bound of `fare.history_capacity`: each history chunk holds one working-resolution
+/// observation in the controller and one replay record in the model's cache, per session.
+pub const MAX_HISTORY_CAPACITY: u32 = 256;
+/// Upper bound of `fare.reference_observations` (observations the controller keeps).
+pub const MAX_REFERENCE_OBSERVATIONS: u32 = 64;
+/// Upper bound of the step counts `fare.n_s`, `fare.n_k` and `fare.r_min`.
+pub const MAX_FARE_STEPS: u32 = 1024;
+/// Upper bound of `fare.view_downscale`.
+pub const MAX_VIEW_DOWNSCALE: u32 = 64;
+
+impl FareSettings {
+    /// Checks every setting's range; the error names `<prefix>.<key>`. Used for `[fare]` and
+    /// for a session's settings after its overrides (`fare.<key>` of CreateSession).
+    pub fn check(&self, prefix: &str) -> Result<(), ConfigError> {
+        let key = |k: &str| format!("{prefix}.{k}");
+        let f = self;
+        if !f.hypotheses.contains(&HypothesisKind::Continue) {
+            return Err(invalid(&key("hypotheses"), "must contain \"continue\""));
+        }
+        for (i, h) in f.hypotheses.iter().enumerate() {
+            if f.hypotheses[..i].contains(h) {
+                return Err(invalid(&key("hypotheses"), format!("duplicate {h:?}")));
+            }
+        }
+        for (k, v) in [("epsilon_p", f.epsilon_p), ("tau_v", f.tau_v)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(invalid(&key(k), format!("must be in [0, 1], got {v}")));
+            }
+        }
+        for (k, v) in [
+            ("tau_a", f.tau_a),
+            ("tau_g", f.tau_g),
+            ("lambda_c", f.lambda_c),
+            ("lambda_m", f.lambda_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(
+                    &key(k),
+                    format!("must be finite and >= 0, got {v}"),
+                ));
+            }
+        }
+        if !(f.tau_m.is_finite() && f.tau_m > 0.0) {
+            return Err(invalid(
+                &key("tau_m"),
+                format!("must be finite and > 0, got {}", f.tau_m),
+            ));
+        }
+        for (k, v, max) in [
+            ("n_s", f.n_s, MAX_FARE_STEPS),
+            ("n_k", f.n_k, MAX_FARE_STEPS),
+            ("r_min", f.r_min, MAX_FARE_STEPS),
+            (
+                "reference_observations",
+                f.reference_observations,
+                MAX_REFERENCE_OBSERVATIONS,
+            ),
+            ("history_capacity", f.history_capacity, MAX_HISTORY_CAPACITY),
+            ("view_downscale", f.view_downscale, MAX_VIEW_DOWNSCALE),
+        ] {
+            if !(1..=max).contains(&v) {
+                return Err(invalid(&key(k), format!("must be in [1, {max}], got {v}")));
+            }
+        }
+        Ok(())
+    }
+}
