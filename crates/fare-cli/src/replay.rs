@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use fare_controller::{Ablation, RecordedStep, Recording, ReplayEnd, ReplayOutcome};
 use fare_server::config::{Config, FareSettings, ServeArgs};
-use fare_server::controller::{fare_config, ControllerLayout};
+use fare_server::controller::ControllerLayout;
 use fare_server::trace::read_trace;
 
 /// `fare replay` arguments.
@@ -145,7 +145,7 @@ fn settings(recorded: &serde_json::Value, args: &ReplayArgs) -> Result<(FareSett
 pub fn run(args: &ReplayArgs, out: &mut dyn Write) -> Result<ReplayOutcome> {
     let t = load_trace(&args.trace)?;
     let (s, cfg) = settings(&t.fare, args)?;
-    let mut fc = fare_config(&s, &ControllerLayout::from_config(&cfg));
+    let mut fc = ControllerLayout::from_config(&cfg).fare_config(&s);
     if let Some(a) = &args.ablation {
         fc = fc.with_ablation(ablation(a)?);
     }

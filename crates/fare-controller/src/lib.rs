@@ -70,6 +70,7 @@ pub mod motion;
 pub mod record;
 pub mod replay;
 pub mod score;
+pub mod settings;
 pub mod trigger;
 pub mod types;
 pub mod vision;

@@ -441,67 +441,22 @@ pub fn hypothesis_from_proto(h: i32, field: &str) -> Result<HypothesisKind> {
     }
 }
 
-fn check_unit(v: Option<f32>, field: &str) -> Result<Option<f32>> {
-    match v {
-        Some(x) if !(0.0..=1.0).contains(&x) => Err(FieldError::new(
-            field,
-            format!("must be in [0, 1], got {x}"),
-        )),
-        other => Ok(other),
-    }
-}
-
-fn check_non_negative(v: Option<f32>, field: &str) -> Result<Option<f32>> {
-    match v {
-        Some(x) if !(x.is_finite() && x >= 0.0) => Err(FieldError::new(
-            field,
-            format!("must be finite and >= 0, got {x}"),
-        )),
-        other => Ok(other),
-    }
-}
-
-fn check_positive_f(v: Option<f32>, field: &str) -> Result<Option<f32>> {
-    match v {
-        Some(x) if !(x.is_finite() && x > 0.0) => Err(FieldError::new(
-            field,
-            format!("must be finite and > 0, got {x}"),
-        )),
-        other => Ok(other),
-    }
-}
-
-fn check_positive_u(v: Option<u32>, field: &str) -> Result<Option<u32>> {
-    match v {
-        Some(0) => Err(FieldError::new(field, "must be >= 1, got 0")),
-        other => Ok(other),
-    }
-}
-
-/// Validates FaRe overrides. Ranges: epsilon_p, tau_v in [0, 1]; tau_a, tau_g, lambda_c,
-/// lambda_m >= 0; tau_m > 0; N_s, N_k, r_min >= 1; hypotheses contain Continue once.
+/// FaRe overrides from the wire (enum numbers decoded, each named by its field). Their
+/// ranges are checked on the settings they give, by `FareSettings::validate`.
 pub fn fare_from_proto(s: &v1::FareSettings, field: &str) -> Result<FareOverrides> {
     let f = |name: &str| format!("{field}.{name}");
+    // Only the wire's own decoding here (enum numbers); the ranges and the hypothesis set
+    // are checked once, on the settings the overrides give (fare-controller's
+    // `FareSettings::validate`, which names the same `fare.<key>`).
     let hypotheses = if s.hypotheses.is_empty() {
         None
     } else {
-        let mut set = Vec::with_capacity(s.hypotheses.len());
-        for (i, h) in s.hypotheses.iter().enumerate() {
-            let k = hypothesis_from_proto(*h, &format!("{field}.hypotheses[{i}]"))?;
-            if set.contains(&k) {
-                return Err(FieldError::new(
-                    format!("{field}.hypotheses[{i}]"),
-                    format!("duplicate hypothesis {k}"),
-                ));
-            }
-            set.push(k);
-        }
-        if !set.contains(&HypothesisKind::Continue) {
-            return Err(FieldError::new(
-                f("hypotheses"),
-                "must contain HYPOTHESIS_CONTINUE (the no-revision hypothesis)",
-            ));
-        }
+        let set = s
+            .hypotheses
+            .iter()
+            .enumerate()
+            .map(|(i, h)| hypothesis_from_proto(*h, &format!("{field}.hypotheses[{i}]")))
+            .collect::<Result<Vec<_>>>()?;
         Some(set)
     };
     Ok(FareOverrides {
@@ -512,16 +467,16 @@ pub fn fare_from_proto(s: &v1::FareSettings, field: &str) -> Result<FareOverride
         score_progress: s.score_progress,
         score_visual: s.score_visual,
         score_motion: s.score_motion,
-        epsilon_p: check_unit(s.epsilon_p, &f("epsilon_p"))?,
-        n_s: check_positive_u(s.n_s, &f("n_s"))?,
-        n_k: check_positive_u(s.n_k, &f("n_k"))?,
-        tau_a: check_non_negative(s.tau_a, &f("tau_a"))?,
-        tau_g: check_non_negative(s.tau_g, &f("tau_g"))?,
-        r_min: check_positive_u(s.r_min, &f("r_min"))?,
-        tau_v: check_unit(s.tau_v, &f("tau_v"))?,
-        lambda_c: check_non_negative(s.lambda_c, &f("lambda_c"))?,
-        lambda_m: check_non_negative(s.lambda_m, &f("lambda_m"))?,
-        tau_m: check_positive_f(s.tau_m, &f("tau_m"))?,
+        epsilon_p: s.epsilon_p,
+        n_s: s.n_s,
+        n_k: s.n_k,
+        tau_a: s.tau_a,
+        tau_g: s.tau_g,
+        r_min: s.r_min,
+        tau_v: s.tau_v,
+        lambda_c: s.lambda_c,
+        lambda_m: s.lambda_m,
+        tau_m: s.tau_m,
         max_interventions: s.max_interventions,
         cooldown_steps: s.cooldown_steps,
         budget_without_trigger: s.budget_without_trigger,
@@ -577,12 +532,9 @@ pub fn fare_from_proto(s: &v1::FareSettings, field: &str) -> Result<FareOverride
                 v1::GripperMeasure::TotalVariation => Some(Some(GripperMeasure::TotalVariation)),
             },
         )?,
-        reference_observations: check_positive_u(
-            s.reference_observations,
-            &f("reference_observations"),
-        )?,
-        history_capacity: check_positive_u(s.history_capacity, &f("history_capacity"))?,
-        view_downscale: check_positive_u(s.view_downscale, &f("view_downscale"))?,
+        reference_observations: s.reference_observations,
+        history_capacity: s.history_capacity,
+        view_downscale: s.view_downscale,
     })
 }
 
@@ -1187,38 +1139,25 @@ mod tests {
             "instruction: must not be empty"
         );
         req.instruction = "stack the blocks".into();
+        // The wire only decodes: an unknown hypothesis number is named by its index; the
+        // set itself and the ranges are FareSettings::validate's (fare-controller).
         req.fare = Some(v1::FareSettings {
-            hypotheses: vec![v1::Hypothesis::Prefix as i32],
-            ..Default::default()
-        });
-        assert!(session_from_proto(&req, &cams)
-            .unwrap_err()
-            .to_string()
-            .starts_with("fare.hypotheses: must contain HYPOTHESIS_CONTINUE"));
-        req.fare = Some(v1::FareSettings {
-            hypotheses: vec![1, 3, 3],
+            hypotheses: vec![1, 9],
             ..Default::default()
         });
         assert_eq!(
             session_from_proto(&req, &cams).unwrap_err().to_string(),
-            "fare.hypotheses[2]: duplicate hypothesis reset"
+            "fare.hypotheses[1]: unknown hypothesis 9"
         );
         req.fare = Some(v1::FareSettings {
+            hypotheses: vec![v1::Hypothesis::Prefix as i32],
             epsilon_p: Some(-0.1),
             ..Default::default()
         });
+        let o = session_from_proto(&req, &cams).unwrap().fare;
         assert_eq!(
-            session_from_proto(&req, &cams).unwrap_err().to_string(),
-            "fare.epsilon_p: must be in [0, 1], got -0.1"
-        );
-        req.fare = Some(v1::FareSettings {
-            tau_m: Some(0.0),
-            n_k: Some(0),
-            ..Default::default()
-        });
-        assert_eq!(
-            session_from_proto(&req, &cams).unwrap_err().to_string(),
-            "fare.n_k: must be >= 1, got 0"
+            (o.hypotheses, o.epsilon_p),
+            (Some(vec![HypothesisKind::Prefix]), Some(-0.1))
         );
         req.fare = None;
         req.goal = Some(v1::Keyframe {
@@ -1330,14 +1269,6 @@ mod tests {
         assert_eq!(
             fare_from_proto(&bad, "fare").unwrap_err().to_string(),
             "fare.peak_policy: unknown enum value 9"
-        );
-        let bad = v1::FareSettings {
-            view_downscale: Some(0),
-            ..Default::default()
-        };
-        assert_eq!(
-            fare_from_proto(&bad, "fare").unwrap_err().to_string(),
-            "fare.view_downscale: must be >= 1, got 0"
         );
     }
 }

@@ -7,7 +7,6 @@
 //! re-exported: that crate is pure (std + serde), so depending on it costs nothing, and the wire
 //! and the controller cannot drift apart.
 
-use std::fmt;
 use std::sync::Arc;
 
 use image::RgbImage;
@@ -133,111 +132,9 @@ impl Observation {
     }
 }
 
-/// The three history-cache hypotheses of FaRe.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum HypothesisKind {
-    /// Keep the full cache.
-    Continue,
-    /// Keep the history through the anchor.
-    Prefix,
-    /// Drop the history.
-    Reset,
-}
+pub use fare_controller::settings::HypothesisKind;
 
-impl HypothesisKind {
-    /// All three, in the paper's order.
-    pub const ALL: [HypothesisKind; 3] = [Self::Continue, Self::Prefix, Self::Reset];
-
-    /// Lower-case name, as used in config files and traces.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Continue => "continue",
-            Self::Prefix => "prefix",
-            Self::Reset => "reset",
-        }
-    }
-}
-
-impl From<fare_controller::Revision> for HypothesisKind {
-    fn from(r: fare_controller::Revision) -> Self {
-        match r {
-            fare_controller::Revision::Continue => Self::Continue,
-            fare_controller::Revision::Prefix { .. } => Self::Prefix,
-            fare_controller::Revision::Reset => Self::Reset,
-        }
-    }
-}
-
-impl fmt::Display for HypothesisKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// FaRe ablation switches and thresholds, every field optional: a session's overrides on
-/// top of the server's settings. The server's own settings have every field set.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct FareOverrides {
-    /// Trigger on (false: recover every step).
-    pub trigger: Option<bool>,
-    /// Prefix hypothesis on.
-    pub prefix: Option<bool>,
-    /// Verification on.
-    pub verification: Option<bool>,
-    /// The hypothesis set (contains Continue, no duplicates).
-    pub hypotheses: Option<Vec<HypothesisKind>>,
-    /// Score term p^ on.
-    pub score_progress: Option<bool>,
-    /// Score term lambda_c e on.
-    pub score_visual: Option<bool>,
-    /// Score term lambda_m [tau_m - m]_+ / tau_m on.
-    pub score_motion: Option<bool>,
-    /// epsilon_p.
-    pub epsilon_p: Option<f32>,
-    /// N_s.
-    pub n_s: Option<u32>,
-    /// N_k.
-    pub n_k: Option<u32>,
-    /// tau_a.
-    pub tau_a: Option<f32>,
-    /// tau_g.
-    pub tau_g: Option<f32>,
-    /// r_min.
-    pub r_min: Option<u32>,
-    /// tau_v.
-    pub tau_v: Option<f32>,
-    /// lambda_c.
-    pub lambda_c: Option<f32>,
-    /// lambda_m.
-    pub lambda_m: Option<f32>,
-    /// tau_m.
-    pub tau_m: Option<f32>,
-    /// Intervention budget per episode.
-    pub max_interventions: Option<u32>,
-    /// Decision steps blocked after each recovery.
-    pub cooldown_steps: Option<u32>,
-    /// Whether the budget binds without the trigger.
-    pub budget_without_trigger: Option<bool>,
-    /// s_t, k_t after a recovery.
-    pub counter_policy: Option<CounterPolicy>,
-    /// P* after a recovery.
-    pub peak_policy: Option<PeakPolicy>,
-    /// P_t after a committed Prefix.
-    pub prefix_progress: Option<PrefixProgressPolicy>,
-    /// P_t after a committed Reset.
-    pub reset_progress: Option<ResetProgressPolicy>,
-    /// Displacement measure of M and m.
-    pub displacement: Option<DisplacementMeasure>,
-    /// Gripper-variation measure of G.
-    pub gripper: Option<GripperMeasure>,
-    /// Observations o-bar_t averages.
-    pub reference_observations: Option<u32>,
-    /// History chunks kept as anchor candidates.
-    pub history_capacity: Option<u32>,
-    /// Camera size divided by this is the controller's working resolution.
-    pub view_downscale: Option<u32>,
-}
+pub use fare_controller::settings::FareOverrides;
 
 /// How the committed hypothesis was chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

@@ -1,7 +1,8 @@
 //! The FaRe controller `fare serve` runs: fare-controller's sans-I/O state machine behind the
 //! server's [`Controller`] boundary, and the conversion of its decision record to the wire's.
 //!
-//! - `[fare]` (plus a session's overrides) becomes a [`FareConfig`] ([`fare_config`]): every
+//! - `[fare]` (plus a session's overrides) becomes a [`fare_controller::FareConfig`]
+//!   ([`ControllerLayout::fare_config`], over fare-controller's `FareSettings::config`): every
 //!   ablation switch and every choice the paper leaves open is reachable.
 //! - Views reach the controller at its working resolution: each camera's configured size
 //!   divided by `fare.view_downscale`, area-averaged ([`View::resize_area`]), for o_t and
@@ -16,9 +17,7 @@
 //!   record says `disabled`.
 
 use fare_controller::{
-    AfterRecoveryConfig, AnchorConfig, ArmChannels, FareConfig, HypothesisResult, HypothesisSet,
-    MotionConfig, ObservationConfig, PlanAction, RecordedStep, Revision, ScoreTerms as CtlTerms,
-    TriggerCause, TriggerConfig, VerificationConfig, View, ViewSpec,
+    ArmChannels, HypothesisResult, PlanAction, RecordedStep, Revision, TriggerCause, View, ViewSpec,
 };
 use fare_proto::domain::{
     self, ActionChunk, AnchorCandidate, ArmMotion, ChoiceBasis, DecisionRecord, HypothesisKind,
@@ -65,6 +64,11 @@ impl ControllerLayout {
         }
     }
 
+    /// fare-controller's config for a session's settings on this layout.
+    pub fn fare_config(&self, s: &FareSettings) -> fare_controller::FareConfig {
+        s.config(self.actions.clone(), self.views(s.view_downscale))
+    }
+
     /// Working resolution of every camera: its size divided by `downscale` (at least 1).
     pub fn views(&self, downscale: u32) -> Vec<ViewSpec> {
         let d = downscale.max(1);
@@ -78,62 +82,6 @@ impl ControllerLayout {
                 channels: RGB,
             })
             .collect()
-    }
-}
-
-/// fare-controller's config for a session's FaRe settings.
-pub fn fare_config(s: &FareSettings, layout: &ControllerLayout) -> FareConfig {
-    let has = |h| s.hypotheses.contains(&h);
-    FareConfig {
-        trigger: TriggerConfig {
-            enabled: s.trigger,
-            epsilon_p: f64::from(s.epsilon_p),
-            n_s: s.n_s,
-            n_k: s.n_k,
-            tau_a: f64::from(s.tau_a),
-            tau_g: f64::from(s.tau_g),
-            max_interventions: s.max_interventions,
-            budget_without_trigger: s.budget_without_trigger,
-            cooldown_steps: s.cooldown_steps,
-        },
-        anchor: AnchorConfig {
-            r_min: s.r_min as usize,
-            tau_v: f64::from(s.tau_v),
-            reference_observations: s.reference_observations as usize,
-        },
-        verification: VerificationConfig {
-            enabled: s.verification,
-            hypotheses: HypothesisSet {
-                continue_: has(HypothesisKind::Continue),
-                prefix: s.prefix && has(HypothesisKind::Prefix),
-                reset: has(HypothesisKind::Reset),
-            },
-            terms: CtlTerms {
-                progress: s.score_progress,
-                visual: s.score_visual,
-                motion: s.score_motion,
-            },
-            lambda_c: f64::from(s.lambda_c),
-            lambda_m: f64::from(s.lambda_m),
-            tau_m: f64::from(s.tau_m),
-        },
-        after_recovery: AfterRecoveryConfig {
-            counters: s.counter_policy,
-            peak: s.peak_policy,
-            prefix_progress: s.prefix_progress,
-            reset_progress: s.reset_progress,
-        },
-        motion: MotionConfig {
-            layout: layout.actions.clone(),
-            displacement: s.displacement,
-            gripper: s.gripper,
-            // Pinned chunks are shorter: their pinned steps are not actions.
-            action_steps: None,
-        },
-        observation: ObservationConfig {
-            views: layout.views(s.view_downscale),
-            history_capacity: s.history_capacity as usize,
-        },
     }
 }
 
@@ -214,13 +162,9 @@ impl FareController {
     /// Every setting is range-checked first (a session's overrides included); the error
     /// names the field, e.g. `fare.history_capacity`.
     pub fn new(s: &FareSettings, layout: &ControllerLayout) -> Result<Self, EngineError> {
-        s.check("fare").map_err(|e| match e {
-            crate::config::ConfigError::Invalid { key, message } => {
-                EngineError::Invalid(domain::FieldError::new(key, message))
-            }
-            other => EngineError::Invalid(domain::FieldError::new("fare", other.to_string())),
-        })?;
-        let cfg = fare_config(s, layout);
+        s.validate("fare")
+            .map_err(|e| EngineError::Invalid(domain::FieldError::new(e.field, e.reason)))?;
+        let cfg = layout.fare_config(s);
         let views = cfg.observation.views.clone();
         let inner = fare_controller::Controller::new(cfg).map_err(|e| {
             EngineError::Invalid(domain::FieldError::new(
@@ -617,9 +561,9 @@ mod tests {
         let cfg = tiny();
         let layout = ControllerLayout::from_config(&cfg);
         let mut s = cfg.fare.clone();
-        let fc = fare_config(&s, &layout);
+        let fc = layout.fare_config(&s);
         assert_eq!(fc, {
-            let mut d = FareConfig::default();
+            let mut d = fare_controller::FareConfig::default();
             d.observation.views = layout.views(4);
             d.motion.action_steps = None;
             // f32 settings widen to f64.
@@ -645,7 +589,7 @@ mod tests {
         s.peak_policy = PeakPolicy::ResetToCurrent;
         s.gripper = GripperMeasure::Net;
         s.view_downscale = 2;
-        let fc = fare_config(&s, &layout);
+        let fc = layout.fare_config(&s);
         assert!(!fc.verification.hypotheses.prefix && !fc.trigger.enabled);
         assert!(!fc.verification.terms.visual);
         assert_eq!(

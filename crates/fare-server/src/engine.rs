@@ -249,19 +249,6 @@ pub struct SessionSpec {
     pub fare: FareSettings,
 }
 
-impl HypothesisNoise {
-    /// The noise key of hypothesis `h` at `chunk_index`.
-    pub fn key(self, chunk_index: u64, h: HypothesisKind) -> NoiseKey {
-        NoiseKey {
-            chunk_index,
-            hypothesis: match self {
-                HypothesisNoise::Shared => HypothesisKind::Continue,
-                HypothesisNoise::PerHypothesis => h,
-            },
-        }
-    }
-}
-
 /// Identifies the noise of one generation: same seed and key, same noise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct NoiseKey {
@@ -269,6 +256,19 @@ pub struct NoiseKey {
     pub chunk_index: u64,
     /// The hypothesis being generated.
     pub hypothesis: HypothesisKind,
+}
+
+impl NoiseKey {
+    /// The noise key of hypothesis `h` at `chunk_index` under `fare.hypothesis_noise`.
+    pub fn new(policy: HypothesisNoise, chunk_index: u64, h: HypothesisKind) -> NoiseKey {
+        NoiseKey {
+            chunk_index,
+            hypothesis: match policy {
+                HypothesisNoise::Shared => HypothesisKind::Continue,
+                HypothesisNoise::PerHypothesis => h,
+            },
+        }
+    }
 }
 
 /// Which cache a hypothesis generates from: FaRe's revision of the causal history.

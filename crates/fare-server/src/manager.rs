@@ -289,6 +289,10 @@ impl<E: Engine> SessionManager<E> {
             .settings
             .fare
             .with_overrides(&req.fare, req.fare_enabled);
+        // The one range check of the FaRe settings, before anything is built for the session.
+        fare.validate("fare").map_err(|e| {
+            ServerError::from(fare_proto::domain::FieldError::new(e.field, e.reason))
+        })?;
         let spec = SessionSpec {
             id: new_session_id(),
             instruction: req.instruction,

@@ -434,7 +434,7 @@ impl<E: Engine> SessionActor<E> {
         }
         self.stage(chunk_index, StepStage::Progress);
         let noise_policy = self.settings.hypothesis_noise;
-        let noise = |h: HypothesisKind| noise_policy.key(chunk_index, h);
+        let noise = |h: HypothesisKind| NoiseKey::new(noise_policy, chunk_index, h);
         let mut speculative = self.settings.speculative_continue.then(|| {
             self.spawn_generate(
                 &branch,

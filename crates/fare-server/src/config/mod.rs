@@ -10,10 +10,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use fare_proto::domain::{
-    CameraSpec, CounterPolicy, DisplacementMeasure, FareOverrides, GripperMeasure, HypothesisKind,
-    PeakPolicy, PrefixProgressPolicy, ResetProgressPolicy,
-};
+use fare_proto::domain::CameraSpec;
 use serde::{Deserialize, Serialize};
 
 /// The embedded default configuration (`config/default.toml`).
@@ -427,184 +424,17 @@ pub struct OpenAiSection {
 
 pub use fare_controller::config::ScoreHorizon;
 
-/// Whether the hypotheses of one step draw the same noise (`fare.hypothesis_noise`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum HypothesisNoise {
-    /// One noise per (session seed, chunk index): common random numbers across hypotheses.
-    /// It is the noise Continue always draws, so a step without recovery is unchanged.
-    #[default]
-    Shared,
-    /// Noise keyed by the hypothesis as well.
-    PerHypothesis,
-}
-
-/// `[fare]`: the FaRe settings with every field set (paper defaults in the embedded config).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FareSettings {
-    /// Master switch.
-    pub enabled: bool,
-    /// Trigger on (false: recover every step).
-    pub trigger: bool,
-    /// Prefix hypothesis on.
-    pub prefix: bool,
-    /// Verification on.
-    pub verification: bool,
-    /// Hypothesis set.
-    pub hypotheses: Vec<HypothesisKind>,
-    /// Score term p^.
-    pub score_progress: bool,
-    /// Score term lambda_c e.
-    pub score_visual: bool,
-    /// Score term lambda_m [tau_m - m]_+ / tau_m.
-    pub score_motion: bool,
-    /// epsilon_p (0.03): a chunk whose progress p_t is at most this is a stalled one; it
-    /// also bounds beta_t, the last chunk that made progress (§III-A, §III-B).
-    pub epsilon_p: f32,
-    /// N_s (2): consecutive stalled chunks (s_t) that fire the trigger.
-    pub n_s: u32,
-    /// N_k (3): consecutive chunks without a new peak P* (k_t) that fire the trigger.
-    pub n_k: u32,
-    /// tau_a (1e-4, robot units): an arm moved more than this over the executed chunk (or
-    /// the measured state) counts as moving for the admissibility gate.
-    pub tau_a: f32,
-    /// tau_g (0.002): a gripper that varied more than this while its arm moved defers the
-    /// trigger (an active grasp or contact, g_t = 0).
-    pub tau_g: f32,
-    /// Intervention budget per episode.
-    pub max_interventions: u32,
-    /// r_min (2): an anchor is at least this many retained chunks before the current one.
-    pub r_min: u32,
-    /// tau_v (0.06): an anchor candidate qualifies when its observation is within this
-    /// pixel MSE d_i of the reference o-bar_t (Eq. 4).
-    pub tau_v: f32,
-    /// lambda_c (2.0): weight of the visual discrepancy e_q in the score J_q (Eq. 5).
-    pub lambda_c: f32,
-    /// lambda_m (0.10): weight of the motion shortfall penalty in J_q (Eq. 5).
-    pub lambda_m: f32,
-    /// tau_m (0.01, robot units): a hypothesis whose largest arm displacement m_q is below
-    /// this is penalised as (nearly) static.
-    pub tau_m: f32,
-    /// Decision steps blocked after each recovery (the paper has none: 0).
-    pub cooldown_steps: u32,
-    /// Whether the intervention budget binds when the trigger is off.
-    pub budget_without_trigger: bool,
-    /// s_t and k_t after a recovery step.
-    pub counter_policy: CounterPolicy,
-    /// P* after a recovery step.
-    pub peak_policy: PeakPolicy,
-    /// P_t after a committed Prefix.
-    pub prefix_progress: PrefixProgressPolicy,
-    /// P_t after a committed Reset.
-    pub reset_progress: ResetProgressPolicy,
-    /// How M and m measure end-effector displacement.
-    pub displacement: DisplacementMeasure,
-    /// How G measures gripper variation.
-    pub gripper: GripperMeasure,
-    /// Real observations the anchor search's reference o-bar_t averages.
-    pub reference_observations: u32,
-    /// History chunks the controller keeps as anchor candidates.
-    pub history_capacity: u32,
-    /// The controller's pixel MSEs are taken at each camera's size divided by this.
-    pub view_downscale: u32,
-    /// The frames and action steps a hypothesis is scored over (server-wide).
-    pub score_horizon: ScoreHorizon,
-    /// Whether the hypotheses of a step share their noise (server-wide).
-    pub hypothesis_noise: HypothesisNoise,
-}
-
-impl FareSettings {
-    /// These settings with a session's overrides (already validated) applied.
-    pub fn with_overrides(&self, o: &FareOverrides, enabled: Option<bool>) -> FareSettings {
-        FareSettings {
-            enabled: enabled.unwrap_or(self.enabled),
-            trigger: o.trigger.unwrap_or(self.trigger),
-            prefix: o.prefix.unwrap_or(self.prefix),
-            verification: o.verification.unwrap_or(self.verification),
-            hypotheses: o
-                .hypotheses
-                .clone()
-                .unwrap_or_else(|| self.hypotheses.clone()),
-            score_progress: o.score_progress.unwrap_or(self.score_progress),
-            score_visual: o.score_visual.unwrap_or(self.score_visual),
-            score_motion: o.score_motion.unwrap_or(self.score_motion),
-            epsilon_p: o.epsilon_p.unwrap_or(self.epsilon_p),
-            n_s: o.n_s.unwrap_or(self.n_s),
-            n_k: o.n_k.unwrap_or(self.n_k),
-            tau_a: o.tau_a.unwrap_or(self.tau_a),
-            tau_g: o.tau_g.unwrap_or(self.tau_g),
-            max_interventions: o.max_interventions.unwrap_or(self.max_interventions),
-            r_min: o.r_min.unwrap_or(self.r_min),
-            tau_v: o.tau_v.unwrap_or(self.tau_v),
-            lambda_c: o.lambda_c.unwrap_or(self.lambda_c),
-            lambda_m: o.lambda_m.unwrap_or(self.lambda_m),
-            tau_m: o.tau_m.unwrap_or(self.tau_m),
-            cooldown_steps: o.cooldown_steps.unwrap_or(self.cooldown_steps),
-            budget_without_trigger: o
-                .budget_without_trigger
-                .unwrap_or(self.budget_without_trigger),
-            counter_policy: o.counter_policy.unwrap_or(self.counter_policy),
-            peak_policy: o.peak_policy.unwrap_or(self.peak_policy),
-            prefix_progress: o.prefix_progress.unwrap_or(self.prefix_progress),
-            reset_progress: o.reset_progress.unwrap_or(self.reset_progress),
-            displacement: o.displacement.unwrap_or(self.displacement),
-            gripper: o.gripper.unwrap_or(self.gripper),
-            reference_observations: o
-                .reference_observations
-                .unwrap_or(self.reference_observations),
-            history_capacity: o.history_capacity.unwrap_or(self.history_capacity),
-            view_downscale: o.view_downscale.unwrap_or(self.view_downscale),
-            score_horizon: self.score_horizon,
-            hypothesis_noise: self.hypothesis_noise,
-        }
-    }
-
-    /// All fields as overrides (every one set), the shape the wire message uses.
-    pub fn as_overrides(&self) -> FareOverrides {
-        FareOverrides {
-            trigger: Some(self.trigger),
-            prefix: Some(self.prefix),
-            verification: Some(self.verification),
-            hypotheses: Some(self.hypotheses.clone()),
-            score_progress: Some(self.score_progress),
-            score_visual: Some(self.score_visual),
-            score_motion: Some(self.score_motion),
-            epsilon_p: Some(self.epsilon_p),
-            n_s: Some(self.n_s),
-            n_k: Some(self.n_k),
-            tau_a: Some(self.tau_a),
-            tau_g: Some(self.tau_g),
-            r_min: Some(self.r_min),
-            tau_v: Some(self.tau_v),
-            lambda_c: Some(self.lambda_c),
-            lambda_m: Some(self.lambda_m),
-            tau_m: Some(self.tau_m),
-            max_interventions: Some(self.max_interventions),
-            cooldown_steps: Some(self.cooldown_steps),
-            budget_without_trigger: Some(self.budget_without_trigger),
-            counter_policy: Some(self.counter_policy),
-            peak_policy: Some(self.peak_policy),
-            prefix_progress: Some(self.prefix_progress),
-            reset_progress: Some(self.reset_progress),
-            displacement: Some(self.displacement),
-            gripper: Some(self.gripper),
-            reference_observations: Some(self.reference_observations),
-            history_capacity: Some(self.history_capacity),
-            view_downscale: Some(self.view_downscale),
-        }
-    }
-}
+pub use fare_controller::settings::{FareSettings, HypothesisNoise};
 
 mod layers;
 mod resolve;
 mod validate;
 
-pub use layers::ServeArgs;
-pub use resolve::{camera_layout, check_deadline_fit, progress_config, run_config};
-pub use validate::{
+pub use fare_controller::settings::{
     MAX_FARE_STEPS, MAX_HISTORY_CAPACITY, MAX_REFERENCE_OBSERVATIONS, MAX_VIEW_DOWNSCALE,
 };
+pub use layers::ServeArgs;
+pub use resolve::{camera_layout, check_deadline_fit, progress_config, run_config};
 
 #[cfg(test)]
 mod tests;

@@ -145,24 +145,12 @@ fn tls_and_decode_keys() {
 }
 
 #[test]
-fn overrides_apply_on_top_of_settings() {
-    let base = Config::embedded().unwrap().fare;
-    let o = FareOverrides {
-        trigger: Some(false),
-        hypotheses: Some(vec![HypothesisKind::Continue, HypothesisKind::Reset]),
-        tau_v: Some(0.1),
-        ..Default::default()
-    };
-    let s = base.with_overrides(&o, Some(false));
-    assert!(!s.enabled && !s.trigger && s.prefix);
-    assert_eq!(s.tau_v, 0.1);
-    assert_eq!(s.n_s, base.n_s);
-    assert_eq!(s.hypotheses.len(), 2);
+fn the_embedded_fare_section_is_the_papers_setting() {
+    // `[fare]` of config/default.toml and fare-controller's FareSettings::default() are the
+    // same values (the overrides themselves are tested in fare-controller's settings).
     assert_eq!(
-        base.with_overrides(&s.as_overrides(), None)
-            .hypotheses
-            .len(),
-        2
+        Config::embedded().unwrap().fare,
+        fare_controller::settings::FareSettings::default()
     );
 }
 

@@ -224,74 +224,8 @@ impl Config {
     }
 
     fn validate_fare(&self) -> Result<(), ConfigError> {
-        self.fare.check("fare")
-    }
-}
-
-/// Upper bound of `fare.history_capacity`: each history chunk holds one working-resolution
-/// observation in the controller and one replay record in the model's cache, per session.
-pub const MAX_HISTORY_CAPACITY: u32 = 256;
-/// Upper bound of `fare.reference_observations` (observations the controller keeps).
-pub const MAX_REFERENCE_OBSERVATIONS: u32 = 64;
-/// Upper bound of the step counts `fare.n_s`, `fare.n_k` and `fare.r_min`.
-pub const MAX_FARE_STEPS: u32 = 1024;
-/// Upper bound of `fare.view_downscale`.
-pub const MAX_VIEW_DOWNSCALE: u32 = 64;
-
-impl FareSettings {
-    /// Checks every setting's range; the error names `<prefix>.<key>`. Used for `[fare]` and
-    /// for a session's settings after its overrides (`fare.<key>` of CreateSession).
-    pub fn check(&self, prefix: &str) -> Result<(), ConfigError> {
-        let key = |k: &str| format!("{prefix}.{k}");
-        let f = self;
-        if !f.hypotheses.contains(&HypothesisKind::Continue) {
-            return Err(invalid(&key("hypotheses"), "must contain \"continue\""));
-        }
-        for (i, h) in f.hypotheses.iter().enumerate() {
-            if f.hypotheses[..i].contains(h) {
-                return Err(invalid(&key("hypotheses"), format!("duplicate {h:?}")));
-            }
-        }
-        for (k, v) in [("epsilon_p", f.epsilon_p), ("tau_v", f.tau_v)] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(invalid(&key(k), format!("must be in [0, 1], got {v}")));
-            }
-        }
-        for (k, v) in [
-            ("tau_a", f.tau_a),
-            ("tau_g", f.tau_g),
-            ("lambda_c", f.lambda_c),
-            ("lambda_m", f.lambda_m),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(invalid(
-                    &key(k),
-                    format!("must be finite and >= 0, got {v}"),
-                ));
-            }
-        }
-        if !(f.tau_m.is_finite() && f.tau_m > 0.0) {
-            return Err(invalid(
-                &key("tau_m"),
-                format!("must be finite and > 0, got {}", f.tau_m),
-            ));
-        }
-        for (k, v, max) in [
-            ("n_s", f.n_s, MAX_FARE_STEPS),
-            ("n_k", f.n_k, MAX_FARE_STEPS),
-            ("r_min", f.r_min, MAX_FARE_STEPS),
-            (
-                "reference_observations",
-                f.reference_observations,
-                MAX_REFERENCE_OBSERVATIONS,
-            ),
-            ("history_capacity", f.history_capacity, MAX_HISTORY_CAPACITY),
-            ("view_downscale", f.view_downscale, MAX_VIEW_DOWNSCALE),
-        ] {
-            if !(1..=max).contains(&v) {
-                return Err(invalid(&key(k), format!("must be in [1, {max}], got {v}")));
-            }
-        }
-        Ok(())
+        self.fare
+            .validate("fare")
+            .map_err(|e| invalid(&e.field, e.reason))
     }
 }

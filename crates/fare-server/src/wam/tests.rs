@@ -383,20 +383,23 @@ fn shared_noise_keys_every_hypothesis_alike() {
         HypothesisKind::Reset,
     ] {
         assert_eq!(
-            HypothesisNoise::Shared.key(5, h),
-            HypothesisNoise::Shared.key(5, HypothesisKind::Continue)
+            NoiseKey::new(HypothesisNoise::Shared, 5, h),
+            NoiseKey::new(HypothesisNoise::Shared, 5, HypothesisKind::Continue)
         );
-        assert_eq!(HypothesisNoise::PerHypothesis.key(5, h).hypothesis, h);
+        assert_eq!(
+            NoiseKey::new(HypothesisNoise::PerHypothesis, 5, h).hypothesis,
+            h
+        );
     }
     // Continue's noise is the same under both policies (steps without recovery are
     // unchanged by the choice).
     assert_eq!(
-        HypothesisNoise::Shared.key(5, HypothesisKind::Continue),
-        HypothesisNoise::PerHypothesis.key(5, HypothesisKind::Continue)
+        NoiseKey::new(HypothesisNoise::Shared, 5, HypothesisKind::Continue),
+        NoiseKey::new(HypothesisNoise::PerHypothesis, 5, HypothesisKind::Continue)
     );
     assert_ne!(
-        HypothesisNoise::Shared.key(5, HypothesisKind::Prefix),
-        HypothesisNoise::Shared.key(6, HypothesisKind::Prefix)
+        NoiseKey::new(HypothesisNoise::Shared, 5, HypothesisKind::Prefix),
+        NoiseKey::new(HypothesisNoise::Shared, 6, HypothesisKind::Prefix)
     );
 }
 
