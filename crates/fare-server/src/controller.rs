@@ -95,6 +95,24 @@ enum ReplayRecord {
     Step(RecordedStep),
 }
 
+/// What `commit` applies: a decided step, not yet part of the session.
+#[derive(Debug, Clone)]
+enum Staged {
+    /// Chunk 0: its record, and o_0 to start the episode on (FaRe on).
+    Start {
+        record: DecisionRecord,
+        initial: Option<fare_controller::Observation>,
+    },
+    /// A step without FaRe: its record.
+    Record(DecisionRecord),
+    /// A step fare-controller planned: it holds the step until `commit`.
+    Step {
+        pending: Pending,
+        hypotheses: Vec<HypothesisResult>,
+        kept: Vec<(Revision, u64)>,
+    },
+}
+
 /// State between `decide` and `choose`.
 #[derive(Debug, Clone)]
 struct Pending {
@@ -113,6 +131,7 @@ pub struct FareController {
     views: Vec<ViewSpec>,
     record: DecisionRecord,
     pending: Option<Pending>,
+    staged: Option<Staged>,
     replay: Option<ReplayRecord>,
     interventions: u32,
 }
@@ -180,6 +199,7 @@ impl FareController {
             views,
             record: DecisionRecord::continue_only("none", Vec::new()),
             pending: None,
+            staged: None,
             replay: None,
             interventions: 0,
         })
@@ -345,13 +365,13 @@ impl FareController {
         }
     }
 
-    /// Commits the pending step and records it.
+    /// Commits fare-controller's pending step and records it.
     fn finish(
         &mut self,
         pending: Pending,
         hypotheses: Vec<HypothesisResult>,
         kept: &[(Revision, u64)],
-    ) -> Result<Revision, EngineError> {
+    ) -> Result<(), EngineError> {
         let rec = self.inner.commit().map_err(ctl_error)?;
         self.interventions = rec.interventions_used;
         self.record = self.convert(&rec, &pending.backend, &pending.invalid_reason, kept);
@@ -360,7 +380,7 @@ impl FareController {
             hypotheses,
             committed: rec.choice,
         }));
-        Ok(rec.choice)
+        Ok(())
     }
 }
 
@@ -375,20 +395,18 @@ impl Controller for FareController {
     fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError> {
         let backend = input.progress.backend().to_owned();
         let reason = invalid_reason(input.progress);
+        // A step that failed before its commit left something staged: it never happened.
+        self.abort();
         let o_t = working_views(&input.observation.current().views, &self.views)?;
-        self.pending = None;
         if input.chunk_index == 0 {
-            let mut rec =
+            let mut record =
                 DecisionRecord::continue_only(&backend, vec![SkipReason::FirstObservation]);
-            rec.progress_invalid_reason = reason;
-            if self.enabled {
-                self.inner.start_episode(o_t.clone()).map_err(ctl_error)?;
-                self.replay = Some(ReplayRecord::InitialObservation(o_t));
-            } else {
-                rec.skip_reasons.push(SkipReason::Disabled);
-                self.replay = None;
+            record.progress_invalid_reason = reason;
+            if !self.enabled {
+                record.skip_reasons.push(SkipReason::Disabled);
             }
-            self.record = rec;
+            let initial = self.enabled.then_some(o_t);
+            self.staged = Some(Staged::Start { record, initial });
             return Ok(Plan::Continue);
         }
         if !self.enabled {
@@ -396,8 +414,7 @@ impl Controller for FareController {
             rec.progress = input.progress.value();
             rec.progress_invalid_reason = reason;
             rec.step = input.chunk_index;
-            self.record = rec;
-            self.replay = None;
+            self.staged = Some(Staged::Record(rec));
             return Ok(Plan::Continue);
         }
         let executed = input.observation.executed_actions.as_ref().ok_or_else(|| {
@@ -419,17 +436,20 @@ impl Controller for FareController {
             invalid_reason: reason,
         };
         match plan_out.action {
-            PlanAction::Commit(_) => {
-                let committed = self.finish(pending, Vec::new(), &[])?;
-                Ok(match committed {
+            PlanAction::Commit(revision) => {
+                self.staged = Some(Staged::Step {
+                    pending,
+                    hypotheses: Vec::new(),
+                    kept: Vec::new(),
+                });
+                Ok(match revision {
                     Revision::Continue => Plan::Continue,
                     other => Plan::Commit(other),
                 })
             }
             PlanAction::Verify(list) => {
-                let plans = list.clone();
                 self.pending = Some(pending);
-                Ok(Plan::Verify(plans))
+                Ok(Plan::Verify(list))
             }
         }
     }
@@ -454,17 +474,62 @@ impl Controller for FareController {
                 actions: actions(&o.summary.scored_actions()),
             });
         }
-        if let Err(e) = self.inner.submit_hypotheses(results.clone()) {
-            self.inner.abort_step();
-            return Err(ctl_error(e));
-        }
-        let choice = self.finish(pending, results, &kept)?;
+        let verdict = match self.inner.submit_hypotheses(results.clone()) {
+            Ok(v) => v,
+            Err(e) => {
+                self.inner.abort_step();
+                return Err(ctl_error(e));
+            }
+        };
+        let choice = verdict.choice;
+        self.staged = Some(Staged::Step {
+            pending,
+            hypotheses: results,
+            kept,
+        });
         outcomes
             .iter()
             .position(|o| o.summary.plan == choice)
             .ok_or_else(|| {
                 EngineError::Internal(format!("the controller chose {choice}, not generated"))
             })
+    }
+
+    fn commit(&mut self) -> Result<(), EngineError> {
+        self.pending = None;
+        match self.staged.take() {
+            Some(Staged::Start { record, initial }) => {
+                self.replay = match initial {
+                    Some(o_0) => {
+                        self.inner.start_episode(o_0.clone()).map_err(ctl_error)?;
+                        Some(ReplayRecord::InitialObservation(o_0))
+                    }
+                    None => None,
+                };
+                self.record = record;
+            }
+            Some(Staged::Record(record)) => {
+                self.record = record;
+                self.replay = None;
+            }
+            Some(Staged::Step {
+                pending,
+                hypotheses,
+                kept,
+            }) => self.finish(pending, hypotheses, &kept)?,
+            None => {
+                return Err(EngineError::Internal(
+                    "controller commit without a decided step".into(),
+                ))
+            }
+        }
+        Ok(())
+    }
+
+    fn abort(&mut self) {
+        self.pending = None;
+        self.staged = None;
+        self.inner.abort_step();
     }
 
     fn record(&self) -> DecisionRecord {
@@ -532,7 +597,8 @@ mod tests {
         }
     }
 
-    /// Runs decide for chunks 0..=n with the given p_{k-1}; returns the last plan.
+    /// Runs decide (and commit, as the actor does once the model committed) for chunks 0..=n
+    /// with the given p_{k-1}; returns the last plan, uncommitted when it verifies.
     fn drive(c: &mut FareController, cfg: &Config, progress: &[f32]) -> Plan {
         let mut last = Plan::Continue;
         for (k, p) in std::iter::once(None)
@@ -552,6 +618,7 @@ mod tests {
             if matches!(last, Plan::Verify(_)) {
                 break;
             }
+            c.commit().unwrap();
         }
         last
     }
@@ -665,6 +732,9 @@ mod tests {
         };
         let idx = c.choose(&current, &outcomes).unwrap();
         assert_eq!(idx, 2, "the only visually continuous hypothesis wins");
+        // Nothing is recorded before the commit.
+        assert_eq!(c.interventions(), 0);
+        c.commit().unwrap();
         let r = c.record();
         assert!(r.triggered);
         assert_eq!(r.trigger_reason, TriggerReason::Stagnation);
@@ -776,11 +846,57 @@ mod tests {
             })
             .unwrap();
         assert_eq!(plan, Plan::Continue);
+        c.commit().unwrap();
         let r = c.record();
         assert_eq!(r.progress, None);
         assert_eq!(r.progress_backend, "openai");
         assert_eq!(r.progress_invalid_reason, "timed out after 10 ms");
         assert!(r.skip_reasons.contains(&SkipReason::NoValidProgress));
         assert_eq!(r.step, 1);
+    }
+
+    #[test]
+    fn a_step_that_fails_before_its_commit_leaves_the_controller_as_it_was() {
+        let cfg = tiny();
+        let layout = ControllerLayout::from_config(&cfg);
+        let mut c = FareController::new(&cfg.fare, &layout).unwrap();
+        // Chunk 0 decided, then the step fails: the episode has not started, and chunk 0
+        // can be decided again (it used to start the episode inside decide).
+        let o = observation(&cfg, 100, true);
+        let est = ProgressEstimate::invalid("client", "first");
+        let input = StepInput {
+            chunk_index: 0,
+            observation: &o,
+            progress: &est,
+            cache_chunks: 0,
+        };
+        assert_eq!(c.decide(&input).unwrap(), Plan::Continue);
+        c.abort();
+        assert!(c.replay_record().is_none());
+        assert_eq!(c.inner().phase(), fare_controller::Phase::NotStarted);
+        assert_eq!(c.decide(&input).unwrap(), Plan::Continue);
+        c.commit().unwrap();
+        assert!(c.replay_record().is_some());
+        // A stall that verifies, then a failure: the record, the counters and the plan of a
+        // retry are those of the state before the failed step.
+        let plan = drive(&mut c, &cfg, &[0.3, 0.3, 0.0, 0.0]);
+        assert!(matches!(plan, Plan::Verify(_)), "{plan:?}");
+        let before = (c.record(), c.interventions());
+        c.abort();
+        assert_eq!((c.record(), c.interventions()), before);
+        let o = observation(&cfg, 100, false);
+        let est = valid(0.0);
+        let retry = c
+            .decide(&StepInput {
+                chunk_index: 4,
+                observation: &o,
+                progress: &est,
+                cache_chunks: 4,
+            })
+            .unwrap();
+        assert_eq!(retry, plan);
+        // A commit without a decided step is refused.
+        c.abort();
+        assert!(c.commit().is_err());
     }
 }

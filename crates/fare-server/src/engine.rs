@@ -554,7 +554,12 @@ pub struct HypothesisOutcome<'a> {
 
 /// The FaRe controller of one session, sans-I/O: it is told what happened and answers with
 /// what to do; it never blocks and never does I/O.
-pub trait Controller: Clone + Send + 'static {
+///
+/// A step is `decide`, then `choose` when the plan verifies, then `commit` once the engine
+/// committed the chosen candidate: nothing the controller reports (record, interventions,
+/// replay record) changes before `commit`. A step that fails before it is `abort`ed and leaves
+/// the controller as it was (a later `decide` also drops what an unfinished step staged).
+pub trait Controller: Send + 'static {
     /// Takes the step's inputs (progress, executed actions, views) and plans the step.
     fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError>;
     /// Scores verified hypotheses against o_t and returns the index of the one to commit.
@@ -563,7 +568,11 @@ pub trait Controller: Clone + Send + 'static {
         current: &Keyframe,
         outcomes: &[HypothesisOutcome<'_>],
     ) -> Result<usize, EngineError>;
-    /// The decision record of the latest step.
+    /// Makes the decided step the controller's state (after the engine's commit).
+    fn commit(&mut self) -> Result<(), EngineError>;
+    /// Drops the decided step: the controller is as it was before `decide`.
+    fn abort(&mut self);
+    /// The decision record of the latest committed step.
     fn record(&self) -> DecisionRecord;
     /// Recoveries committed so far.
     fn interventions(&self) -> u32;

@@ -264,6 +264,10 @@ impl<E: Engine> SessionActor<E> {
                     let chunk = self.shared.status().next_chunk_index;
                     let span = tracing::info_span!("step", session = %self.shared.id(), chunk);
                     let result = self.step(observation, arrived).instrument(span).await;
+                    if result.is_err() {
+                        // Whatever the failed step decided never happened.
+                        self.controller.abort();
+                    }
                     self.report(|session| Activity::StepDone { session, chunk });
                     self.shared.end();
                     let trace = match result {
@@ -429,9 +433,6 @@ impl<E: Engine> SessionActor<E> {
 
         // 3. p_t, with Continue generated speculatively meanwhile.
         let current = Arc::new(obs.current().clone());
-        if chunk_index == 0 {
-            self.progress.start_episode(current.clone());
-        }
         self.stage(chunk_index, StepStage::Progress);
         let noise_policy = self.settings.hypothesis_noise;
         let noise = |h: HypothesisKind| NoiseKey::new(noise_policy, chunk_index, h);
@@ -468,9 +469,8 @@ impl<E: Engine> SessionActor<E> {
         };
         let mut progress_wait = t_progress.elapsed();
 
-        // 4. Decide on a clone of the controller.
-        let mut ctrl = self.controller.clone();
-        let plan = ctrl.decide(&StepInput {
+        // 4. Decide (nothing is the controller's state before its commit in step 6).
+        let plan = self.controller.decide(&StepInput {
             chunk_index,
             observation: &obs,
             progress: &progress,
@@ -588,7 +588,7 @@ impl<E: Engine> SessionActor<E> {
                         predicted_progress: p,
                     })
                     .collect::<Vec<_>>();
-                let idx = ctrl.choose(&current, &outcomes)?;
+                let idx = self.controller.choose(&current, &outcomes)?;
                 if idx >= cands.len() {
                     return Err(EngineError::Internal(format!(
                         "controller chose hypothesis {idx} of {}",
@@ -622,8 +622,12 @@ impl<E: Engine> SessionActor<E> {
             queue += wait;
             stats?
         };
-        // Installed: from here on nothing fails.
-        self.controller = ctrl;
+        // The model committed: now the controller, and at chunk 0 the progress episode (nothing
+        // before this point needs o_0 there; a first step that fails leaves no o_0 behind).
+        self.controller.commit()?;
+        if chunk_index == 0 {
+            self.progress.start_episode(current.clone());
+        }
         self.prev_current = Some(current);
         let interventions = self.controller.interventions();
         *lock(&self.shared.status) = SessionStatus {

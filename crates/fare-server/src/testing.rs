@@ -402,6 +402,15 @@ pub struct ScriptedController {
     r_min: u64,
     enabled: bool,
     hypotheses: Vec<HypothesisKind>,
+    /// The committed state.
+    state: ScriptedState,
+    /// The state a decided step gives, until `commit` (or `abort`).
+    next: Option<ScriptedState>,
+}
+
+/// What the scripted rule keeps from step to step.
+#[derive(Debug, Clone)]
+struct ScriptedState {
     stalled: u32,
     interventions: u32,
     record: DecisionRecord,
@@ -416,10 +425,63 @@ impl ScriptedController {
             r_min: u64::from(spec.fare.r_min),
             enabled: spec.fare.enabled,
             hypotheses: spec.fare.hypotheses.clone(),
-            stalled: 0,
-            interventions: 0,
-            record: DecisionRecord::continue_only("none", Vec::new()),
+            state: ScriptedState {
+                stalled: 0,
+                interventions: 0,
+                record: DecisionRecord::continue_only("none", Vec::new()),
+            },
+            next: None,
         }
+    }
+
+    /// The rule on the committed state; returns the plan and the state it gives.
+    fn plan(&self, input: &StepInput<'_>) -> (Plan, ScriptedState) {
+        let mut st = self.state.clone();
+        let mut rec = DecisionRecord::continue_only(input.progress.backend(), Vec::new());
+        rec.progress = input.progress.value();
+        rec.interventions = st.interventions;
+        rec.notes.push("scripted test controller (not FaRe)".into());
+        let done = |mut st: ScriptedState, rec| {
+            st.record = rec;
+            (Plan::Continue, st)
+        };
+        if input.chunk_index == 0 {
+            rec.skip_reasons.push(SkipReason::FirstObservation);
+            return done(st, rec);
+        }
+        if !self.enabled {
+            rec.skip_reasons.push(SkipReason::Disabled);
+            return done(st, rec);
+        }
+        match input.progress.value() {
+            None => {
+                rec.skip_reasons.push(SkipReason::NoValidProgress);
+                return done(st, rec);
+            }
+            Some(p) if p <= self.epsilon => st.stalled += 1,
+            Some(_) => st.stalled = 0,
+        }
+        rec.stagnation_steps = st.stalled;
+        rec.stagnating = st.stalled >= self.stall_steps;
+        if !rec.stagnating {
+            return done(st, rec);
+        }
+        rec.triggered = true;
+        rec.trigger_reason = TriggerReason::Stagnation;
+        // The chunk segments of history in the branch: one per executed chunk.
+        let anchor = input.chunk_index.checked_sub(1 + self.r_min);
+        rec.anchor = anchor;
+        let plans = self
+            .hypotheses
+            .iter()
+            .filter_map(|h| match h {
+                HypothesisKind::Continue => Some(Revision::Continue),
+                HypothesisKind::Prefix => anchor.map(|a| Revision::Prefix { anchor: a as usize }),
+                HypothesisKind::Reset => Some(Revision::Reset),
+            })
+            .collect();
+        st.record = rec;
+        (Plan::Verify(plans), st)
     }
 }
 
@@ -440,51 +502,9 @@ fn mean_abs_diff(a: &[RgbImage], b: &[RgbImage]) -> f32 {
 
 impl Controller for ScriptedController {
     fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError> {
-        let mut rec = DecisionRecord::continue_only(input.progress.backend(), Vec::new());
-        rec.progress = input.progress.value();
-        rec.interventions = self.interventions;
-        rec.notes.push("scripted test controller (not FaRe)".into());
-        if input.chunk_index == 0 {
-            rec.skip_reasons.push(SkipReason::FirstObservation);
-            self.record = rec;
-            return Ok(Plan::Continue);
-        }
-        if !self.enabled {
-            rec.skip_reasons.push(SkipReason::Disabled);
-            self.record = rec;
-            return Ok(Plan::Continue);
-        }
-        match input.progress.value() {
-            None => {
-                rec.skip_reasons.push(SkipReason::NoValidProgress);
-                self.record = rec;
-                return Ok(Plan::Continue);
-            }
-            Some(p) if p <= self.epsilon => self.stalled += 1,
-            Some(_) => self.stalled = 0,
-        }
-        rec.stagnation_steps = self.stalled;
-        rec.stagnating = self.stalled >= self.stall_steps;
-        if !rec.stagnating {
-            self.record = rec;
-            return Ok(Plan::Continue);
-        }
-        rec.triggered = true;
-        rec.trigger_reason = TriggerReason::Stagnation;
-        // The chunk segments of history in the branch: one per executed chunk.
-        let anchor = input.chunk_index.checked_sub(1 + self.r_min);
-        rec.anchor = anchor;
-        let plans = self
-            .hypotheses
-            .iter()
-            .filter_map(|h| match h {
-                HypothesisKind::Continue => Some(Revision::Continue),
-                HypothesisKind::Prefix => anchor.map(|a| Revision::Prefix { anchor: a as usize }),
-                HypothesisKind::Reset => Some(Revision::Reset),
-            })
-            .collect();
-        self.record = rec;
-        Ok(Plan::Verify(plans))
+        let (plan, next) = self.plan(input);
+        self.next = Some(next);
+        Ok(plan)
     }
 
     fn choose(
@@ -492,13 +512,17 @@ impl Controller for ScriptedController {
         current: &Keyframe,
         outcomes: &[HypothesisOutcome<'_>],
     ) -> Result<usize, EngineError> {
+        let next = self
+            .next
+            .as_mut()
+            .ok_or_else(|| EngineError::Internal("choose without a decided step".into()))?;
         let mut best = (0usize, f32::NEG_INFINITY);
-        self.record.hypotheses.clear();
+        next.record.hypotheses.clear();
         for (i, o) in outcomes.iter().enumerate() {
             let e = mean_abs_diff(&current.views, &o.imagined.first);
             let p = o.predicted_progress.value();
             let score = p.unwrap_or(0.0) - e;
-            self.record.hypotheses.push(HypothesisScore {
+            next.record.hypotheses.push(HypothesisScore {
                 hypothesis: HypothesisKind::from(o.summary.plan),
                 predicted_progress: p,
                 visual_discrepancy: Some(e),
@@ -517,21 +541,33 @@ impl Controller for ScriptedController {
             .get(best.0)
             .map(|o| HypothesisKind::from(o.summary.plan))
             .ok_or_else(|| EngineError::Internal("no outcome to choose from".into()))?;
-        self.record.choice = choice;
+        next.record.choice = choice;
         if choice != HypothesisKind::Continue {
-            self.interventions += 1;
-            self.stalled = 0;
+            next.interventions += 1;
+            next.stalled = 0;
         }
-        self.record.interventions = self.interventions;
+        next.record.interventions = next.interventions;
         Ok(best.0)
     }
 
+    fn commit(&mut self) -> Result<(), EngineError> {
+        self.state = self
+            .next
+            .take()
+            .ok_or_else(|| EngineError::Internal("commit without a decided step".into()))?;
+        Ok(())
+    }
+
+    fn abort(&mut self) {
+        self.next = None;
+    }
+
     fn record(&self) -> DecisionRecord {
-        self.record.clone()
+        self.state.record.clone()
     }
 
     fn interventions(&self) -> u32 {
-        self.interventions
+        self.state.interventions
     }
 }
 

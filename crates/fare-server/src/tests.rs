@@ -266,6 +266,38 @@ async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
 }
 
 #[tokio::test]
+async fn a_failed_first_step_leaves_nothing_behind() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(9))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.fail_generate_once(0, HypothesisKind::Continue);
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 10, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("injected failure"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    // The retry is chunk 0 again, and the episode is the clean one step for step.
+    let got = run_episode(&r, &id, 3).await;
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!((w.chunk_index, &w.actions), (g.chunk_index, &g.actions));
+        assert_eq!(w.decision, g.decision);
+    }
+}
+
+#[tokio::test]
 async fn max_sessions_and_readiness() {
     let r = rig();
     let mut ids = Vec::new();
