@@ -8,36 +8,18 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    Ablation, ChoiceBasis, Controller, DecisionRecord, FareConfig, PlanAction, Revision,
-    SkipReason, StepPlan, TermStatus, TriggerCause,
+    Ablation, ChoiceBasis, Controller, FareConfig, PlanAction, Revision, SkipReason, StepPlan,
+    TermStatus, TriggerCause,
 };
 
 const O: f32 = 0.2;
 const PREFIX: Revision = Revision::Prefix { anchor: 1 };
 
-fn controller(cfg: &FareConfig) -> Controller {
-    let mut ctl = Controller::new(cfg.clone()).unwrap();
-    ctl.start_episode(obs(cfg, O)).unwrap();
-    ctl
-}
-
-fn run_step(
-    ctl: &mut Controller,
-    cfg: &FareConfig,
-    p: Option<f32>,
-    script: impl Fn(&Revision) -> Outcome,
-) -> DecisionRecord {
-    ctl.step_with(input(moving(), obs(cfg, O), p), |req| {
-        results(cfg, O, req, script)
-    })
-    .unwrap()
-}
-
 /// Steps 1-3 of the common episode (nominal under the trigger), then opens step 4.
 fn plan_at_stall(cfg: &FareConfig) -> (Controller, StepPlan) {
-    let mut ctl = controller(cfg);
+    let mut ctl = started_at(cfg, O);
     for p in [0.5, 0.5, 0.0] {
-        let r = run_step(&mut ctl, cfg, Some(p), same(Outcome::new(0.0, 0.0, 0.05)));
+        let r = scripted_step(&mut ctl, cfg, moving(), O, Some(p), same(NEUTRAL));
         if cfg.trigger.enabled {
             assert!(!r.triggered, "step {}", r.step);
         }
@@ -68,7 +50,7 @@ fn full_method_verifies_all_three() {
 #[test]
 fn no_trigger_recovers_at_every_step() {
     let cfg = config(Ablation::NoTrigger);
-    let mut ctl = controller(&cfg);
+    let mut ctl = started_at(&cfg, O);
     let mut records = Vec::new();
     for i in 0..8 {
         let p = match i {
@@ -112,12 +94,14 @@ fn no_trigger_recovers_at_every_step() {
     // With the budget made binding, it stops after five.
     let mut cfg = cfg;
     cfg.trigger.budget_without_trigger = true;
-    let mut ctl = controller(&cfg);
+    let mut ctl = started_at(&cfg, O);
     let mut used = Vec::new();
     for _ in 0..8 {
-        let r = run_step(
+        let r = scripted_step(
             &mut ctl,
             &cfg,
+            moving(),
+            O,
             Some(0.5),
             same(Outcome::new(0.1, 0.0, 0.05)),
         );
@@ -167,13 +151,8 @@ fn no_verification_commits_prefix_else_reset() {
     assert_eq!(r.after.cache_chunks, 3);
 
     // Without an anchor (no progress ever): Reset.
-    let mut ctl = controller(&cfg);
-    run_step(
-        &mut ctl,
-        &cfg,
-        Some(0.0),
-        same(Outcome::new(0.0, 0.0, 0.05)),
-    );
+    let mut ctl = started_at(&cfg, O);
+    scripted_step(&mut ctl, &cfg, moving(), O, Some(0.0), same(NEUTRAL));
     let plan = ctl
         .begin_step(input(moving(), obs(&cfg, O), Some(0.0)))
         .unwrap();
@@ -218,13 +197,8 @@ fn hypothesis_subsets() {
     }
     // {C, P} without an anchor leaves only Continue.
     let cfg = config(Ablation::HypothesesCP);
-    let mut ctl = controller(&cfg);
-    run_step(
-        &mut ctl,
-        &cfg,
-        Some(0.0),
-        same(Outcome::new(0.0, 0.0, 0.05)),
-    );
+    let mut ctl = started_at(&cfg, O);
+    scripted_step(&mut ctl, &cfg, moving(), O, Some(0.0), same(NEUTRAL));
     let plan = ctl
         .begin_step(input(moving(), obs(&cfg, O), Some(0.0)))
         .unwrap();
@@ -354,11 +328,18 @@ fn every_row_runs_an_episode() {
             Ablation::TermsPM => row(&stall, &[C, PREFIX, R], &[C, PREFIX, R], v, Some([A, D, A])),
         };
         let cfg = config(a);
-        let mut ctl = controller(&cfg);
+        let mut ctl = started_at(&cfg, O);
         let mut triggered = Vec::new();
         for i in 0..12 {
             let p = if i < 2 { 0.5 } else { 0.0 };
-            let r = run_step(&mut ctl, &cfg, Some(p), same(Outcome::new(0.1, 0.0, 0.05)));
+            let r = scripted_step(
+                &mut ctl,
+                &cfg,
+                moving(),
+                O,
+                Some(p),
+                same(Outcome::new(0.1, 0.0, 0.05)),
+            );
             if !r.triggered {
                 assert_eq!(
                     r.choice_basis,

@@ -9,14 +9,10 @@ use fare_controller::{
 };
 
 fn started(cfg: &FareConfig) -> Controller {
-    let mut ctl = Controller::new(cfg.clone()).unwrap();
-    ctl.start_episode(obs(cfg, 0.2)).unwrap();
+    let mut ctl = started_at(cfg, 0.2);
     // Some history so that state changes would be visible.
     for p in [0.5, 0.5] {
-        ctl.step_with(input(moving(), obs(cfg, 0.2), Some(p)), |req| {
-            results(cfg, 0.2, req, same(Outcome::new(0.0, 0.0, 0.05)))
-        })
-        .unwrap();
+        scripted_step(&mut ctl, cfg, moving(), 0.2, Some(p), same(NEUTRAL));
     }
     ctl
 }
@@ -164,8 +160,7 @@ fn begin_step_rejects_bad_inputs_without_state_change() {
 fn fixed_chunk_length_is_enforced() {
     let mut cfg = FareConfig::default();
     cfg.motion.action_steps = Some(T + 1);
-    let mut ctl = Controller::new(cfg.clone()).unwrap();
-    ctl.start_episode(obs(&cfg, 0.2)).unwrap();
+    let mut ctl = started_at(&cfg, 0.2);
     let e = rejects(&mut ctl, |c| {
         c.begin_step(input(moving(), obs(&cfg, 0.2), None))
             .map(drop)

@@ -5,8 +5,7 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    ActionChunk, Controller, DecisionRecord, Error, FareConfig, HypothesisResult, Revision,
-    StepInput,
+    ActionChunk, DecisionRecord, Error, FareConfig, HypothesisResult, Revision, StepInput,
 };
 
 fn with_state(executed: ActionChunk, state: Option<ActionChunk>, cfg: &FareConfig) -> StepInput {
@@ -24,15 +23,14 @@ fn stalled(
     step: impl Fn() -> StepInput,
     script: impl Fn(&[Revision]) -> Vec<HypothesisResult>,
 ) -> Vec<DecisionRecord> {
-    let mut ctl = Controller::new(cfg.clone()).unwrap();
-    ctl.start_episode(obs(cfg, 0.2)).unwrap();
+    let mut ctl = started_at(cfg, 0.2);
     (0..steps)
         .map(|_| ctl.step_with(step(), &script).unwrap())
         .collect()
 }
 
 fn neutral(cfg: &FareConfig) -> impl Fn(&[Revision]) -> Vec<HypothesisResult> + '_ {
-    move |req| results(cfg, 0.2, req, same(Outcome::new(0.0, 0.0, 0.05)))
+    move |req| results(cfg, 0.2, req, same(NEUTRAL))
 }
 
 #[test]
@@ -142,8 +140,7 @@ fn m_q_is_measured_from_the_last_measured_pose() {
 #[test]
 fn a_bad_robot_state_is_refused_naming_the_field_and_changes_nothing() {
     let cfg = small_config();
-    let mut ctl = Controller::new(cfg.clone()).unwrap();
-    ctl.start_episode(obs(&cfg, 0.2)).unwrap();
+    let mut ctl = started_at(&cfg, 0.2);
     let short = ActionChunk::new(T - 1, C, vec![0.0; (T - 1) * C]);
     let mut nan = still();
     nan.data[5] = f32::NAN;

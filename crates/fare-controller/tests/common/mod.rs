@@ -1,9 +1,12 @@
-//! Scripted fakes for driving the controller: synthetic observations, action chunks and
-//! hypothesis results with hand-chosen numbers.
+//! Scripted fakes for driving the controller, shared by every test file: synthetic
+//! observations, action chunks and hypothesis results with hand-chosen numbers, a
+//! controller started on a uniform scene, one scripted step, the scenario [`Driver`] and
+//! the tolerance of [`close`].
 #![allow(dead_code)]
 
 use fare_controller::{
-    ActionChunk, FareConfig, HypothesisResult, Observation, Revision, StepInput, View,
+    ActionChunk, Controller, DecisionRecord, FareConfig, HypothesisResult, Observation, Revision,
+    StepInput, View,
 };
 
 /// Channels of the RoboTwin layout.
@@ -119,6 +122,10 @@ pub fn results(
         .collect()
 }
 
+/// An outcome that makes every hypothesis equally good: `p̂ = 0`, the first frame equal to
+/// `o_t`, the motion term satisfied (ties go to Continue).
+pub const NEUTRAL: Outcome = Outcome::new(0.0, 0.0, 0.05);
+
 /// A script that gives the same outcome to every hypothesis.
 pub fn same(o: Outcome) -> impl Fn(&Revision) -> Outcome {
     move |_| o
@@ -132,4 +139,65 @@ pub fn small_config() -> FareConfig {
         v.height = 3;
     }
     cfg
+}
+
+/// A controller for `cfg` with its episode started on the uniform observation `o0`.
+pub fn started_at(cfg: &FareConfig, o0: f32) -> Controller {
+    let mut ctl = Controller::new(cfg.clone()).unwrap();
+    ctl.start_episode(obs(cfg, o0)).unwrap();
+    ctl
+}
+
+/// One step: executed `actions`, the new uniform observation `o`, progress `p`; the
+/// hypotheses (if asked for) follow `script`, their first frames offset from `o`.
+pub fn scripted_step(
+    ctl: &mut Controller,
+    cfg: &FareConfig,
+    actions: ActionChunk,
+    o: f32,
+    p: Option<f32>,
+    script: impl Fn(&Revision) -> Outcome,
+) -> DecisionRecord {
+    ctl.step_with(input(actions, obs(cfg, o), p), |req| {
+        results(cfg, o, req, script)
+    })
+    .unwrap()
+}
+
+/// Tolerance of [`close`].
+pub const TOL: f64 = 1e-6;
+
+/// Asserts that `a` and `b` agree within [`TOL`].
+pub fn close(a: f64, b: f64) {
+    assert!((a - b).abs() < TOL, "{a} != {b}");
+}
+
+/// Drives one controller through scripted steps.
+pub struct Driver {
+    pub cfg: FareConfig,
+    pub ctl: Controller,
+}
+
+impl Driver {
+    pub fn new(cfg: FareConfig, o0: f32) -> Self {
+        let ctl = started_at(&cfg, o0);
+        Self { cfg, ctl }
+    }
+
+    /// One step: executed `actions`, new observation value `o`, progress `p`; hypotheses
+    /// (if asked for) follow `script`.
+    pub fn step(
+        &mut self,
+        actions: ActionChunk,
+        o: f32,
+        p: Option<f32>,
+        script: impl Fn(&Revision) -> Outcome,
+    ) -> DecisionRecord {
+        scripted_step(&mut self.ctl, &self.cfg, actions, o, p, script)
+    }
+
+    /// A step where every hypothesis is equally good (ties go to Continue).
+    pub fn nominal(&mut self, o: f32, p: Option<f32>) -> DecisionRecord {
+        self.step(moving(), o, p, same(NEUTRAL))
+    }
 }
