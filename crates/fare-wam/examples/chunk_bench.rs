@@ -7,7 +7,8 @@
 //! Prints, for the preset: per-chunk latency (generation and cache construction), the
 //! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
 //! 30 chunks, truncate vs replay at a 20-chunk history, and KV bytes per chunk against
-//! layers × 2 × tokens × width × 4 B × batch.
+//! layers × 2 × tokens × width × 4 B × batch; then the bytes the weights occupy and the
+//! process's resident memory (VmRSS, peak VmHWM) at the end.
 
 use std::time::Instant;
 
@@ -337,5 +338,20 @@ fn main() -> Result<()> {
         formula,
         100.0 * (per / formula - 1.0)
     );
+
+    // 5. memory: the weights as held (one form per backend) and the process at the end
+    println!(
+        "weights held ({:?} backend): {} bytes",
+        ep.model.backend(),
+        ep.model.transformer().weight_bytes()
+    );
+    if let Ok(status) = std::fs::read_to_string("/proc/self/status") {
+        for l in status
+            .lines()
+            .filter(|l| l.starts_with("VmRSS") || l.starts_with("VmHWM"))
+        {
+            println!("{}", l.split_whitespace().collect::<Vec<_>>().join(" "));
+        }
+    }
     Ok(())
 }

@@ -11,8 +11,12 @@
 //!   layout, sampler, guidance, window, action statistics).
 //! - [`weights`]: safetensors loading by reference name (single file or sharded; bf16/f16/f32).
 //! - [`model`]: the transformer and its forward pass; patchify / token layouts.
+//! - [`model`]: also [`Backend`], chosen at load: the CPU kernels (the default on CPU, weights
+//!   packed once) or candle's ops (any device); a model holds each weight in one form.
+//! - `prologue`: the embeddings, time embedding and output head, written once for both
+//!   backends.
 //! - [`ops`]: the forward pass's primitives in candle ops (any device).
-//! - `cpu`: the same forward pass on the CPU over f32 buffers with fare-kernels (the default
+//! - [`cpu`]: the same forward pass on the CPU over f32 buffers with fare-kernels (the default
 //!   on CPU: vectorised, no concatenation of the cache, no per-token gathers).
 //! - [`rope`]: 3D interleaved RoPE tables and token positions.
 //! - [`cache`]: the KV cache of immutable reference-counted segments, eviction, truncation.
@@ -33,6 +37,7 @@ pub mod noise;
 pub mod ops;
 pub mod parity;
 pub mod preset;
+pub(crate) mod prologue;
 pub mod rope;
 pub mod sampler;
 pub mod weights;
@@ -45,7 +50,7 @@ pub use actions::{ActionChunk, ActionCodec};
 pub use cache::{ChunkRecord, EntryKind, KvCache, KvStore, Modality};
 pub use config::{RunConfig, WanConfig};
 pub use error::{Result, WamError};
-pub use model::{TextCond, Transformer};
+pub use model::{Backend, TextCond, Transformer};
 pub use noise::{chunk_seed, ChunkNoise, NoiseRng};
 pub use parity::{check_parity, ParityReport, TensorError};
 pub use preset::{write_preset_checkpoint, Preset};
@@ -96,16 +101,37 @@ impl WorldActionModel {
     /// Loads a checkpoint: `dir` is either a diffusers model folder holding `transformer/`, or
     /// the `transformer/` folder itself.
     pub fn load(dir: &Path, run: RunConfig, device: &Device) -> Result<Self> {
+        Self::load_with_backend(dir, run, device, Backend::default_for(device))
+    }
+
+    /// [`WorldActionModel::load`] for a chosen backend (e.g. [`Backend::Candle`] on the CPU,
+    /// to cross-check the kernels).
+    pub fn load_with_backend(
+        dir: &Path,
+        run: RunConfig,
+        device: &Device,
+        backend: Backend,
+    ) -> Result<Self> {
         let tdir = transformer_dir(dir);
         let cfg = WanConfig::from_file(&tdir.join("config.json"))?;
         let src = weights::TensorSource::from_dir(&tdir)?;
-        Self::new(Transformer::load(&cfg, &src, device)?, run)
+        Self::new(Transformer::load_with(&cfg, &src, device, backend)?, run)
     }
 
     /// A preset with deterministic random weights generated in memory from `seed`.
     pub fn from_preset(preset: Preset, seed: u64, device: &Device) -> Result<Self> {
+        Self::from_preset_with_backend(preset, seed, device, Backend::default_for(device))
+    }
+
+    /// [`WorldActionModel::from_preset`] for a chosen backend.
+    pub fn from_preset_with_backend(
+        preset: Preset,
+        seed: u64,
+        device: &Device,
+        backend: Backend,
+    ) -> Result<Self> {
         Self::new(
-            preset::preset_transformer(preset, seed, device)?,
+            preset::preset_transformer_with(preset, seed, device, backend)?,
             preset.run_config(),
         )
     }
@@ -125,9 +151,9 @@ impl WorldActionModel {
         &self.transformer
     }
 
-    /// Runs on candle's generic ops instead of the CPU kernels (for cross-checks).
-    pub fn set_generic_ops(&mut self, generic: bool) {
-        self.transformer.set_generic_ops(generic);
+    /// The backend chosen at load.
+    pub fn backend(&self) -> Backend {
+        self.transformer.backend()
     }
 
     /// The action codec (normalisation, channel map).

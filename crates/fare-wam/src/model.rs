@@ -8,6 +8,11 @@
 //!   ([`TextCond`]), since the text is fixed for an episode;
 //! - a pass whose outputs are not needed (cache construction, the predicted write) stops after
 //!   the last layer's K/V.
+//!
+//! The backend ([`Backend`]) is chosen when the model is loaded and fixes the one form each
+//! weight is held in: candle tensors for candle's ops (any device), or packed once for the CPU
+//! kernels (the tensors are dropped after packing). The prologue (embeddings, time embedding)
+//! and the output head are written once ([`crate::prologue`]) over each backend's primitives.
 
 use std::sync::Arc;
 
@@ -18,47 +23,128 @@ use crate::cache::{EntryKind, KvCache, KvStore, Modality, SegmentData};
 use crate::config::WanConfig;
 use crate::error::{Result, WamError};
 use crate::ops;
+use crate::prologue::{CandleOps, Prologue};
 use crate::rope::RopeTable;
 use crate::weights::TensorSource;
 
 /// Base of the sinusoidal timestep embedding (diffusers' `max_period`).
 pub const TIMESTEP_MAX_PERIOD: f32 = 10000.0;
 
-/// A linear layer in PyTorch layout: `weight [out, in]`, `bias [out]`.
+/// How a loaded model runs its forward passes; chosen once, when the model is loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// fare-kernels' vectorised CPU kernels over weights packed at load (CPU only; the default
+    /// there).
+    Kernels,
+    /// candle's generic ops over candle tensors (any device; the only backend off the CPU, and
+    /// on the CPU the oracle the kernels are checked against).
+    Candle,
+}
+
+impl Backend {
+    /// The default backend for `device`: [`Backend::Kernels`] on the CPU, else
+    /// [`Backend::Candle`].
+    pub fn default_for(device: &Device) -> Self {
+        if device.is_cpu() {
+            Backend::Kernels
+        } else {
+            Backend::Candle
+        }
+    }
+}
+
+/// A linear layer in PyTorch layout (`weight [out, in]`, `bias [out]`), held in one form.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    /// `[out, in]`.
-    pub weight: Tensor,
-    /// `[out]`.
-    pub bias: Tensor,
-    /// On the CPU, the same weight and bias packed once for fare-kernels' micro-kernels.
-    pub packed: Option<Arc<PackedLinear>>,
+    out_dim: usize,
+    in_dim: usize,
+    weights: LinearWeights,
+}
+
+/// The one form a linear layer's weights are held in.
+#[derive(Debug, Clone)]
+enum LinearWeights {
+    /// Candle tensors `[out, in]` and `[out]`, for candle's ops.
+    Tensors { weight: Tensor, bias: Tensor },
+    /// Packed once at load for fare-kernels' micro-kernels (weight and bias).
+    Packed(Arc<PackedLinear>),
 }
 
 impl Linear {
-    fn load(src: &TensorSource, name: &str, out: usize, inp: usize, dev: &Device) -> Result<Self> {
+    /// Loads `name.weight` and `name.bias`; with `pack`, packs them for the CPU kernels and
+    /// keeps only the packed form.
+    fn load(
+        src: &TensorSource,
+        name: &str,
+        (out, inp): (usize, usize),
+        dev: &Device,
+        pack: bool,
+    ) -> Result<Self> {
         let weight = src.get(&format!("{name}.weight"), &[out, inp], dev)?;
         let bias = src.get(&format!("{name}.bias"), &[out], dev)?;
-        let packed = if dev.is_cpu() {
+        let weights = if pack {
             let w: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             let b: Vec<f32> = bias.to_vec1()?;
             let p = PackedLinear::new(&w, out, inp, Some(&b))
                 .map_err(|e| WamError::invalid(name, e.to_string()))?;
-            Some(Arc::new(p))
+            LinearWeights::Packed(Arc::new(p))
         } else {
-            None
+            LinearWeights::Tensors { weight, bias }
         };
         Ok(Linear {
-            weight,
-            bias,
-            packed,
+            out_dim: out,
+            in_dim: inp,
+            weights,
         })
     }
 
-    /// `x · Wᵀ + b` over the last dimension.
+    /// `x · Wᵀ + b` over the last dimension with candle's ops; an error on a layer packed for
+    /// the kernels backend.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ops::linear(x, &self.weight, &self.bias)
+        match &self.weights {
+            LinearWeights::Tensors { weight, bias } => ops::linear(x, weight, bias),
+            LinearWeights::Packed(_) => Err(WamError::invalid(
+                "linear",
+                "this layer was packed for the kernels backend; candle's ops need a model \
+                 loaded with Backend::Candle",
+            )),
+        }
     }
+
+    /// The packed form, when the layer was packed for the kernels backend.
+    pub(crate) fn packed(&self) -> Option<&PackedLinear> {
+        match &self.weights {
+            LinearWeights::Packed(p) => Some(p),
+            LinearWeights::Tensors { .. } => None,
+        }
+    }
+
+    /// Input features.
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// Output features.
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// Parameters (weight and bias).
+    fn params(&self) -> usize {
+        self.out_dim * self.in_dim + self.out_dim
+    }
+
+    /// Bytes the layer's weights occupy in the form they are held in.
+    fn bytes(&self) -> usize {
+        match &self.weights {
+            LinearWeights::Tensors { weight, bias } => tensor_bytes(weight) + tensor_bytes(bias),
+            LinearWeights::Packed(p) => p.bytes(),
+        }
+    }
+}
+
+fn tensor_bytes(t: &Tensor) -> usize {
+    t.elem_count() * t.dtype().size_in_bytes()
 }
 
 /// `condition_embedder` / `condition_embedder_action`: timestep → (temb, 6·width projection).
@@ -71,37 +157,22 @@ pub(crate) struct TimeEmbedder {
 }
 
 impl TimeEmbedder {
-    fn load(src: &TensorSource, prefix: &str, cfg: &WanConfig, dev: &Device) -> Result<Self> {
+    fn load(
+        src: &TensorSource,
+        prefix: &str,
+        cfg: &WanConfig,
+        dev: &Device,
+        pack: bool,
+    ) -> Result<Self> {
         let dim = cfg.dim();
+        let lin =
+            |name: &str, shape| Linear::load(src, &format!("{prefix}.{name}"), shape, dev, pack);
         Ok(TimeEmbedder {
-            linear_1: Linear::load(
-                src,
-                &format!("{prefix}.time_embedder.linear_1"),
-                dim,
-                cfg.freq_dim,
-                dev,
-            )?,
-            linear_2: Linear::load(
-                src,
-                &format!("{prefix}.time_embedder.linear_2"),
-                dim,
-                dim,
-                dev,
-            )?,
-            time_proj: Linear::load(src, &format!("{prefix}.time_proj"), 6 * dim, dim, dev)?,
+            linear_1: lin("time_embedder.linear_1", (dim, cfg.freq_dim))?,
+            linear_2: lin("time_embedder.linear_2", (dim, dim))?,
+            time_proj: lin("time_proj", (6 * dim, dim))?,
             freq_dim: cfg.freq_dim,
         })
-    }
-
-    /// Returns (temb `[G, dim]`, projection `[G, 6·dim]`) for `G` timesteps.
-    fn forward(&self, timesteps: &[f32], dev: &Device) -> Result<(Tensor, Tensor)> {
-        let emb = sinusoidal_embedding(timesteps, self.freq_dim);
-        let emb = Tensor::from_vec(emb, (timesteps.len(), self.freq_dim), dev)?;
-        let temb = self
-            .linear_2
-            .forward(&ops::silu(&self.linear_1.forward(&emb)?)?)?;
-        let proj = self.time_proj.forward(&ops::silu(&temb)?)?;
-        Ok((temb, proj))
     }
 }
 
@@ -137,12 +208,23 @@ pub(crate) struct Attention {
 }
 
 impl Attention {
-    fn load(src: &TensorSource, prefix: &str, dim: usize, dev: &Device) -> Result<Self> {
+    /// `pack` packs q and out for the CPU kernels, `pack_kv` k and v (the cross-attention's k
+    /// and v only ever project the text, once per session, with candle's ops).
+    fn load(
+        src: &TensorSource,
+        prefix: &str,
+        dim: usize,
+        dev: &Device,
+        (pack, pack_kv): (bool, bool),
+    ) -> Result<Self> {
+        let lin = |name: &str, pack| {
+            Linear::load(src, &format!("{prefix}.{name}"), (dim, dim), dev, pack)
+        };
         Ok(Attention {
-            to_q: Linear::load(src, &format!("{prefix}.to_q"), dim, dim, dev)?,
-            to_k: Linear::load(src, &format!("{prefix}.to_k"), dim, dim, dev)?,
-            to_v: Linear::load(src, &format!("{prefix}.to_v"), dim, dim, dev)?,
-            to_out: Linear::load(src, &format!("{prefix}.to_out.0"), dim, dim, dev)?,
+            to_q: lin("to_q", pack)?,
+            to_k: lin("to_k", pack_kv)?,
+            to_v: lin("to_v", pack_kv)?,
+            to_out: lin("to_out.0", pack)?,
             norm_q: src.get(&format!("{prefix}.norm_q.weight"), &[dim], dev)?,
             norm_k: src.get(&format!("{prefix}.norm_k.weight"), &[dim], dev)?,
         })
@@ -161,7 +243,13 @@ pub(crate) struct Block {
 }
 
 impl Block {
-    fn load(src: &TensorSource, i: usize, cfg: &WanConfig, dev: &Device) -> Result<Self> {
+    fn load(
+        src: &TensorSource,
+        i: usize,
+        cfg: &WanConfig,
+        dev: &Device,
+        pack: bool,
+    ) -> Result<Self> {
         let dim = cfg.dim();
         let p = format!("blocks.{i}");
         let norm2 = if cfg.cross_attn_norm {
@@ -173,11 +261,23 @@ impl Block {
             None
         };
         Ok(Block {
-            attn1: Attention::load(src, &format!("{p}.attn1"), dim, dev)?,
-            attn2: Attention::load(src, &format!("{p}.attn2"), dim, dev)?,
+            attn1: Attention::load(src, &format!("{p}.attn1"), dim, dev, (pack, pack))?,
+            attn2: Attention::load(src, &format!("{p}.attn2"), dim, dev, (pack, false))?,
             norm2,
-            ffn_in: Linear::load(src, &format!("{p}.ffn.net.0.proj"), cfg.ffn_dim, dim, dev)?,
-            ffn_out: Linear::load(src, &format!("{p}.ffn.net.2"), dim, cfg.ffn_dim, dev)?,
+            ffn_in: Linear::load(
+                src,
+                &format!("{p}.ffn.net.0.proj"),
+                (cfg.ffn_dim, dim),
+                dev,
+                pack,
+            )?,
+            ffn_out: Linear::load(
+                src,
+                &format!("{p}.ffn.net.2"),
+                (dim, cfg.ffn_dim),
+                dev,
+                pack,
+            )?,
             modulation: src
                 .get(&format!("{p}.scale_shift_table"), &[1, 6, dim], dev)?
                 .reshape((6, dim))?,
@@ -186,16 +286,21 @@ impl Block {
 }
 
 /// The text conditioning of a session: per layer, the cross-attention K/V of each batch row
-/// (row 0 = the instruction, row 1 = the negative prompt when guidance is on).
+/// (row 0 = the instruction, row 1 = the negative prompt when guidance is on), in the one
+/// format of the backend that prepared it.
 #[derive(Debug, Clone)]
 pub struct TextCond {
     pub(crate) rows: usize,
-    /// On the CPU path, per layer and row, the same K/V packed for the attention kernel.
-    pub(crate) packed: Option<Vec<Vec<PackedKv>>>,
-    /// Per layer `[rows, text_len, dim]`, after `norm_k`.
-    pub(crate) k: Vec<Tensor>,
-    /// Per layer `[rows, text_len, dim]`.
-    pub(crate) v: Vec<Tensor>,
+    pub(crate) kv: TextKv,
+}
+
+/// The cross-attention K/V of a [`TextCond`].
+#[derive(Debug, Clone)]
+pub(crate) enum TextKv {
+    /// Per layer `[rows, text_len, dim]` tensors, keys after `norm_k` (the candle backend).
+    Tensors { k: Vec<Tensor>, v: Vec<Tensor> },
+    /// Per layer and row, packed for the attention kernel (the kernels backend).
+    Packed(Vec<Vec<PackedKv>>),
 }
 
 impl TextCond {
@@ -241,51 +346,74 @@ pub struct Transformer {
     pub(crate) action_proj_out: Linear,
     /// `scale_shift_table` of the output head as `[2, dim]`.
     pub(crate) out_modulation: Tensor,
-    /// Run passes with the CPU kernels (the default on CPU) or with candle's generic ops.
-    pub(crate) cpu_kernels: bool,
+    /// The backend chosen at load; it fixed the form of the weights.
+    pub(crate) backend: Backend,
 }
 
 impl Transformer {
-    /// Loads every tensor the forward pass uses, by its reference name.
+    /// Loads every tensor the forward pass uses, by its reference name, for the device's
+    /// default backend ([`Backend::default_for`]).
     pub fn load(cfg: &WanConfig, src: &TensorSource, dev: &Device) -> Result<Self> {
+        Self::load_with(cfg, src, dev, Backend::default_for(dev))
+    }
+
+    /// [`Transformer::load`] for a chosen backend ([`Backend::Kernels`] needs the CPU).
+    pub fn load_with(
+        cfg: &WanConfig,
+        src: &TensorSource,
+        dev: &Device,
+        backend: Backend,
+    ) -> Result<Self> {
+        if backend == Backend::Kernels && !dev.is_cpu() {
+            return Err(WamError::invalid(
+                "backend",
+                "the kernels backend runs on the CPU only; use Backend::Candle on this device",
+            ));
+        }
+        let pack = backend == Backend::Kernels;
         let dim = cfg.dim();
         let blocks = (0..cfg.num_layers)
-            .map(|i| Block::load(src, i, cfg, dev))
+            .map(|i| Block::load(src, i, cfg, dev, pack))
             .collect::<Result<Vec<_>>>()?;
+        // The text projections run once per session, with candle's ops on either backend.
+        let text = |name: &str, shape| Linear::load(src, name, shape, dev, false);
         Ok(Transformer {
             cfg: cfg.clone(),
             device: dev.clone(),
             patch_embedding: Linear::load(
                 src,
                 "patch_embedding_mlp",
-                dim,
-                cfg.patch_features(),
+                (dim, cfg.patch_features()),
                 dev,
+                pack,
             )?,
-            action_embedder: Linear::load(src, "action_embedder", dim, cfg.action_dim, dev)?,
-            text_linear_1: Linear::load(
+            action_embedder: Linear::load(
                 src,
+                "action_embedder",
+                (dim, cfg.action_dim),
+                dev,
+                pack,
+            )?,
+            text_linear_1: text(
                 "condition_embedder.text_embedder.linear_1",
-                dim,
-                cfg.text_dim,
-                dev,
+                (dim, cfg.text_dim),
             )?,
-            text_linear_2: Linear::load(
-                src,
-                "condition_embedder.text_embedder.linear_2",
-                dim,
-                dim,
-                dev,
-            )?,
-            time_video: TimeEmbedder::load(src, "condition_embedder", cfg, dev)?,
-            time_action: TimeEmbedder::load(src, "condition_embedder_action", cfg, dev)?,
+            text_linear_2: text("condition_embedder.text_embedder.linear_2", (dim, dim))?,
+            time_video: TimeEmbedder::load(src, "condition_embedder", cfg, dev, pack)?,
+            time_action: TimeEmbedder::load(src, "condition_embedder_action", cfg, dev, pack)?,
             blocks,
-            proj_out: Linear::load(src, "proj_out", cfg.out_features(), dim, dev)?,
-            action_proj_out: Linear::load(src, "action_proj_out", cfg.action_dim, dim, dev)?,
+            proj_out: Linear::load(src, "proj_out", (cfg.out_features(), dim), dev, pack)?,
+            action_proj_out: Linear::load(
+                src,
+                "action_proj_out",
+                (cfg.action_dim, dim),
+                dev,
+                pack,
+            )?,
             out_modulation: src
                 .get("scale_shift_table", &[1, 2, dim], dev)?
                 .reshape((2, dim))?,
-            cpu_kernels: dev.is_cpu(),
+            backend,
         })
     }
 
@@ -346,7 +474,7 @@ impl Transformer {
             v.push(b.attn2.to_v.forward(&txt)?);
         }
         let rows = text.dim(0)?;
-        let packed = if self.cpu_kernels {
+        let kv = if self.backend == Backend::Kernels {
             let heads = self.cfg.num_attention_heads;
             let hd = self.cfg.attention_head_dim;
             let c = self.cfg.dim();
@@ -364,22 +492,16 @@ impl Transformer {
                     .collect::<Result<Vec<_>>>()?;
                 layers.push(per_row);
             }
-            Some(layers)
+            TextKv::Packed(layers)
         } else {
-            None
+            TextKv::Tensors { k, v }
         };
-        Ok(TextCond { rows, packed, k, v })
+        Ok(TextCond { rows, kv })
     }
 
-    /// Chooses candle's generic ops instead of the CPU kernels (on CPU; other devices always
-    /// use the generic ops). Both compute the same function; tests compare them.
-    pub fn set_generic_ops(&mut self, generic: bool) {
-        self.cpu_kernels = !generic && self.device.is_cpu();
-    }
-
-    /// Whether passes run on the CPU kernels.
-    pub fn uses_cpu_kernels(&self) -> bool {
-        self.cpu_kernels
+    /// The backend chosen at load.
+    pub fn backend(&self) -> Backend {
+        self.backend
     }
 
     /// Runs one forward pass over `cache`, evicting first as the reference does, and writing
@@ -400,10 +522,9 @@ impl Transformer {
                 ),
             ));
         }
-        if self.cpu_kernels {
-            self.run_pass_cpu(cache, text, pass)
-        } else {
-            self.run_pass_generic(cache, text, pass)
+        match self.backend {
+            Backend::Kernels => self.run_pass_cpu(cache, text, pass),
+            Backend::Candle => self.run_pass_generic(cache, text, pass),
         }
     }
 
@@ -420,19 +541,31 @@ impl Transformer {
         let eps = cfg.eps as f32;
         let (_, seq, _) = pass.tokens.dims3()?;
         let rows = pass.rows;
+        let TextKv::Tensors {
+            k: text_k,
+            v: text_v,
+        } = &text.kv
+        else {
+            return Err(WamError::invalid(
+                "text",
+                "this text conditioning was prepared by the kernels backend (packed K/V); \
+                 prepare it with the same model",
+            ));
+        };
         cache.make_room(seq)?;
 
-        let (embed, time) = match pass.mode {
-            Modality::Video => (&self.patch_embedding, &self.time_video),
-            Modality::Action => (&self.action_embedder, &self.time_action),
+        let o = CandleOps {
+            device: &self.device,
+            eps,
         };
-        let x0 = embed.forward(&pass.tokens)?; // [1, L, dim]
+        // x0: [1, L, dim]
+        let Prologue { x0, temb, tproj } =
+            self.prologue(&o, pass.mode, &pass.tokens, &pass.timesteps)?;
         let mut x = if rows == 1 {
             x0
         } else {
             x0.broadcast_as((rows, seq, dim))?.contiguous()?
         };
-        let (temb, tproj) = time.forward(&pass.timesteps, &self.device)?;
         let groups = pass.timesteps.len();
         let idx = Tensor::from_slice(&pass.token_timestep, seq, &self.device)?;
         let tproj = tproj.reshape((groups, 6, dim))?;
@@ -490,8 +623,8 @@ impl Transformer {
             let mut tk = Vec::with_capacity(rows);
             let mut tv = Vec::with_capacity(rows);
             for r in 0..rows {
-                tk.push(vec![text.k[li].get(r)?]);
-                tv.push(vec![text.v[li].get(r)?]);
+                tk.push(vec![text_k[li].get(r)?]);
+                tv.push(vec![text_v[li].get(r)?]);
             }
             let attn = ops::attention(&q, &tk, &tv, heads)?;
             x = (x + b.attn2.to_out.forward(&attn)?)?;
@@ -521,50 +654,56 @@ impl Transformer {
         if !pass.need_output {
             return Ok(None);
         }
-        // output head: modulation from temb (not its projection)
-        let m = temb
-            .unsqueeze(1)?
-            .broadcast_add(&self.out_modulation.unsqueeze(0)?)?
-            .index_select(&idx, 0)?;
-        let shift = m.i((.., 0, ..))?.contiguous()?;
-        let scale = m.i((.., 1, ..))?.contiguous()?;
-        let h = ops::layer_norm_modulate(&x, &shift, &scale, eps)?;
-        let out = match pass.mode {
-            Modality::Video => self.proj_out.forward(&h)?,
-            Modality::Action => self.action_proj_out.forward(&h)?,
-        };
-        Ok(Some(out))
+        Ok(Some(self.head(
+            &o,
+            pass.mode,
+            &x,
+            &temb,
+            &pass.token_timestep,
+        )?))
+    }
+
+    /// Every linear layer and every other weight tensor (norms, modulation tables).
+    fn weights(&self) -> (Vec<&Linear>, Vec<&Tensor>) {
+        let mut lin = vec![
+            &self.patch_embedding,
+            &self.action_embedder,
+            &self.text_linear_1,
+            &self.text_linear_2,
+            &self.proj_out,
+            &self.action_proj_out,
+        ];
+        let mut other = vec![&self.out_modulation];
+        for t in [&self.time_video, &self.time_action] {
+            lin.extend([&t.linear_1, &t.linear_2, &t.time_proj]);
+        }
+        for b in &self.blocks {
+            for a in [&b.attn1, &b.attn2] {
+                lin.extend([&a.to_q, &a.to_k, &a.to_v, &a.to_out]);
+                other.extend([&a.norm_q, &a.norm_k]);
+            }
+            lin.extend([&b.ffn_in, &b.ffn_out]);
+            other.push(&b.modulation);
+            if let Some((w, bias)) = &b.norm2 {
+                other.extend([w, bias]);
+            }
+        }
+        (lin, other)
     }
 
     /// Total parameter count the forward pass uses.
     pub fn parameter_count(&self) -> usize {
-        let lin = |l: &Linear| l.weight.elem_count() + l.bias.elem_count();
-        let att = |a: &Attention| {
-            lin(&a.to_q) + lin(&a.to_k) + lin(&a.to_v) + lin(&a.to_out) + 2 * self.cfg.dim()
-        };
-        let time = |t: &TimeEmbedder| lin(&t.linear_1) + lin(&t.linear_2) + lin(&t.time_proj);
-        let blocks: usize = self
-            .blocks
-            .iter()
-            .map(|b| {
-                att(&b.attn1)
-                    + att(&b.attn2)
-                    + lin(&b.ffn_in)
-                    + lin(&b.ffn_out)
-                    + b.modulation.elem_count()
-                    + b.norm2.as_ref().map_or(0, |_| 2 * self.cfg.dim())
-            })
-            .sum();
-        blocks
-            + lin(&self.patch_embedding)
-            + lin(&self.action_embedder)
-            + lin(&self.text_linear_1)
-            + lin(&self.text_linear_2)
-            + time(&self.time_video)
-            + time(&self.time_action)
-            + lin(&self.proj_out)
-            + lin(&self.action_proj_out)
-            + self.out_modulation.elem_count()
+        let (lin, other) = self.weights();
+        lin.iter().map(|l| l.params()).sum::<usize>()
+            + other.iter().map(|t| t.elem_count()).sum::<usize>()
+    }
+
+    /// Bytes the weights occupy as held (each weight in one form: tensors, or packed for the
+    /// kernels backend, whose panels may be padded).
+    pub fn weight_bytes(&self) -> usize {
+        let (lin, other) = self.weights();
+        lin.iter().map(|l| l.bytes()).sum::<usize>()
+            + other.iter().map(|t| tensor_bytes(t)).sum::<usize>()
     }
 }
 

@@ -17,7 +17,7 @@ use crate::cache::Modality;
 use crate::config::RunConfig;
 use crate::error::{Result, WamError};
 use crate::sampler::ChunkRequest;
-use crate::{ChunkNoise, WorldActionModel};
+use crate::{Backend, ChunkNoise, WorldActionModel};
 
 /// The agreement the fixtures ask for: max |ours − ref| / max |ref|.
 pub const PARITY_REL_TOLERANCE: f64 = 1e-4;
@@ -143,13 +143,15 @@ pub fn compare(name: &str, ours: &Tensor, reference: &Tensor) -> Result<TensorEr
     })
 }
 
-/// Runs every case of the fixture folder `dir` and reports the error of every output tensor.
+/// Runs every case of the fixture folder `dir` on the CPU's default backend and reports the
+/// error of every output tensor.
 pub fn check_parity(dir: &Path) -> Result<ParityReport> {
-    check_parity_with(dir, false)
+    check_parity_with(dir, Backend::default_for(&Device::Cpu))
 }
 
-/// [`check_parity`] with a choice of candle's generic ops instead of the CPU kernels.
-pub fn check_parity_with(dir: &Path, generic_ops: bool) -> Result<ParityReport> {
+/// [`check_parity`] with the model loaded for `backend` (e.g. [`Backend::Candle`], candle's
+/// generic ops, instead of the CPU kernels).
+pub fn check_parity_with(dir: &Path, backend: Backend) -> Result<ParityReport> {
     let dev = Device::Cpu;
     let case_path = dir.join("case_config.json");
     let text = std::fs::read_to_string(&case_path).map_err(|e| WamError::Checkpoint {
@@ -163,8 +165,12 @@ pub fn check_parity_with(dir: &Path, generic_ops: bool) -> Result<ParityReport> 
             e.to_string(),
         )
     })?;
-    let mut model = WorldActionModel::load(&dir.join("transformer"), case.run_config(), &dev)?;
-    model.set_generic_ops(generic_ops);
+    let model = WorldActionModel::load_with_backend(
+        &dir.join("transformer"),
+        case.run_config(),
+        &dev,
+        backend,
+    )?;
     if let Some(cap) = case.cache_capacity_tokens {
         let ours = model.new_cache().capacity();
         if cap != ours {

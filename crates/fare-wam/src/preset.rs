@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{RunConfig, WanConfig, MODEL_CLASS_NAME};
 use crate::error::{Result, WamError};
-use crate::model::Transformer;
+use crate::model::{Backend, Transformer};
 use crate::weights::TensorSource;
 
 /// File name of the transformer weights in a diffusers folder.
@@ -121,8 +121,18 @@ impl Preset {
 
 /// Builds the preset's transformer from its seed, in memory.
 pub fn preset_transformer(preset: Preset, seed: u64, device: &Device) -> Result<Transformer> {
+    preset_transformer_with(preset, seed, device, Backend::default_for(device))
+}
+
+/// [`preset_transformer`] for a chosen backend.
+pub fn preset_transformer_with(
+    preset: Preset,
+    seed: u64,
+    device: &Device,
+    backend: Backend,
+) -> Result<Transformer> {
     let src = TensorSource::random(seed);
-    Transformer::load(&preset.config(), &src, device)
+    Transformer::load_with(&preset.config(), &src, device, backend)
 }
 
 /// The preset's tensors by reference name, as the checkpoint writer stores them. Besides what
@@ -132,7 +142,8 @@ pub fn preset_transformer(preset: Preset, seed: u64, device: &Device) -> Result<
 /// every tensor they expect.
 pub fn preset_tensors(preset: Preset, seed: u64) -> Result<HashMap<String, Tensor>> {
     let src = TensorSource::random(seed);
-    Transformer::load(&preset.config(), &src, &Device::Cpu)?;
+    // only to record the tensors: candle's backend holds them as they are, nothing is packed
+    Transformer::load_with(&preset.config(), &src, &Device::Cpu, Backend::Candle)?;
     let mut map: HashMap<String, Tensor> = src.take_recorded().into_iter().collect();
     let copies: Vec<(String, Tensor)> = map
         .iter()

@@ -3,8 +3,8 @@
 
 use candle_core::{Device, Tensor};
 use fare_wam::{
-    ActionChunk, ChunkNoise, ChunkOutput, ChunkRequest, KvCache, NoiseRng, Preset, TextCond,
-    WorldActionModel,
+    ActionChunk, Backend, ChunkNoise, ChunkOutput, ChunkRequest, KvCache, NoiseRng, Preset,
+    TextCond, WorldActionModel,
 };
 
 struct Setup {
@@ -14,8 +14,13 @@ struct Setup {
 }
 
 fn setup() -> Setup {
+    setup_with(Backend::Kernels)
+}
+
+/// The same model and inputs, loaded for `backend`.
+fn setup_with(backend: Backend) -> Setup {
     let dev = Device::Cpu;
-    let model = WorldActionModel::from_preset(Preset::Tiny, 3, &dev).unwrap();
+    let model = WorldActionModel::from_preset_with_backend(Preset::Tiny, 3, &dev, backend).unwrap();
     let mut r = NoiseRng::new(11);
     let td = model.config().text_dim;
     let cond = r.tensor(&[1, 8, td], &dev).unwrap();
@@ -239,13 +244,15 @@ fn bitwise_identical_for_any_thread_count() {
 /// compute the same chunk; the generic ops refuse, by name, a cache the CPU kernels packed.
 #[test]
 fn caches_move_between_backends_one_way_with_a_clear_error_the_other() {
-    let mut s = setup();
-    s.model.set_generic_ops(true);
-    let (generic_cache, _) = s.episode(2, &mut NoiseRng::new(1), &mut NoiseRng::new(2));
-    let noise = s.model.sample_noise(&mut NoiseRng::new(3)).unwrap();
-    let reference = s.generate(&mut generic_cache.snapshot(), &noise, false);
+    // the same weights and inputs, loaded once per backend
+    let generic = setup_with(Backend::Candle);
+    let s = setup_with(Backend::Kernels);
+    assert_eq!(generic.model.backend(), Backend::Candle);
+    assert_eq!(s.model.backend(), Backend::Kernels);
+    let (generic_cache, _) = generic.episode(2, &mut NoiseRng::new(1), &mut NoiseRng::new(2));
+    let noise = generic.model.sample_noise(&mut NoiseRng::new(3)).unwrap();
+    let reference = generic.generate(&mut generic_cache.snapshot(), &noise, false);
 
-    s.model.set_generic_ops(false);
     let mixed = s.generate(&mut generic_cache.snapshot(), &noise, false);
     let d_lat = max_abs_diff(
         &values(&reference.pred_latents),
@@ -255,12 +262,11 @@ fn caches_move_between_backends_one_way_with_a_clear_error_the_other() {
     assert!(d_lat <= 1e-4 && d_act <= 1e-4, "{d_lat} {d_act}");
 
     let (cpu_cache, _) = s.episode(1, &mut NoiseRng::new(1), &mut NoiseRng::new(2));
-    s.model.set_generic_ops(true);
-    let err = s
+    let err = generic
         .model
         .generate_chunk(
             &mut cpu_cache.snapshot(),
-            &s.text,
+            &generic.text,
             ChunkRequest {
                 first_frame: None,
                 noise: &noise,
@@ -269,4 +275,30 @@ fn caches_move_between_backends_one_way_with_a_clear_error_the_other() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("packed"), "{err}");
+}
+
+/// The candle backend refuses, by name, text conditioning the kernels backend packed; both
+/// hold the same parameters, the candle backend as plain f32 tensors.
+#[test]
+fn backends_are_chosen_at_load() {
+    let generic = setup_with(Backend::Candle);
+    let s = setup_with(Backend::Kernels);
+    let noise = s.model.sample_noise(&mut NoiseRng::new(3)).unwrap();
+    let err = generic
+        .model
+        .generate_chunk(
+            &mut generic.model.new_cache(),
+            &s.text,
+            ChunkRequest {
+                first_frame: Some(&generic.first),
+                noise: &noise,
+            },
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("kernels backend"), "{err}");
+    let t = s.model.transformer();
+    let g = generic.model.transformer();
+    assert_eq!(t.parameter_count(), g.parameter_count());
+    assert_eq!(g.weight_bytes(), 4 * g.parameter_count());
 }

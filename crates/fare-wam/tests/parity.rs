@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use fare_wam::Backend;
+
 fn fixture(name: &str) -> PathBuf {
     let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures")).join(name);
     assert!(
@@ -14,16 +16,17 @@ fn fixture(name: &str) -> PathBuf {
 
 #[test]
 fn lingbot_va_tiny_matches_reference() {
-    check(false);
+    check(Backend::Kernels);
 }
 
+/// The same fixture with the model loaded for candle's generic ops.
 #[test]
 fn lingbot_va_tiny_matches_reference_with_generic_ops() {
-    check(true);
+    check(Backend::Candle);
 }
 
-fn check(generic: bool) {
-    let report = fare_wam::parity::check_parity_with(&fixture("lingbot-va-tiny"), generic).unwrap();
+fn check(backend: Backend) {
+    let report = fare_wam::parity::check_parity_with(&fixture("lingbot-va-tiny"), backend).unwrap();
     for t in &report.tensors {
         println!(
             "{:<24} max_abs {:.3e} max_rel {:.3e}",
@@ -39,6 +42,10 @@ fn check(generic: bool) {
     ] {
         assert!(names.contains(&want), "{want} was not compared: {names:?}");
     }
+    println!(
+        "{backend:?}: worst relative error {:.3e}",
+        report.worst_rel()
+    );
     assert!(
         report.passed(),
         "worst relative error {:.3e}",
