@@ -1,4 +1,9 @@
 //! Exact softmax attention of queries over a list of key/value blocks (a segmented KV cache),
+//! the plain (unpacked) reference kernel, behind the `reference-attention` feature: production
+//! uses [`attention_packed`](crate::attention_packed); this one remains for comparisons (the
+//! packed kernel's tests, the benchmark). Long (over 800 lines) because it holds the kernel's
+//! micro-kernels for every instruction set and their tests, which belong together.
+//!
 //! flash-style: an online softmax over key tiles, register-blocked SIMD micro-kernels (or
 //! `gemm`) for the two tile products.
 //!
@@ -30,26 +35,13 @@
 
 use crate::error::{positive, strided, KernelError};
 use crate::norm::load_at;
+pub use crate::packed_attention::KvBlock;
 use crate::par::SharedMut;
 use crate::simd::{exp, simd_entry, F32x};
 use crate::Isa;
 use gemm::Parallelism;
 use rayon::prelude::*;
 use std::cell::RefCell;
-
-/// One immutable segment of a KV cache: `len` rows of keys and values, `row_stride` apart
-/// (the same stride for both), each row holding all heads (`heads * head_dim` values used).
-#[derive(Clone, Copy, Debug)]
-pub struct KvBlock<'a> {
-    /// Keys, `[len, row_stride]` (at least `(len-1)*row_stride + heads*head_dim` elements).
-    pub k: &'a [f32],
-    /// Values, same layout as `k`.
-    pub v: &'a [f32],
-    /// Number of key/value rows.
-    pub len: usize,
-    /// Elements between consecutive rows.
-    pub row_stride: usize,
-}
 
 /// The queries and output of one batch row, for [`attention_batched`].
 #[derive(Debug)]

@@ -10,8 +10,10 @@
 //! - [`residual`] - `gated_residual_add`.
 //! - [`rope`] - `rope_interleaved_inplace`.
 //! - [`matmul`](mod@matmul) - `linear` (PyTorch weight layout, bias folded in), `matmul`.
-//! - [`attention`](mod@attention) - `attention`, `attention_batched` over a list of [`KvBlock`]s
-//!   (flash-style, own register-blocked micro-kernels; `gemm` for unusual head dims).
+//! - `attention` (feature `reference-attention`, on for this crate's tests and benchmark) -
+//!   `attention`, `attention_batched` over a list of [`KvBlock`]s, the plain reference kernel
+//!   (flash-style, own register-blocked micro-kernels; `gemm` for unusual head dims); not on
+//!   the production path.
 //! - [`packed_linear`] - [`PackedLinear`]: a linear layer packed once at model load, run by
 //!   our own AVX-512 / AVX2 / scalar micro-kernels (no per-call packing of the weight).
 //! - [`packed_attention`] - [`PackedKv`] (an immutable cache segment packed once when it is
@@ -48,6 +50,7 @@
 
 pub mod activation;
 mod aligned;
+#[cfg(feature = "reference-attention")]
 pub mod attention;
 mod error;
 pub mod isa;
@@ -63,12 +66,13 @@ mod simd;
 mod testutil;
 
 pub use activation::{exp_inplace, gelu_tanh_inplace, silu_inplace};
-pub use attention::{attention, attention_batched, AttentionJob, KvBlock, Tiling};
+#[cfg(feature = "reference-attention")]
+pub use attention::{attention, attention_batched, AttentionJob, Tiling};
 pub use error::KernelError;
 pub use isa::Isa;
 pub use matmul::{linear, matmul};
 pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
-pub use packed_attention::{attention_packed, KvSegment, PackedAttentionJob, PackedKv};
+pub use packed_attention::{attention_packed, KvBlock, KvSegment, PackedAttentionJob, PackedKv};
 pub use packed_linear::PackedLinear;
 pub use residual::gated_residual_add;
 pub use rope::rope_interleaved_inplace;

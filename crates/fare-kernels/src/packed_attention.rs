@@ -1,6 +1,7 @@
 //! Exact softmax attention over pre-packed, immutable key/value segments ([`PackedKv`]), mixed
 //! with plain row-major blocks ([`KvBlock`], e.g. the current pass's own tokens), through
-//! [`attention_packed`]. Same semantics as [`attention_batched`](crate::attention_batched):
+//! [`attention_packed`]. Same semantics as the plain reference kernel `attention_batched`
+//! (feature `reference-attention`):
 //! per batch row, head `h` and query `i`,
 //! `out[i, h] = sum_j softmax_j(scale * q[i, h] . k[j, h]) v[j, h]` over the concatenation of
 //! the segments in order (no mask); head `h` occupies columns `h*head_dim..(h+1)*head_dim` of
@@ -47,7 +48,6 @@
 //! row makes every output row NaN; infinities give NaN or inf (unspecified). Never a panic.
 
 use crate::aligned::AlignedBuf;
-use crate::attention::KvBlock;
 use crate::error::{mul, positive, strided, KernelError};
 use crate::par::SharedMut;
 use crate::simd::{exp, simd_entry, F32x};
@@ -101,6 +101,20 @@ fn super_block(isa: Isa) -> usize {
     };
     let block = lanes * query_vectors(lanes);
     block * (SUPER_QUERIES / block).max(1)
+}
+
+/// One immutable segment of a KV cache: `len` rows of keys and values, `row_stride` apart
+/// (the same stride for both), each row holding all heads (`heads * head_dim` values used).
+#[derive(Clone, Copy, Debug)]
+pub struct KvBlock<'a> {
+    /// Keys, `[len, row_stride]` (at least `(len-1)*row_stride + heads*head_dim` elements).
+    pub k: &'a [f32],
+    /// Values, same layout as `k`.
+    pub v: &'a [f32],
+    /// Number of key/value rows.
+    pub len: usize,
+    /// Elements between consecutive rows.
+    pub row_stride: usize,
 }
 
 /// One immutable KV-cache segment packed for [`attention_packed`] (see the module docs for
@@ -1240,6 +1254,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg(feature = "reference-attention")]
     fn agrees_with_attention_batched() {
         let mut rng = Rng::new(82);
         let case = Case::new(

@@ -68,6 +68,8 @@ pub(crate) trait F32x: Copy {
 
     /// Maximum of the lanes (a NaN lane gives NaN or is skipped, depending on its position).
     #[inline(always)]
+    // used by the reference attention kernel only
+    #[cfg_attr(not(feature = "reference-attention"), allow(dead_code))]
     unsafe fn hmax(self) -> f32 {
         let mut buf = [0.0f32; MAX_LANES];
         // SAFETY: buf holds MAX_LANES >= LANES elements.
