@@ -9,14 +9,15 @@
 //!    chunk **on a branch** (the committed session is untouched until step 6);
 //! 3. [`ProgressSource::executed`] (async) for p_t, while, when `speculative_continue` is
 //!    on, [`Engine::generate`] already produces the Continue hypothesis from the branch;
-//! 4. [`Controller::decide`] on a clone of the controller: Continue, commit one hypothesis
-//!    directly (no verification), or verify a set of hypotheses;
+//! 4. [`Controller::decide`]: Continue, commit one hypothesis directly (no verification), or
+//!    verify a set of hypotheses (staged in the controller, not yet its state);
 //! 5. generate the remaining hypotheses from the same branch (concurrently), decode their
 //!    imagined first and last frames ([`Engine::imagined_views`]), ask
 //!    [`ProgressSource::imagined`] for p^, and let [`Controller::choose`] pick one;
-//! 6. [`Engine::commit`] installs the branch plus the chosen candidate; the controller clone
-//!    replaces the session's controller. Any failure before this point leaves the session
-//!    exactly as it was;
+//! 6. [`Engine::commit`] installs the branch plus the chosen candidate, then
+//!    [`Controller::commit`] makes the decided step the controller's (and at chunk 0 the
+//!    progress episode starts on o_0). Any failure before this point leaves the session
+//!    exactly as it was ([`Controller::abort`]);
 //! 7. respond with the actions and [`Controller::record`], and with what the next
 //!    observation must carry ([`Engine::next_observation`]: after a pinned chunk, one latent
 //!    frame fewer of keyframes and executed steps; see fare-episode).
