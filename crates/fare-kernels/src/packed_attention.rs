@@ -7,6 +7,10 @@
 //! the segments in order (no mask); head `h` occupies columns `h*head_dim..(h+1)*head_dim` of
 //! every q, k, v and out row.
 //!
+//! This file is long (about 1000 lines of kernel, 500 of tests): the packing, the micro-kernels
+//! for each instruction set (AVX-512, AVX2, scalar) and the tests that hold them against the
+//! reference kernel belong together, so a change to the layout is made and checked in one place.
+//!
 //! # Layout of a packed segment
 //! Per head, keys are grouped by [`KEY_GROUP`] (8): group `g` stores `k[8g..8g+8, c]` for
 //! `c = 0..head_dim` as `head_dim` runs of 8 floats (`[group][c][8]`, zero-padded past the
