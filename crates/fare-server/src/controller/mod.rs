@@ -557,7 +557,7 @@ mod tests {
 
     fn tiny() -> Config {
         Config::from_layers(
-            Some(("tiny.toml", include_str!("../../../config/tiny.toml"))),
+            Some(("tiny.toml", include_str!("../../../../config/tiny.toml"))),
             &ServeArgs::default(),
         )
         .unwrap()
