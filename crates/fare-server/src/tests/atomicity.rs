@@ -1,0 +1,359 @@
+//! Failed, rejected and repeated steps: a bad request, an engine failure or a non-finite
+//! chunk leaves the session as it was; a lost response is sent again without recomputing,
+//! which the observation digest decides.
+
+use std::sync::Arc;
+
+use fare_proto::domain::HypothesisKind;
+use tokio::time::Instant;
+
+use super::{image, observation, request, rig, run_episode};
+use crate::testing::small_info;
+
+#[tokio::test]
+async fn a_bad_request_changes_nothing() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(5))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(5)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 1).await;
+    // A wrong view size on chunk 1.
+    let mut bad = observation(&info, 1, 7, Some(0.2));
+    bad.keyframes[2].views[1] = image(7, 10, 7);
+    let e = r.manager.step(&id, bad, Instant::now()).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert_eq!(
+        e.to_string(),
+        "observation.keyframes[2].views[1].height: expected 8, got 7"
+    );
+    // An initial-frame observation where a chunk is expected.
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 7, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("observation.keyframes: expected 4 keyframes"),
+        "{e}"
+    );
+    // A stale resume guard.
+    let mut guarded = observation(&info, 1, 7, Some(0.2));
+    guarded.expected_chunk_index = Some(5);
+    let e = r
+        .manager
+        .step(&id, guarded, Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 1);
+    for k in 1..3u64 {
+        let mut obs = observation(&info, k, (k * 7) as u8, Some(0.2));
+        obs.expected_chunk_index = Some(k);
+        got.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+    }
+    for (a, b) in want.iter().zip(&got) {
+        assert_eq!(a.actions, b.actions);
+        assert_eq!(a.cache_chunks, b.cache_chunks);
+    }
+}
+
+#[tokio::test]
+async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(9))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.fail_generate_once(2, HypothesisKind::Continue);
+    let e = r
+        .manager
+        .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("injected failure"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    got.push(
+        r.manager
+            .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+            .await
+            .unwrap(),
+    );
+    assert_eq!(want[2].actions, got[2].actions);
+    assert_eq!(want[2].cache_chunks, got[2].cache_chunks);
+}
+
+#[tokio::test]
+async fn a_failed_first_step_leaves_nothing_behind() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(9))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 3).await;
+
+    let r = rig();
+    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.fail_generate_once(0, HypothesisKind::Continue);
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 10, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("injected failure"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    // The retry is chunk 0 again, and the episode is the clean one step for step.
+    let got = run_episode(&r, &id, 3).await;
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!((w.chunk_index, &w.actions), (g.chunk_index, &g.actions));
+        assert_eq!(w.decision, g.decision);
+    }
+}
+
+/// A log buffer for a thread-local subscriber (the current-thread runtime runs the actor on
+/// the test's thread).
+#[derive(Clone, Default)]
+struct LogBuf(Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogBuf {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl LogBuf {
+    fn text(&self) -> String {
+        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
+    }
+}
+
+fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
+    let buf = LogBuf::default();
+    let writer = buf.clone();
+    let sub = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::INFO)
+        .finish();
+    (buf, tracing::subscriber::set_default(sub))
+}
+
+#[tokio::test]
+async fn a_non_finite_chunk_is_never_sent_or_committed() {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(21))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &id, 4).await;
+
+    let (logs, _guard) = capture_logs();
+    let r = rig();
+    let id = r.manager.create(request(21)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.poison_generate_once(2, HypothesisKind::Continue);
+    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
+    let e = r
+        .manager
+        .step(&id, obs(2), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("non-finite action"), "{e}");
+    // Nothing committed: same status, no commit for chunk 2 in the engine's log.
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    assert!(!r.engine.log().iter().any(|l| l.starts_with("commit 2 ")));
+    // The failure is logged at ERROR (not debug), with the session and the reason.
+    let text = logs.text();
+    let line = text
+        .lines()
+        .find(|l| l.contains("step failed"))
+        .unwrap_or_else(|| panic!("no 'step failed' line in {text:?}"));
+    assert!(
+        line.contains("ERROR") && line.contains("non-finite"),
+        "{line}"
+    );
+    // The next step with good input works and is what a clean run gives.
+    for k in 2..4 {
+        got.push(r.manager.step(&id, obs(k), Instant::now()).await.unwrap());
+    }
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!(w.actions, g.actions);
+        assert!(g.actions.data.iter().all(|v| v.is_finite()));
+    }
+    // A rejected request is logged at WARN.
+    let e = r
+        .manager
+        .step(&id, observation(&info, 0, 0, None), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    let text = logs.text();
+    assert!(
+        text.lines()
+            .any(|l| l.contains("WARN") && l.contains("step failed") && l.contains("keyframes")),
+        "{text}"
+    );
+}
+
+#[tokio::test]
+async fn a_lost_response_is_sent_again_without_recomputing() {
+    let r = rig();
+    let id = r.manager.create(request(31)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let obs = |k: u64, v: u8| {
+        let mut o = observation(&info, k, v, Some(0.2));
+        o.expected_chunk_index = Some(k);
+        o
+    };
+    let mut outs = Vec::new();
+    for k in 0..2 {
+        outs.push(
+            r.manager
+                .step(&id, obs(k, k as u8 * 7), Instant::now())
+                .await
+                .unwrap(),
+        );
+    }
+    assert!(outs.iter().all(|o| !o.replayed));
+    let log_before = r.engine.log();
+    let status_before = r.manager.get(&id).unwrap().status();
+    // The client lost chunk 1's response and sends the same observation again.
+    let again = r
+        .manager
+        .step(&id, obs(1, 7), Instant::now())
+        .await
+        .unwrap();
+    assert!(again.replayed);
+    assert_eq!(again.chunk_index, 1);
+    assert_eq!(again.actions, outs[1].actions);
+    assert_eq!(again.decision, outs[1].decision);
+    // Nothing recomputed or committed.
+    assert_eq!(r.engine.log(), log_before);
+    assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
+    // Twice is fine too.
+    assert!(
+        r.manager
+            .step(&id, obs(1, 7), Instant::now())
+            .await
+            .unwrap()
+            .replayed
+    );
+    // The same index with a different observation: FAILED_PRECONDITION, nothing changes.
+    let e = r
+        .manager
+        .step(&id, obs(1, 8), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert!(e.to_string().contains("differs"), "{e}");
+    let mut other_progress = obs(1, 7);
+    other_progress.client_progress = Some(0.3);
+    assert_eq!(
+        r.manager
+            .step(&id, other_progress, Instant::now())
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::FailedPrecondition
+    );
+    // An older chunk is not kept: FAILED_PRECONDITION.
+    assert_eq!(
+        r.manager
+            .step(&id, obs(0, 0), Instant::now())
+            .await
+            .unwrap_err()
+            .code(),
+        tonic::Code::FailedPrecondition
+    );
+    assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
+    // The episode goes on as if nothing happened.
+    let next = r
+        .manager
+        .step(&id, obs(2, 14), Instant::now())
+        .await
+        .unwrap();
+    assert_eq!((next.chunk_index, next.replayed), (2, false));
+    let clean = rig();
+    let cid = clean
+        .manager
+        .create(request(31))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let want = run_episode(&clean, &cid, 3).await;
+    assert_eq!(want[2].actions, next.actions);
+}
+
+#[test]
+fn the_observation_digest_covers_every_field_but_the_guard() {
+    use crate::session::observation_digest;
+    let info = small_info();
+    let base = observation(&info, 1, 5, Some(0.1));
+    let d = observation_digest(&base);
+    let mut guarded = base.clone();
+    guarded.expected_chunk_index = Some(3);
+    assert_eq!(observation_digest(&guarded), d);
+    let mut variants = Vec::new();
+    let mut o = base.clone();
+    o.keyframes[1].views[0].data[3] ^= 1;
+    variants.push(o);
+    let mut o = base.clone();
+    o.keyframes[0].capture_time_s += 1.0;
+    variants.push(o);
+    let mut o = base.clone();
+    o.executed_actions.as_mut().unwrap().data[0] = 0.5;
+    variants.push(o);
+    let mut o = base.clone();
+    o.client_progress = None;
+    variants.push(o);
+    let mut o = base.clone();
+    o.keyframes.pop();
+    variants.push(o);
+    let mut o = base.clone();
+    o.robot_state = o.executed_actions.clone();
+    variants.push(o.clone());
+    o.robot_state.as_mut().unwrap().data[1] = 0.25;
+    variants.push(o);
+    for (i, v) in variants.iter().enumerate() {
+        assert_ne!(observation_digest(v), d);
+        for w in &variants[i + 1..] {
+            assert_ne!(observation_digest(v), observation_digest(w));
+        }
+    }
+}

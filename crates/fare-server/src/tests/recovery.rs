@@ -1,0 +1,122 @@
+//! FaRe steps through the actor: the speculative Continue runs before progress returns, and
+//! the recovery path generates, verifies and commits the chosen hypothesis.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use fare_proto::domain::HypothesisKind;
+use tokio::time::Instant;
+
+use super::{observation, request, rig_with, settings};
+use crate::testing::ScriptedProgressFactory;
+
+#[tokio::test]
+async fn continue_is_generated_before_progress_returns() {
+    let gate = Arc::new(tokio::sync::Semaphore::new(0));
+    let r = rig_with(
+        settings(),
+        ScriptedProgressFactory {
+            imagined: HashMap::new(),
+            gate: Some(gate.clone()),
+        },
+        None,
+    );
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    r.manager
+        .step(&id, observation(&info, 0, 1, None), Instant::now())
+        .await
+        .unwrap();
+    let m = r.manager.clone();
+    let (id2, info2) = (id.clone(), info.clone());
+    let step = tokio::spawn(async move {
+        m.step(&id2, observation(&info2, 1, 2, Some(0.5)), Instant::now())
+            .await
+    });
+    // Generation 1 was chunk 0; generation 2 (chunk 1's Continue) starts while the
+    // progress estimate is still held by the gate.
+    r.engine.wait_generations(2).await;
+    assert!(!step.is_finished());
+    assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 1);
+    gate.add_permits(1);
+    let out = step.await.unwrap().unwrap();
+    assert_eq!(out.chunk_index, 1);
+    assert_eq!(out.decision.progress, Some(0.5));
+    let log = r.engine.log();
+    let g = log.iter().position(|l| l == "generate 1 continue").unwrap();
+    let c = log.iter().position(|l| l == "commit 1 continue").unwrap();
+    assert!(g < c);
+    // Exactly one generation for chunk 1: the speculative one was used.
+    assert_eq!(
+        log.iter().filter(|l| l.starts_with("generate 1 ")).count(),
+        1
+    );
+}
+
+#[tokio::test]
+async fn the_recovery_path_commits_the_chosen_hypothesis() {
+    let imagined = HashMap::from([
+        (HypothesisKind::Continue, 0.0),
+        (HypothesisKind::Prefix, 0.6),
+        (HypothesisKind::Reset, 0.3),
+    ]);
+    let r = rig_with(
+        settings(),
+        ScriptedProgressFactory {
+            imagined,
+            gate: None,
+        },
+        None,
+    );
+    let id = r.manager.create(request(4)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    // Progress: good, good, then stagnating (<= epsilon_p = 0.03) twice (N_s = 2).
+    let progress = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
+    let mut outs = Vec::new();
+    for (k, p) in progress.iter().enumerate() {
+        let obs = observation(&info, k as u64, 10 + k as u8, *p);
+        outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+    }
+    for o in &outs[..4] {
+        assert!(!o.decision.triggered);
+        assert_eq!(o.decision.choice, HypothesisKind::Continue);
+    }
+    let last = &outs[4];
+    assert!(last.decision.triggered);
+    assert_eq!(last.decision.hypotheses.len(), 3);
+    let kinds: Vec<_> = last
+        .decision
+        .hypotheses
+        .iter()
+        .map(|h| h.hypothesis)
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            HypothesisKind::Continue,
+            HypothesisKind::Prefix,
+            HypothesisKind::Reset
+        ]
+    );
+    assert_eq!(last.decision.choice, HypothesisKind::Prefix);
+    // Anchor = 4 - 1 - r_min(2) = 1: chunks 0..=1 kept, plus this chunk.
+    assert_eq!(last.decision.anchor, Some(1));
+    assert_eq!(last.decision.hypotheses[1].kept_chunks, 2);
+    assert_eq!(last.cache_chunks, 3);
+    assert_eq!(r.manager.get(&id).unwrap().status().cache.chunks, 3);
+    assert_eq!(r.manager.get(&id).unwrap().status().interventions, 1);
+    let log = r.engine.log();
+    for h in ["continue", "prefix", "reset"] {
+        assert!(log.contains(&format!("generate 4 {h}")), "{log:?}");
+        assert!(log.contains(&format!("decode {h}")), "{log:?}");
+    }
+    assert!(log.contains(&"commit 4 prefix".to_owned()));
+    assert!(!log.contains(&"commit 4 continue".to_owned()));
+    // The committed Prefix is what the next step builds on.
+    let next = r
+        .manager
+        .step(&id, observation(&info, 5, 20, Some(0.5)), Instant::now())
+        .await
+        .unwrap();
+    assert_eq!(next.cache_chunks, 4);
+}
