@@ -7,20 +7,12 @@ use std::sync::Arc;
 use fare_proto::domain::HypothesisKind;
 use tokio::time::Instant;
 
-use super::{image, observation, request, rig, run_episode};
+use super::{clean_episode, image, observation, request, rig, run_episode};
 use crate::testing::small_info;
 
 #[tokio::test]
 async fn a_bad_request_changes_nothing() {
-    let clean = rig();
-    let id = clean
-        .manager
-        .create(request(5))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&clean, &id, 3).await;
+    let want = clean_episode(5, 3).await;
 
     let r = rig();
     let id = r.manager.create(request(5)).await.unwrap().id().to_owned();
@@ -69,15 +61,7 @@ async fn a_bad_request_changes_nothing() {
 
 #[tokio::test]
 async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
-    let clean = rig();
-    let id = clean
-        .manager
-        .create(request(9))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&clean, &id, 3).await;
+    let want = clean_episode(9, 3).await;
 
     let r = rig();
     let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
@@ -105,15 +89,7 @@ async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
 
 #[tokio::test]
 async fn a_failed_first_step_leaves_nothing_behind() {
-    let clean = rig();
-    let id = clean
-        .manager
-        .create(request(9))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&clean, &id, 3).await;
+    let want = clean_episode(9, 3).await;
 
     let r = rig();
     let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
@@ -169,15 +145,7 @@ fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
 
 #[tokio::test]
 async fn a_non_finite_chunk_is_never_sent_or_committed() {
-    let clean = rig();
-    let id = clean
-        .manager
-        .create(request(21))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&clean, &id, 4).await;
+    let want = clean_episode(21, 4).await;
 
     let (logs, _guard) = capture_logs();
     let r = rig();
@@ -308,15 +276,7 @@ async fn a_lost_response_is_sent_again_without_recomputing() {
         .await
         .unwrap();
     assert_eq!((next.chunk_index, next.replayed), (2, false));
-    let clean = rig();
-    let cid = clean
-        .manager
-        .create(request(31))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&clean, &cid, 3).await;
+    let want = clean_episode(31, 3).await;
     assert_eq!(want[2].actions, next.actions);
 }
 

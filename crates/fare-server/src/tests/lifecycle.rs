@@ -2,16 +2,14 @@
 //! readiness, the bounded queue, determinism across concurrent sessions, idle expiry and
 //! the session-side config keys' ranges.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::time::Instant;
 
-use super::{observation, request, rig, rig_with, run_episode, settings};
+use super::{clean_episode, gated_session, observation, request, rig, run_episode, settings};
 use crate::config::Config;
 use crate::manager::Readiness;
-use crate::testing::ScriptedProgressFactory;
 
 #[tokio::test]
 async fn lifecycle_create_step_close() {
@@ -82,20 +80,7 @@ async fn session_queue_is_bounded() {
     let gate = Arc::new(tokio::sync::Semaphore::new(0));
     let mut s = settings();
     s.session_queue_depth = 1;
-    let r = rig_with(
-        s,
-        ScriptedProgressFactory {
-            imagined: HashMap::new(),
-            gate: Some(gate.clone()),
-        },
-        None,
-    );
-    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
-    let info = r.engine.info_clone();
-    r.manager
-        .step(&id, observation(&info, 0, 1, None), Instant::now())
-        .await
-        .unwrap();
+    let (r, id, info) = gated_session(s, gate.clone()).await;
     // One step runs (held at its progress estimate), one waits in the queue.
     let spawn_step = |k: u64| {
         let (m, id, info) = (r.manager.clone(), id.clone(), info.clone());
@@ -127,15 +112,7 @@ async fn session_queue_is_bounded() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_sessions_match_a_serial_run() {
-    let serial = rig();
-    let a = serial
-        .manager
-        .create(request(11))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
-    let want = run_episode(&serial, &a, 4).await;
+    let want = clean_episode(11, 4).await;
 
     let r = rig();
     let ids = [

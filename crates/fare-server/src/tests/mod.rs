@@ -5,6 +5,7 @@
 //! This file holds the rig they share (a scripted engine behind a session manager) and the
 //! requests and observations they send; the tests are grouped by topic in the submodules.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -133,6 +134,42 @@ async fn run_episode(r: &Rig, id: &str, chunks: u64) -> Vec<StepOutput> {
         out.push(r.manager.step(id, obs, Instant::now()).await.unwrap());
     }
     out
+}
+
+/// The episode a fresh rig gives for `seed` over `chunks` chunks: what a clean run returns.
+async fn clean_episode(seed: u64, chunks: u64) -> Vec<StepOutput> {
+    let clean = rig();
+    let id = clean
+        .manager
+        .create(request(seed))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    run_episode(&clean, &id, chunks).await
+}
+
+/// A rig whose executed progress estimates wait on `gate`, with a session (seed 3) that has
+/// stepped its initial frame; returns the rig, the session id and the engine's info.
+async fn gated_session(
+    settings: ManagerSettings,
+    gate: Arc<tokio::sync::Semaphore>,
+) -> (Rig, String, EngineInfo) {
+    let r = rig_with(
+        settings,
+        ScriptedProgressFactory {
+            imagined: HashMap::new(),
+            gate: Some(gate),
+        },
+        None,
+    );
+    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    r.manager
+        .step(&id, observation(&info, 0, 1, None), Instant::now())
+        .await
+        .unwrap();
+    (r, id, info)
 }
 
 impl ScriptedEngine {

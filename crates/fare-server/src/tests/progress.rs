@@ -1,16 +1,15 @@
 //! Progress estimates and their deadlines: a timeout is invalid progress, not a failed step;
 //! a hung endpoint opens the breaker; progress settings must fit the server's deadline.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
 use tokio::time::Instant;
 
-use super::{observation, request, rig_with, rig_with_factory, settings};
+use super::{gated_session, observation, request, rig_with_factory, settings};
 use crate::config::{Config, TraceImages};
 use crate::manager::ManagerSettings;
-use crate::testing::{small_info, ScriptedProgressFactory};
+use crate::testing::small_info;
 use crate::trace::{read_trace, JsonlTraceSink};
 
 #[tokio::test(start_paused = true)]
@@ -18,20 +17,7 @@ async fn a_progress_timeout_is_invalid_progress_not_a_failed_step() {
     // The gate is never opened: the executed estimate never answers.
     let mut s = settings();
     s.progress_timeout = Duration::from_secs(5);
-    let r = rig_with(
-        s,
-        ScriptedProgressFactory {
-            imagined: HashMap::new(),
-            gate: Some(Arc::new(tokio::sync::Semaphore::new(0))),
-        },
-        None,
-    );
-    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
-    let info = r.engine.info_clone();
-    r.manager
-        .step(&id, observation(&info, 0, 1, None), Instant::now())
-        .await
-        .unwrap();
+    let (r, id, info) = gated_session(s, Arc::new(tokio::sync::Semaphore::new(0))).await;
     let t0 = Instant::now();
     let out = r
         .manager

@@ -7,26 +7,13 @@ use std::sync::Arc;
 use fare_proto::domain::HypothesisKind;
 use tokio::time::Instant;
 
-use super::{observation, request, rig_with, settings};
+use super::{gated_session, observation, request, rig_with, settings};
 use crate::testing::ScriptedProgressFactory;
 
 #[tokio::test]
 async fn continue_is_generated_before_progress_returns() {
     let gate = Arc::new(tokio::sync::Semaphore::new(0));
-    let r = rig_with(
-        settings(),
-        ScriptedProgressFactory {
-            imagined: HashMap::new(),
-            gate: Some(gate.clone()),
-        },
-        None,
-    );
-    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
-    let info = r.engine.info_clone();
-    r.manager
-        .step(&id, observation(&info, 0, 1, None), Instant::now())
-        .await
-        .unwrap();
+    let (r, id, info) = gated_session(settings(), gate.clone()).await;
     let m = r.manager.clone();
     let (id2, info2) = (id.clone(), info.clone());
     let step = tokio::spawn(async move {
