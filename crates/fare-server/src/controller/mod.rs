@@ -7,10 +7,10 @@
 //! - Views reach the controller at its working resolution: each camera's configured size
 //!   divided by `fare.view_downscale`, area-averaged ([`View::resize_area`]), for o_t and
 //!   for the decoded imagined frames alike.
-//! - The server decides on a clone of the controller and installs it only once the engine
-//!   committed, so the adapter calls fare-controller's `commit` inside `decide` (direct
-//!   commits) or `choose` (after scoring): a failed step leaves the session's controller
-//!   exactly as it was.
+//! - `decide` and `choose` only stage the step; [`Controller::commit`], which the actor calls
+//!   once the engine committed, calls fare-controller's `commit` (or, at chunk 0,
+//!   `start_episode`); [`Controller::abort`] drops what a failed step staged, so it leaves the
+//!   session's controller exactly as it was.
 //! - The executed actions and a hypothesis' actions are what the robot executes / receives:
 //!   a pinned chunk's pinned steps are not actions, so they enter neither M and G nor m.
 //! - With `fare.enabled = false` the controller is not run at all: Continue every step, the
