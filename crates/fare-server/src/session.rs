@@ -10,7 +10,8 @@ use std::time::Duration;
 
 use fare_proto::convert::observation_from_proto;
 use fare_proto::domain::{
-    HypothesisKind, Keyframe, ObservationKind, ObservationSpec, StepOutput, Timing,
+    DecisionRecord, HypothesisKind, Keyframe, Observation, ObservationKind, ObservationSpec,
+    StepOutput, Timing,
 };
 use fare_proto::v1;
 use tokio::sync::{mpsc, oneshot};
@@ -228,6 +229,63 @@ async fn replay_last(
 
 type GenResult<C> = Result<(C, Option<ImaginedViews>), ServerError>;
 
+/// Where a step's time went (for [`Timing`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct StepTimes {
+    /// Waiting: in the session's queue before the step, and for an engine-pool worker.
+    queue: Duration,
+    /// Decode plus the ingest job, without the wait for a worker.
+    encode: Duration,
+    /// Waiting for the progress estimates (p_t, then p^).
+    progress: Duration,
+}
+
+impl StepTimes {
+    /// The step's timing, the model's share being what the rest leaves of `total`.
+    fn timing(&self, total: Duration) -> Timing {
+        let model = total.saturating_sub(self.queue + self.encode + self.progress);
+        Timing {
+            encode_ms: ms(self.encode),
+            model_ms: ms(model),
+            progress_ms: ms(self.progress),
+            queue_ms: ms(self.queue),
+            total_ms: ms(total),
+        }
+    }
+}
+
+/// The noise keys of one step's hypotheses (`fare.hypothesis_noise`).
+#[derive(Debug, Clone, Copy)]
+struct NoiseKeys {
+    policy: HypothesisNoise,
+    chunk_index: u64,
+}
+
+impl NoiseKeys {
+    fn of(self, r: Revision) -> NoiseKey {
+        NoiseKey::new(self.policy, self.chunk_index, HypothesisKind::from(r))
+    }
+}
+
+/// What the verification of one step works on.
+struct Verification<'a, B> {
+    chunk_index: u64,
+    branch: &'a Arc<B>,
+    current: &'a Arc<Keyframe>,
+    noise: NoiseKeys,
+}
+
+/// The trigger and recovery counters of a committed decision.
+fn count_recovery(decision: &DecisionRecord) {
+    if decision.triggered {
+        metrics::counter!("fare_triggers_total").increment(1);
+        if decision.choice != HypothesisKind::Continue {
+            metrics::counter!("fare_recoveries_total", "choice" => decision.choice.as_str())
+                .increment(1);
+        }
+    }
+}
+
 /// A generated chunk with a NaN or an infinity is never sent or committed: the step fails
 /// (INTERNAL) and the session stays as it was.
 fn check_finite(summary: &CandidateSummary, noise: NoiseKey) -> Result<(), EngineError> {
@@ -374,14 +432,17 @@ impl<E: Engine> SessionActor<E> {
         }
     }
 
-    /// One step. Nothing of the session changes unless it returns Ok.
+    /// One step, in named stages. Nothing of the session changes unless it returns Ok.
     async fn step(
         &mut self,
         raw: v1::Observation,
         arrived: Instant,
     ) -> Result<(StepOutput, Option<ChunkTrace>), ServerError> {
         let started = Instant::now();
-        let mut queue = started - arrived;
+        let mut t = StepTimes {
+            queue: started - arrived,
+            ..StepTimes::default()
+        };
         let status = self.shared.status();
         let chunk_index = status.next_chunk_index;
         if let Some(expected) = raw.expected_chunk_index {
@@ -392,102 +453,44 @@ impl<E: Engine> SessionActor<E> {
                 return replay_last(raw, last, &id, chunk_index).await;
             }
         }
-        let kind = if chunk_index == 0 {
-            ObservationKind::Initial
-        } else {
-            ObservationKind::ChunkBoundary
-        };
-
-        // 1. Validate and decode (CPU work: a blocking thread, not the engine pool). The
-        // counts are what the previous response asked for (fewer after a pinned chunk).
-        self.stage(chunk_index, StepStage::Decode);
-        let mut spec = self.obs_spec.clone();
-        spec.keyframes_per_chunk = status.next.keyframes;
-        spec.actions_per_chunk = status.next.action_steps;
-        let (obs, digest) = tokio::task::spawn_blocking(move || {
-            observation_from_proto(&raw, &spec, kind, "observation")
-                .map(|o| (o, observation_digest(&raw)))
-        })
-        .await
-        .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))??;
-        let obs = Arc::new(obs);
+        // 1-2. Validate and decode; encode and cache construction on a branch.
+        let (obs, digest) = self.decode(raw, &status).await?;
         let _admission = self.pool.admit()?;
-
-        // 2. Encode and cache construction, on a branch.
-        self.stage(chunk_index, StepStage::Encode);
-        let (wait, branch) = {
-            let (engine, session, obs) = (self.engine.clone(), self.session.clone(), obs.clone());
-            self.pool
-                .run(move || {
-                    let s = session.lock().map_err(|_| {
-                        EngineError::Internal("session state poisoned by an earlier panic".into())
-                    })?;
-                    engine.ingest(&s, &obs)
-                })
-                .await?
-        };
-        let branch = Arc::new(branch?);
-        queue += wait;
+        let queued = t.queue;
+        let branch = self.ingest(chunk_index, &obs, &mut t).await?;
         // Decode plus the ingest job, without the wait for a worker.
-        let encode = started.elapsed().saturating_sub(wait);
-
+        t.encode = started.elapsed().saturating_sub(t.queue - queued);
         // 3. p_t, with Continue generated speculatively meanwhile.
         let current = Arc::new(obs.current().clone());
         self.stage(chunk_index, StepStage::Progress);
-        let noise_policy = self.settings.hypothesis_noise;
-        let noise = |h: HypothesisKind| NoiseKey::new(noise_policy, chunk_index, h);
+        let noise = NoiseKeys {
+            policy: self.settings.hypothesis_noise,
+            chunk_index,
+        };
         let mut speculative = self.settings.speculative_continue.then(|| {
             self.spawn_generate(
                 &branch,
                 Revision::Continue,
-                noise(HypothesisKind::Continue),
+                noise.of(Revision::Continue),
                 false,
             )
         });
         let t_progress = Instant::now();
-        let progress = match &self.prev_current {
-            None => ProgressEstimate::invalid(
-                self.progress.executed_backend(),
-                "first observation: nothing was executed yet",
-            ),
-            Some(before) => {
-                let q = ExecutedQuery {
-                    chunk_index: chunk_index - 1,
-                    before: before.clone(),
-                    after: current.clone(),
-                    client_progress: obs.client_progress,
-                };
-                let timeout = self.settings.progress_timeout;
-                match tokio::time::timeout(timeout, self.progress.executed(q)).await {
-                    Ok(p) => p,
-                    Err(_) => ProgressEstimate::invalid(
-                        self.progress.executed_backend(),
-                        format!("timed out after {} ms", timeout.as_millis()),
-                    ),
-                }
-            }
-        };
-        let mut progress_wait = t_progress.elapsed();
-
-        // 4. Decide (nothing is the controller's state before its commit in step 6).
+        let progress = self.executed_progress(chunk_index, &obs, &current).await;
+        t.progress = t_progress.elapsed();
+        // 4. Decide (nothing is the controller's state before its commit in stage 6).
         let plan = self.controller.decide(&StepInput {
             chunk_index,
             observation: &obs,
             progress: &progress,
             cache_chunks: status.cache.chunks,
         })?;
-
-        // 5. Generate what the plan needs.
-        let generating = match &plan {
+        // 5. Generate what the plan needs (and verify).
+        let hypotheses = match &plan {
             Plan::Verify(p) => p.len(),
             _ => 1,
         };
-        self.stage(
-            chunk_index,
-            StepStage::Generate {
-                hypotheses: generating,
-            },
-        );
+        self.stage(chunk_index, StepStage::Generate { hypotheses });
         let candidate = match plan {
             Plan::Continue | Plan::Commit(Revision::Continue) => match speculative.take() {
                 Some(h) => Self::join(h).await?.0,
@@ -495,166 +498,49 @@ impl<E: Engine> SessionActor<E> {
                     let h = self.spawn_generate(
                         &branch,
                         Revision::Continue,
-                        noise(HypothesisKind::Continue),
+                        noise.of(Revision::Continue),
                         false,
                     );
                     Self::join(h).await?.0
                 }
             },
             Plan::Commit(p) => {
-                let h = self.spawn_generate(&branch, p, noise(HypothesisKind::from(p)), false);
+                let h = self.spawn_generate(&branch, p, noise.of(p), false);
                 Self::join(h).await?.0
             }
             Plan::Verify(plans) => {
-                if plans.is_empty() {
-                    return Err(EngineError::Internal(
-                        "controller asked to verify no hypothesis".into(),
-                    )
-                    .into());
-                }
-                // Every hypothesis from the same branch, concurrently. The speculative
-                // Continue is reused; it only lacks its decoded frames.
-                let mut jobs = Vec::with_capacity(plans.len());
-                for p in &plans {
-                    let reused = if *p == Revision::Continue {
-                        speculative.take()
-                    } else {
-                        None
-                    };
-                    let h = reused.unwrap_or_else(|| {
-                        self.spawn_generate(&branch, *p, noise(HypothesisKind::from(*p)), true)
-                    });
-                    jobs.push((*p, h));
-                }
-                let mut cands = Vec::with_capacity(jobs.len());
-                let mut verifying = false;
-                for (p, h) in jobs {
-                    let (c, views) = match Self::join(h).await? {
-                        (c, Some(v)) => (c, v),
-                        (c, None) => {
-                            if !verifying {
-                                verifying = true;
-                                self.stage(chunk_index, StepStage::Verify);
-                            }
-                            let engine = self.engine.clone();
-                            let (_, (c, v)) = self
-                                .pool
-                                .run(move || {
-                                    let v = engine.imagined_views(&c);
-                                    (c, v)
-                                })
-                                .await?;
-                            (c, v?)
-                        }
-                    };
-                    cands.push((p, c, views));
-                }
-                let queries = cands
-                    .iter()
-                    .map(|(p, _, v)| ImaginedQuery {
-                        hypothesis: HypothesisKind::from(*p),
-                        current: current.clone(),
-                        imagined: Arc::new(v.horizon.clone()),
-                    })
-                    .collect::<Vec<_>>();
-                let n = queries.len();
-                let t_imagined = Instant::now();
-                let timeout = self.settings.progress_timeout;
-                let mut predicted = tokio::time::timeout(timeout, self.progress.imagined(queries))
-                    .await
-                    .unwrap_or_default();
-                progress_wait += t_imagined.elapsed();
-                if predicted.len() != n {
-                    let reason = if predicted.is_empty() {
-                        format!("timed out after {} ms", timeout.as_millis())
-                    } else {
-                        format!(
-                            "backend answered {} estimates for {n} hypotheses",
-                            predicted.len()
-                        )
-                    };
-                    predicted =
-                        vec![
-                            ProgressEstimate::invalid(self.progress.imagined_backend(), reason);
-                            n
-                        ];
-                }
-                let outcomes = cands
-                    .iter()
-                    .zip(&predicted)
-                    .map(|((_, c, v), p)| HypothesisOutcome {
-                        summary: self.engine.summary(c),
-                        imagined: v,
-                        predicted_progress: p,
-                    })
-                    .collect::<Vec<_>>();
-                let idx = self.controller.choose(&current, &outcomes)?;
-                if idx >= cands.len() {
-                    return Err(EngineError::Internal(format!(
-                        "controller chose hypothesis {idx} of {}",
-                        cands.len()
-                    ))
-                    .into());
-                }
-                cands.swap_remove(idx).1
+                let pending = Verification {
+                    chunk_index,
+                    branch: &branch,
+                    current: &current,
+                    noise,
+                };
+                self.verify(pending, plans, speculative.take(), &mut t)
+                    .await?
             }
         };
+        // 6. Commit: the model, then the controller.
         let summary = self.engine.summary(&candidate);
-        let actions = summary.actions.clone();
-        let pinned_steps = summary.pinned_steps;
+        let (actions, pinned_steps) = (summary.actions.clone(), summary.pinned_steps);
         let pinned_actions = summary.pinned_actions.clone();
-
-        // 6. Commit.
-        self.stage(chunk_index, StepStage::Commit);
-        let (stats, next) = {
-            let (engine, session, branch) =
-                (self.engine.clone(), self.session.clone(), branch.clone());
-            let (wait, stats) = self
-                .pool
-                .run(move || {
-                    let mut s = session.lock().map_err(|_| {
-                        EngineError::Internal("session state poisoned by an earlier panic".into())
-                    })?;
-                    let stats = engine.commit(&mut s, branch, candidate)?;
-                    Ok::<_, EngineError>((stats, engine.next_observation(&s)))
-                })
-                .await?;
-            queue += wait;
-            stats?
-        };
-        // The model committed: now the controller, and at chunk 0 the progress episode (nothing
-        // before this point needs o_0 there; a first step that fails leaves no o_0 behind).
+        let (stats, next) = self.commit(chunk_index, branch, candidate, &mut t).await?;
         self.controller.commit()?;
         if chunk_index == 0 {
+            // Nothing before this point needs o_0 there: a first step that fails leaves no
+            // o_0 behind in the progress source.
             self.progress.start_episode(current.clone());
         }
         self.prev_current = Some(current);
-        let interventions = self.controller.interventions();
         *lock(&self.shared.status) = SessionStatus {
             next_chunk_index: chunk_index + 1,
             cache: stats,
-            interventions,
+            interventions: self.controller.interventions(),
             next,
         };
         let decision = self.controller.record();
-        if decision.triggered {
-            metrics::counter!("fare_triggers_total").increment(1);
-            if decision.choice != HypothesisKind::Continue {
-                metrics::counter!("fare_recoveries_total", "choice" => decision.choice.as_str())
-                    .increment(1);
-            }
-        }
-
+        count_recovery(&decision);
         // 7. Respond.
-        let total = arrived.elapsed();
-        let model = total.saturating_sub(queue + encode + progress_wait);
-        let timing = Timing {
-            encode_ms: ms(encode),
-            model_ms: ms(model),
-            progress_ms: ms(progress_wait),
-            queue_ms: ms(queue),
-            total_ms: ms(total),
-        };
+        let timing = t.timing(arrived.elapsed());
         let out = StepOutput {
             session_id: self.shared.id().to_owned(),
             chunk_index,
@@ -688,5 +574,203 @@ impl<E: Engine> SessionActor<E> {
             replay: self.controller.replay_record(),
         });
         Ok((out, trace))
+    }
+
+    /// Stage 1: validate and decode (CPU work: a blocking thread, not the engine pool). The
+    /// counts are what the previous response asked for (fewer after a pinned chunk).
+    async fn decode(
+        &mut self,
+        raw: v1::Observation,
+        status: &SessionStatus,
+    ) -> Result<(Arc<Observation>, [u8; 32]), ServerError> {
+        let chunk_index = status.next_chunk_index;
+        let kind = if chunk_index == 0 {
+            ObservationKind::Initial
+        } else {
+            ObservationKind::ChunkBoundary
+        };
+        self.stage(chunk_index, StepStage::Decode);
+        let mut spec = self.obs_spec.clone();
+        spec.keyframes_per_chunk = status.next.keyframes;
+        spec.actions_per_chunk = status.next.action_steps;
+        let (obs, digest) = tokio::task::spawn_blocking(move || {
+            observation_from_proto(&raw, &spec, kind, "observation")
+                .map(|o| (o, observation_digest(&raw)))
+        })
+        .await
+        .map_err(|e| ServerError::Internal(format!("decode task failed: {e}")))??;
+        Ok((Arc::new(obs), digest))
+    }
+
+    /// Stage 2: encode and cache construction on a branch (the session is untouched).
+    async fn ingest(
+        &mut self,
+        chunk_index: u64,
+        obs: &Arc<Observation>,
+        t: &mut StepTimes,
+    ) -> Result<Arc<E::Branch>, ServerError> {
+        self.stage(chunk_index, StepStage::Encode);
+        let (engine, session, obs) = (self.engine.clone(), self.session.clone(), obs.clone());
+        let (wait, branch) = self
+            .pool
+            .run(move || {
+                let s = session.lock().map_err(|_| {
+                    EngineError::Internal("session state poisoned by an earlier panic".into())
+                })?;
+                engine.ingest(&s, &obs)
+            })
+            .await?;
+        t.queue += wait;
+        Ok(Arc::new(branch?))
+    }
+
+    /// Stage 3: p_t of the chunk just executed, under the server's deadline; every failure is
+    /// an invalid estimate with its reason.
+    async fn executed_progress(
+        &mut self,
+        chunk_index: u64,
+        obs: &Observation,
+        current: &Arc<Keyframe>,
+    ) -> ProgressEstimate {
+        let Some(before) = &self.prev_current else {
+            return ProgressEstimate::invalid(
+                self.progress.executed_backend(),
+                "first observation: nothing was executed yet",
+            );
+        };
+        let q = ExecutedQuery {
+            chunk_index: chunk_index - 1,
+            before: before.clone(),
+            after: current.clone(),
+            client_progress: obs.client_progress,
+        };
+        let timeout = self.settings.progress_timeout;
+        match tokio::time::timeout(timeout, self.progress.executed(q)).await {
+            Ok(p) => p,
+            Err(_) => ProgressEstimate::invalid(
+                self.progress.executed_backend(),
+                format!("timed out after {} ms", timeout.as_millis()),
+            ),
+        }
+    }
+
+    /// Stage 5 of a verifying plan: every hypothesis from the same branch, concurrently (the
+    /// speculative Continue is reused; it only lacks its decoded frames), their imagined
+    /// frames, p^ for each under the server's deadline, and the controller's choice.
+    async fn verify(
+        &mut self,
+        v: Verification<'_, E::Branch>,
+        plans: Vec<Revision>,
+        mut speculative: Option<tokio::task::JoinHandle<GenResult<E::Candidate>>>,
+        t: &mut StepTimes,
+    ) -> Result<E::Candidate, ServerError> {
+        if plans.is_empty() {
+            return Err(
+                EngineError::Internal("controller asked to verify no hypothesis".into()).into(),
+            );
+        }
+        let mut jobs = Vec::with_capacity(plans.len());
+        for p in &plans {
+            let reused = if *p == Revision::Continue {
+                speculative.take()
+            } else {
+                None
+            };
+            let h =
+                reused.unwrap_or_else(|| self.spawn_generate(v.branch, *p, v.noise.of(*p), true));
+            jobs.push((*p, h));
+        }
+        let mut cands = Vec::with_capacity(jobs.len());
+        let mut verifying = false;
+        for (p, h) in jobs {
+            let (c, views) = match Self::join(h).await? {
+                (c, Some(v)) => (c, v),
+                (c, None) => {
+                    if !verifying {
+                        verifying = true;
+                        self.stage(v.chunk_index, StepStage::Verify);
+                    }
+                    let engine = self.engine.clone();
+                    let (_, (c, views)) = self
+                        .pool
+                        .run(move || {
+                            let views = engine.imagined_views(&c);
+                            (c, views)
+                        })
+                        .await?;
+                    (c, views?)
+                }
+            };
+            cands.push((p, c, views));
+        }
+        let queries = cands
+            .iter()
+            .map(|(p, _, views)| ImaginedQuery {
+                hypothesis: HypothesisKind::from(*p),
+                current: v.current.clone(),
+                imagined: Arc::new(views.horizon.clone()),
+            })
+            .collect::<Vec<_>>();
+        let n = queries.len();
+        let t_imagined = Instant::now();
+        let timeout = self.settings.progress_timeout;
+        let mut predicted = tokio::time::timeout(timeout, self.progress.imagined(queries))
+            .await
+            .unwrap_or_default();
+        t.progress += t_imagined.elapsed();
+        if predicted.len() != n {
+            let reason = if predicted.is_empty() {
+                format!("timed out after {} ms", timeout.as_millis())
+            } else {
+                format!(
+                    "backend answered {} estimates for {n} hypotheses",
+                    predicted.len()
+                )
+            };
+            predicted =
+                vec![ProgressEstimate::invalid(self.progress.imagined_backend(), reason); n];
+        }
+        let outcomes = cands
+            .iter()
+            .zip(&predicted)
+            .map(|((_, c, views), p)| HypothesisOutcome {
+                summary: self.engine.summary(c),
+                imagined: views,
+                predicted_progress: p,
+            })
+            .collect::<Vec<_>>();
+        let idx = self.controller.choose(v.current, &outcomes)?;
+        if idx >= cands.len() {
+            return Err(EngineError::Internal(format!(
+                "controller chose hypothesis {idx} of {}",
+                cands.len()
+            ))
+            .into());
+        }
+        Ok(cands.swap_remove(idx).1)
+    }
+
+    /// Stage 6 (the model's part): the branch and the chosen candidate become the session's.
+    async fn commit(
+        &mut self,
+        chunk_index: u64,
+        branch: Arc<E::Branch>,
+        candidate: E::Candidate,
+        t: &mut StepTimes,
+    ) -> Result<(CacheStats, NextObservation), ServerError> {
+        self.stage(chunk_index, StepStage::Commit);
+        let (engine, session) = (self.engine.clone(), self.session.clone());
+        let (wait, out) = self
+            .pool
+            .run(move || {
+                let mut s = session.lock().map_err(|_| {
+                    EngineError::Internal("session state poisoned by an earlier panic".into())
+                })?;
+                let stats = engine.commit(&mut s, branch, candidate)?;
+                Ok::<_, EngineError>((stats, engine.next_observation(&s)))
+            })
+            .await?;
+        t.queue += wait;
+        Ok(out?)
     }
 }
