@@ -30,7 +30,7 @@ fn actions(dx: f32) -> ActionChunk {
         data[t * CHANNELS] = dx * t as f32 / STEPS as f32;
         data[t * CHANNELS + 7] = 1.0;
     }
-    ActionChunk::new(STEPS, CHANNELS, data)
+    ActionChunk::new(data, STEPS, CHANNELS)
 }
 
 fn input(cfg: &FareConfig, v: f32, p: f32) -> StepInput {

@@ -254,7 +254,7 @@ pub fn from_origin(origin: &[f32], chunk: &ActionChunk) -> ActionChunk {
     let mut data = Vec::with_capacity(origin.len() + chunk.data.len());
     data.extend_from_slice(origin);
     data.extend_from_slice(&chunk.data);
-    ActionChunk::new(chunk.steps + 1, chunk.channels, data)
+    ActionChunk::new(data, chunk.steps + 1, chunk.channels)
 }
 
 #[cfg(test)]
@@ -272,7 +272,7 @@ mod tests {
             row[15] = 0.5;
             data.extend_from_slice(&row);
         }
-        ActionChunk::new(xs.len(), ROBOTWIN_CHANNELS, data)
+        ActionChunk::new(data, xs.len(), ROBOTWIN_CHANNELS)
     }
 
     #[test]
@@ -291,7 +291,7 @@ mod tests {
         let mut data = vec![0.0f32; 2 * ROBOTWIN_CHANNELS];
         data[ROBOTWIN_CHANNELS] = 0.3;
         data[ROBOTWIN_CHANNELS + 1] = 0.4;
-        let c = ActionChunk::new(2, ROBOTWIN_CHANNELS, data);
+        let c = ActionChunk::new(data, 2, ROBOTWIN_CHANNELS);
         let d = arm_displacement(&c, left, DisplacementMeasure::Net);
         assert!((d - 0.5).abs() < 1e-6, "{d}");
     }

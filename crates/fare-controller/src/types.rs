@@ -268,8 +268,9 @@ pub struct ActionChunk {
 }
 
 impl ActionChunk {
-    /// Wraps data; validation happens where the controller consumes it.
-    pub fn new(steps: usize, channels: usize, data: Vec<f32>) -> Self {
+    /// Wraps time-major `data` of `steps` x `channels` (the argument order of fare-wam's and
+    /// the wire's action chunks); validation happens where the controller consumes it.
+    pub fn new(data: Vec<f32>, steps: usize, channels: usize) -> Self {
         Self {
             steps,
             channels,
@@ -484,19 +485,19 @@ mod tests {
 
     #[test]
     fn action_check() {
-        let a = ActionChunk::new(2, 2, vec![0.0; 4]);
+        let a = ActionChunk::new(vec![0.0; 4], 2, 2);
         assert!(a.check(2, None, "a").is_ok());
         assert!(a.check(2, Some(2), "a").is_ok());
         assert!(a.check(3, None, "a").is_err());
         assert!(a.check(2, Some(3), "a").is_err());
-        let short = ActionChunk::new(2, 2, vec![0.0; 3]);
+        let short = ActionChunk::new(vec![0.0; 3], 2, 2);
         assert!(matches!(
             short.check(2, None, "a"),
             Err(Error::ActionShape { .. })
         ));
-        let empty = ActionChunk::new(0, 2, vec![]);
+        let empty = ActionChunk::new(vec![], 0, 2);
         assert!(empty.check(2, None, "a").is_err());
-        let inf = ActionChunk::new(1, 2, vec![0.0, f32::INFINITY]);
+        let inf = ActionChunk::new(vec![0.0, f32::INFINITY], 1, 2);
         assert!(matches!(
             inf.check(2, None, "a"),
             Err(Error::ActionValue { index: 1, .. })

@@ -108,9 +108,9 @@ fn begin_step_rejects_bad_inputs_without_state_change() {
 
     // Action shape and values.
     let bad_actions = [
-        ActionChunk::new(T, 15, vec![0.0; T * 15]),
-        ActionChunk::new(T, C, vec![0.0; T * C - 1]),
-        ActionChunk::new(0, C, vec![]),
+        ActionChunk::new(vec![0.0; T * 15], T, 15),
+        ActionChunk::new(vec![0.0; T * C - 1], T, C),
+        ActionChunk::new(vec![], 0, C),
     ];
     for a in bad_actions {
         let e = rejects(&mut ctl, |c| {
@@ -262,7 +262,7 @@ fn submit_rejects_bad_results_without_state_change() {
     assert_eq!(field_of(&e), "hypotheses[0].first_frame.views[2]");
 
     let mut actions = good();
-    actions[2].actions = ActionChunk::new(T, C + 1, vec![0.0; T * (C + 1)]);
+    actions[2].actions = ActionChunk::new(vec![0.0; T * (C + 1)], T, C + 1);
     let e = rejects(&mut ctl, |c| c.submit_hypotheses(actions).map(drop));
     assert_eq!(field_of(&e), "hypotheses[2].actions");
 

@@ -134,7 +134,7 @@ fn corrupted(mut i: StepInput, which: u8) -> StepInput {
         }
         3 => i.observation.views[0].width += 1,
         4 => i.observation.views[1].data[0] = 2.0,
-        5 => i.executed_actions = ActionChunk::new(T, C - 1, vec![0.0; T * (C - 1)]),
+        5 => i.executed_actions = ActionChunk::new(vec![0.0; T * (C - 1)], T, C - 1),
         6 => {
             i.executed_actions.data.pop();
         }

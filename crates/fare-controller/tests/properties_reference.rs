@@ -425,7 +425,7 @@ fn ref_actions(s: &RefStep) -> ActionChunk {
             row[*gripper] = 0.5 + dg * f;
         }
     }
-    ActionChunk::new(T, C, data)
+    ActionChunk::new(data, T, C)
 }
 
 fn ref_config() -> impl Strategy<Value = FareConfig> {

@@ -141,7 +141,7 @@ fn m_q_is_measured_from_the_last_measured_pose() {
 fn a_bad_robot_state_is_refused_naming_the_field_and_changes_nothing() {
     let cfg = small_config();
     let mut ctl = started_at(&cfg, 0.2);
-    let short = ActionChunk::new(T - 1, C, vec![0.0; (T - 1) * C]);
+    let short = ActionChunk::new(vec![0.0; (T - 1) * C], T - 1, C);
     let mut nan = still();
     nan.data[5] = f32::NAN;
     for (bad, what) in [(short, "steps"), (nan, "value")] {

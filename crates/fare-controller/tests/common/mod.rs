@@ -52,7 +52,7 @@ pub fn chunk(dx: f32, g0: f32, g1: f32) -> ActionChunk {
         row[15] = 1.0;
         data.extend_from_slice(&row);
     }
-    ActionChunk::new(T, C, data)
+    ActionChunk::new(data, T, C)
 }
 
 /// A chunk that moves (so the motion term is satisfied) with a steady gripper: admissible.

@@ -170,7 +170,7 @@ pub fn working_views(
 }
 
 fn actions(a: &ActionChunk) -> fare_controller::ActionChunk {
-    fare_controller::ActionChunk::new(a.steps, a.channels, a.data.clone())
+    fare_controller::ActionChunk::new(a.data.clone(), a.steps, a.channels)
 }
 
 impl FareController {
