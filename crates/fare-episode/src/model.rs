@@ -238,11 +238,6 @@ impl EpisodeModel {
         })
     }
 
-    /// The transformer with its run config.
-    pub fn wam(&self) -> &WorldActionModel {
-        &self.model
-    }
-
     /// Chunk records an episode's cache keeps for Prefix replays: the anchors the controller
     /// can still choose (`history_capacity` chunks back) plus one attention window before the
     /// oldest of them, so a replayed prefix starts with the context the model had. The rest

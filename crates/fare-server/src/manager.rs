@@ -534,7 +534,7 @@ impl<E: Engine> SessionManager<E> {
 
 #[cfg(test)]
 mod tests {
-    use fare_proto::domain::FareOverrides;
+    use crate::tests::request;
 
     use super::*;
     use crate::config::Config;
@@ -553,17 +553,6 @@ mod tests {
         );
         m.set_readiness(Readiness::Ready);
         Arc::new(m)
-    }
-
-    fn request(seed: u64) -> SessionRequest {
-        SessionRequest {
-            instruction: "stack the blocks".into(),
-            seed,
-            goal: None,
-            fare: FareOverrides::default(),
-            fare_enabled: None,
-            any_view_size: false,
-        }
     }
 
     async fn wait_entered(sink: &HeldSink, n: usize) {

@@ -69,7 +69,8 @@ fn rig() -> Rig {
     rig_with(settings(), ScriptedProgressFactory::default(), None)
 }
 
-fn request(seed: u64) -> SessionRequest {
+/// A plain session request (also the manager's tests').
+pub(crate) fn request(seed: u64) -> SessionRequest {
     SessionRequest {
         instruction: "stack the blocks".into(),
         seed,

@@ -322,7 +322,7 @@ impl Engine for WamEngine {
         let mut rng = noise_rng(b.seed(), noise);
         let inner = self.loaded()?.generate(b, revision, &mut rng)?;
         let summary = CandidateSummary {
-            plan: revision,
+            plan: inner.revision(),
             actions: robot_chunk(&inner),
             kept_chunks: inner.kept_chunks() as u64,
             pinned_steps: inner.pinned_steps() as u32,
