@@ -1,25 +1,35 @@
 #!/usr/bin/env bash
-# Training smoke test, run by hand (CI does not install torch): a few steps on a handful of
-# synthetic episodes; fails unless both losses go down and fare serves the written checkpoint
-# (warm-up runs one whole chunk: encode, generate, decode) and runs a short episode over gRPC.
+# Training smoke test (`.ci/run` runs it): a few steps on a handful of episodes that fare-sim's
+# expert records; fails unless the VAE, video and action losses go down, fare serves the written
+# checkpoint (warm-up runs one whole chunk: encode, generate, decode) and `fare demo` runs a
+# short closed-loop episode on fare-sim over gRPC with it.
 #
-#   PYTHON=/work/venv-train/bin/python training/smoke.sh
+#   training/smoke.sh                         # makes the ignored .venv-train/ on first use
+#   PYTHON=path/to/python training/smoke.sh   # any python with training/requirements.txt
 #
-# Needs: python with torch, safetensors, numpy, diffusers, tqdm, matplotlib; `cargo build -p fare-cli`
-# (or FARE=path/to/fare). Everything is written under a temporary folder (kept with KEEP=1).
+# Needs `cargo build -p fare-cli` and `cargo build -p fare-sim --example record` (or
+# FARE=path/to/fare RECORD=path/to/record). Everything is written under a temporary folder (kept
+# with KEEP=1). About 20 s on two cores once the venv exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PYTHON:-python3}
+if [ -z "${PYTHON:-}" ]; then
+  [ -x .venv-train/bin/python ] || python3 -m venv .venv-train
+  .venv-train/bin/pip install -q -r training/requirements.txt
+  PYTHON=.venv-train/bin/python
+fi
+PY=$PYTHON
 FARE=${FARE:-target/debug/fare}
+RECORD=${RECORD:-target/debug/examples/record}
 TMP=$(mktemp -d)
 [ "${KEEP:-0}" = 1 ] || trap 'kill ${SERVER:-} 2>/dev/null || true; rm -rf "$TMP"' EXIT
 [ -x "$FARE" ] || { echo "smoke: $FARE missing: cargo build -p fare-cli" >&2; exit 1; }
+[ -x "$RECORD" ] || { echo "smoke: $RECORD missing: cargo build -p fare-sim --example record" >&2; exit 1; }
 
 echo "== check: the masked training sequence computes what the cached chunk procedure does"
 "$PY" training/lingbot_torch.py check-equivalence
 
-echo "== synthetic data and a short training run"
-"$PY" training/synth_data.py --out "$TMP/data" --episodes 5 --seed 1
+echo "== five expert episodes from fare-sim at the bench sizes, and a short training run"
+"$RECORD" --episodes 5 --out "$TMP/data" --seed 1 --top 64x64 --wrist 32x32 --action-per-frame 16
 "$PY" training/train.py --data "$TMP/data" --out "$TMP/ckpt" --seed 0 --holdout 1 \
   --vae-base 4 --vae-dec-base 4 --vae-steps 6 --vae-batch 2 --vae-lr 3e-3 \
   --layers 2 --heads 2 --head-dim 48 --ffn 192 --steps 25 --batch 2 --lr 2e-3 --warmup 1 \
