@@ -19,6 +19,7 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         trace_dir: None,
         fare: Vec::new(),
         without_robot_state: false,
+        label_hypotheses: false,
         progress_bars: false,
     }
 }
@@ -96,4 +97,46 @@ async fn a_short_run_is_deterministic_and_base_never_recovers() {
     assert!(png.width() >= 480 && png.height() == 360);
     let lines = std::fs::read_to_string(dir.path().join("episodes.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 4);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn forcing_the_chosen_hypothesis_reproduces_the_episode() {
+    // Without a trigger the first recovery is at chunk 1; with two chunks the episode ends
+    // right after it, so the forced run of the hypothesis the variant chose is that episode.
+    let a = BenchEffectArgs {
+        variants: vec![Variant::Base, Variant::NoTrigger],
+        max_chunks: 2,
+        label_hypotheses: true,
+        ..args(None)
+    };
+    let run = bench_effect::run_episodes(&a).await.unwrap();
+    assert_eq!(run.episodes.len(), 4);
+    for e in &run.episodes {
+        if e.variant == "base" {
+            assert!(e.label.is_none(), "FaRe off has nothing to label: {e:?}");
+            continue;
+        }
+        let l = e.label.as_ref().expect("a recovered episode is labelled");
+        assert_eq!(l.chunk, 1, "{l:?}");
+        assert!(
+            l.consistent(),
+            "every forced run recovered at chunk 1: {l:?}"
+        );
+        assert_eq!(l.forced.len(), 3);
+        assert_eq!(l.forced["continue"].committed, "continue");
+        assert_eq!(l.forced["reset"].committed, "reset");
+        assert!(["prefix", "continue"].contains(&l.forced["prefix"].committed.as_str()));
+        let same = &l.forced[&l.chosen];
+        assert_eq!(same.committed, l.chosen);
+        assert_eq!(
+            (same.success, same.final_phi),
+            (e.success, e.final_phi),
+            "the forced run of the chosen hypothesis is the variant's episode: {l:?} vs {e:?}"
+        );
+    }
+    let rep = report::Report::new(&a, &run);
+    let labels = rep.variants["no_trigger"].labels.as_ref().unwrap();
+    assert_eq!((labels.episodes, labels.inconsistent), (2, 0));
+    assert!(rep.variants["base"].labels.is_none());
+    assert!(report::markdown(&rep).contains("Counterfactual labels"));
 }

@@ -17,6 +17,7 @@
 //!
 //! Outputs: [`report`] (results.json, results.md, success.png, episodes.jsonl).
 
+pub mod label;
 pub mod report;
 pub mod stats;
 
@@ -266,6 +267,11 @@ pub struct BenchEffectArgs {
     /// proprioception).
     #[arg(long)]
     pub without_robot_state: bool,
+    /// After each variant with FaRe on, run every episode that recovered again once per
+    /// hypothesis, forcing it at the first recovery, to label which one would have succeeded
+    /// (three more episodes per recovered episode; see `bench_effect::label`).
+    #[arg(long)]
+    pub label_hypotheses: bool,
     /// Show a progress bar per variant on stderr.
     #[arg(skip = true)]
     pub progress_bars: bool,
@@ -306,6 +312,10 @@ pub struct EpisodeRecord {
     pub chunk_ms: Vec<f64>,
     /// Engine time of the episode (encode + model, ms).
     pub model_ms: f64,
+    /// With `--label-hypotheses`, for an episode that recovered: what forcing each
+    /// hypothesis at its first recovery led to.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label: Option<label::HypothesisLabel>,
 }
 
 impl EpisodeRecord {
@@ -362,6 +372,7 @@ impl EpisodeRecord {
                 .iter()
                 .map(|c| c.timing.encode_ms + c.timing.model_ms)
                 .sum(),
+            label: None,
         }
     }
 
@@ -450,44 +461,91 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
     )
     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
     .progress_chars("=> ");
+    let bar = |len: usize, prefix: String| {
+        let bar = if args.progress_bars {
+            indicatif::ProgressBar::new(len as u64)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        bar.set_style(style.clone());
+        bar.set_prefix(prefix);
+        bar
+    };
     for &variant in &args.variants {
         let (fare_enabled, mut fare) = variant.session_settings();
         if let Some(f) = fare.as_mut() {
             crate::demo::apply_fare_overrides(f, &args.fare)?;
         }
-        let bar = if args.progress_bars {
-            indicatif::ProgressBar::new(u64::from(args.episodes))
-        } else {
-            indicatif::ProgressBar::hidden()
-        };
-        bar.set_style(style.clone());
-        bar.set_prefix(variant.name());
+        let progress = bar(args.episodes as usize, variant.name().to_owned());
         let mut successes = 0;
+        let mut recovered = Vec::new();
         for i in 0..u64::from(args.episodes) {
             let seed = args.seed + i;
-            let spec = EpisodeSpec {
-                seed,
-                instruction: fare_sim::INSTRUCTION.to_owned(),
-                failures: args.failures.clone(),
-                max_chunks: args.max_chunks,
-                end_on_success: true,
-                fare: fare.clone(),
-                fare_enabled,
-                encoding: WireEncoding::Rgb8,
-                robot_state: !args.without_robot_state,
-            };
-            let ep = run_episode(&mut conn, &spec, |_, _| Ok(()))
+            let ep = episode(&mut conn, args, seed, fare.clone(), fare_enabled)
                 .await
                 .with_context(|| format!("variant {}, seed {seed}", variant.name()))?;
             let rec = EpisodeRecord::new(variant, seed, &ep);
             successes += usize::from(rec.success);
+            if let Some(first) = label::first_recovery(&ep) {
+                recovered.push((records.len(), first));
+            }
             records.push(rec);
-            bar.inc(1);
-            bar.set_message(format!("success {successes}/{}", i + 1));
+            progress.inc(1);
+            progress.set_message(format!("success {successes}/{}", i + 1));
         }
-        bar.finish();
+        progress.finish();
+        let Some(settings) = fare.as_ref().filter(|_| args.label_hypotheses) else {
+            continue;
+        };
+        let progress = bar(recovered.len(), format!("label {}", variant.name()));
+        for (at, (chunk, chosen)) in recovered {
+            let seed = records[at].seed;
+            let mut forced = BTreeMap::new();
+            for h in label::FORCED {
+                let s = label::forced_settings(settings, h);
+                let ep = episode(&mut conn, args, seed, Some(s), fare_enabled)
+                    .await
+                    .with_context(|| {
+                        format!(
+                            "variant {}, seed {seed}, {} forced",
+                            variant.name(),
+                            hypothesis_name(h as i32)
+                        )
+                    })?;
+                forced.insert(hypothesis_name(h as i32).to_owned(), label::Forced::of(&ep));
+            }
+            records[at].label = Some(label::HypothesisLabel {
+                chunk,
+                chosen: chosen.to_owned(),
+                forced,
+            });
+            progress.inc(1);
+        }
+        progress.finish();
     }
     Ok(records)
+}
+
+/// Runs the episode `seed` of the experiment with these session settings.
+async fn episode(
+    conn: &mut Connection,
+    args: &BenchEffectArgs,
+    seed: u64,
+    fare: Option<v1::FareSettings>,
+    fare_enabled: Option<bool>,
+) -> Result<EpisodeOutcome> {
+    let spec = EpisodeSpec {
+        seed,
+        instruction: fare_sim::INSTRUCTION.to_owned(),
+        failures: args.failures.clone(),
+        max_chunks: args.max_chunks,
+        end_on_success: true,
+        fare,
+        fare_enabled,
+        encoding: WireEncoding::Rgb8,
+        robot_state: !args.without_robot_state,
+    };
+    run_episode(conn, &spec, |_, _| Ok(())).await
 }
 
 /// `fare bench-effect`: runs, writes `--out`, prints the table (or the JSON).

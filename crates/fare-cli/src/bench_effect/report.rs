@@ -11,6 +11,7 @@ use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use serde::Serialize;
 
+use super::label::LabelSummary;
 use super::stats::{self, Paired};
 use super::{BenchEffectArgs, EpisodeRecord, Run, Variant};
 use crate::demo::failures_label;
@@ -94,6 +95,9 @@ pub struct VariantSummary {
     pub closed_away_height_p50_m: f64,
     /// Mean oracle progress Φ at the end of an episode.
     pub final_phi_mean: f64,
+    /// With `--label-hypotheses`: the counterfactual labels of the first recoveries.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub labels: Option<LabelSummary>,
 }
 
 impl VariantSummary {
@@ -166,6 +170,12 @@ impl VariantSummary {
                 0.5,
             ),
             final_phi_mean: eps.iter().map(|e| f64::from(e.final_phi)).sum::<f64>() / nf,
+            labels: eps.iter().any(|e| e.label.is_some()).then(|| {
+                LabelSummary::of(
+                    eps.iter()
+                        .filter_map(|e| e.label.as_ref().map(|l| (l, e.success))),
+                )
+            }),
         }
     }
 }
@@ -316,6 +326,29 @@ pub fn markdown(r: &Report) -> String {
             v.final_phi_mean,
             v.chunks_per_episode
         ));
+    }
+    if r.variants.values().any(|v| v.labels.is_some()) {
+        s.push_str("\nCounterfactual labels of each recovered episode's first recovery (`--label-hypotheses`: the episode run again with that hypothesis forced there and no recovery after it; Prefix counts only where an anchor qualified):\n\n| variant | labelled | success if continue | if prefix (no anchor) | if reset | some succeeds | chosen succeeds | chosen is a best | variant succeeded | inconsistent |\n|---|---|---|---|---|---|---|---|---|---|\n");
+        for name in &r.order {
+            let Some(l) = &r.variants[name].labels else {
+                continue;
+            };
+            let n = l.episodes - l.inconsistent;
+            let of = |k: &str| format!("{}/{n}", l.success_if.get(k).copied().unwrap_or(0));
+            s.push_str(&format!(
+                "| {name} | {} | {} | {} ({}) | {} | {}/{n} | {}/{n} | {}/{n} | {}/{n} | {} |\n",
+                l.episodes,
+                of("continue"),
+                of("prefix"),
+                l.prefix_without_anchor,
+                of("reset"),
+                l.some_succeeds,
+                l.chosen_succeeds,
+                l.chosen_is_best,
+                l.variant_successes,
+                l.inconsistent
+            ));
+        }
     }
     let kinds: Vec<&str> = FailureKind::ALL.iter().map(|k| k.name()).collect();
     if r.variants.values().any(|v| !v.by_failure.is_empty()) {
