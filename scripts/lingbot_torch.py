@@ -313,36 +313,48 @@ def cmd_check(a):
 def cmd_time(a):
     torch.set_grad_enabled(False)
     torch.set_num_threads(a.threads)
+    dev = torch.device(a.device)
     cfg, W = load_weights(a.ckpt)
     if a.bf16:
         W = {k: v.to(torch.bfloat16) if v.dim() == 2 else v for k, v in W.items()}
+    W = {k: v.to(dev) for k, v in W.items()}
+    # Factory calls inside the procedure (positions, masks, schedules) follow the device; the
+    # random inputs are drawn on the CPU from one seeded generator and moved, so a GPU run
+    # sees the CPU run's inputs.
+    torch.set_default_device(dev)
+    g = torch.Generator(device='cpu').manual_seed(0)
+    rn = lambda *shape: torch.randn(*shape, generator=g, device='cpu').to(dev)
+    sync = torch.cuda.synchronize if dev.type == 'cuda' else (lambda: None)
     lat_tok = 2 * a.lat_h * a.lat_w // 4
     act_tok = 2 * a.action_per_frame
     run = dict(lat_h=a.lat_h, lat_w=a.lat_w, action_per_frame=a.action_per_frame, video_steps=a.video_steps,
                action_steps=a.action_steps, guidance=a.guidance, video_shift=5.0, action_shift=1.0,
                cache_capacity_tokens=(a.attn_window // 2) * (lat_tok + act_tok), used_action_channel_ids=ROBOTWIN_USED,
                norm_q01=ROBOTWIN_Q01, norm_q99=ROBOTWIN_Q99)
-    g = torch.Generator().manual_seed(0)
     td = cfg['text_dim']
-    C = {'text_emb': torch.randn(1, a.text_len, td, generator=g), 'negative_text_emb': torch.randn(1, a.text_len, td, generator=g)}
-    init = torch.randn(1, 48, 1, a.lat_h, a.lat_w, generator=g)
+    C = {'text_emb': rn(1, a.text_len, td), 'negative_text_emb': rn(1, a.text_len, td)}
+    init = rn(1, 48, 1, a.lat_h, a.lat_w)
     model = Transformer(cfg, W, run['cache_capacity_tokens'])
     ep = Episode(model, run, C['text_emb'], C['negative_text_emb'])
-    ctx = torch.autocast('cpu', dtype=torch.bfloat16) if a.bf16 else torch.autocast('cpu', enabled=False)
+    ctx = torch.autocast(dev.type, dtype=torch.bfloat16) if a.bf16 else torch.autocast(dev.type, enabled=False)
     times = []
     with ctx:
         for c in range(a.chunks):
-            nv = torch.randn(1, 48, 2, a.lat_h, a.lat_w, generator=g)
-            na = torch.randn(1, 30, 2, a.action_per_frame, 1, generator=g)
+            nv = rn(1, 48, 2, a.lat_h, a.lat_w)
+            na = rn(1, 30, 2, a.action_per_frame, 1)
+            real = rn(1, 48, 1 if c == 0 else 2, a.lat_h, a.lat_w)
+            executed = 0.1 * rn(16, 2, a.action_per_frame)
+            sync()
             t0 = time.perf_counter()
             ep.imagine(nv, na, init, str(c))
-            real = torch.randn(1, 48, 1 if c == 0 else 2, a.lat_h, a.lat_w, generator=g)
             if ep.fs == 0:
                 real = torch.cat([init, real], 2)
-            ep.observe(real, 0.1 * torch.randn(16, 2, a.action_per_frame, generator=g), str(c))
+            ep.observe(real, executed, str(c))
+            sync()
             times.append((time.perf_counter() - t0) * 1000)
             print(f'chunk {c}: {times[-1]:.1f} ms', flush=True)
-    print(json.dumps({'chunk_ms': times, 'mean_ms': sum(times) / len(times), 'threads': a.threads, 'bf16': a.bf16}))
+    print(json.dumps({'chunk_ms': times, 'mean_ms': sum(times) / len(times), 'threads': a.threads, 'bf16': a.bf16,
+                      'device': str(dev)}))
     return 0
 
 
@@ -397,6 +409,7 @@ def main():
     t.add_argument('--text-len', type=int, default=64)
     t.add_argument('--attn-window', type=int, default=72)
     t.add_argument('--bf16', action='store_true', help='bf16 weights and autocast (the reference runs bf16)')
+    t.add_argument('--device', default='cpu', help='cpu or cuda (scripts/gpu-check.sh)')
     m = sub.add_parser('make-fixture', help='write a fixture for another run configuration')
     m.add_argument('--weights', required=True, help='a fixture folder whose transformer/ and case_config.json are reused')
     m.add_argument('--out', required=True)

@@ -75,6 +75,10 @@ enum Command {
         /// The fixture folder; by default the reference fixture committed with the
         /// repository (crates/fare-wam/tests/fixtures/lingbot-va-tiny).
         dir: Option<PathBuf>,
+        /// `cpu` (the CPU kernels) or `cuda:N` (candle's CUDA backend; a binary built with
+        /// the `cuda` feature, e.g. by scripts/cuda-build.sh).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Ask an OpenAI-compatible progress endpoint (GRM on vLLM) for one estimate; prints
     /// one JSON line, exit 0 when the answer held a score.
@@ -248,11 +252,11 @@ fn main() -> ExitCode {
                 out.join(tools::CHECKPOINT_CONFIG).display()
             );
         }),
-        Command::CheckParity { dir } => {
+        Command::CheckParity { dir, device } => {
             let dir = dir.unwrap_or_else(fare_cli::reference_fixture_dir);
             let mut out = std::io::stdout();
             return match with_spinner("running the parity cases", || {
-                tools::check_parity(&dir, &mut out)
+                tools::check_parity(&dir, &device, &mut out)
             }) {
                 Ok(true) => ExitCode::SUCCESS,
                 Ok(false) => ExitCode::FAILURE,

@@ -71,11 +71,13 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> 
     Ok(())
 }
 
-/// Runs the parity check on a fixture folder and prints one line per tensor. Returns
-/// whether every tensor is within the tolerance.
-pub fn check_parity(dir: &Path, out: &mut dyn Write) -> Result<bool> {
-    let report =
-        fare_wam::check_parity(dir).with_context(|| format!("parity fixture {}", dir.display()))?;
+/// Runs the parity check on a fixture folder on `device` (`cpu` or `cuda:N`) and prints one
+/// line per tensor. Returns whether every tensor is within the tolerance.
+pub fn check_parity(dir: &Path, device: &str, out: &mut dyn Write) -> Result<bool> {
+    let dev = fare_episode::device(device).context("--device")?;
+    let backend = fare_wam::Backend::default_for(&dev);
+    let report = fare_wam::check_parity_on(dir, &dev, backend)
+        .with_context(|| format!("parity fixture {} on {device}", dir.display()))?;
     if report.tensors.is_empty() {
         bail!("the fixture {} holds no cases", dir.display());
     }
@@ -189,10 +191,12 @@ mod tests {
     fn check_parity_reports_the_fixture() {
         let dir = crate::reference_fixture_dir();
         let mut out = Vec::new();
-        assert!(check_parity(&dir, &mut out).unwrap());
+        assert!(check_parity(&dir, "cpu", &mut out).unwrap());
         let text = String::from_utf8(out).unwrap();
         assert!(text.contains("parity passed"), "{text}");
-        assert!(check_parity(Path::new("/nonexistent"), &mut Vec::new()).is_err());
+        assert!(check_parity(Path::new("/nonexistent"), "cpu", &mut Vec::new()).is_err());
+        let e = check_parity(&dir, "gpu", &mut Vec::new()).unwrap_err();
+        assert!(format!("{e:#}").contains("--device"), "{e:#}");
     }
 
     #[tokio::test]

@@ -1,14 +1,16 @@
 //! Benchmarks of fare-wam on this machine (numbers for the closing note, not a test):
 //!
 //! ```text
-//! cargo run --release -p fare-wam --example chunk_bench -- [--chunks N] [--preset small|tiny]
+//! cargo run --release -p fare-wam --example chunk_bench -- [--chunks N] [--preset small|tiny|bench|full] [--device cpu|cuda:N]
 //! cargo run --release -p fare-wam --example chunk_bench -- --write-checkpoint DIR   # for scripts/lingbot_torch.py time
 //! ```
 //! Prints, for the preset: per-chunk latency (generation and cache construction), the
 //! transformer's GFLOP/s against a plain f32 matmul of the same shapes, snapshot cost at 1 and
 //! 30 chunks, truncate vs replay at a 20-chunk history, and KV bytes per chunk against
 //! layers × 2 × tokens × width × 4 B × batch; then the bytes the weights occupy and the
-//! process's resident memory (VmRSS, peak VmHWM) at the end.
+//! process's resident memory (VmRSS, peak VmHWM) at the end. On a GPU (`--device cuda:N`,
+//! built with `--features cuda`) it prints the per-chunk latency only, synchronising the
+//! device before each clock read.
 
 use std::time::Instant;
 
@@ -25,8 +27,8 @@ struct Episode {
 }
 
 impl Episode {
-    fn new(preset: Preset) -> Result<Self> {
-        let dev = Device::Cpu;
+    fn new(preset: Preset, dev: &Device) -> Result<Self> {
+        let dev = dev.clone();
         let model = WorldActionModel::from_preset(preset, 0, &dev)?;
         let mut data = NoiseRng::new(1);
         let td = model.config().text_dim;
@@ -50,6 +52,8 @@ impl Episode {
         let run = self.model.run_config().clone();
         let noise = self.model.sample_noise(&mut self.rng)?;
         let first = (cache.frame_st_id() == 0).then_some(&self.first);
+        let dev = self.first.device().clone();
+        dev.synchronize()?;
         let t0 = Instant::now();
         let out = self.model.generate_chunk(
             cache,
@@ -59,7 +63,8 @@ impl Episode {
                 noise: &noise,
             },
         )?;
-        let t1 = Instant::now();
+        dev.synchronize()?;
+        let generate = t0.elapsed().as_secs_f64();
         let frames = if first.is_some() {
             run.frame_chunk_size - 1
         } else {
@@ -67,18 +72,17 @@ impl Episode {
         };
         let real = self
             .data
-            .tensor(&[1, 48, frames, run.lat_h, run.lat_w], &Device::Cpu)?;
+            .tensor(&[1, 48, frames, run.lat_h, run.lat_w], &dev)?;
         let executed = ActionChunk::new(
             out.actions.data.iter().map(|v| v * 0.5).collect(),
             out.actions.steps,
             out.actions.channels,
         )?;
+        let t1 = Instant::now();
         self.model
             .construct_cache(cache, &self.text, &real, &executed)?;
-        Ok((
-            t1.duration_since(t0).as_secs_f64(),
-            t1.elapsed().as_secs_f64(),
-        ))
+        dev.synchronize()?;
+        Ok((generate, t1.elapsed().as_secs_f64()))
     }
 }
 
@@ -119,6 +123,12 @@ fn main() -> Result<()> {
     };
     let chunks: usize = arg("--chunks").map_or(Ok(4), |s| s.parse())?;
     let preset: Preset = arg("--preset").map_or(Ok(Preset::Small), |s| s.parse())?;
+    let device_name = arg("--device").unwrap_or_else(|| "cpu".into());
+    let device = match device_name.strip_prefix("cuda:") {
+        None if device_name == "cpu" => Device::Cpu,
+        Some(n) => Device::new_cuda(n.parse()?)?,
+        None => anyhow::bail!("--device: expected cpu or cuda:N, got {device_name:?}"),
+    };
     if let Some(dir) = arg("--write-checkpoint") {
         // the same weights (seed 0) for `scripts/lingbot_torch.py time --ckpt DIR`
         fare_wam::write_preset_checkpoint(preset, 0, std::path::Path::new(&dir))?;
@@ -126,12 +136,18 @@ fn main() -> Result<()> {
         return Ok(());
     }
     println!(
-        "preset {preset:?}, {chunks} chunks, threads {}",
+        "preset {preset:?}, {chunks} chunks, device {device_name}, threads {}",
         candle_core::utils::get_num_threads()
     );
 
     // 1. per-chunk latency
-    let mut ep = Episode::new(preset)?;
+    let t = Instant::now();
+    let mut ep = Episode::new(preset, &device)?;
+    println!(
+        "weights generated in {:.1} s: {:.2} G parameters",
+        t.elapsed().as_secs_f64(),
+        ep.model.transformer().parameter_count() as f64 / 1e9
+    );
     let mut cache = ep.model.new_cache();
     let mut gens = vec![];
     let mut cons = vec![];
@@ -180,6 +196,10 @@ fn main() -> Result<()> {
         gen * 1e3,
         median(cons) * 1e3
     );
+    if !device.is_cpu() {
+        // What follows compares against CPU matmul and reads the CPU path's counters.
+        return Ok(());
+    }
 
     // single passes on the current cache, best of 15 (robust to a busy machine)
     {

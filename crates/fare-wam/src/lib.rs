@@ -52,7 +52,7 @@ pub use config::{RunConfig, WanConfig};
 pub use error::{Result, WamError};
 pub use model::{Backend, TextCond, Transformer};
 pub use noise::{chunk_seed, ChunkNoise, NoiseRng};
-pub use parity::{check_parity, ParityReport, TensorError};
+pub use parity::{check_parity, check_parity_on, ParityReport, TensorError};
 pub use preset::{write_preset_checkpoint, Preset};
 pub use sampler::{ChunkOutput, ChunkRequest};
 

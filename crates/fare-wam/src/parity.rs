@@ -152,7 +152,13 @@ pub fn check_parity(dir: &Path) -> Result<ParityReport> {
 /// [`check_parity`] with the model loaded for `backend` (e.g. [`Backend::Candle`], candle's
 /// generic ops, instead of the CPU kernels).
 pub fn check_parity_with(dir: &Path, backend: Backend) -> Result<ParityReport> {
-    let dev = Device::Cpu;
+    check_parity_on(dir, &Device::Cpu, backend)
+}
+
+/// [`check_parity`] on `device` (a GPU: `Backend::Candle`, the only backend there), with the
+/// fixture's inputs on that device and the comparison in f64 on the host.
+pub fn check_parity_on(dir: &Path, device: &Device, backend: Backend) -> Result<ParityReport> {
+    let dev = device.clone();
     let case_path = dir.join("case_config.json");
     let text = std::fs::read_to_string(&case_path).map_err(|e| WamError::Checkpoint {
         path: case_path.display().to_string(),

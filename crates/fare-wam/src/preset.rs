@@ -36,6 +36,11 @@ pub enum Preset {
     Small,
     /// The size the bench model is trained at (`training/train.py`).
     Bench,
+    /// The released LingBot-VA's sizes (DESIGN.md §2: 30 layers, width 3072, FFN 14336, text
+    /// 4096 x 512) with random weights: about 5.3 B parameters, 21 GB in f32. For timing on a
+    /// GPU (`chunk_bench --preset full --device cuda:0`, scripts/gpu-check.sh); the server
+    /// has no encoders of this size and refuses it as a preset.
+    Full,
 }
 
 impl std::str::FromStr for Preset {
@@ -45,9 +50,10 @@ impl std::str::FromStr for Preset {
             "tiny" => Ok(Preset::Tiny),
             "small" => Ok(Preset::Small),
             "bench" => Ok(Preset::Bench),
+            "full" => Ok(Preset::Full),
             other => Err(WamError::invalid(
                 "preset",
-                format!("unknown preset `{other}` (expected tiny, small or bench)"),
+                format!("unknown preset `{other}` (expected tiny, small, bench or full)"),
             )),
         }
     }
@@ -60,6 +66,7 @@ impl Preset {
             Preset::Tiny => (2, 24, 32, 32, 96, 2),
             Preset::Small => (2, 128, 256, 256, 1024, 4),
             Preset::Bench => (3, 48, 64, 64, 576, 4),
+            Preset::Full => (24, 128, 4096, 256, 14336, 30),
         };
         WanConfig {
             patch_size: [1, 2, 2],
@@ -94,7 +101,7 @@ impl Preset {
                 attn_window: 20,
                 ..RunConfig::default()
             },
-            Preset::Small => RunConfig::default(),
+            Preset::Small | Preset::Full => RunConfig::default(),
             Preset::Bench => RunConfig {
                 lat_h: 6,
                 lat_w: 4,
@@ -115,6 +122,7 @@ impl Preset {
         match self {
             Preset::Tiny | Preset::Bench => 8,
             Preset::Small => 64,
+            Preset::Full => 512,
         }
     }
 }
@@ -192,5 +200,28 @@ mod tests {
         assert_eq!(run.action_tokens_per_chunk(), 32);
         assert_eq!(run.cache_capacity_tokens(&cfg), 24 * 44);
         assert_eq!(run.cache_rows(), 1);
+    }
+
+    #[test]
+    fn full_preset_has_the_released_sizes() {
+        let (cfg, run) = (Preset::Full.config(), Preset::Full.run_config());
+        cfg.validate("full").unwrap();
+        run.validate(&cfg).unwrap();
+        assert_eq!("full".parse::<Preset>().unwrap(), Preset::Full);
+        // DESIGN.md §2: 30 layers, 24 heads x 128, FFN 14336, text 4096 x 512, freq 256.
+        assert_eq!(
+            (
+                cfg.dim(),
+                cfg.num_layers,
+                cfg.ffn_dim,
+                cfg.text_dim,
+                cfg.freq_dim
+            ),
+            (3072, 30, 14336, 4096, 256)
+        );
+        assert_eq!(Preset::Full.text_len(), 512);
+        // The RoboTwin chunk layout: 24x20 latents, 2 frames, 2 x 16 actions.
+        assert_eq!(run.video_tokens_per_chunk(&cfg), 240);
+        assert_eq!(run.action_tokens_per_chunk(), 32);
     }
 }
