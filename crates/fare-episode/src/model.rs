@@ -108,11 +108,13 @@ pub fn device(name: &str) -> Result<Device> {
         .strip_prefix("cuda:")
         .and_then(|n| n.parse::<usize>().ok())
         .ok_or_else(|| EpisodeError::Unavailable(format!("unknown device {name:?}")))?;
-    Device::new_cuda(ordinal).map_err(|e| {
-        EpisodeError::Unavailable(format!(
-            "cannot open {name}: {e} (is this binary built with the `cuda` feature?)"
-        ))
-    })
+    let hint = if cfg!(feature = "cuda") {
+        "is there a GPU with that ordinal, and its driver's libcuda.so.1?"
+    } else {
+        "this binary is built without the `cuda` feature: see scripts/cuda-build.sh"
+    };
+    Device::new_cuda(ordinal)
+        .map_err(|e| EpisodeError::Unavailable(format!("cannot open {name}: {e} ({hint})")))
 }
 
 /// The model every episode of a server shares: transformer, observation codec, instruction
