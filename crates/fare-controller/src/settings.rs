@@ -58,66 +58,67 @@ impl std::fmt::Display for HypothesisKind {
 }
 
 /// FaRe ablation switches and thresholds, every field optional: a session's overrides on
-/// top of the server's settings. The server's own settings have every field set.
+/// top of the server's settings. The server's own settings have every field set; each field
+/// here replaces the [`FareSettings`] field of the same name, whose doc says what it does.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FareOverrides {
-    /// Trigger on (false: recover every step).
+    /// Overrides [`FareSettings::trigger`].
     pub trigger: Option<bool>,
-    /// Prefix hypothesis on.
+    /// Overrides [`FareSettings::prefix`].
     pub prefix: Option<bool>,
-    /// Verification on.
+    /// Overrides [`FareSettings::verification`].
     pub verification: Option<bool>,
-    /// The hypothesis set (contains Continue, no duplicates).
+    /// Overrides [`FareSettings::hypotheses`].
     pub hypotheses: Option<Vec<HypothesisKind>>,
-    /// Score term p^ on.
+    /// Overrides [`FareSettings::score_progress`].
     pub score_progress: Option<bool>,
-    /// Score term lambda_c e on.
+    /// Overrides [`FareSettings::score_visual`].
     pub score_visual: Option<bool>,
-    /// Score term lambda_m [tau_m - m]_+ / tau_m on.
+    /// Overrides [`FareSettings::score_motion`].
     pub score_motion: Option<bool>,
-    /// epsilon_p.
+    /// Overrides [`FareSettings::epsilon_p`].
     pub epsilon_p: Option<f32>,
-    /// N_s.
+    /// Overrides [`FareSettings::n_s`].
     pub n_s: Option<u32>,
-    /// N_k.
+    /// Overrides [`FareSettings::n_k`].
     pub n_k: Option<u32>,
-    /// tau_a.
+    /// Overrides [`FareSettings::tau_a`].
     pub tau_a: Option<f32>,
-    /// tau_g.
+    /// Overrides [`FareSettings::tau_g`].
     pub tau_g: Option<f32>,
-    /// r_min.
+    /// Overrides [`FareSettings::r_min`].
     pub r_min: Option<u32>,
-    /// tau_v.
+    /// Overrides [`FareSettings::tau_v`].
     pub tau_v: Option<f32>,
-    /// lambda_c.
+    /// Overrides [`FareSettings::lambda_c`].
     pub lambda_c: Option<f32>,
-    /// lambda_m.
+    /// Overrides [`FareSettings::lambda_m`].
     pub lambda_m: Option<f32>,
-    /// tau_m.
+    /// Overrides [`FareSettings::tau_m`].
     pub tau_m: Option<f32>,
-    /// Intervention budget per episode.
+    /// Overrides [`FareSettings::max_interventions`].
     pub max_interventions: Option<u32>,
-    /// Decision steps blocked after each recovery.
+    /// Overrides [`FareSettings::cooldown_steps`].
     pub cooldown_steps: Option<u32>,
-    /// Whether the budget binds without the trigger.
+    /// Overrides [`FareSettings::budget_without_trigger`].
     pub budget_without_trigger: Option<bool>,
-    /// s_t, k_t after a recovery.
+    /// Overrides [`FareSettings::counter_policy`].
     pub counter_policy: Option<CounterPolicy>,
-    /// P* after a recovery.
+    /// Overrides [`FareSettings::peak_policy`].
     pub peak_policy: Option<PeakPolicy>,
-    /// P_t after a committed Prefix.
+    /// Overrides [`FareSettings::prefix_progress`].
     pub prefix_progress: Option<PrefixProgressPolicy>,
-    /// P_t after a committed Reset.
+    /// Overrides [`FareSettings::reset_progress`].
     pub reset_progress: Option<ResetProgressPolicy>,
-    /// Displacement measure of M and m.
+    /// Overrides [`FareSettings::displacement`].
     pub displacement: Option<DisplacementMeasure>,
-    /// Gripper-variation measure of G.
+    /// Overrides [`FareSettings::gripper`].
     pub gripper: Option<GripperMeasure>,
-    /// Observations o-bar_t averages.
+    /// Overrides [`FareSettings::reference_observations`].
     pub reference_observations: Option<u32>,
-    /// History chunks kept as anchor candidates.
+    /// Overrides [`FareSettings::history_capacity`].
     pub history_capacity: Option<u32>,
-    /// Camera size divided by this is the controller's working resolution.
+    /// Overrides [`FareSettings::view_downscale`].
     pub view_downscale: Option<u32>,
 }
 
@@ -137,21 +138,26 @@ pub enum HypothesisNoise {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FareSettings {
-    /// Master switch.
+    /// Master switch: false serves the frozen model alone (the controller is not run: every
+    /// step commits Continue and its record says `disabled`).
     pub enabled: bool,
-    /// Trigger on (false: recover every step).
+    /// The stagnation trigger (§III-A). False is Table III's "w/o trigger": recovery is
+    /// considered at every decision step.
     pub trigger: bool,
-    /// Prefix hypothesis on.
+    /// Whether the Prefix hypothesis may be generated (false: Table III's "w/o prefix").
     pub prefix: bool,
-    /// Verification on.
+    /// Whether hypotheses are scored by J and the best committed (false: Table III's "w/o
+    /// verification", which commits Prefix when an anchor exists, else Reset, without
+    /// generating or scoring anything).
     pub verification: bool,
-    /// Hypothesis set.
+    /// The hypotheses generated at a recovery (Table IV): must contain Continue, without
+    /// duplicates.
     pub hypotheses: Vec<HypothesisKind>,
-    /// Score term p^.
+    /// Whether J includes the imagined progress p^ (Table V's "P").
     pub score_progress: bool,
-    /// Score term lambda_c e.
+    /// Whether J includes the visual term -lambda_c e (Table V's "V").
     pub score_visual: bool,
-    /// Score term lambda_m [tau_m - m]_+ / tau_m.
+    /// Whether J includes the motion term -lambda_m [tau_m - m]_+ / tau_m (Table V's "M").
     pub score_motion: bool,
     /// epsilon_p (0.03): a chunk whose progress p_t is at most this is a stalled one; it
     /// also bounds beta_t, the last chunk that made progress (§III-A, §III-B).
@@ -166,7 +172,8 @@ pub struct FareSettings {
     /// tau_g (0.002): a gripper that varied more than this while its arm moved defers the
     /// trigger (an active grasp or contact, g_t = 0).
     pub tau_g: f32,
-    /// Intervention budget per episode.
+    /// Recoveries allowed per episode (5); a stall after that commits Continue and records
+    /// the budget as the reason.
     pub max_interventions: u32,
     /// r_min (2): an anchor is at least this many retained chunks before the current one.
     pub r_min: u32,
