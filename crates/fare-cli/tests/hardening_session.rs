@@ -1,11 +1,11 @@
 //! The real `fare` binary under session-side faults: SIGTERM with sessions still open must
 //! leave complete traces (every chunk the client received, then a `closed` line).
 //!
-//! The binary is `target/<profile>/fare`, built (or found up to date) by the cargo that runs
-//! the tests: `cargo test` does not build another package's binaries.
+//! The test lives in fare-cli, the package of the `fare` binary, so that cargo builds the binary
+//! with the tests, in the same build (`CARGO_BIN_EXE_fare`), and nothing is built twice.
 
 use std::io::BufRead;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
@@ -20,39 +20,12 @@ const START_TIMEOUT: Duration = Duration::from_secs(300);
 /// How long it may take to stop after SIGTERM.
 const STOP_TIMEOUT: Duration = Duration::from_secs(60);
 
-fn fare_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    // target/<profile>/deps/<test> -> target/<profile>
-    let profile_dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/<profile>")
-        .to_path_buf();
-    let bin = profile_dir.join(format!("fare{}", std::env::consts::EXE_SUFFIX));
-    // Always ask cargo: a binary left from an older build would test old code (this is a
-    // no-op when it is up to date).
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let mut cmd = Command::new(env!("CARGO"));
-    cmd.current_dir(&root)
-        .args(["build", "--quiet", "-p", "fare-cli", "--bin", "fare"]);
-    if profile_dir.file_name().is_some_and(|n| n == "release") {
-        cmd.arg("--release");
-    }
-    let status = cmd.status().expect("run cargo build");
-    assert!(
-        status.success(),
-        "cargo build -p fare-cli --bin fare failed"
-    );
-    assert!(bin.is_file(), "{} is missing", bin.display());
-    bin
-}
-
 /// `fare serve` on the tiny preset with traces under `trace_dir`; returns the child, its
 /// address and its stdout lines.
 fn serve(dir: &Path, trace_dir: &Path) -> (Child, String, mpsc::Receiver<String>) {
     let config = dir.join("tiny.toml");
     std::fs::write(&config, TINY_TOML).unwrap();
-    let mut child = Command::new(fare_binary())
+    let mut child = Command::new(env!("CARGO_BIN_EXE_fare"))
         .args(["--log", "warn", "serve", "--config"])
         .arg(&config)
         .args(["--bind", "127.0.0.1:0", "--trace-dir"])
