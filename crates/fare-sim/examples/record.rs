@@ -46,6 +46,10 @@ struct Args {
     /// Give up an episode after this many steps.
     #[arg(long, default_value_t = 1200)]
     max_steps: u32,
+    /// Fraction of episodes whose working arm starts from a random pose over the table
+    /// (gripper open or closed) instead of at home, drawn per seed.
+    #[arg(long, default_value_t = 0.0)]
+    displaced_start: f32,
 }
 
 fn main() -> Result<()> {
@@ -71,6 +75,7 @@ fn main() -> Result<()> {
         keyframe_every: args.action_per_frame / 4,
         max_steps: args.max_steps,
         failures,
+        displaced_start: args.displaced_start,
         ..Default::default()
     };
     cfg.validate().map_err(anyhow::Error::msg)?;
@@ -85,7 +90,7 @@ fn main() -> Result<()> {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let start = Instant::now();
-    let (mut seed, mut skipped, mut steps) = (args.seed, 0u64, 0u64);
+    let (mut seed, mut skipped, mut steps, mut displaced) = (args.seed, 0u64, 0u64, 0u64);
     // (a generous cap, so a broken configuration cannot loop for ever)
     let max_attempts = args.episodes * 4 + 20;
     while (writer.meta().episodes.len() as u64) < args.episodes {
@@ -99,6 +104,7 @@ fn main() -> Result<()> {
         let ep = run_expert(seed, &cfg).map_err(anyhow::Error::msg)?;
         if ep.success() {
             steps += ep.steps() as u64;
+            displaced += u64::from(ep.displaced_start);
             writer.add(&ep)?;
             bar.inc(1);
         } else {
@@ -116,7 +122,7 @@ fn main() -> Result<()> {
         .sum();
     println!(
         "recorded {n} episodes into {} in {:.1} s: seeds {}..{}, {skipped} unsuccessful skipped, \
-         mean {:.1} steps ({:.1} keyframes), {:.1} MB on disk",
+         {displaced} from a displaced start, mean {:.1} steps ({:.1} keyframes), {:.1} MB on disk",
         args.out.display(),
         start.elapsed().as_secs_f64(),
         args.seed,

@@ -32,6 +32,10 @@ pub struct EpisodeInfo {
     pub success_step: Option<u64>,
     /// The episode log: grasps, releases, injected failures, success, with their steps.
     pub events: Vec<crate::failure::Event>,
+    /// Whether the working arm started from a displaced pose (absent in files written
+    /// before the field existed: false).
+    #[serde(default)]
+    pub displaced_start: bool,
 }
 
 /// A camera in `meta.json`.
@@ -306,6 +310,7 @@ impl DatasetWriter {
             seed,
             success_step: ep.success_step,
             events: ep.log.clone(),
+            displaced_start: ep.displaced_start,
         };
         let info = serde_json::to_string(&info)
             .map_err(|e| DatasetError::Invalid(format!("episode {seed}: metadata: {e}")))?;

@@ -8,13 +8,17 @@
 //! episode ends at the end of the chunk during which the block first came to rest on the
 //! pad, as an online episode would: `steps = action_per_frame · (2n + 1)` for some n ≥ 0.
 
+use std::f32::consts::FRAC_PI_4;
+
 use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::expert::{Expert, ExpertConfig};
 use crate::failure::{Event, FailureConfig};
 use crate::render::Cameras;
-use crate::world::{Phase, Sim};
+use crate::world::{yaw_quat, Phase, Sim};
 
 /// The task's instruction.
 pub const INSTRUCTION: &str = "pick up the red block and place it on the green pad";
@@ -35,6 +39,13 @@ pub struct EpisodeConfig {
     pub failures: FailureConfig,
     /// The expert's noise.
     pub expert: ExpertConfig,
+    /// Fraction of episodes whose working arm starts from a random pose
+    /// ([`DISPLACED_START`]: anywhere over the table at 3-16 cm, yaw within ±45°, gripper
+    /// open or closed, each drawn from the seed) instead of at home. Such demonstrations
+    /// show the expert reaching the block from where a missed grasp, a slip or a revised
+    /// history leaves the arm, without showing the failure itself. 0 (the default) starts
+    /// every episode at home.
+    pub displaced_start: f32,
 }
 
 impl Default for EpisodeConfig {
@@ -46,9 +57,15 @@ impl Default for EpisodeConfig {
             max_steps: 1200,
             failures: FailureConfig::none(),
             expert: ExpertConfig::default(),
+            displaced_start: 0.0,
         }
     }
 }
+
+/// Where a displaced start may put the working arm: x, y and z ranges (metres, world
+/// frame; over the table, above the block's height).
+pub const DISPLACED_START: ((f32, f32), (f32, f32), (f32, f32)) =
+    ((-0.32, 0.32), (-0.04, 0.40), (0.03, 0.16));
 
 impl EpisodeConfig {
     /// Checks the cadence and the failures; the error names the field.
@@ -68,6 +85,12 @@ impl EpisodeConfig {
                     return Err(format!("{name}: sizes must be at least 1x1, got {h}x{w}"));
                 }
             }
+        }
+        if !(0.0..=1.0).contains(&self.displaced_start) {
+            return Err(format!(
+                "displaced_start: must be a fraction in [0, 1], got {}",
+                self.displaced_start
+            ));
         }
         if self.max_steps < self.action_per_frame {
             return Err(format!(
@@ -106,6 +129,9 @@ pub struct Episode {
     pub success_step: Option<u64>,
     /// The episode log.
     pub log: Vec<Event>,
+    /// Whether the working arm started from a displaced pose
+    /// ([`EpisodeConfig::displaced_start`]).
+    pub displaced_start: bool,
 }
 
 impl Episode {
@@ -130,6 +156,7 @@ pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
     cfg.validate()?;
     let mut sim = Sim::robotwin(seed).with_failures(cfg.failures.clone());
     let mut expert = Expert::new(&sim, seed, &cfg.expert);
+    let displaced_start = displace(&mut sim, expert.arm(), seed, cfg.displaced_start);
     let sizes = cfg.cameras.map(|c| c.sizes());
     let mut views: Vec<Vec<RgbImage>> = vec![Vec::new(); sizes.as_ref().map_or(0, Vec::len)];
     let capture = |sim: &Sim, views: &mut Vec<Vec<RgbImage>>| {
@@ -165,5 +192,29 @@ pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
         progress,
         success_step: sim.success_step(),
         log: sim.log().to_vec(),
+        displaced_start,
     })
+}
+
+/// With probability `fraction` (drawn from `seed`), moves arm `arm` of `sim` to a random
+/// pose in [`DISPLACED_START`]; says whether it did. The draws come from their own stream,
+/// so the scene, the failures and the expert's noise are those of the same seed at home.
+fn displace(sim: &mut Sim, arm: usize, seed: u64, fraction: f32) -> bool {
+    if fraction <= 0.0 {
+        return false;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6469_7370_6c61_6365); // "displace"
+    if rng.random::<f32>() >= fraction {
+        return false;
+    }
+    let ((x0, x1), (y0, y1), (z0, z1)) = DISPLACED_START;
+    let a = &mut sim.arms[arm];
+    a.pos = [
+        rng.random_range(x0..x1),
+        rng.random_range(y0..y1),
+        rng.random_range(z0..z1),
+    ];
+    a.quat = yaw_quat(rng.random_range(-FRAC_PI_4..FRAC_PI_4));
+    a.gripper = if rng.random_bool(0.5) { 1.0 } else { 0.0 };
+    true
 }

@@ -21,7 +21,7 @@ pub mod failure;
 pub mod render;
 pub mod world;
 
-pub use episode::{run_expert, Episode, EpisodeConfig, INSTRUCTION};
+pub use episode::{run_expert, Episode, EpisodeConfig, DISPLACED_START, INSTRUCTION};
 pub use expert::{Expert, ExpertConfig};
 pub use failure::{Event, EventKind, FailureConfig, FailureKind};
 pub use render::Cameras;

@@ -357,3 +357,50 @@ fn dump_episode() {
         println!("{name}: {} steps, log {:?}", ep.steps(), ep.log);
     }
 }
+
+#[test]
+fn displaced_starts_happen_at_the_configured_fraction_and_the_expert_still_succeeds() {
+    let home = state_only(FailureConfig::none());
+    let half = EpisodeConfig {
+        displaced_start: 0.5,
+        ..state_only(FailureConfig::none())
+    };
+    let all = EpisodeConfig {
+        displaced_start: 1.0,
+        ..state_only(FailureConfig::none())
+    };
+    let mut displaced = 0;
+    for seed in 0..40 {
+        let h = run_expert(seed, &home).unwrap();
+        assert!(!h.displaced_start, "seed {seed}: displaced with fraction 0");
+        let a = run_expert(seed, &all).unwrap();
+        assert!(
+            a.displaced_start,
+            "seed {seed}: not displaced with fraction 1"
+        );
+        assert!(
+            a.success(),
+            "seed {seed}: the expert fails from a displaced start"
+        );
+        // The first executed pose is one bounded step from the displaced start, far from
+        // home's, and the scene is the one of the same seed at home.
+        assert_ne!(a.actions[..16], h.actions[..16], "seed {seed}");
+        let b = run_expert(seed, &half).unwrap();
+        if b.displaced_start {
+            displaced += 1;
+            assert_eq!(b.actions, a.actions, "seed {seed}: same draw, same episode");
+        } else {
+            assert_eq!(b.actions, h.actions, "seed {seed}: home start changed");
+        }
+    }
+    assert!(
+        (10..=30).contains(&displaced),
+        "{displaced} of 40 displaced at 0.5"
+    );
+    let bad = EpisodeConfig {
+        displaced_start: 1.5,
+        ..state_only(FailureConfig::none())
+    };
+    let err = run_expert(0, &bad).unwrap_err();
+    assert!(err.contains("displaced_start"), "{err}");
+}
