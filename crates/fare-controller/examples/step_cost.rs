@@ -5,8 +5,8 @@
 //! `cargo run --release -p fare-controller --example step_cost`
 
 use fare_controller::{
-    ActionChunk, Controller, FareConfig, HypothesisResult, Observation, PlanAction, Revision,
-    StepInput, View,
+    ActionChunk, Controller, FareConfig, HypothesisResult, Observation, Plan, Revision, StepInput,
+    View,
 };
 use std::time::{Duration, Instant};
 
@@ -58,7 +58,7 @@ fn main() {
     for i in 0..cfg.observation.history_capacity + 4 {
         let v = (i % 10) as f32 / 10.0;
         let plan = ctl.begin_step(input(&cfg, v, 0.9)).unwrap();
-        assert_eq!(plan.action, PlanAction::Commit(Revision::Continue));
+        assert_eq!(plan.action, Plan::Commit(Revision::Continue));
         ctl.commit().unwrap();
     }
     println!(
@@ -78,7 +78,7 @@ fn main() {
         let plan = c.begin_step(i).unwrap();
         c.commit().unwrap();
         nominal.push(t.elapsed());
-        assert_eq!(plan.action, PlanAction::Commit(Revision::Continue));
+        assert_eq!(plan.action, Plan::Commit(Revision::Continue));
 
         // Recovery: begin_step runs the anchor retrieval over the full history.
         let mut c = ctl.clone();
@@ -86,7 +86,7 @@ fn main() {
         let t = Instant::now();
         let plan = c.begin_step(i).unwrap();
         retrieval.push(t.elapsed());
-        let PlanAction::Verify(req) = plan.action else {
+        let Plan::Verify(req) = plan.action else {
             panic!("expected verification")
         };
         let results: Vec<HypothesisResult> = req

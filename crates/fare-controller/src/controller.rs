@@ -4,8 +4,8 @@
 //! ```text
 //! start_episode(o_0)                       chunk 0 is generated from o_0, nothing to decide
 //! loop at each boundary (n chunks executed):
-//!   begin_step(a_{n-1}, o_n, p_{n-1})  ->  PlanAction::Commit(rev)       generate rev, then commit()
-//!                                      ->  PlanAction::Verify([revs])    generate each from one
+//!   begin_step(a_{n-1}, o_n, p_{n-1})  ->  Plan::Commit(rev)   generate rev, then commit()
+//!                                      ->  Plan::Verify([revs])    generate each from one
 //!                                          snapshot, submit_hypotheses(results) -> Verdict,
 //!                                          then commit() the verdict's choice
 //!   commit() -> DecisionRecord             the controller now knows what was committed
@@ -36,10 +36,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-/// What the server must do for the step `begin_step` opened.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// What the server must do for the step `begin_step` opened: the one plan type of the
+/// project (fare-server's engine boundary uses it as it is).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "action", content = "revisions", rename_all = "snake_case")]
-pub enum PlanAction {
+pub enum Plan {
     /// Generate this revision (no scoring needed), then call `commit`. `Continue` on the
     /// nominal path; Prefix/Reset under "no verification" or when only one hypothesis is
     /// available.
@@ -55,7 +56,7 @@ pub struct StepPlan {
     /// Decision step `t` (chunks executed so far).
     pub step: u64,
     /// What to generate.
-    pub action: PlanAction,
+    pub action: Plan,
 }
 
 /// The answer of `submit_hypotheses`: the choice to commit and the scores behind it.
@@ -363,23 +364,21 @@ impl Controller {
             available.push(Revision::Reset);
         }
         let (action, basis) = if !triggered {
-            (PlanAction::Commit(Revision::Continue), ChoiceBasis::Nominal)
+            (Plan::Commit(Revision::Continue), ChoiceBasis::Nominal)
         } else if !cfg.verification.enabled {
             // Table III (iii): the recovered prefix if an anchor exists, else a full reset.
             let choice = prefix
                 .or(hyp.reset.then_some(Revision::Reset))
                 .unwrap_or(Revision::Continue);
-            (PlanAction::Commit(choice), ChoiceBasis::Unverified)
+            (Plan::Commit(choice), ChoiceBasis::Unverified)
         } else if let [only] = available[..] {
-            (PlanAction::Commit(only), ChoiceBasis::OnlyCandidate)
+            (Plan::Commit(only), ChoiceBasis::OnlyCandidate)
         } else {
-            (PlanAction::Verify(available), ChoiceBasis::Verified)
+            (Plan::Verify(available), ChoiceBasis::Verified)
         };
         let (requested, choice, stage) = match &action {
-            PlanAction::Commit(r) => (Vec::new(), *r, Stage::AwaitingCommit),
-            PlanAction::Verify(list) => {
-                (list.clone(), Revision::Continue, Stage::AwaitingHypotheses)
-            }
+            Plan::Commit(r) => (Vec::new(), *r, Stage::AwaitingCommit),
+            Plan::Verify(list) => (list.clone(), Revision::Continue, Stage::AwaitingHypotheses),
         };
         let used = ep.interventions.saturating_add(u32::from(triggered));
         let record = DecisionRecord {
@@ -654,7 +653,7 @@ impl Controller {
         F: FnOnce(&[Revision]) -> Vec<HypothesisResult>,
     {
         let plan = self.begin_step(input)?;
-        if let PlanAction::Verify(list) = &plan.action {
+        if let Plan::Verify(list) = &plan.action {
             if let Err(e) = self.submit_hypotheses(generate(list)) {
                 self.abort_step();
                 return Err(e);

@@ -80,7 +80,7 @@ pub use config::{
     MotionConfig, ObservationConfig, PeakPolicy, PrefixProgressPolicy, ResetProgressPolicy,
     ScoreHorizon, ScoreTerms, TriggerConfig, VerificationConfig,
 };
-pub use controller::{Controller, PlanAction, StepPlan, Verdict};
+pub use controller::{Controller, Plan, StepPlan, Verdict};
 pub use error::{ConfigError, Error, Phase};
 pub use motion::{ActionLayout, ArmChannels, ArmMotion, DisplacementMeasure, GripperMeasure};
 pub use record::{

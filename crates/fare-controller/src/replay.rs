@@ -15,7 +15,7 @@
 //!   replay with [`MissingReason::Diverged`].
 
 use crate::config::FareConfig;
-use crate::controller::{Controller, PlanAction};
+use crate::controller::{Controller, Plan};
 use crate::error::Error;
 use crate::record::DecisionRecord;
 use crate::types::{HypothesisResult, Observation, Revision, StepInput};
@@ -114,7 +114,7 @@ pub fn replay(config: &FareConfig, recording: &Recording) -> Result<ReplayOutcom
     for (index, rec) in recording.steps.iter().enumerate() {
         let at = |source| ReplayError::Step { index, source };
         let plan = ctl.begin_step(rec.input.clone()).map_err(at)?;
-        if let PlanAction::Verify(requested) = &plan.action {
+        if let Plan::Verify(requested) = &plan.action {
             let stop = |missing: Vec<Revision>, reason| ReplayOutcome {
                 decisions: decisions.clone(),
                 first_divergence,

@@ -8,7 +8,7 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    Ablation, ChoiceBasis, Controller, FareConfig, PlanAction, Revision, SkipReason, StepPlan,
+    Ablation, ChoiceBasis, Controller, FareConfig, Plan, Revision, SkipReason, StepPlan,
     TermStatus, TriggerCause,
 };
 
@@ -41,7 +41,7 @@ fn full_method_verifies_all_three() {
     let (_, plan) = plan_at_stall(&cfg);
     assert_eq!(
         plan.action,
-        PlanAction::Verify(vec![Revision::Continue, PREFIX, Revision::Reset])
+        Plan::Verify(vec![Revision::Continue, PREFIX, Revision::Reset])
     );
 }
 
@@ -59,7 +59,7 @@ fn no_trigger_recovers_at_every_step() {
         };
         let actions = if i == 3 { grasping() } else { moving() };
         let plan = ctl.begin_step(input(actions, obs(&cfg, O), p)).unwrap();
-        let PlanAction::Verify(req) = &plan.action else {
+        let Plan::Verify(req) = &plan.action else {
             panic!(
                 "step {}: expected verification, got {:?}",
                 plan.step, plan.action
@@ -123,7 +123,7 @@ fn no_prefix_keeps_continue_and_reset() {
     let (mut ctl, plan) = plan_at_stall(&cfg);
     assert_eq!(
         plan.action,
-        PlanAction::Verify(vec![Revision::Continue, Revision::Reset])
+        Plan::Verify(vec![Revision::Continue, Revision::Reset])
     );
     ctl.submit_hypotheses(results(
         &cfg,
@@ -142,7 +142,7 @@ fn no_prefix_keeps_continue_and_reset() {
 fn no_verification_commits_prefix_else_reset() {
     let cfg = config(Ablation::NoVerification);
     let (mut ctl, plan) = plan_at_stall(&cfg);
-    assert_eq!(plan.action, PlanAction::Commit(PREFIX));
+    assert_eq!(plan.action, Plan::Commit(PREFIX));
     let r = ctl.commit().unwrap();
     assert_eq!(r.choice, PREFIX);
     assert_eq!(r.choice_basis, ChoiceBasis::Unverified);
@@ -156,7 +156,7 @@ fn no_verification_commits_prefix_else_reset() {
     let plan = ctl
         .begin_step(input(moving(), obs(&cfg, O), Some(0.0)))
         .unwrap();
-    assert_eq!(plan.action, PlanAction::Commit(Revision::Reset));
+    assert_eq!(plan.action, Plan::Commit(Revision::Reset));
     // Submitting hypotheses is a protocol error here.
     assert!(ctl.submit_hypotheses(vec![]).is_err());
     let r = ctl.commit().unwrap();
@@ -170,7 +170,7 @@ fn no_verification_commits_prefix_else_reset() {
 fn hypotheses_continue_only() {
     let cfg = config(Ablation::HypothesesC);
     let (mut ctl, plan) = plan_at_stall(&cfg);
-    assert_eq!(plan.action, PlanAction::Commit(Revision::Continue));
+    assert_eq!(plan.action, Plan::Commit(Revision::Continue));
     let r = ctl.commit().unwrap();
     assert!(r.triggered);
     assert_eq!(r.choice_basis, ChoiceBasis::OnlyCandidate);
@@ -193,7 +193,7 @@ fn hypothesis_subsets() {
     ];
     for (a, expected) in cases {
         let (_, plan) = plan_at_stall(&config(a));
-        assert_eq!(plan.action, PlanAction::Verify(expected), "{a:?}");
+        assert_eq!(plan.action, Plan::Verify(expected), "{a:?}");
     }
     // {C, P} without an anchor leaves only Continue.
     let cfg = config(Ablation::HypothesesCP);
@@ -202,7 +202,7 @@ fn hypothesis_subsets() {
     let plan = ctl
         .begin_step(input(moving(), obs(&cfg, O), Some(0.0)))
         .unwrap();
-    assert_eq!(plan.action, PlanAction::Commit(Revision::Continue));
+    assert_eq!(plan.action, Plan::Commit(Revision::Continue));
 }
 
 /// Table V: each score-term subset changes which hypothesis wins.
@@ -254,7 +254,7 @@ fn score_term_subsets() {
     for (a, choice, terms, j) in cases {
         let cfg = config(a);
         let (mut ctl, plan) = plan_at_stall(&cfg);
-        let PlanAction::Verify(req) = plan.action else {
+        let Plan::Verify(req) = plan.action else {
             panic!("{a:?}: expected verification")
         };
         let verdict = ctl

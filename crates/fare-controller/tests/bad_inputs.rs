@@ -4,8 +4,8 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    vision, ActionChunk, Controller, Error, FareConfig, HypothesisResult, Observation, Phase,
-    PlanAction, Revision, StepInput, View,
+    vision, ActionChunk, Controller, Error, FareConfig, HypothesisResult, Observation, Phase, Plan,
+    Revision, StepInput, View,
 };
 
 fn started(cfg: &FareConfig) -> Controller {
@@ -214,7 +214,7 @@ fn at_verification() -> (FareConfig, Controller, Vec<Revision>) {
     let plan = ctl
         .begin_step(input(moving(), obs(&cfg, 0.2), Some(0.0)))
         .unwrap();
-    let PlanAction::Verify(req) = plan.action else {
+    let Plan::Verify(req) = plan.action else {
         panic!("expected verification, got {:?}", plan.action)
     };
     assert_eq!(req.len(), 3);

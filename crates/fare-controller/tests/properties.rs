@@ -12,7 +12,7 @@ use common::*;
 use fare_controller::trigger::integrate_progress;
 use fare_controller::{
     Ablation, ActionChunk, ChoiceBasis, CounterPolicy, DecisionRecord, FareConfig,
-    HypothesisResult, PeakPolicy, PlanAction, PrefixProgressPolicy, ResetProgressPolicy, Revision,
+    HypothesisResult, PeakPolicy, Plan, PrefixProgressPolicy, ResetProgressPolicy, Revision,
     StepInput,
 };
 use proptest::prelude::*;
@@ -157,7 +157,7 @@ fn run(cfg: &FareConfig, steps: &[Step]) -> Result<Vec<DecisionRecord>, TestCase
             prop_assert_eq!(&ctl, &before);
         }
         let plan = ctl.begin_step(step_input(cfg, s)).unwrap();
-        if let PlanAction::Verify(req) = &plan.action {
+        if let Plan::Verify(req) = &plan.action {
             prop_assert!(req.len() >= 2);
             if s.corrupt.is_some() {
                 // A result set with one missing entry is rejected without a change.

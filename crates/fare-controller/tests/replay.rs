@@ -5,8 +5,8 @@ mod common;
 
 use common::*;
 use fare_controller::{
-    replay, Ablation, Controller, DecisionRecord, FareConfig, MissingReason, PlanAction,
-    RecordedStep, Recording, ReplayEnd, ReplayError, Revision, TriggerCause,
+    replay, Ablation, Controller, DecisionRecord, FareConfig, MissingReason, Plan, RecordedStep,
+    Recording, ReplayEnd, ReplayError, Revision, TriggerCause,
 };
 
 const O: f32 = 0.2;
@@ -36,8 +36,8 @@ fn live(cfg: &FareConfig, steps: usize) -> (Recording, Vec<DecisionRecord>) {
         let step_input = input(moving(), obs(cfg, O), Some(p));
         let plan = ctl.begin_step(step_input.clone()).unwrap();
         let generated = match &plan.action {
-            PlanAction::Verify(req) => results(cfg, O, req, script),
-            PlanAction::Commit(_) => Vec::new(),
+            Plan::Verify(req) => results(cfg, O, req, script),
+            Plan::Commit(_) => Vec::new(),
         };
         if !generated.is_empty() {
             ctl.submit_hypotheses(generated.clone()).unwrap();

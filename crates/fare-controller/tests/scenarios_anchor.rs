@@ -5,9 +5,7 @@
 mod common;
 
 use common::*;
-use fare_controller::{
-    CandidateStatus, Controller, FareConfig, PlanAction, Revision, TriggerCause,
-};
+use fare_controller::{CandidateStatus, Controller, FareConfig, Plan, Revision, TriggerCause};
 
 /// No progress above epsilon_p ever: beta does not exist, so there is no Prefix.
 #[test]
@@ -21,7 +19,7 @@ fn no_anchor_path() {
         .unwrap();
     assert_eq!(
         plan.action,
-        PlanAction::Verify(vec![Revision::Continue, Revision::Reset])
+        Plan::Verify(vec![Revision::Continue, Revision::Reset])
     );
     d.ctl
         .submit_hypotheses(results(

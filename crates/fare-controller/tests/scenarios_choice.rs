@@ -7,8 +7,8 @@ mod common;
 use common::*;
 use fare_controller::{
     Controller, CounterPolicy, DecisionRecord, FareConfig, HypothesisResult, Observation,
-    PeakPolicy, PlanAction, PrefixProgressPolicy, ResetProgressPolicy, Revision, SkipReason,
-    TermStatus, View,
+    PeakPolicy, Plan, PrefixProgressPolicy, ResetProgressPolicy, Revision, SkipReason, TermStatus,
+    View,
 };
 
 /// Equal scores go to the hypothesis that revises less.
@@ -182,7 +182,7 @@ fn default_working_resolution_end_to_end() {
     let plan = ctl
         .begin_step(input(moving(), scene(1.0), Some(0.0)))
         .unwrap();
-    let PlanAction::Verify(req) = plan.action else {
+    let Plan::Verify(req) = plan.action else {
         panic!("expected verification, got {:?}", plan.action)
     };
     assert_eq!(
@@ -279,7 +279,7 @@ fn decision_record_field_names_are_stable() {
 fn controller_is_send_sync_and_plans_serialize() {
     fn assert_send_sync<T: Send + Sync + 'static>() {}
     assert_send_sync::<Controller>();
-    let plan = PlanAction::Verify(vec![Revision::Continue, Revision::Prefix { anchor: 2 }]);
+    let plan = Plan::Verify(vec![Revision::Continue, Revision::Prefix { anchor: 2 }]);
     assert_eq!(
         serde_json::to_value(&plan).unwrap(),
         serde_json::json!({
@@ -287,7 +287,7 @@ fn controller_is_send_sync_and_plans_serialize() {
             "revisions": [{"kind": "continue"}, {"kind": "prefix", "anchor": 2}]
         })
     );
-    let commit = PlanAction::Commit(Revision::Reset);
-    let back: PlanAction = serde_json::from_str(&serde_json::to_string(&commit).unwrap()).unwrap();
+    let commit = Plan::Commit(Revision::Reset);
+    let back: Plan = serde_json::from_str(&serde_json::to_string(&commit).unwrap()).unwrap();
     assert_eq!(back, commit);
 }

@@ -275,17 +275,10 @@ impl NoiseKey {
 /// Which cache a hypothesis generates from: FaRe's revision of the causal history.
 pub use fare_controller::Revision;
 
-/// What the controller decided for this step.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Plan {
-    /// No recovery: commit Continue.
-    Continue,
-    /// Commit this hypothesis without verification (the "w/o verification" ablation).
-    Commit(Revision),
-    /// Generate every listed hypothesis from the same branch, score them, commit the best.
-    /// Always lists Continue first.
-    Verify(Vec<Revision>),
-}
+/// What the controller decided for this step: `Commit(Continue)` on the nominal path,
+/// `Commit(q)` without verification, `Verify(list)` (Continue first) to generate, score and
+/// commit the best.
+pub use fare_controller::Plan;
 
 /// What a generated hypothesis looks like to the controller and the client.
 #[derive(Debug, Clone, PartialEq)]

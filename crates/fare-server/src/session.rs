@@ -492,7 +492,7 @@ impl<E: Engine> SessionActor<E> {
         };
         self.stage(chunk_index, StepStage::Generate { hypotheses });
         let candidate = match plan {
-            Plan::Continue | Plan::Commit(Revision::Continue) => match speculative.take() {
+            Plan::Commit(Revision::Continue) => match speculative.take() {
                 Some(h) => Self::join(h).await?.0,
                 None => {
                     let h = self.spawn_generate(

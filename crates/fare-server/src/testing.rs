@@ -443,7 +443,7 @@ impl ScriptedController {
         rec.notes.push("scripted test controller (not FaRe)".into());
         let done = |mut st: ScriptedState, rec| {
             st.record = rec;
-            (Plan::Continue, st)
+            (Plan::Commit(Revision::Continue), st)
         };
         if input.chunk_index == 0 {
             rec.skip_reasons.push(SkipReason::FirstObservation);

@@ -20,9 +20,7 @@
 //! [`Controller`] impl); `record` converts fare-controller's decision record to the wire's;
 //! `tests` holds its unit tests.
 
-use fare_controller::{
-    ArmChannels, HypothesisResult, PlanAction, RecordedStep, Revision, View, ViewSpec,
-};
+use fare_controller::{ArmChannels, HypothesisResult, RecordedStep, Revision, View, ViewSpec};
 use fare_proto::domain::{self, ActionChunk, DecisionRecord, Keyframe, SkipReason};
 use image::RgbImage;
 use serde::Serialize;
@@ -249,7 +247,7 @@ impl Controller for FareController {
             }
             let initial = self.enabled.then_some(o_t);
             self.staged = Some(Staged::Start { record, initial });
-            return Ok(Plan::Continue);
+            return Ok(Plan::Commit(Revision::Continue));
         }
         if !self.enabled {
             let mut rec = DecisionRecord::continue_only(&backend, vec![SkipReason::Disabled]);
@@ -257,7 +255,7 @@ impl Controller for FareController {
             rec.progress_invalid_reason = reason;
             rec.step = input.chunk_index;
             self.staged = Some(Staged::Record(rec));
-            return Ok(Plan::Continue);
+            return Ok(Plan::Commit(Revision::Continue));
         }
         let executed = input.observation.executed_actions.as_ref().ok_or_else(|| {
             EngineError::Internal("a chunk-boundary observation without executed actions".into())
@@ -278,18 +276,15 @@ impl Controller for FareController {
             invalid_reason: reason,
         };
         match plan_out.action {
-            PlanAction::Commit(revision) => {
+            Plan::Commit(revision) => {
                 self.staged = Some(Staged::Step {
                     pending,
                     hypotheses: Vec::new(),
                     kept: Vec::new(),
                 });
-                Ok(match revision {
-                    Revision::Continue => Plan::Continue,
-                    other => Plan::Commit(other),
-                })
+                Ok(Plan::Commit(revision))
             }
-            PlanAction::Verify(list) => {
+            Plan::Verify(list) => {
                 self.pending = Some(pending);
                 Ok(Plan::Verify(list))
             }

@@ -55,7 +55,7 @@ fn valid(p: f32) -> ProgressEstimate {
 /// Runs decide (and commit, as the actor does once the model committed) for chunks 0..=n
 /// with the given p_{k-1}; returns the last plan, uncommitted when it verifies.
 fn drive(c: &mut FareController, cfg: &Config, progress: &[f32]) -> Plan {
-    let mut last = Plan::Continue;
+    let mut last = Plan::Commit(Revision::Continue);
     for (k, p) in std::iter::once(None)
         .chain(progress.iter().map(|p| Some(*p)))
         .enumerate()
@@ -278,7 +278,10 @@ fn ablations_commit_directly_and_disabled_never_runs() {
     let mut s = cfg.fare.clone();
     s.enabled = false;
     let mut c = FareController::new(&s, &layout).unwrap();
-    assert_eq!(drive(&mut c, &cfg, &[0.0; 6]), Plan::Continue);
+    assert_eq!(
+        drive(&mut c, &cfg, &[0.0; 6]),
+        Plan::Commit(Revision::Continue)
+    );
     let r = c.record();
     assert!(r.skip_reasons.contains(&SkipReason::Disabled));
     assert_eq!(r.progress, Some(0.0));
@@ -300,7 +303,7 @@ fn missing_progress_is_recorded_with_its_reason() {
             cache_chunks: 1,
         })
         .unwrap();
-    assert_eq!(plan, Plan::Continue);
+    assert_eq!(plan, Plan::Commit(Revision::Continue));
     c.commit().unwrap();
     let r = c.record();
     assert_eq!(r.progress, None);
@@ -325,11 +328,11 @@ fn a_step_that_fails_before_its_commit_leaves_the_controller_as_it_was() {
         progress: &est,
         cache_chunks: 0,
     };
-    assert_eq!(c.decide(&input).unwrap(), Plan::Continue);
+    assert_eq!(c.decide(&input).unwrap(), Plan::Commit(Revision::Continue));
     c.abort();
     assert!(c.replay_record().is_none());
     assert_eq!(c.inner().phase(), fare_controller::Phase::NotStarted);
-    assert_eq!(c.decide(&input).unwrap(), Plan::Continue);
+    assert_eq!(c.decide(&input).unwrap(), Plan::Commit(Revision::Continue));
     c.commit().unwrap();
     assert!(c.replay_record().is_some());
     // A stall that verifies, then a failure: the record, the counters and the plan of a
