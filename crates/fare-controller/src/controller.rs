@@ -4,7 +4,7 @@
 //! ```text
 //! start_episode(o_0)                       chunk 0 is generated from o_0, nothing to decide
 //! loop at each boundary (n chunks executed):
-//!   begin_step(a_{n-1}, o_n, p_{n-1})  ->  Plan::Commit(rev)   generate rev, then commit()
+//!   begin_step(a_{n-1}, o_n, p_{n-1})  ->  Plan::Commit(rev)       generate rev, then commit()
 //!                                      ->  Plan::Verify([revs])    generate each from one
 //!                                          snapshot, submit_hypotheses(results) -> Verdict,
 //!                                          then commit() the verdict's choice
