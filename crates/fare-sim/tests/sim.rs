@@ -382,8 +382,8 @@ fn displaced_starts_happen_at_the_configured_fraction_and_the_expert_still_succe
             a.success(),
             "seed {seed}: the expert fails from a displaced start"
         );
-        // The first executed pose is one bounded step from the displaced start, far from
-        // home's, and the scene is the one of the same seed at home.
+        // The first executed pose is not the home start's; the scene is the same seed's
+        // (checked below: at 0.5 an undisplaced episode is the home one, step for step).
         assert_ne!(a.actions[..16], h.actions[..16], "seed {seed}");
         let b = run_expert(seed, &half).unwrap();
         if b.displaced_start {
