@@ -26,6 +26,7 @@ use fare_server::engine::{
 use fare_server::error::EngineError;
 use fare_server::progress::ModelProgressFactory;
 use fare_server::server::{self, RunningServer, ServerParts};
+use fare_server::testing::{ScriptedControllerFactory, ScriptedEngine};
 use fare_server::trace::TraceSink;
 use fare_server::wam::WamEngine;
 use tonic::transport::Channel;
@@ -65,6 +66,7 @@ pub async fn start_with<E: Engine>(
     let parts = ServerParts {
         config,
         progress,
+        controllers: None,
         auth: ApiKeyAuth::new(None),
         trace,
         activity,
@@ -104,7 +106,6 @@ impl<E: Engine> Engine for GatedEngine<E> {
     type Session = E::Session;
     type Branch = E::Branch;
     type Candidate = E::Candidate;
-    type Controller = E::Controller;
 
     fn info(&self) -> &EngineInfo {
         self.inner.info()
@@ -126,9 +127,6 @@ impl<E: Engine> Engine for GatedEngine<E> {
     }
     fn open_session(&self, spec: &SessionSpec) -> Result<Self::Session, EngineError> {
         self.inner.open_session(spec)
-    }
-    fn controller(&self, spec: &SessionSpec) -> Result<Self::Controller, EngineError> {
-        self.inner.controller(spec)
     }
     fn ingest(&self, s: &Self::Session, obs: &Observation) -> Result<Self::Branch, EngineError> {
         self.inner.ingest(s, obs)
@@ -166,15 +164,16 @@ impl<E: Engine> Engine for GatedEngine<E> {
 /// The loopback address with an ephemeral port.
 pub const LOOPBACK_ANY: &str = "127.0.0.1:0";
 
-/// Starts a server for `engine` on 127.0.0.1:0 with the embedded default config
-/// (adjusted by `tweak`).
-pub async fn start<E: Engine>(
-    engine: Arc<E>,
+/// Starts a server for the scripted test-double `engine` on 127.0.0.1:0, its sessions
+/// deciding with the scripted controller, with the embedded default config (adjusted by
+/// `tweak`).
+pub async fn start(
+    engine: Arc<ScriptedEngine>,
     progress: Arc<dyn ProgressFactory>,
     auth: ApiKeyAuth,
     trace: Option<Arc<dyn TraceSink>>,
     tweak: impl FnOnce(&mut Config),
-) -> anyhow::Result<RunningServer<E>> {
+) -> anyhow::Result<RunningServer<ScriptedEngine>> {
     let mut config = Config::embedded()?;
     config.server.bind = LOOPBACK_ANY.parse()?;
     config.server.shutdown_grace_s = 1;
@@ -183,6 +182,7 @@ pub async fn start<E: Engine>(
     let parts = ServerParts {
         config,
         progress,
+        controllers: Some(Arc::new(ScriptedControllerFactory)),
         auth,
         trace,
         activity: None,
@@ -192,10 +192,8 @@ pub async fn start<E: Engine>(
 
 /// Starts a server over the scripted test-double engine (`small_info`) and scripted progress,
 /// with `auth`, no trace and the embedded default config.
-pub async fn start_scripted(
-    auth: ApiKeyAuth,
-) -> anyhow::Result<RunningServer<fare_server::testing::ScriptedEngine>> {
-    use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+pub async fn start_scripted(auth: ApiKeyAuth) -> anyhow::Result<RunningServer<ScriptedEngine>> {
+    use fare_server::testing::{small_info, ScriptedProgressFactory};
     start(
         Arc::new(ScriptedEngine::new(small_info())),
         Arc::new(ScriptedProgressFactory::default()),
@@ -243,6 +241,29 @@ impl Clients {
             })
             .await
             .unwrap_or_else(|e| panic!("GetSession {id}: {e}"))
+            .into_inner()
+    }
+
+    /// StreamSession over `requests` (sent as they are, then the stream closes), which must
+    /// be accepted: the stream of responses.
+    pub async fn stream(
+        &mut self,
+        requests: Vec<v1::StreamSessionRequest>,
+    ) -> tonic::Streaming<v1::StepResponse> {
+        self.fare
+            .stream_session(tokio_stream::iter(requests))
+            .await
+            .unwrap_or_else(|e| panic!("StreamSession: {e}"))
+            .into_inner()
+    }
+
+    /// CreateSession for `instruction` and `seed` (every other field at its default), which
+    /// must succeed: the opened session's info.
+    pub async fn open(&mut self, instruction: &str, seed: u64) -> v1::SessionInfo {
+        self.fare
+            .create_session(create(instruction, seed))
+            .await
+            .unwrap_or_else(|e| panic!("CreateSession {instruction:?}: {e}"))
             .into_inner()
     }
 }

@@ -226,12 +226,7 @@ async fn session_lifecycle_step_and_errors() {
         e.message()
     );
 
-    let s = c
-        .fare
-        .create_session(create("lift", 7))
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.open("lift", 7).await;
     assert_eq!((s.seed, s.next_chunk_index), (7, 0));
     let id = s.session_id;
     let step = |k: u64, obs: v1::Observation| v1::StepRequest {
@@ -342,12 +337,7 @@ async fn stream_chunks(
         })
         .collect();
     let mut out = Vec::new();
-    let mut resp = c
-        .fare
-        .stream_session(tokio_stream::iter(reqs))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut resp = c.stream(reqs).await;
     while let Some(r) = resp.next().await {
         out.push(r.unwrap());
     }
@@ -363,13 +353,7 @@ async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
         .unwrap();
     let mut c = connect(server.addr).await.unwrap();
     server.manager.wait_ready().await;
-    let id = c
-        .fare
-        .create_session(create("lift", 3))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("lift", 3).await.session_id;
 
     let first = stream_chunks(&mut c, &id, &info, 0..3, &[]).await;
     assert_eq!(
@@ -401,12 +385,7 @@ async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
             observation: Some(observation(&info, 6, 1, None)),
         },
     ];
-    let mut resp = c
-        .fare
-        .stream_session(tokio_stream::iter(reqs))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut resp = c.stream(reqs).await;
     assert_eq!(resp.next().await.unwrap().unwrap().chunk_index, 5);
     let e = resp.next().await.unwrap().unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
@@ -423,12 +402,7 @@ async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
         session_id: String::new(),
         observation: Some(observation(&info, 6, 1, None)),
     }];
-    let mut resp = c
-        .fare
-        .stream_session(tokio_stream::iter(reqs))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut resp = c.stream(reqs).await;
     let e = resp.next().await.unwrap().unwrap_err();
     assert!(
         e.message()
@@ -449,25 +423,13 @@ async fn concurrent_streams_with_one_seed_match_a_serial_run() {
     let c = connect(server.addr).await.unwrap();
     server.manager.wait_ready().await;
     let mut serial = c.clone();
-    let id = serial
-        .fare
-        .create_session(create("lift", 21))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = serial.open("lift", 21).await.session_id;
     let want = stream_chunks(&mut serial, &id, &info, 0..4, &[]).await;
     let mut tasks = Vec::new();
     for _ in 0..2 {
         let (mut c, info) = (c.clone(), info.clone());
         tasks.push(tokio::spawn(async move {
-            let id = c
-                .fare
-                .create_session(create("lift", 21))
-                .await
-                .unwrap()
-                .into_inner()
-                .session_id;
+            let id = c.open("lift", 21).await.session_id;
             stream_chunks(&mut c, &id, &info, 0..4, &[]).await
         }));
     }
@@ -501,13 +463,7 @@ async fn the_recovery_path_reaches_the_client() {
         .unwrap();
     let mut c = connect(server.addr).await.unwrap();
     server.manager.wait_ready().await;
-    let id = c
-        .fare
-        .create_session(create("lift", 2))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("lift", 2).await.session_id;
     let p = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
     let out = stream_chunks(&mut c, &id, &info, 0..5, &p).await;
     let d = out[4].decision.clone().unwrap();

@@ -100,13 +100,7 @@ async fn a_request_over_the_message_limit_is_resource_exhausted() {
     let mut c = connect(server.addr).await.unwrap();
     server.manager.wait_ready().await;
     let info = server.manager.engine().info().clone();
-    let id = c
-        .fare
-        .create_session(create("lift", 1))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("lift", 1).await.session_id;
     let big = |h: u32| v1::Image {
         width: h,
         height: h,
@@ -171,13 +165,7 @@ async fn header_lists_over_the_limit_fail_the_call_not_the_server() {
     let info = server.manager.engine().info().clone();
     let limit = fare_server::server::MAX_HEADER_LIST_BYTES as usize;
     let mut c = connect(server.addr).await.unwrap();
-    let id = c
-        .fare
-        .create_session(create("lift", 1))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("lift", 1).await.session_id;
     // A stream open on the same connection throughout.
     let (turns, rx) = tokio::sync::mpsc::channel(2);
     let mut replies = c
@@ -462,20 +450,26 @@ async fn bad_tls_files_stop_the_start_naming_the_key() {
         ),
     ];
     for (cert, key, want) in cases {
-        let r = start(
-            Arc::new(ScriptedEngine::new(small_info())),
-            scripted(),
-            ApiKeyAuth::new(None),
-            None,
-            move |c| {
-                c.server.tls.cert = cert;
-                c.server.tls.key = key;
-            },
-        )
-        .await;
-        let e = r.expect_err("the start must fail").to_string();
+        let e = tls_start_error(cert, key).await;
         assert!(e.contains(want), "want {want:?}, got {e:?}");
     }
+}
+
+/// Starts a scripted server with `cert` and `key` as its TLS files; the start must fail,
+/// and this is its error.
+async fn tls_start_error(cert: std::path::PathBuf, key: std::path::PathBuf) -> String {
+    let r = start(
+        Arc::new(ScriptedEngine::new(small_info())),
+        scripted(),
+        ApiKeyAuth::new(None),
+        None,
+        move |c| {
+            c.server.tls.cert = cert;
+            c.server.tls.key = key;
+        },
+    )
+    .await;
+    r.expect_err("the start must fail").to_string()
 }
 
 /// A key that is not the certificate's: rustls refuses the pair at start-up.
@@ -485,18 +479,6 @@ async fn a_key_that_does_not_match_the_certificate_stops_the_start() {
     let other = rcgen::KeyPair::generate().unwrap();
     let wrong = files._dir.path().join("wrong-key.pem");
     std::fs::write(&wrong, other.serialize_pem()).unwrap();
-    let cert = files.cert.clone();
-    let r = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        move |c| {
-            c.server.tls.cert = cert;
-            c.server.tls.key = wrong;
-        },
-    )
-    .await;
-    let e = r.expect_err("the start must fail").to_string();
+    let e = tls_start_error(files.cert.clone(), wrong).await;
     assert!(e.contains("config key server.tls"), "{e}");
 }

@@ -142,12 +142,7 @@ async fn health_waits_for_the_model_and_reflection_lists_the_service() {
 #[tokio::test]
 async fn a_streamed_episode_then_a_unary_step() {
     let (server, mut c, info) = ready(None).await;
-    let s = c
-        .fare
-        .create_session(create("put the red block on the green pad", 11))
-        .await
-        .unwrap()
-        .into_inner();
+    let s = c.open("put the red block on the green pad", 11).await;
     assert_eq!((s.next_keyframes, s.next_action_steps), (1, 0));
     let id = s.session_id;
     // A stream driven by the responses: each turn sends what the previous one asked for.
@@ -235,13 +230,7 @@ async fn concurrent_sessions_with_one_seed_match_a_serial_run() {
     let mut c = connect(server.addr).await.unwrap();
     let info = info(&mut c).await;
     let run = |mut c: Clients, info: fare_server::engine::EngineInfo| async move {
-        let id = c
-            .fare
-            .create_session(create("stack the bowls", 42))
-            .await
-            .unwrap()
-            .into_inner()
-            .session_id;
+        let id = c.open("stack the bowls", 42).await.session_id;
         let mut next = (1, 0);
         let p = [None, Some(0.1), Some(0.0), Some(0.0), Some(0.0)];
         run_steps(&mut c, &info, &id, 0..5, &mut next, &p, 90).await
@@ -259,13 +248,7 @@ async fn concurrent_sessions_with_one_seed_match_a_serial_run() {
         }
     }
     // Another seed gives other actions.
-    let id = c
-        .fare
-        .create_session(create("stack the bowls", 43))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("stack the bowls", 43).await.session_id;
     let other = run_steps(&mut c, &info, &id, 0..1, &mut (1, 0), &[], 90).await;
     assert_ne!(other[0].actions, serial[0].actions);
     server.shutdown().await.unwrap();
@@ -489,13 +472,7 @@ async fn ablations_are_per_session_overrides() {
 #[tokio::test]
 async fn bad_input_names_the_field_and_the_session_stays_usable() {
     let (server, mut c, info) = ready(None).await;
-    let id = c
-        .fare
-        .create_session(create("lift", 4))
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open("lift", 4).await.session_id;
     let mut next = (1, 0);
     run_steps(&mut c, &info, &id, 0..1, &mut next, &[], 80).await;
     assert_eq!(next, (KEYFRAMES_AFTER_PINNED, STEPS - PINNED_STEPS));
@@ -648,13 +625,7 @@ async fn a_checkpoint_written_by_init_tiny_serves_the_preset_model() {
         );
         let mut c = connect(server.addr).await.unwrap();
         let info = info(&mut c).await;
-        let id = c
-            .fare
-            .create_session(create("lift the cup", 3))
-            .await
-            .unwrap()
-            .into_inner()
-            .session_id;
+        let id = c.open("lift the cup", 3).await.session_id;
         runs.push(run_steps(&mut c, &info, &id, 0..3, &mut (1, 0), &[], 40).await);
     }
     for (a, b) in runs[0].iter().zip(&runs[1]) {

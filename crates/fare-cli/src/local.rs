@@ -34,6 +34,7 @@ impl LocalServer {
         let parts = ServerParts {
             config: cfg,
             progress,
+            controllers: None,
             auth: ApiKeyAuth::new(None),
             trace: None,
             activity: None,

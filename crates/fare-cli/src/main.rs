@@ -166,6 +166,7 @@ async fn serve(args: ServeArgs) -> Result<bool> {
     let parts = ServerParts {
         config: cfg.clone(),
         progress,
+        controllers: None,
         auth,
         trace: None,
         activity: Some(activity),

@@ -13,7 +13,7 @@ use std::time::Duration;
 use fare_proto::v1;
 use fare_server::engine::EngineInfo;
 use fare_server::trace::read_trace;
-use fare_tests::{connect, create, observation_for, tiny_config, TINY_TOML};
+use fare_tests::{connect, observation_for, tiny_config, TINY_TOML};
 
 /// How long the tiny server may take to start and warm up (debug build, shared CPUs).
 const START_TIMEOUT: Duration = Duration::from_secs(300);
@@ -99,11 +99,8 @@ async fn sigterm_flushes_the_traces_of_every_open_session() {
     let mut sessions = Vec::new();
     for (seed, chunks) in [(1u64, 2u64), (2, 1)] {
         let id = c
-            .fare
-            .create_session(create("put the red block on the green pad", seed))
+            .open("put the red block on the green pad", seed)
             .await
-            .unwrap()
-            .into_inner()
             .session_id;
         let mut next = (1, 0);
         let mut last: Option<v1::StepResponse> = None;

@@ -44,10 +44,8 @@ pub struct ModelSpec {
     pub weights: Weights,
     /// `cpu` or `cuda:N`.
     pub device: String,
-    /// fare-wam's chunk procedure.
+    /// fare-wam's chunk procedure (its `text_len` is the padded instruction length).
     pub run: RunConfig,
-    /// Padded instruction length in tokens.
-    pub text_len: usize,
     /// How the camera views tile the latent canvas.
     pub layout: CameraLayout,
     /// The action channels' names, in order (for error messages).
@@ -164,7 +162,7 @@ impl EpisodeModel {
                 let encoder = VaeObservationEncoder::new(Arc::new(vae), s.layout.clone())
                     .map_err(internal("camera layout"))?;
                 stage(format!("generating umT5 text encoder (preset {name})"));
-                let text = fare_encoders::presets::text_encoder(ep, *seed, s.text_len, &dev)
+                let text = fare_encoders::presets::text_encoder(ep, *seed, s.run.text_len, &dev)
                     .map_err(internal("text encoder preset"))?;
                 (model, encoder, Box::new(text))
             }
@@ -191,7 +189,7 @@ impl EpisodeModel {
                             path.display()
                         ));
                         Box::new(
-                            PrecomputedTextEncoder::from_file(path, s.text_len, &dev)
+                            PrecomputedTextEncoder::from_file(path, s.run.text_len, &dev)
                                 .map_err(|e| unavailable("the text embeddings", &e))?,
                         )
                     }
@@ -201,7 +199,7 @@ impl EpisodeModel {
                             dir.join("text_encoder").display()
                         ));
                         Box::new(
-                            Umt5TextEncoder::from_checkpoint(dir, s.text_len, &dev)
+                            Umt5TextEncoder::from_checkpoint(dir, s.run.text_len, &dev)
                                 .map_err(|e| unavailable("the text encoder", &e))?,
                         )
                     }

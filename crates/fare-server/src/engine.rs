@@ -136,8 +136,8 @@ impl EngineInfo {
             cameras: cfg.cameras.views.clone(),
             arms: cfg.actions.arms.clone(),
             channels: EngineInfo::channels_from_arms(&cfg.actions.arms, cfg.actions.channels),
-            frame_chunk_size: run.frame_chunk_size,
-            action_per_frame: run.action_per_frame,
+            frame_chunk_size: run.frame_chunk_size as u32,
+            action_per_frame: run.action_per_frame as u32,
             keyframes_per_chunk: cfg.keyframes_per_chunk() as u32,
             temporal_compression: cfg.cameras.temporal_compression,
             model: ModelDescription {
@@ -146,15 +146,15 @@ impl EngineInfo {
                 layers: 0,
                 width: 0,
                 heads: 0,
-                video_steps: run.video_steps,
-                action_steps: run.action_steps,
-                guidance: run.guidance,
+                video_steps: run.video_steps as u32,
+                action_steps: run.action_steps as u32,
+                guidance: run.guidance as f32,
                 device: cfg.model.device.clone(),
-                attn_window: run.attn_window,
-                text_len: run.text_len,
+                attn_window: run.attn_window as u32,
+                text_len: run.text_len as u32,
                 kv_bytes_per_chunk: 0,
-                latent_height: run.lat_h,
-                latent_width: run.lat_w,
+                latent_height: run.lat_h as u32,
+                latent_width: run.lat_w as u32,
             },
         }
     }
@@ -342,9 +342,6 @@ pub trait Engine: Send + Sync + 'static {
     type Branch: Send + Sync + 'static;
     /// One generated hypothesis with its cache writes (not yet visible to the session).
     type Candidate: Send + 'static;
-    /// The per-session FaRe controller (sans-I/O; cloned before each decision so a failed
-    /// step leaves it unchanged).
-    type Controller: Controller;
 
     /// Cameras, layouts, model description.
     fn info(&self) -> &EngineInfo;
@@ -352,8 +349,6 @@ pub trait Engine: Send + Sync + 'static {
     fn warm_up(&self) -> Result<(), EngineError>;
     /// Opens a session (encodes the instruction, prepares the goal).
     fn open_session(&self, spec: &SessionSpec) -> Result<Self::Session, EngineError>;
-    /// A fresh controller for a session.
-    fn controller(&self, spec: &SessionSpec) -> Result<Self::Controller, EngineError>;
     /// Encodes the observation and runs cache construction with its executed chunk on a
     /// branch; `session` is not modified.
     fn ingest(
@@ -483,6 +478,14 @@ pub trait ProgressFactory: Send + Sync + 'static {
     fn backends(&self) -> (String, String);
     /// The estimator for one session.
     fn for_session(&self, spec: &SessionSpec) -> Result<Arc<dyn ProgressSource>, EngineError>;
+}
+
+/// Makes a session's FaRe controller. It sits beside [`ProgressFactory`], not inside
+/// [`Engine`]: the engine is about the model, and the controller never sees a tensor.
+pub trait ControllerFactory: Send + Sync + 'static {
+    /// A fresh controller for one session (`spec.fare` holds its settings, overrides
+    /// applied and validated).
+    fn for_session(&self, spec: &SessionSpec) -> Result<Box<dyn Controller>, EngineError>;
 }
 
 /// The `none` backend for both roles: every estimate is invalid, so recovery never triggers.

@@ -12,7 +12,7 @@ use tokio::time::Instant;
 
 use crate::activity::ActivitySink;
 use crate::config::{Config, FareSettings};
-use crate::engine::{Engine, ProgressFactory, SessionSpec};
+use crate::engine::{ControllerFactory, Engine, ProgressFactory, SessionSpec};
 use crate::error::{short_id, EngineError, ServerError};
 use crate::pool::EnginePool;
 use crate::session::{Command, SessionActor, SessionShared, SessionStatus, StepSettings};
@@ -125,6 +125,7 @@ pub struct SessionManager<E: Engine> {
     engine: Arc<E>,
     pool: Arc<EnginePool>,
     progress: Arc<dyn ProgressFactory>,
+    controllers: Arc<dyn ControllerFactory>,
     trace: Option<Arc<dyn TraceSink>>,
     activity: Option<Arc<dyn ActivitySink>>,
     settings: ManagerSettings,
@@ -148,11 +149,13 @@ fn new_session_id() -> String {
 }
 
 impl<E: Engine> SessionManager<E> {
-    /// A manager over `engine`; sessions run their blocking work on `pool`.
+    /// A manager over `engine`; sessions run their blocking work on `pool`, estimate
+    /// progress through `progress` and decide through a controller from `controllers`.
     pub fn new(
         engine: Arc<E>,
         pool: Arc<EnginePool>,
         progress: Arc<dyn ProgressFactory>,
+        controllers: Arc<dyn ControllerFactory>,
         trace: Option<Arc<dyn TraceSink>>,
         settings: ManagerSettings,
     ) -> Self {
@@ -161,6 +164,7 @@ impl<E: Engine> SessionManager<E> {
             engine,
             pool,
             progress,
+            controllers,
             trace,
             activity: None,
             settings,
@@ -301,18 +305,18 @@ impl<E: Engine> SessionManager<E> {
             fare,
         };
         let progress = self.progress.for_session(&spec)?;
+        let controller = self.controllers.for_session(&spec)?;
         let (engine, spec2) = (self.engine.clone(), spec.clone());
         let (_, opened) = self
             .pool
             .run(move || -> Result<_, EngineError> {
                 let session = engine.open_session(&spec2)?;
-                let controller = engine.controller(&spec2)?;
                 let stats = engine.cache_stats(&session);
                 let next = engine.next_observation(&session);
-                Ok((session, controller, stats, next))
+                Ok((session, stats, next))
             })
             .await?;
-        let (session, controller, stats, next) = opened?;
+        let (session, stats, next) = opened?;
         let trace = match &self.trace {
             None => None,
             Some(sink) => {
@@ -539,7 +543,9 @@ mod tests {
     use super::*;
     use crate::config::Config;
     use crate::engine::ProgressFactory;
-    use crate::testing::{small_info, HeldSink, ScriptedEngine, ScriptedProgressFactory};
+    use crate::testing::{
+        small_info, HeldSink, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
+    };
 
     fn manager(max_sessions: usize, sink: Arc<HeldSink>) -> Arc<SessionManager<ScriptedEngine>> {
         let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
@@ -548,6 +554,7 @@ mod tests {
             Arc::new(ScriptedEngine::new(small_info())),
             Arc::new(EnginePool::new(1, 4)),
             Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
+            Arc::new(ScriptedControllerFactory),
             Some(sink as Arc<dyn TraceSink>),
             s,
         );

@@ -256,7 +256,7 @@ mod tests {
     }
 
     #[test]
-    fn openai_keys_are_handed_over_and_typos_named() {
+    fn openai_keys_are_fare_progress_config_and_typos_named() {
         let text = "[progress]\nexecuted = \"openai\"\n[progress.openai]\ntimeout_ms = 1234\n";
         let cfg = Config::from_layers(Some(("f", text)), &ServeArgs::default()).unwrap();
         match progress_config(&cfg.progress).unwrap().executed {
@@ -270,7 +270,7 @@ mod tests {
         let e = Config::from_layers(Some(("f", text)), &ServeArgs::default()).unwrap_err();
         let msg = e.to_string();
         assert!(
-            msg.starts_with("config key progress.openai:") && msg.contains("timeuot_ms"),
+            msg.contains("timeuot_ms") && msg.contains("in `progress.openai`"),
             "{msg}"
         );
         let text = "[progress]\nexecuted = \"openai\"\n[progress.openai]\ntimeout_ms = 0\n";

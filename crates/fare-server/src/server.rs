@@ -25,7 +25,8 @@ use tonic_health::ServingStatus;
 use crate::activity::ActivitySink;
 use crate::auth::{exposure_warnings, ApiKeyAuth};
 use crate::config::{Config, ConfigError, ProgressBackend, TlsSection};
-use crate::engine::{Engine, ProgressFactory};
+use crate::controller::FareControllerFactory;
+use crate::engine::{ControllerFactory, Engine, ProgressFactory};
 use crate::error::{oversize_to_resource_exhausted, ServerError};
 use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
@@ -146,6 +147,8 @@ pub struct ServerParts {
     pub config: Config,
     /// Progress estimators for sessions.
     pub progress: Arc<dyn ProgressFactory>,
+    /// Controllers for sessions (None: FaRe on `[actions]` and `[cameras]`).
+    pub controllers: Option<Arc<dyn ControllerFactory>>,
     /// API-key check.
     pub auth: ApiKeyAuth,
     /// Trace sink (None: from `config.trace`).
@@ -323,6 +326,9 @@ pub async fn start_on<E: Engine>(
             engine.clone(),
             pool,
             parts.progress,
+            parts
+                .controllers
+                .unwrap_or_else(|| Arc::new(FareControllerFactory::from_config(&cfg))),
             trace,
             ManagerSettings::from_config(&cfg),
         )

@@ -350,7 +350,9 @@ mod tests {
     use crate::engine::ProgressFactory;
     use crate::manager::ManagerSettings;
     use crate::pool::EnginePool;
-    use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+    use crate::testing::{
+        small_info, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
+    };
     use tonic::Code;
 
     fn service(max_sessions: usize, decodes: usize) -> FareService<ScriptedEngine> {
@@ -361,6 +363,7 @@ mod tests {
             Arc::new(ScriptedEngine::new(small_info())),
             Arc::new(EnginePool::new(1, 4)),
             Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
+            Arc::new(ScriptedControllerFactory),
             None,
             s,
         );

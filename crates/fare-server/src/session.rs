@@ -131,7 +131,7 @@ pub(crate) struct SessionActor<E: Engine> {
     pub pool: Arc<EnginePool>,
     pub progress: Arc<dyn ProgressSource>,
     pub session: Arc<Mutex<E::Session>>,
-    pub controller: E::Controller,
+    pub controller: Box<dyn Controller>,
     pub shared: Arc<SessionShared>,
     pub obs_spec: ObservationSpec,
     pub settings: StepSettings,

@@ -30,9 +30,9 @@ use tokio::sync::Notify;
 
 use crate::config::ArmLayout;
 use crate::engine::{
-    BoxFuture, CacheStats, CandidateSummary, Controller, Engine, EngineInfo, ExecutedQuery,
-    HypothesisOutcome, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey, Plan,
-    ProgressEstimate, ProgressFactory, ProgressSource, Revision, SessionSpec, StepInput,
+    BoxFuture, CacheStats, CandidateSummary, Controller, ControllerFactory, Engine, EngineInfo,
+    ExecutedQuery, HypothesisOutcome, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey,
+    Plan, ProgressEstimate, ProgressFactory, ProgressSource, Revision, SessionSpec, StepInput,
 };
 use crate::error::EngineError;
 
@@ -223,7 +223,6 @@ impl Engine for ScriptedEngine {
     type Session = FakeSession;
     type Branch = FakeBranch;
     type Candidate = FakeCandidate;
-    type Controller = ScriptedController;
 
     fn info(&self) -> &EngineInfo {
         &self.info
@@ -245,10 +244,6 @@ impl Engine for ScriptedEngine {
             segments: Vec::new(),
             predicted: None,
         })
-    }
-
-    fn controller(&self, spec: &SessionSpec) -> Result<ScriptedController, EngineError> {
-        Ok(ScriptedController::new(spec))
     }
 
     fn ingest(&self, s: &FakeSession, obs: &Observation) -> Result<FakeBranch, EngineError> {
@@ -616,6 +611,16 @@ impl ProgressSource for ScriptedProgress {
                 })
                 .collect()
         })
+    }
+}
+
+/// Makes a [`ScriptedController`] per session.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ScriptedControllerFactory;
+
+impl ControllerFactory for ScriptedControllerFactory {
+    fn for_session(&self, spec: &SessionSpec) -> Result<Box<dyn Controller>, EngineError> {
+        Ok(Box::new(ScriptedController::new(spec)))
     }
 }
 

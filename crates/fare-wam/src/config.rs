@@ -244,6 +244,9 @@ pub struct RunConfig {
     pub norm_q01: Vec<f32>,
     /// Per canonical channel 99% quantile.
     pub norm_q99: Vec<f32>,
+    /// Tokens of the instruction embedding the transformer cross-attends to: the text encoder
+    /// pads or truncates every instruction to it. LingBot-VA: 512.
+    pub text_len: usize,
 }
 
 /// RoboTwin's used channels: left arm xyz+quaternion (0..7), left gripper (28), right arm
@@ -339,47 +342,26 @@ impl Default for RunConfig {
             used_action_channel_ids: ROBOTWIN_USED_ACTION_CHANNELS.to_vec(),
             norm_q01: ROBOTWIN_Q01.iter().map(|&v| v as f32).collect(),
             norm_q99: ROBOTWIN_Q99.iter().map(|&v| v as f32).collect(),
+            text_len: 512,
         }
     }
 }
 
 impl RunConfig {
-    /// Checks the run config against the model config.
-    pub fn validate(&self, model: &WanConfig) -> Result<()> {
-        let src = "run config";
-        let err = |field: &str, msg: String| Err(WamError::config(src, field, msg));
-        let [pf, ph, pw] = model.patch_size;
-        if self.lat_h == 0 || self.lat_h % ph != 0 {
-            return err(
-                "lat_h",
-                format!(
-                    "must be a positive multiple of patch height {ph}, got {}",
-                    self.lat_h
-                ),
-            );
-        }
-        if self.lat_w == 0 || self.lat_w % pw != 0 {
-            return err(
-                "lat_w",
-                format!(
-                    "must be a positive multiple of patch width {pw}, got {}",
-                    self.lat_w
-                ),
-            );
-        }
-        if self.frame_chunk_size == 0 || self.frame_chunk_size % pf != 0 {
-            return err(
-                "frame_chunk_size",
-                format!(
-                    "must be a positive multiple of patch frames {pf}, got {}",
-                    self.frame_chunk_size
-                ),
-            );
-        }
+    /// Checks what the run config says on its own, before a model is known: counts at least
+    /// 1, finite positive shifts, non-negative guidance, a window of at least one chunk, and
+    /// channel ids that are distinct and inside the quantile tables. Errors name the field
+    /// (`video_steps`, `norm_q99`, `used_action_channel_ids[3]`) under `source_name`.
+    pub fn validate_fields(&self, source_name: &str) -> Result<()> {
+        let err = |field: &str, msg: String| Err(WamError::config(source_name, field, msg));
         for (name, v) in [
+            ("lat_h", self.lat_h),
+            ("lat_w", self.lat_w),
+            ("frame_chunk_size", self.frame_chunk_size),
             ("action_per_frame", self.action_per_frame),
             ("video_steps", self.video_steps),
             ("action_steps", self.action_steps),
+            ("text_len", self.text_len),
         ] {
             if v == 0 {
                 return err(name, "must be at least 1".into());
@@ -410,16 +392,31 @@ impl RunConfig {
                 ),
             );
         }
-        let ad = model.action_dim;
+        if self.norm_q01.len() != self.norm_q99.len() {
+            return err(
+                "norm_q99",
+                format!(
+                    "has {} entries but norm_q01 has {}",
+                    self.norm_q99.len(),
+                    self.norm_q01.len()
+                ),
+            );
+        }
+        for (name, q) in [("norm_q01", &self.norm_q01), ("norm_q99", &self.norm_q99)] {
+            if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+                return err(&format!("{name}[{i}]"), "must be finite".into());
+            }
+        }
         if self.used_action_channel_ids.is_empty() {
             return err("used_action_channel_ids", "must not be empty".into());
         }
-        let mut seen = vec![false; ad];
+        let channels = self.norm_q01.len();
+        let mut seen = vec![false; channels];
         for (i, &c) in self.used_action_channel_ids.iter().enumerate() {
-            if c >= ad {
+            if c >= channels {
                 return err(
                     &format!("used_action_channel_ids[{i}]"),
-                    format!("{c} is not a channel of action_dim {ad}"),
+                    format!("channel {c} is outside the {channels} canonical channels of norm_q01"),
                 );
             }
             if std::mem::replace(&mut seen[c], true) {
@@ -429,16 +426,54 @@ impl RunConfig {
                 );
             }
         }
-        for (name, q) in [("norm_q01", &self.norm_q01), ("norm_q99", &self.norm_q99)] {
-            if q.len() != ad {
-                return err(
-                    name,
-                    format!("needs {ad} values (action_dim), got {}", q.len()),
-                );
-            }
-            if let Some(i) = q.iter().position(|v| !v.is_finite()) {
-                return err(&format!("{name}[{i}]"), "must be finite".into());
-            }
+        Ok(())
+    }
+
+    /// Checks the run config against the model config: [`RunConfig::validate_fields`], then
+    /// the canvas and chunk against the patch size and the quantile tables against the
+    /// model's action dimension.
+    pub fn validate(&self, model: &WanConfig) -> Result<()> {
+        let src = "run config";
+        self.validate_fields(src)?;
+        let err = |field: &str, msg: String| Err(WamError::config(src, field, msg));
+        let [pf, ph, pw] = model.patch_size;
+        if self.lat_h % ph != 0 {
+            return err(
+                "lat_h",
+                format!(
+                    "must be a positive multiple of patch height {ph}, got {}",
+                    self.lat_h
+                ),
+            );
+        }
+        if self.lat_w % pw != 0 {
+            return err(
+                "lat_w",
+                format!(
+                    "must be a positive multiple of patch width {pw}, got {}",
+                    self.lat_w
+                ),
+            );
+        }
+        if self.frame_chunk_size % pf != 0 {
+            return err(
+                "frame_chunk_size",
+                format!(
+                    "must be a positive multiple of patch frames {pf}, got {}",
+                    self.frame_chunk_size
+                ),
+            );
+        }
+        let ad = model.action_dim;
+        if self.norm_q01.len() != ad {
+            // norm_q99 has the same length (validate_fields).
+            return err(
+                "norm_q01",
+                format!(
+                    "needs {ad} values (action_dim), got {}",
+                    self.norm_q01.len()
+                ),
+            );
         }
         Ok(())
     }

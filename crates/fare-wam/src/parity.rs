@@ -72,12 +72,20 @@ struct CaseConfig {
     used_action_channel_ids: Vec<usize>,
     norm_q01: Vec<f32>,
     norm_q99: Vec<f32>,
+    /// Informational here (the fixture's embeddings carry their length); older fixtures
+    /// may leave it out.
+    #[serde(default = "default_text_len")]
+    text_len: usize,
     #[serde(default)]
     cache_capacity_tokens: Option<usize>,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+fn default_text_len() -> usize {
+    RunConfig::default().text_len
 }
 
 impl CaseConfig {
@@ -97,6 +105,7 @@ impl CaseConfig {
             used_action_channel_ids: self.used_action_channel_ids.clone(),
             norm_q01: self.norm_q01.clone(),
             norm_q99: self.norm_q99.clone(),
+            text_len: self.text_len,
         }
     }
 }

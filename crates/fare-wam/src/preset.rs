@@ -99,9 +99,14 @@ impl Preset {
                 video_steps: 4,
                 action_steps: 5,
                 attn_window: 20,
+                text_len: 8,
                 ..RunConfig::default()
             },
-            Preset::Small | Preset::Full => RunConfig::default(),
+            Preset::Small => RunConfig {
+                text_len: 64,
+                ..RunConfig::default()
+            },
+            Preset::Full => RunConfig::default(),
             Preset::Bench => RunConfig {
                 lat_h: 6,
                 lat_w: 4,
@@ -112,6 +117,7 @@ impl Preset {
                 guidance: 1.0,
                 action_guidance: 1.0,
                 attn_window: 48,
+                text_len: 8,
                 ..RunConfig::default()
             },
         }
@@ -119,11 +125,7 @@ impl Preset {
 
     /// Text embedding length the preset is meant to be fed (the real model uses 512).
     pub fn text_len(self) -> usize {
-        match self {
-            Preset::Tiny | Preset::Bench => 8,
-            Preset::Small => 64,
-            Preset::Full => 512,
-        }
+        self.run_config().text_len
     }
 }
 

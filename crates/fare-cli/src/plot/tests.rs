@@ -37,6 +37,7 @@ async fn record_episode(dir: &Path, chunks: u32) -> PathBuf {
         ServerParts {
             config: cfg,
             progress,
+            controllers: None,
             auth: ApiKeyAuth::new(None),
             trace: Some(sink),
             activity: None,

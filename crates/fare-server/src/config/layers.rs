@@ -187,6 +187,6 @@ impl Config {
 
     /// Keyframes per observation after the first.
     pub fn keyframes_per_chunk(&self) -> usize {
-        self.model.run.frame_chunk_size as usize * self.cameras.temporal_compression as usize
+        self.model.run.frame_chunk_size * self.cameras.temporal_compression as usize
     }
 }

@@ -10,7 +10,9 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use fare_progress::{GoalConfig, OpenAiConfig};
 use fare_proto::domain::CameraSpec;
+pub use fare_wam::RunConfig;
 use serde::{Deserialize, Serialize};
 
 /// The embedded default configuration (`config/default.toml`).
@@ -252,8 +254,10 @@ pub struct ModelSection {
     pub text_embeddings: PathBuf,
     /// Run one chunk through encode, generate and decode before reporting SERVING.
     pub warm_up_chunk: bool,
-    /// The chunk procedure.
-    pub run: RunSettings,
+    /// `[model.run]`: the chunk procedure, fare-wam's own type (canvas, chunk shape,
+    /// sampler steps, shifts and guidance, cache window, action channels and quantiles,
+    /// instruction length); it checks itself under `model.run`.
+    pub run: RunConfig,
 }
 
 impl ModelSection {
@@ -275,53 +279,6 @@ pub const CHECKPOINT_CONFIG: &str = "fare.toml";
 
 /// The presets fare-wam provides.
 pub const PRESETS: [&str; 3] = ["tiny", "small", "bench"];
-
-/// `[model.run]`: the chunk procedure. The fields the server itself needs are typed; the
-/// table as a whole is fare-wam's `RunConfig` (any further keys are kept in `extra` and
-/// handed over unchanged).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunSettings {
-    /// Latent canvas height (latent units).
-    pub lat_h: u32,
-    /// Latent canvas width.
-    pub lat_w: u32,
-    /// Latent frames per chunk.
-    pub frame_chunk_size: u32,
-    /// Actions per latent frame.
-    pub action_per_frame: u32,
-    /// Video denoising steps.
-    pub video_steps: u32,
-    /// Video schedule shift.
-    pub video_shift: f32,
-    /// Action denoising steps.
-    pub action_steps: u32,
-    /// Action schedule shift.
-    pub action_shift: f32,
-    /// Video guidance scale.
-    pub guidance: f32,
-    /// Action guidance scale.
-    pub action_guidance: f32,
-    /// Attention window (chunks' worth of tokens times two).
-    pub attn_window: u32,
-    /// Text length in tokens.
-    pub text_len: u32,
-    /// Canonical channel of each used action channel, in robot order.
-    pub used_action_channel_ids: Vec<u32>,
-    /// Quantile statistics (30 canonical channels).
-    pub norm_q01: Vec<f32>,
-    /// Quantile statistics (30 canonical channels).
-    pub norm_q99: Vec<f32>,
-    /// Keys for fare-wam this crate does not interpret.
-    #[serde(flatten)]
-    pub extra: toml::Table,
-}
-
-impl RunSettings {
-    /// Actions per chunk (T).
-    pub fn actions_per_chunk(&self) -> usize {
-        self.frame_chunk_size as usize * self.action_per_frame as usize
-    }
-}
 
 /// `[cameras]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -395,8 +352,8 @@ impl ProgressBackend {
     }
 }
 
-/// `[progress]`. The `openai` and `goal` tables belong to fare-progress: the keys the server
-/// reports are typed, the rest is kept and handed over.
+/// `[progress]`. The `openai` and `goal` tables are fare-progress's own types, checked by
+/// fare-progress under their keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ProgressSection {
@@ -404,22 +361,11 @@ pub struct ProgressSection {
     pub executed: ProgressBackend,
     /// Backend for imagined futures.
     pub imagined: ProgressBackend,
-    /// OpenAI-compatible client settings.
-    pub openai: OpenAiSection,
-    /// Goal-distance settings.
-    pub goal: toml::Table,
-}
-
-/// `[progress.openai]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct OpenAiSection {
-    /// Base URL, e.g. `http://127.0.0.1:8000/v1`.
-    pub base_url: String,
-    /// Served model name.
-    pub model: String,
-    /// Further keys for fare-progress (api_key_env, temperature, timeouts, ...).
-    #[serde(flatten)]
-    pub extra: toml::Table,
+    /// `[progress.openai]`: the OpenAI-compatible client (endpoint, model, timeouts,
+    /// retries, circuit breaker, image limits).
+    pub openai: OpenAiConfig,
+    /// `[progress.goal]`: the goal-distance backend's working resolution.
+    pub goal: GoalConfig,
 }
 
 pub use fare_controller::config::ScoreHorizon;
@@ -434,7 +380,7 @@ pub use fare_controller::settings::{
     MAX_FARE_STEPS, MAX_HISTORY_CAPACITY, MAX_REFERENCE_OBSERVATIONS, MAX_VIEW_DOWNSCALE,
 };
 pub use layers::ServeArgs;
-pub use resolve::{camera_layout, check_deadline_fit, progress_config, run_config};
+pub use resolve::{camera_layout, check_deadline_fit, check_run, progress_config};
 
 #[cfg(test)]
 mod tests;

@@ -4,20 +4,18 @@
 use std::time::Duration;
 
 use fare_encoders::observation::{CameraLayout, CanvasInput, WAN22_SPATIAL_FACTOR};
-use fare_progress::{BackendConfig, GoalConfig, OpenAiConfig, ProgressConfig};
-use fare_wam::RunConfig;
+use fare_progress::{BackendConfig, ProgressConfig};
+use fare_wam::{RunConfig, WamError};
 
-use super::{invalid, Config, ConfigError, ProgressBackend, ProgressSection, RunSettings};
+use super::{invalid, Config, ConfigError, ProgressBackend, ProgressSection};
 
-/// fare-wam's run config from `[model.run]`: every key but `text_len` (the text encoder's)
-/// is handed over, so a key fare-wam does not know is named in the error.
-pub fn run_config(run: &RunSettings) -> Result<RunConfig, ConfigError> {
-    let mut table = toml::Table::try_from(run)
-        .map_err(|e| invalid("model.run", format!("cannot convert: {e}")))?;
-    table.remove("text_len");
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| invalid("model.run", e.message()))
+/// `[model.run]`'s own checks ([`RunConfig::validate_fields`]), the error under
+/// `model.run.<field>`. The checks against the model's sizes run when it loads.
+pub fn check_run(run: &RunConfig) -> Result<(), ConfigError> {
+    run.validate_fields("model.run").map_err(|e| match e {
+        WamError::Config { field, message, .. } => invalid(&format!("model.run.{field}"), message),
+        e => invalid("model.run", e.to_string()),
+    })
 }
 
 /// The encoder's camera layout for `[cameras]` on the model's latent canvas
@@ -27,8 +25,8 @@ pub fn camera_layout(cfg: &Config) -> Result<CameraLayout, ConfigError> {
     CameraLayout::for_canvas(
         &cfg.cameras.layout,
         names,
-        cfg.model.run.lat_h as usize,
-        cfg.model.run.lat_w as usize,
+        cfg.model.run.lat_h,
+        cfg.model.run.lat_w,
         WAN22_SPATIAL_FACTOR,
     )
     .map_err(|e| {
@@ -42,36 +40,20 @@ pub fn camera_layout(cfg: &Config) -> Result<CameraLayout, ConfigError> {
     })
 }
 
-fn backend_config(
-    kind: ProgressBackend,
-    section: &ProgressSection,
-) -> Result<BackendConfig, ConfigError> {
-    Ok(match kind {
-        ProgressBackend::Openai => {
-            let mut t = section.openai.extra.clone();
-            t.insert("base_url".into(), section.openai.base_url.clone().into());
-            t.insert("model".into(), section.openai.model.clone().into());
-            let c: OpenAiConfig = toml::Value::Table(t)
-                .try_into()
-                .map_err(|e: toml::de::Error| invalid("progress.openai", e.message()))?;
-            BackendConfig::Openai(c)
-        }
-        ProgressBackend::Goal => {
-            let c: GoalConfig = toml::Value::Table(section.goal.clone())
-                .try_into()
-                .map_err(|e: toml::de::Error| invalid("progress.goal", e.message()))?;
-            BackendConfig::Goal(c)
-        }
+fn backend_config(kind: ProgressBackend, section: &ProgressSection) -> BackendConfig {
+    match kind {
+        ProgressBackend::Openai => BackendConfig::Openai(section.openai.clone()),
+        ProgressBackend::Goal => BackendConfig::Goal(section.goal.clone()),
         ProgressBackend::Client => BackendConfig::Client {},
         ProgressBackend::None => BackendConfig::None {},
-    })
+    }
 }
 
 /// fare-progress's config for `[progress]`. The errors name the key.
 pub fn progress_config(section: &ProgressSection) -> Result<ProgressConfig, ConfigError> {
     let cfg = ProgressConfig {
-        executed: backend_config(section.executed, section)?,
-        imagined: backend_config(section.imagined, section)?,
+        executed: backend_config(section.executed, section),
+        imagined: backend_config(section.imagined, section),
     };
     cfg.validate("progress").map_err(|e| match e {
         fare_progress::ConfigError::Invalid { field, reason } => ConfigError::Invalid {
@@ -88,7 +70,7 @@ pub fn progress_config(section: &ProgressSection) -> Result<ProgressConfig, Conf
 /// Checks that every `openai` role's per-request timeout, retries and backoff fit inside the
 /// server's progress deadline (`server.progress_timeout_ms`), so the client's own timeout, not
 /// the server's cancellation, ends a hung request and the circuit breaker counts it. The
-/// arithmetic is fare-progress's ([`OpenAiConfig::worst_case_latency`]).
+/// arithmetic is fare-progress's ([`fare_progress::OpenAiConfig::worst_case_latency`]).
 pub fn check_deadline_fit(section: &ProgressSection, deadline_ms: u64) -> Result<(), ConfigError> {
     progress_config(section)?
         .check_deadline("progress", Duration::from_millis(deadline_ms))

@@ -1,7 +1,6 @@
 use super::*;
 use clap::Parser;
 use fare_encoders::observation::CameraLayout;
-use fare_wam::RunConfig;
 
 #[derive(Parser)]
 struct Cli {
@@ -190,17 +189,50 @@ fn robotwin_layout_tiles_the_latent_canvas() {
 }
 
 #[test]
-fn run_config_hands_every_key_over_and_names_unknown_ones() {
+fn model_run_is_fare_wams_run_config_and_names_its_keys() {
     let cfg = Config::embedded().unwrap();
-    let run = run_config(&cfg.model.run).unwrap();
-    assert_eq!(run, RunConfig::default());
-    let mut settings = cfg.model.run.clone();
-    settings
-        .extra
-        .insert("attn_windw".into(), toml::Value::Integer(3));
-    let e = run_config(&settings).unwrap_err().to_string();
+    assert_eq!(cfg.model.run, fare_wam::Preset::Small.run_config());
+    let layered = |text: &str| {
+        Config::from_layers(Some(("t.toml", text)), &ServeArgs::default())
+            .unwrap_err()
+            .to_string()
+    };
+    let e = layered("[model.run]\nattn_windw = 3\n");
     assert!(
-        e.starts_with("config key model.run:") && e.contains("attn_windw"),
+        e.contains("attn_windw") && e.contains("in `model.run`"),
+        "{e}"
+    );
+    let e = layered("[model.run]\nvideo_steps = 0\n");
+    assert!(e.starts_with("config key model.run.video_steps:"), "{e}");
+    let e = layered("[model.run]\nvideo_shift = -1.0\n");
+    assert!(e.starts_with("config key model.run.video_shift:"), "{e}");
+    let e = layered("[model.run]\nused_action_channel_ids = [0, 1, 2, 3, 4, 5, 6, 28, 7, 8, 9, 10, 11, 12, 13, 13]\n");
+    assert!(
+        e.starts_with("config key model.run.used_action_channel_ids[15]:"),
+        "{e}"
+    );
+}
+
+#[test]
+fn progress_tables_are_fare_progress_types_and_name_their_keys() {
+    let layered = |text: &str| Config::from_layers(Some(("t.toml", text)), &ServeArgs::default());
+    let cfg = layered("[progress.openai]\nmax_retries = 5\n[progress.goal]\nwidth = 80\n").unwrap();
+    assert_eq!(cfg.progress.openai.max_retries, 5);
+    assert_eq!(cfg.progress.goal.width, 80);
+    let embedded = Config::embedded().unwrap();
+    assert_eq!(cfg.progress.goal.height, embedded.progress.goal.height);
+    let e = layered("[progress.goal]\nwidht = 80\n")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("widht") && e.contains("in `progress.goal`"),
+        "{e}"
+    );
+    let e = layered("[progress.openai]\ntemprature = 0.5\n")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("temprature") && e.contains("in `progress.openai`"),
         "{e}"
     );
 }

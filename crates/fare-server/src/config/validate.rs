@@ -68,20 +68,7 @@ impl Config {
             ));
         }
         let r = &m.run;
-        for (key, v) in [
-            ("model.run.lat_h", r.lat_h),
-            ("model.run.lat_w", r.lat_w),
-            ("model.run.frame_chunk_size", r.frame_chunk_size),
-            ("model.run.action_per_frame", r.action_per_frame),
-            ("model.run.video_steps", r.video_steps),
-            ("model.run.action_steps", r.action_steps),
-            ("model.run.attn_window", r.attn_window),
-            ("model.run.text_len", r.text_len),
-        ] {
-            if v == 0 {
-                return Err(invalid(key, "must be >= 1"));
-            }
-        }
+        super::check_run(r)?;
         if r.used_action_channel_ids.len() != self.actions.channels {
             return Err(invalid(
                 "model.run.used_action_channel_ids",
@@ -89,29 +76,6 @@ impl Config {
                     "has {} entries but actions.channels is {}",
                     r.used_action_channel_ids.len(),
                     self.actions.channels
-                ),
-            ));
-        }
-        if r.norm_q01.len() != r.norm_q99.len() {
-            return Err(invalid(
-                "model.run.norm_q99",
-                format!(
-                    "has {} entries but norm_q01 has {}",
-                    r.norm_q99.len(),
-                    r.norm_q01.len()
-                ),
-            ));
-        }
-        if let Some(bad) = r
-            .used_action_channel_ids
-            .iter()
-            .find(|&&c| c as usize >= r.norm_q01.len())
-        {
-            return Err(invalid(
-                "model.run.used_action_channel_ids",
-                format!(
-                    "channel {bad} is outside the {} canonical channels of norm_q01",
-                    r.norm_q01.len()
                 ),
             ));
         }
@@ -172,7 +136,6 @@ impl Config {
                 }
             }
         }
-        super::run_config(&self.model.run)?;
         super::camera_layout(self)?;
         let p = &self.progress;
         if p.imagined == ProgressBackend::Client {

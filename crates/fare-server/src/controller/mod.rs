@@ -17,7 +17,7 @@
 //!   record says `disabled`.
 //!
 //! This file holds the adapter ([`ControllerLayout`], [`FareController`] and its
-//! [`Controller`] impl); `record` converts fare-controller's decision record to the wire's;
+//! [`Controller`] impl, [`FareControllerFactory`]); `record` converts fare-controller's decision record to the wire's;
 //! `tests` holds its unit tests.
 
 use fare_controller::{ArmChannels, HypothesisResult, RecordedStep, Revision, View, ViewSpec};
@@ -26,7 +26,10 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::config::{CamerasSection, Config, FareSettings};
-use crate::engine::{Controller, HypothesisOutcome, Plan, ProgressEstimate, StepInput};
+use crate::engine::{
+    Controller, ControllerFactory, HypothesisOutcome, Plan, ProgressEstimate, SessionSpec,
+    StepInput,
+};
 use crate::error::EngineError;
 
 mod record;
@@ -43,6 +46,28 @@ pub struct ControllerLayout {
     pub actions: fare_controller::ActionLayout,
     /// Cameras with the sizes clients send.
     pub cameras: CamerasSection,
+}
+
+/// Makes each session's [`FareController`] on the configured layout: what `fare serve`
+/// uses unless a test hands the server another [`ControllerFactory`].
+#[derive(Debug, Clone)]
+pub struct FareControllerFactory {
+    layout: ControllerLayout,
+}
+
+impl FareControllerFactory {
+    /// The arms and cameras of `[actions]` and `[cameras]`.
+    pub fn from_config(cfg: &Config) -> Self {
+        Self {
+            layout: ControllerLayout::from_config(cfg),
+        }
+    }
+}
+
+impl ControllerFactory for FareControllerFactory {
+    fn for_session(&self, spec: &SessionSpec) -> Result<Box<dyn Controller>, EngineError> {
+        Ok(Box::new(FareController::new(&spec.fare, &self.layout)?))
+    }
 }
 
 impl ControllerLayout {

@@ -17,7 +17,9 @@ use crate::config::Config;
 use crate::engine::{EngineInfo, ProgressFactory};
 use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
-use crate::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
+use crate::testing::{
+    small_info, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
+};
 use crate::trace::TraceSink;
 
 mod atomicity;
@@ -58,6 +60,7 @@ fn rig_with_factory(
         engine.clone(),
         Arc::new(EnginePool::new(2, 8)),
         progress,
+        Arc::new(ScriptedControllerFactory),
         trace,
         settings,
     ));

@@ -12,8 +12,7 @@ use fare_wam::{NoiseRng, WanConfig};
 use image::RgbImage;
 
 use crate::activity::{Activity, ActivitySink};
-use crate::config::{camera_layout, run_config, Config, ConfigError, ModelSource};
-use crate::controller::{ControllerLayout, FareController};
+use crate::config::{camera_layout, Config, ConfigError, ModelSource};
 use crate::engine::{
     CacheStats, CandidateSummary, Engine, EngineInfo, ImaginedViews, NextObservation, NoiseKey,
     SessionSpec,
@@ -53,8 +52,6 @@ pub struct WamSettings {
     pub model: ModelSpec,
     /// Run one chunk through the whole pipeline before reporting SERVING.
     pub warm_up_chunk: bool,
-    /// Arms and cameras the controller works with.
-    pub controller: ControllerLayout,
 }
 
 impl WamSettings {
@@ -80,14 +77,12 @@ impl WamSettings {
             model: ModelSpec {
                 weights,
                 device: m.device.clone(),
-                run: run_config(&m.run)?,
-                text_len: m.run.text_len as usize,
+                run: m.run.clone(),
                 layout: camera_layout(cfg)?,
                 channel_names,
                 max_normalized_abs: cfg.actions.max_normalized_abs,
             },
             warm_up_chunk: m.warm_up_chunk,
-            controller: ControllerLayout::from_config(cfg),
         })
     }
 }
@@ -254,7 +249,6 @@ impl Engine for WamEngine {
     type Session = WamSession;
     type Branch = WamBranch;
     type Candidate = WamCandidate;
-    type Controller = FareController;
 
     fn info(&self) -> &EngineInfo {
         &self.info
@@ -297,10 +291,6 @@ impl Engine for WamEngine {
             spec.fare.score_horizon,
             spec.fare.history_capacity as usize,
         )?)
-    }
-
-    fn controller(&self, spec: &SessionSpec) -> Result<FareController, EngineError> {
-        FareController::new(&spec.fare, &self.settings.controller)
     }
 
     fn ingest(&self, s: &WamSession, obs: &Observation) -> Result<WamBranch, EngineError> {
