@@ -370,7 +370,7 @@ impl<E: Engine> SessionManager<E> {
             engine: self.engine.clone(),
             pool: self.pool.clone(),
             progress,
-            session: Arc::new(Mutex::new(session)),
+            session: Some(session),
             controller,
             shared: shared.clone(),
             obs_spec: ObservationSpec {

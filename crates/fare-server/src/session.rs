@@ -4,6 +4,7 @@
 //! handles them one at a time, in order. The actor, not the gRPC stream, owns the session,
 //! so the session outlives a dropped stream and a new stream can resume it.
 
+use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -26,7 +27,7 @@ use crate::engine::{
     ProgressSource, Revision, SessionSpec, StepInput,
 };
 use crate::error::{EngineError, ServerError};
-use crate::pool::EnginePool;
+use crate::pool::{panic_message, EnginePool};
 use crate::trace::{ChunkTrace, TraceHandle, TraceMsg};
 
 /// Where a session stands (readable without asking the actor).
@@ -130,7 +131,10 @@ pub(crate) struct SessionActor<E: Engine> {
     pub engine: Arc<E>,
     pub pool: Arc<EnginePool>,
     pub progress: Arc<dyn ProgressSource>,
-    pub session: Arc<Mutex<E::Session>>,
+    /// The committed engine state. It moves into each pool job by value and comes back with
+    /// the job's result; `None` only after a job panicked holding it (the state is lost, and
+    /// every later step says so).
+    pub session: Option<E::Session>,
     pub controller: Box<dyn Controller>,
     pub shared: Arc<SessionShared>,
     pub obs_spec: ObservationSpec,
@@ -610,16 +614,25 @@ impl<E: Engine> SessionActor<E> {
         t: &mut StepTimes,
     ) -> Result<Arc<E::Branch>, ServerError> {
         self.stage(chunk_index, StepStage::Encode);
-        let (engine, session, obs) = (self.engine.clone(), self.session.clone(), obs.clone());
-        let (wait, branch) = self
+        let (engine, obs) = (self.engine.clone(), obs.clone());
+        let session = self.take_session()?;
+        let (wait, (session, branch)) = self
             .pool
             .run(move || {
-                let s = session.lock().map_err(|_| {
-                    EngineError::Internal("session state poisoned by an earlier panic".into())
-                })?;
-                engine.ingest(&s, &obs)
+                // ingest only reads the session, so a panic in it leaves the state intact:
+                // the step fails and the session is kept as it was.
+                let branch =
+                    std::panic::catch_unwind(AssertUnwindSafe(|| engine.ingest(&session, &obs)))
+                        .unwrap_or_else(|p| {
+                            Err(EngineError::Internal(format!(
+                                "an engine job panicked: {}",
+                                panic_message(p)
+                            )))
+                        });
+                (session, branch)
             })
             .await?;
+        self.session = Some(session);
         t.queue += wait;
         Ok(Arc::new(branch?))
     }
@@ -759,18 +772,32 @@ impl<E: Engine> SessionActor<E> {
         t: &mut StepTimes,
     ) -> Result<(CacheStats, NextObservation), ServerError> {
         self.stage(chunk_index, StepStage::Commit);
-        let (engine, session) = (self.engine.clone(), self.session.clone());
-        let (wait, out) = self
+        let engine = self.engine.clone();
+        let mut session = self.take_session()?;
+        let (wait, (session, out)) = self
             .pool
             .run(move || {
-                let mut s = session.lock().map_err(|_| {
-                    EngineError::Internal("session state poisoned by an earlier panic".into())
-                })?;
-                let stats = engine.commit(&mut s, branch, candidate)?;
-                Ok::<_, EngineError>((stats, engine.next_observation(&s)))
+                let out = engine
+                    .commit(&mut session, branch, candidate)
+                    .map(|stats| (stats, engine.next_observation(&session)));
+                (session, out)
             })
             .await?;
+        self.session = Some(session);
         t.queue += wait;
         Ok(out?)
+    }
+
+    /// The committed engine state, to move into a pool job (which hands it back). Fails
+    /// only after a job panicked with it: the state is gone, and the session can only be
+    /// closed.
+    fn take_session(&mut self) -> Result<E::Session, ServerError> {
+        self.session.take().ok_or_else(|| {
+            ServerError::Internal(
+                "the session's engine state was lost when an engine job panicked; close this \
+                 session and open a new one"
+                    .into(),
+            )
+        })
     }
 }

@@ -133,8 +133,18 @@ pub struct ScriptedEngine {
     log: Mutex<Vec<String>>,
     fail_generate: Mutex<Option<(u64, HypothesisKind)>>,
     poison_generate: Mutex<Option<(u64, HypothesisKind)>>,
+    panic_at: Mutex<Option<(PanicAt, u64)>>,
     generated: Notify,
     generations: AtomicU64,
+}
+
+/// Where [`ScriptedEngine::panic_once`] panics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PanicAt {
+    /// In `Engine::ingest` (which only reads the session).
+    Ingest,
+    /// In `Engine::commit`, after it began changing the session.
+    Commit,
 }
 
 impl std::fmt::Debug for ScriptedEngine {
@@ -174,6 +184,7 @@ impl ScriptedEngine {
             log: Mutex::new(Vec::new()),
             fail_generate: Mutex::new(None),
             poison_generate: Mutex::new(None),
+            panic_at: Mutex::new(None),
             generated: Notify::new(),
             generations: AtomicU64::new(0),
         }
@@ -190,6 +201,21 @@ impl ScriptedEngine {
     /// Makes the generation of `hypothesis` for `chunk_index` fail (once).
     pub fn fail_generate_once(&self, chunk_index: u64, hypothesis: HypothesisKind) {
         *self.fail_generate.lock().unwrap() = Some((chunk_index, hypothesis));
+    }
+
+    /// Makes the engine panic (once) in `stage` of the step that produces `chunk_index`, as
+    /// a bug in a model would.
+    pub fn panic_once(&self, stage: PanicAt, chunk_index: u64) {
+        *self.panic_at.lock().unwrap() = Some((stage, chunk_index));
+    }
+
+    fn maybe_panic(&self, stage: PanicAt, chunk_index: u64) {
+        let mut p = self.panic_at.lock().unwrap();
+        if *p == Some((stage, chunk_index)) {
+            *p = None;
+            drop(p);
+            panic!("scripted panic in {stage:?} of chunk {chunk_index}");
+        }
     }
 
     /// Makes the generation of `hypothesis` for `chunk_index` return a NaN action (once), as
@@ -247,6 +273,10 @@ impl Engine for ScriptedEngine {
     }
 
     fn ingest(&self, s: &FakeSession, obs: &Observation) -> Result<FakeBranch, EngineError> {
+        self.maybe_panic(
+            PanicAt::Ingest,
+            s.predicted.as_ref().map_or(0, |p| p.chunk_index + 1),
+        );
         let current = obs.current().clone();
         let m = mean_pixel(&current);
         let mut history = s.segments.clone();
@@ -370,6 +400,9 @@ impl Engine for ScriptedEngine {
         _b: Arc<FakeBranch>,
         c: FakeCandidate,
     ) -> Result<CacheStats, EngineError> {
+        // Half-way through, as a commit that fails after it began writing would.
+        s.segments.clone_from(&c.history);
+        self.maybe_panic(PanicAt::Commit, c.predicted.chunk_index);
         self.push(format!(
             "commit {} {}",
             c.predicted.chunk_index,

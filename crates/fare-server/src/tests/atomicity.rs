@@ -1,6 +1,7 @@
-//! Failed, rejected and repeated steps: a bad request, an engine failure or a non-finite
-//! chunk leaves the session as it was; a lost response is sent again without recomputing,
-//! which the observation digest decides.
+//! Failed, rejected and repeated steps: a bad request, an engine failure, a non-finite
+//! chunk or a panic while the engine only read the session leaves the session as it was (a
+//! panic while it was changing the state loses it, and says so); a lost response is sent
+//! again without recomputing, which the observation digest decides.
 
 use std::sync::Arc;
 
@@ -8,7 +9,7 @@ use fare_proto::domain::HypothesisKind;
 use tokio::time::Instant;
 
 use super::{clean_episode, image, observation, request, rig, run_episode};
-use crate::testing::small_info;
+use crate::testing::{small_info, PanicAt};
 
 #[tokio::test]
 async fn a_bad_request_changes_nothing() {
@@ -316,4 +317,65 @@ fn the_observation_digest_covers_every_field_but_the_guard() {
             assert_ne!(observation_digest(v), observation_digest(w));
         }
     }
+}
+
+/// A panic in `Engine::ingest`, which only reads the session's engine state: the step fails
+/// (INTERNAL), the state comes back from the pool job untouched, and the episode goes on as a
+/// clean run does.
+#[tokio::test]
+async fn a_panic_in_ingest_fails_the_step_and_keeps_the_session() {
+    let want = clean_episode(13, 4).await;
+    let r = rig();
+    let id = r.manager.create(request(13)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.panic_once(PanicAt::Ingest, 2);
+    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
+    let e = r
+        .manager
+        .step(&id, obs(2), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("an engine job panicked"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    for k in 2..4 {
+        got.push(r.manager.step(&id, obs(k), Instant::now()).await.unwrap());
+    }
+    for (w, g) in want.iter().zip(&got) {
+        assert_eq!(w.actions, g.actions);
+    }
+}
+
+/// A panic in `Engine::commit`, after it began changing the state: that state cannot be
+/// trusted and is not kept. The step fails, every later step says the state was lost, and
+/// the session can still be closed.
+#[tokio::test]
+async fn a_panic_in_commit_loses_the_state_and_every_later_step_says_so() {
+    let r = rig();
+    let id = r.manager.create(request(14)).await.unwrap().id().to_owned();
+    let info = r.engine.info_clone();
+    run_episode(&r, &id, 2).await;
+    r.engine.panic_once(PanicAt::Commit, 2);
+    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
+    let e = r
+        .manager
+        .step(&id, obs(2), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("an engine job panicked"), "{e}");
+    for _ in 0..2 {
+        let e = r
+            .manager
+            .step(&id, obs(2), Instant::now())
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Internal);
+        assert!(e.to_string().contains("engine state was lost"), "{e}");
+    }
+    assert!(!r.engine.log().iter().any(|l| l.starts_with("commit 2 ")));
+    r.manager.close(&id, "test").unwrap();
+    assert!(r.manager.get(&id).is_err());
 }
