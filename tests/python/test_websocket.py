@@ -187,7 +187,9 @@ def test_a_committed_revision_returns_one_frame(ws_server):
     # anchor exists, else Reset), any motion admissible; zero progress from the client.
     fare = {"trigger": False, "verification": False, "tau_g": 10.0, "tau_a": 0.0}
     _, replies, frames = episode(ws_server, fare=fare, progress=0.0)
-    chosen = [r["fare"]["choice"] for r in replies[1:]]
+    # `fare` is the step's decision: fare-controller's record under `record` (absent on a
+    # step the controller did not run), its committed revision tagged by `kind`.
+    chosen = [(r["fare"]["record"] or {}).get("choice", {}).get("kind") for r in replies[1:]]
     assert any(c in ("prefix", "reset") for c in chosen), chosen
     # After a committed Prefix/Reset the chunk is pinned and its pinned frame left out.
     for r, f in zip(replies[1:], frames[1:]):

@@ -396,6 +396,12 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
     );
     let table = String::from_utf8(text).unwrap();
     assert!(table.contains("complete"), "{table}");
+    // Step 4 of the first table: the traced original and the replay both recovered.
+    let row = table
+        .lines()
+        .find(|l| l.trim_start().starts_with("4 "))
+        .unwrap_or_else(|| panic!("no step 4 in {table}"));
+    assert_eq!(row.matches("triggered ").count(), 2, "{row}");
 }
 
 #[tokio::test]

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use fare_controller::{Ablation, RecordedStep, Recording, ReplayEnd, ReplayOutcome};
+use fare_proto::domain::StepDecision;
 use fare_server::config::{Config, FareSettings, ServeArgs};
 use fare_server::controller::ControllerLayout;
 use fare_server::trace::read_trace;
@@ -74,11 +75,9 @@ pub fn load_trace(path: &Path) -> Result<LoadedTrace> {
                     let step: RecordedStep = serde_json::from_value(s.clone())
                         .with_context(|| format!("line {}: step", i + 1))?;
                     steps.push(step);
-                    let d = &line["decision"];
-                    original.push((
-                        d["triggered"].as_bool().unwrap_or(false),
-                        d["choice"].as_str().unwrap_or("?").to_owned(),
-                    ));
+                    let d: StepDecision = serde_json::from_value(line["decision"].clone())
+                        .with_context(|| format!("line {}: decision", i + 1))?;
+                    original.push((d.triggered(), d.choice().to_string()));
                 }
             }
             _ => {}

@@ -293,7 +293,9 @@ impl Controller {
             }
             if stagnation.z {
                 if !admissible {
-                    skips.push(SkipReason::Inadmissible { arms: blocking });
+                    skips.push(SkipReason::Inadmissible {
+                        arms: blocking.clone(),
+                    });
                 }
                 if ep.cooldown_remaining > 0 {
                     skips.push(SkipReason::CoolDown {
@@ -393,6 +395,7 @@ impl Controller {
             stagnant: stagnation.z,
             admissible,
             arms,
+            blocking_arms: blocking,
             triggered,
             trigger_causes: causes,
             skip_reasons: skips,

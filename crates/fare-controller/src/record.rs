@@ -208,6 +208,10 @@ pub struct DecisionRecord {
     pub admissible: bool,
     /// `M_b`, `G_b` per arm over `a_{t-1}`.
     pub arms: Vec<ArmMotion>,
+    /// The arms with `M_b > tau_a` and `G_b > tau_g`: those that close the gate (`g = 0`
+    /// exactly when this is not empty).
+    #[serde(default)]
+    pub blocking_arms: Vec<String>,
     /// Whether recovery ran (`r_t = 1`).
     pub triggered: bool,
     /// What made `z = 1` (or `every_step` without the trigger); kept when a skip reason

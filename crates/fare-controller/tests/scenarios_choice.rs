@@ -244,6 +244,7 @@ fn decision_record_field_names_are_stable() {
         "stagnant",
         "admissible",
         "arms",
+        "blocking_arms",
         "triggered",
         "trigger_causes",
         "skip_reasons",

@@ -13,8 +13,8 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 pub use fare_controller::{
-    CandidateStatus, CounterPolicy, DisplacementMeasure, GripperMeasure, PeakPolicy,
-    PrefixProgressPolicy, ResetProgressPolicy, TermStatus,
+    CounterPolicy, DisplacementMeasure, GripperMeasure, PeakPolicy, PrefixProgressPolicy,
+    ResetProgressPolicy,
 };
 
 /// An error naming the offending request field, e.g.
@@ -136,49 +136,6 @@ pub use fare_controller::settings::HypothesisKind;
 
 pub use fare_controller::settings::FareOverrides;
 
-/// How the committed hypothesis was chosen.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ChoiceBasis {
-    /// No recovery: the nominal Continue.
-    #[default]
-    Nominal,
-    /// Argmax of J.
-    Verified,
-    /// Only one hypothesis was available.
-    OnlyCandidate,
-    /// Verification disabled.
-    Unverified,
-}
-
-/// Status of the three terms of J at one verification.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ScoreTerms {
-    /// p^.
-    pub progress: TermStatus,
-    /// -lambda_c e.
-    pub visual: TermStatus,
-    /// -lambda_m [tau_m - m]_+ / tau_m.
-    pub motion: TermStatus,
-}
-
-/// The controller state after a commit.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct PostCommit {
-    /// P.
-    pub accumulated_progress: f32,
-    /// P*.
-    pub peak_progress: f32,
-    /// s.
-    pub stagnation_steps: u32,
-    /// k.
-    pub peak_stall_steps: u32,
-    /// Cache chunks after the commit (including the new chunk).
-    pub cache_chunks: u64,
-    /// Cool-down steps left.
-    pub cooldown_remaining: u32,
-}
-
 /// A validated CreateSession request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionRequest {
@@ -196,192 +153,72 @@ pub struct SessionRequest {
     pub any_view_size: bool,
 }
 
-/// Why the trigger fired.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TriggerReason {
-    /// Not triggered.
-    #[default]
-    None,
-    /// s_t >= N_s.
-    Stagnation,
-    /// k_t >= N_k.
-    PeakStall,
-    /// Both.
-    Both,
-    /// Trigger ablated: recovery considered every step.
-    Always,
-}
-
-/// Why recovery was skipped.
+/// Why the FaRe controller did not run at a step at all.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum SkipReason {
-    /// No valid progress estimate.
-    NoValidProgress,
-    /// Intervention budget spent.
-    BudgetSpent,
-    /// Deferred: an arm is mid-grasp.
-    Inadmissible,
-    /// FaRe disabled for the session.
-    Disabled,
-    /// First observation of the episode.
+pub enum NotRun {
+    /// The episode's first observation: nothing was executed yet.
     FirstObservation,
-    /// In the cool-down after a recovery.
-    Cooldown,
+    /// FaRe is off for the session (`fare.enabled = false`, or the session's switch).
+    Disabled,
 }
 
-/// Admissibility inputs of one arm over the executed chunk.
+/// What was decided at one step, as the server reports it: fare-controller's own
+/// [`fare_controller::DecisionRecord`] when the controller ran, and what only the server
+/// knows (which progress backend answered, why p_t is missing, how many chunks each
+/// hypothesis kept). fare-proto converts it straight to `fare.v1.DecisionRecord`; traces and
+/// the websocket front end store it as it is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ArmMotion {
-    /// Arm name.
-    pub arm: String,
-    /// M: end-effector displacement (metres).
-    pub displacement: f32,
-    /// G: gripper variation.
-    pub gripper_variation: f32,
-    /// M > tau_a and G > tau_g.
-    pub blocks: bool,
-}
-
-/// One anchor candidate.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct AnchorCandidate {
-    /// Candidate cache position i.
-    pub index: u64,
-    /// d_i (None: not computed, the index constraints failed first).
-    pub distance: Option<f32>,
-    /// d_i <= tau_v.
-    pub within_threshold: bool,
-    /// Episode chunk index at which it was generated.
+pub struct StepDecision {
+    /// Decision step t: the chunk this step produced.
     pub step: u64,
-    /// p_i.
-    pub progress: Option<f32>,
-    /// What became of it.
-    pub status: CandidateStatus,
-}
-
-/// One scored hypothesis.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct HypothesisScore {
-    /// Which hypothesis.
-    pub hypothesis: HypothesisKind,
-    /// p^ (None: no imagined progress).
-    pub predicted_progress: Option<f32>,
-    /// e (None: first frame not decoded).
-    pub visual_discrepancy: Option<f32>,
-    /// m.
-    pub motion: f32,
-    /// J.
-    pub score: f32,
-    /// Chunks kept in its cache before o_t is added.
-    pub kept_chunks: u64,
-    /// p^ contribution, if active.
-    pub progress_term: Option<f32>,
-    /// -lambda_c e contribution, if active.
-    pub visual_term: Option<f32>,
-    /// Motion contribution, if active.
-    pub motion_term: Option<f32>,
-}
-
-/// The controller's decision record for one step (mirrors `fare.v1.DecisionRecord`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DecisionRecord {
-    /// p_t (None: no valid estimate).
-    pub progress: Option<f32>,
-    /// Backend that gave p_t.
+    /// p_t as the server received it (None: no valid estimate).
+    pub progress: Option<f64>,
+    /// The backend that gave p_t, or failed to.
     pub progress_backend: String,
-    /// P_t.
-    pub accumulated_progress: f32,
-    /// P*.
-    pub peak_progress: f32,
-    /// s_t.
-    pub stagnation_steps: u32,
-    /// k_t.
-    pub peak_stall_steps: u32,
-    /// z_t.
-    pub stagnating: bool,
-    /// g_t.
-    pub admissible: bool,
-    /// Per-arm admissibility inputs.
-    pub arms: Vec<ArmMotion>,
-    /// Whether recovery was attempted.
-    pub triggered: bool,
-    /// Why.
-    pub trigger_reason: TriggerReason,
-    /// Why recovery was skipped.
-    pub skip_reasons: Vec<SkipReason>,
-    /// beta_t.
-    pub beta: Option<u64>,
-    /// Anchor candidates with d_i.
-    pub anchor_candidates: Vec<AnchorCandidate>,
-    /// i*.
-    pub anchor: Option<u64>,
-    /// Scored hypotheses.
-    pub hypotheses: Vec<HypothesisScore>,
-    /// The committed hypothesis.
-    pub choice: HypothesisKind,
-    /// Interventions so far, including this step.
-    pub interventions: u32,
-    /// Free-text notes.
-    pub notes: Vec<String>,
-    /// Decision step t.
-    pub step: u64,
-    /// Cache chunks before the decision.
-    pub cache_chunks_before: u64,
-    /// P* before this step's update.
-    pub peak_progress_before: f32,
-    /// The intervention budget, when it binds.
-    pub interventions_budget: Option<u32>,
-    /// How the choice was made.
-    pub choice_basis: ChoiceBasis,
-    /// Hypotheses asked for.
-    pub hypotheses_requested: Vec<HypothesisKind>,
-    /// Score-term statuses, when hypotheses were scored.
-    pub score_terms: Option<ScoreTerms>,
-    /// Cache position of the chunk about to be generated (anchor search).
-    pub anchor_current_position: Option<u64>,
     /// Why p_t is absent, when it is.
     pub progress_invalid_reason: String,
-    /// The state after the commit.
-    pub after: Option<PostCommit>,
+    /// Why the controller did not run (empty when it ran).
+    pub not_run: Vec<NotRun>,
+    /// The controller's record of the step, when it ran.
+    pub record: Option<fare_controller::DecisionRecord>,
+    /// Chunks each scored hypothesis kept, in the order of the record's scores.
+    pub kept_chunks: Vec<u64>,
+    /// Free-text notes from whoever decided (the wire adds the ones its skip reasons and
+    /// dropped score terms call for).
+    pub notes: Vec<String>,
 }
 
-impl DecisionRecord {
-    /// The record of a step where recovery was not considered at all (no progress yet, or
-    /// FaRe disabled): Continue, with the given skip reasons.
-    pub fn continue_only(progress_backend: &str, skip_reasons: Vec<SkipReason>) -> Self {
+impl StepDecision {
+    /// A step at which the controller did not run: Continue, for the reasons given.
+    pub fn not_run(step: u64, progress_backend: &str, not_run: Vec<NotRun>) -> Self {
         Self {
+            step,
             progress: None,
             progress_backend: progress_backend.to_owned(),
-            accumulated_progress: 0.0,
-            peak_progress: 0.0,
-            stagnation_steps: 0,
-            peak_stall_steps: 0,
-            stagnating: false,
-            admissible: true,
-            arms: Vec::new(),
-            triggered: false,
-            trigger_reason: TriggerReason::None,
-            skip_reasons,
-            beta: None,
-            anchor_candidates: Vec::new(),
-            anchor: None,
-            hypotheses: Vec::new(),
-            choice: HypothesisKind::Continue,
-            interventions: 0,
-            notes: Vec::new(),
-            step: 0,
-            cache_chunks_before: 0,
-            peak_progress_before: 0.0,
-            interventions_budget: None,
-            choice_basis: ChoiceBasis::Nominal,
-            hypotheses_requested: Vec::new(),
-            score_terms: None,
-            anchor_current_position: None,
             progress_invalid_reason: String::new(),
-            after: None,
+            not_run,
+            record: None,
+            kept_chunks: Vec::new(),
+            notes: Vec::new(),
         }
+    }
+
+    /// Whether recovery ran (`r_t = 1`).
+    pub fn triggered(&self) -> bool {
+        self.record.as_ref().is_some_and(|r| r.triggered)
+    }
+
+    /// The committed revision (Continue when the controller did not run).
+    pub fn choice(&self) -> fare_controller::Revision {
+        self.record
+            .as_ref()
+            .map_or(fare_controller::Revision::Continue, |r| r.choice)
+    }
+
+    /// Interventions used so far, this step included (0 before the controller ran).
+    pub fn interventions(&self) -> u32 {
+        self.record.as_ref().map_or(0, |r| r.interventions_used)
     }
 }
 
@@ -409,8 +246,8 @@ pub struct StepOutput {
     pub chunk_index: u64,
     /// The action chunk.
     pub actions: ActionChunk,
-    /// The decision record.
-    pub decision: DecisionRecord,
+    /// What was decided.
+    pub decision: StepDecision,
     /// Timing.
     pub timing: Timing,
     /// Chunk segments in the committed cache after the step.

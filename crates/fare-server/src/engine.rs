@@ -1,6 +1,6 @@
 //! The engine boundary: what the session loop asks of the model, the controller and the
 //! progress estimator. The gRPC layer never sees tensors; it holds session ids and talks to
-//! a session actor (`session.rs`), which drives these traits.
+//! a session actor (`session/mod.rs`), which drives these traits.
 //!
 //! # The step, and who does what
 //! For each observation the session actor runs (see `session::SessionActor::step`):
@@ -32,7 +32,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use fare_proto::domain::{
-    ActionChunk, CameraSpec, DecisionRecord, HypothesisKind, Keyframe, Observation, ObservationSpec,
+    ActionChunk, CameraSpec, HypothesisKind, Keyframe, Observation, ObservationSpec, StepDecision,
 };
 use image::RgbImage;
 
@@ -570,7 +570,7 @@ pub trait Controller: Send + 'static {
     /// Drops the decided step: the controller is as it was before `decide`.
     fn abort(&mut self);
     /// The decision record of the latest committed step.
-    fn record(&self) -> DecisionRecord;
+    fn record(&self) -> StepDecision;
     /// Recoveries committed so far.
     fn interventions(&self) -> u32;
     /// What the latest step gave the controller and what it committed, in a form an offline

@@ -11,8 +11,8 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::style::{
-    committed_label, deferral, hyp_color, name, trigger_label, GREY, P_LOW, P_POS, TERM_MOTION,
-    TERM_PROGRESS, TERM_VISUAL,
+    committed_label, deferral, hyp_color, kind, name, trigger_label, GREY, P_LOW, P_POS,
+    TERM_MOTION, TERM_PROGRESS, TERM_VISUAL,
 };
 use super::{
     PlotSummary, TracedEpisode, TracedStep, ACC_PANEL_H, FONT, J_PANEL_W, LEGEND_H, MARGIN,
@@ -139,7 +139,7 @@ pub(super) fn draw<DB: DrawingBackend>(
                 vec![(x, -pmax), (x, pmax)],
                 5,
                 3,
-                hyp_color(s.decision.choice).stroke_width(2),
+                hyp_color(kind(s.decision.choice)).stroke_width(2),
             )))
             .map_err(de)?;
     }
@@ -216,7 +216,7 @@ pub(super) fn draw<DB: DrawingBackend>(
     for s in &recoveries {
         let d = &s.decision;
         let x = s.chunk as f64;
-        let c = hyp_color(d.choice);
+        let c = hyp_color(kind(d.choice));
         chart
             .draw_series(std::iter::once(PathElement::new(
                 vec![(x, -0.12 * amax), (x, amax)],
@@ -305,7 +305,7 @@ pub(super) fn draw<DB: DrawingBackend>(
             s.chunk,
             trigger_label(d.trigger_reason),
             committed_label(d),
-            d.choice_basis
+            d.choice_basis()
         );
         if d.hypotheses.is_empty() {
             area.draw(&Text::new(caption, (4, 4), text(12)))
@@ -340,7 +340,7 @@ pub(super) fn draw<DB: DrawingBackend>(
             let labels: Vec<String> = d
                 .hypotheses
                 .iter()
-                .map(|h| name(h.hypothesis).to_owned())
+                .map(|h| name(kind(h.hypothesis)).to_owned())
                 .collect();
             let label_of = move |x: &f64| {
                 let i = x.round();
@@ -395,7 +395,7 @@ pub(super) fn draw<DB: DrawingBackend>(
                 }
                 let j = f64::from(h.score);
                 let chosen = h.hypothesis == d.choice;
-                let c = hyp_color(h.hypothesis);
+                let c = hyp_color(kind(h.hypothesis));
                 chart
                     .draw_series(std::iter::once(PathElement::new(
                         vec![(x - 0.38, j), (x + 0.38, j)],

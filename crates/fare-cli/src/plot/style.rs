@@ -1,8 +1,18 @@
 //! Colours and labels: per hypothesis, per trigger cause, per deferral, and the colours of
 //! the score terms and the p_t bars.
 
-use fare_proto::domain::{DecisionRecord, HypothesisKind, SkipReason, TriggerReason};
+use fare_proto::domain::HypothesisKind;
+use fare_proto::v1::{self, DecisionRecord, SkipReason, TriggerReason};
 use plotters::style::RGBColor;
+
+/// A wire hypothesis number as the plot draws it (an unknown one as Continue).
+pub(super) fn kind(h: i32) -> HypothesisKind {
+    match v1::Hypothesis::try_from(h) {
+        Ok(v1::Hypothesis::Prefix) => HypothesisKind::Prefix,
+        Ok(v1::Hypothesis::Reset) => HypothesisKind::Reset,
+        _ => HypothesisKind::Continue,
+    }
+}
 
 pub(super) fn letter(k: HypothesisKind) -> &'static str {
     match k {
@@ -35,8 +45,8 @@ pub(super) const TERM_PROGRESS: RGBColor = RGBColor(70, 130, 200);
 pub(super) const TERM_VISUAL: RGBColor = RGBColor(160, 90, 190);
 pub(super) const TERM_MOTION: RGBColor = RGBColor(230, 150, 40);
 
-pub(super) fn trigger_label(r: TriggerReason) -> &'static str {
-    match r {
+pub(super) fn trigger_label(r: i32) -> &'static str {
+    match TriggerReason::try_from(r).unwrap_or(TriggerReason::None) {
         TriggerReason::None => "-",
         TriggerReason::Stagnation => "s",
         TriggerReason::PeakStall => "k",
@@ -47,13 +57,13 @@ pub(super) fn trigger_label(r: TriggerReason) -> &'static str {
 
 /// Why a detected stagnation did not recover (None: not a deferral).
 pub(super) fn deferral(d: &DecisionRecord) -> Option<String> {
-    if d.triggered || d.trigger_reason == TriggerReason::None {
+    if d.triggered || d.trigger_reason == TriggerReason::None as i32 {
         return None;
     }
     let why: Vec<&str> = d
         .skip_reasons
         .iter()
-        .filter_map(|s| match s {
+        .filter_map(|s| match SkipReason::try_from(*s).ok()? {
             SkipReason::Inadmissible => Some("grasp"),
             SkipReason::BudgetSpent => Some("budget"),
             SkipReason::Cooldown => Some("cool"),
@@ -68,7 +78,7 @@ pub(super) fn deferral(d: &DecisionRecord) -> Option<String> {
 }
 
 pub(super) fn committed_label(d: &DecisionRecord) -> String {
-    match (d.choice, d.anchor) {
+    match (kind(d.choice), d.anchor) {
         (HypothesisKind::Prefix, Some(a)) => format!("P(i*={a})"),
         (k, _) => letter(k).to_owned(),
     }

@@ -111,22 +111,32 @@ async fn a_recorded_trace_renders_as_fig4() {
     let lines = read_trace(&trace).unwrap();
     let chunks: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"] == "chunk").collect();
     assert_eq!(chunks.len(), 8);
+    // fare-controller's record of each step, under the decision's `record`.
+    let record = |l: &serde_json::Value| l["decision"]["record"].clone();
     let triggered: Vec<u64> = chunks
         .iter()
-        .filter(|l| l["decision"]["triggered"] == true)
+        .filter(|l| record(l)["triggered"] == true)
         .map(|l| l["chunk_index"].as_u64().unwrap())
         .collect();
     assert!(!triggered.is_empty(), "the stalled demo episode recovers");
     let deferred: Vec<u64> = chunks
         .iter()
         .filter(|l| {
-            l["decision"]["triggered"] == false && l["decision"]["trigger_reason"] != "none"
+            let r = record(l);
+            r["triggered"] == false
+                && r["trigger_causes"]
+                    .as_array()
+                    .is_some_and(|c| !c.is_empty())
         })
         .map(|l| l["chunk_index"].as_u64().unwrap())
         .collect();
     let scored: usize = chunks
         .iter()
-        .map(|l| l["decision"]["hypotheses"].as_array().unwrap().len())
+        .map(|l| {
+            record(l)["verification"]["hypotheses"]
+                .as_array()
+                .map_or(0, Vec::len)
+        })
         .sum();
 
     let png = dir.path().join("fig4.png");

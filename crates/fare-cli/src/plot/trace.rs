@@ -5,7 +5,8 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use fare_controller::{RecordedStep, Revision};
-use fare_proto::domain::{DecisionRecord, HypothesisKind};
+use fare_proto::domain::{HypothesisKind, StepDecision};
+use fare_proto::v1;
 use image::RgbImage;
 
 /// One chunk line of a trace.
@@ -13,8 +14,8 @@ use image::RgbImage;
 pub struct TracedStep {
     /// Chunk index (= decision step t).
     pub chunk: u64,
-    /// The server's decision record.
-    pub decision: DecisionRecord,
+    /// The decision record as a client received it (the trace's decision, converted).
+    pub decision: v1::DecisionRecord,
     /// The top camera's o_t (the stored PNG, else the working-resolution view), if any.
     pub top_view: Option<RgbImage>,
     /// The imagined first frame of each scored hypothesis (top camera), if recorded.
@@ -83,8 +84,9 @@ pub fn load(path: &Path) -> Result<TracedEpisode> {
                 let chunk = line["chunk_index"]
                     .as_u64()
                     .with_context(|| format!("{}: chunk_index", at()))?;
-                let decision: DecisionRecord = serde_json::from_value(line["decision"].clone())
+                let decision: StepDecision = serde_json::from_value(line["decision"].clone())
                     .with_context(|| format!("{}: decision", at()))?;
+                let decision = v1::DecisionRecord::from(&decision);
                 let recorded: Option<RecordedStep> =
                     match line.get("replay").and_then(|r| r.get("step")) {
                         Some(s) => Some(

@@ -1,13 +1,15 @@
-//! What a step gives back, to the wire: the action chunk, the decision record (trigger and
-//! skip reasons, arm motion, anchor candidates, hypothesis scores, the state after commit)
-//! and the timing, as `From` impls on the wire messages. Infallible.
+//! What a step gives back, to the wire: the action chunk, the decision (fare-controller's
+//! record: trigger and skip reasons, arm motion, anchor candidates, hypothesis scores, the
+//! state after commit; and the server's context) and the timing, as `From` impls on the
+//! wire messages. Infallible.
+
+use fare_controller::{
+    AnchorCandidate, CandidateStatus, ChoiceBasis, HypothesisScore, PostCommit, Revision,
+    SkipReason, TermStatus, TriggerCause,
+};
 
 use super::hypothesis_to_proto;
-use crate::domain::{
-    ActionChunk, AnchorCandidate, ArmMotion, CandidateStatus, ChoiceBasis, DecisionRecord,
-    HypothesisScore, PostCommit, ScoreTerms, SkipReason, StepOutput, TermStatus, Timing,
-    TriggerReason,
-};
+use crate::domain::{ActionChunk, HypothesisKind, NotRun, StepDecision, StepOutput, Timing};
 use crate::v1;
 
 impl From<&ActionChunk> for v1::ActionChunk {
@@ -20,169 +22,210 @@ impl From<&ActionChunk> for v1::ActionChunk {
     }
 }
 
-impl From<TriggerReason> for v1::TriggerReason {
-    fn from(r: TriggerReason) -> Self {
-        match r {
-            TriggerReason::None => Self::None,
-            TriggerReason::Stagnation => Self::Stagnation,
-            TriggerReason::PeakStall => Self::PeakStall,
-            TriggerReason::Both => Self::Both,
-            TriggerReason::Always => Self::Always,
-        }
+/// How the wire names what made `z = 1`.
+fn trigger_reason(causes: &[TriggerCause]) -> v1::TriggerReason {
+    if causes.contains(&TriggerCause::EveryStep) {
+        return v1::TriggerReason::Always;
+    }
+    match (
+        causes.contains(&TriggerCause::Stagnation),
+        causes.contains(&TriggerCause::PeakStall),
+    ) {
+        (true, true) => v1::TriggerReason::Both,
+        (true, false) => v1::TriggerReason::Stagnation,
+        (false, true) => v1::TriggerReason::PeakStall,
+        (false, false) => v1::TriggerReason::None,
     }
 }
 
-impl From<SkipReason> for v1::SkipReason {
-    fn from(r: SkipReason) -> Self {
-        match r {
-            SkipReason::NoValidProgress => Self::NoValidProgress,
-            SkipReason::BudgetSpent => Self::BudgetSpent,
-            SkipReason::Inadmissible => Self::Inadmissible,
-            SkipReason::Disabled => Self::Disabled,
-            SkipReason::FirstObservation => Self::FirstObservation,
-            SkipReason::Cooldown => Self::Cooldown,
-        }
+/// A skip reason on the wire, and the note that carries its details.
+fn skip_reason(s: &SkipReason) -> (v1::SkipReason, Option<String>) {
+    match s {
+        SkipReason::NoValidProgress => (v1::SkipReason::NoValidProgress, None),
+        SkipReason::Inadmissible { arms } => (
+            v1::SkipReason::Inadmissible,
+            Some(format!(
+                "deferred: arm(s) {} moving while the gripper changes",
+                arms.join(", ")
+            )),
+        ),
+        SkipReason::CoolDown { remaining } => (
+            v1::SkipReason::Cooldown,
+            Some(format!("cool-down: {remaining} step(s) left")),
+        ),
+        SkipReason::BudgetSpent { used, budget } => (
+            v1::SkipReason::BudgetSpent,
+            Some(format!("intervention budget spent: {used} of {budget}")),
+        ),
     }
 }
 
-impl From<&ArmMotion> for v1::ArmMotion {
-    fn from(a: &ArmMotion) -> Self {
-        Self {
-            arm: a.arm.clone(),
-            displacement: a.displacement,
-            gripper_variation: a.gripper_variation,
-            blocks: a.blocks,
-        }
+fn not_run(n: NotRun) -> v1::SkipReason {
+    match n {
+        NotRun::FirstObservation => v1::SkipReason::FirstObservation,
+        NotRun::Disabled => v1::SkipReason::Disabled,
     }
 }
 
-impl From<CandidateStatus> for v1::CandidateStatus {
-    fn from(s: CandidateStatus) -> Self {
-        match s {
-            CandidateStatus::Chosen => Self::Chosen,
-            CandidateStatus::Outranked => Self::Outranked,
-            CandidateStatus::NoProgressBoundary => Self::NoProgressBoundary,
-            CandidateStatus::AfterProgressBoundary => Self::AfterProgressBoundary,
-            CandidateStatus::TooRecent => Self::TooRecent,
-            CandidateStatus::TooDissimilar => Self::TooDissimilar,
-        }
+fn candidate_status(s: CandidateStatus) -> v1::CandidateStatus {
+    match s {
+        CandidateStatus::Chosen => v1::CandidateStatus::Chosen,
+        CandidateStatus::Outranked => v1::CandidateStatus::Outranked,
+        CandidateStatus::NoProgressBoundary => v1::CandidateStatus::NoProgressBoundary,
+        CandidateStatus::AfterProgressBoundary => v1::CandidateStatus::AfterProgressBoundary,
+        CandidateStatus::TooRecent => v1::CandidateStatus::TooRecent,
+        CandidateStatus::TooDissimilar => v1::CandidateStatus::TooDissimilar,
     }
 }
 
-impl From<&AnchorCandidate> for v1::AnchorCandidate {
-    fn from(a: &AnchorCandidate) -> Self {
-        Self {
-            index: a.index,
-            distance: a.distance,
-            within_threshold: a.within_threshold,
-            step: a.step,
-            progress: a.progress,
-            status: v1::CandidateStatus::from(a.status) as i32,
-        }
+fn term_status(s: TermStatus) -> i32 {
+    (match s {
+        TermStatus::Active => v1::TermStatus::Active,
+        TermStatus::Disabled => v1::TermStatus::Disabled,
+        TermStatus::Unavailable => v1::TermStatus::Unavailable,
+    }) as i32
+}
+
+fn choice_basis(b: ChoiceBasis) -> v1::ChoiceBasis {
+    match b {
+        ChoiceBasis::Nominal => v1::ChoiceBasis::Nominal,
+        ChoiceBasis::Verified => v1::ChoiceBasis::Verified,
+        ChoiceBasis::OnlyCandidate => v1::ChoiceBasis::OnlyCandidate,
+        ChoiceBasis::Unverified => v1::ChoiceBasis::Unverified,
     }
 }
 
-impl From<TermStatus> for v1::TermStatus {
-    fn from(s: TermStatus) -> Self {
-        match s {
-            TermStatus::Active => Self::Active,
-            TermStatus::Disabled => Self::Disabled,
-            TermStatus::Unavailable => Self::Unavailable,
-        }
+fn revision(r: Revision) -> i32 {
+    hypothesis_to_proto(HypothesisKind::from(r)) as i32
+}
+
+fn f32s(v: Option<f64>) -> Option<f32> {
+    v.map(|x| x as f32)
+}
+
+fn anchor_candidate(c: &AnchorCandidate) -> v1::AnchorCandidate {
+    v1::AnchorCandidate {
+        index: c.position as u64,
+        distance: f32s(c.distance),
+        within_threshold: c.distance.is_some() && c.status != CandidateStatus::TooDissimilar,
+        step: c.step,
+        progress: f32s(c.progress),
+        status: candidate_status(c.status) as i32,
     }
 }
 
-impl From<&ScoreTerms> for v1::ScoreTerms {
-    fn from(t: &ScoreTerms) -> Self {
-        Self {
-            progress: v1::TermStatus::from(t.progress) as i32,
-            visual: v1::TermStatus::from(t.visual) as i32,
-            motion: v1::TermStatus::from(t.motion) as i32,
-        }
+fn hypothesis_score(h: &HypothesisScore, kept_chunks: u64) -> v1::HypothesisScore {
+    v1::HypothesisScore {
+        hypothesis: revision(h.revision),
+        predicted_progress: f32s(h.predicted_progress),
+        visual_discrepancy: f32s(h.visual_discrepancy),
+        motion: h.motion as f32,
+        score: h.score as f32,
+        kept_chunks,
+        progress_term: f32s(h.progress_term),
+        visual_term: f32s(h.visual_term),
+        motion_term: f32s(h.motion_term),
     }
 }
 
-impl From<ChoiceBasis> for v1::ChoiceBasis {
-    fn from(b: ChoiceBasis) -> Self {
-        match b {
-            ChoiceBasis::Nominal => Self::Nominal,
-            ChoiceBasis::Verified => Self::Verified,
-            ChoiceBasis::OnlyCandidate => Self::OnlyCandidate,
-            ChoiceBasis::Unverified => Self::Unverified,
-        }
+fn post_commit(p: &PostCommit) -> v1::PostCommit {
+    v1::PostCommit {
+        accumulated_progress: p.accumulated_progress as f32,
+        peak_progress: p.peak_progress as f32,
+        stagnation_steps: p.stagnation_steps,
+        peak_stall_steps: p.peak_stall_steps,
+        cache_chunks: p.cache_chunks as u64,
+        cooldown_remaining: p.cooldown_remaining,
     }
 }
 
-impl From<&PostCommit> for v1::PostCommit {
-    fn from(p: &PostCommit) -> Self {
-        Self {
-            accumulated_progress: p.accumulated_progress,
-            peak_progress: p.peak_progress,
-            stagnation_steps: p.stagnation_steps,
-            peak_stall_steps: p.peak_stall_steps,
-            cache_chunks: p.cache_chunks,
-            cooldown_remaining: p.cooldown_remaining,
-        }
-    }
-}
-
-impl From<&HypothesisScore> for v1::HypothesisScore {
-    fn from(h: &HypothesisScore) -> Self {
-        Self {
-            hypothesis: hypothesis_to_proto(h.hypothesis) as i32,
-            predicted_progress: h.predicted_progress,
-            visual_discrepancy: h.visual_discrepancy,
-            motion: h.motion,
-            score: h.score,
-            kept_chunks: h.kept_chunks,
-            progress_term: h.progress_term,
-            visual_term: h.visual_term,
-            motion_term: h.motion_term,
-        }
-    }
-}
-
-impl From<&DecisionRecord> for v1::DecisionRecord {
-    fn from(d: &DecisionRecord) -> Self {
-        Self {
-            progress: d.progress,
+/// The wire record: fare-controller's record (f64 values narrowed to the wire's f32; skip
+/// reasons and dropped score terms also explained in `notes`) and the server's context. A
+/// step at which the controller did not run is a Continue with its `not_run` reasons.
+impl From<&StepDecision> for v1::DecisionRecord {
+    fn from(d: &StepDecision) -> Self {
+        let mut w = v1::DecisionRecord {
+            progress: f32s(d.progress),
             progress_backend: d.progress_backend.clone(),
-            accumulated_progress: d.accumulated_progress,
-            peak_progress: d.peak_progress,
-            stagnation_steps: d.stagnation_steps,
-            peak_stall_steps: d.peak_stall_steps,
-            stagnating: d.stagnating,
-            admissible: d.admissible,
-            arms: d.arms.iter().map(Into::into).collect(),
-            triggered: d.triggered,
-            trigger_reason: v1::TriggerReason::from(d.trigger_reason) as i32,
-            skip_reasons: d
-                .skip_reasons
-                .iter()
-                .map(|r| v1::SkipReason::from(*r) as i32)
-                .collect(),
-            beta: d.beta,
-            anchor_candidates: d.anchor_candidates.iter().map(Into::into).collect(),
-            anchor: d.anchor,
-            hypotheses: d.hypotheses.iter().map(Into::into).collect(),
-            choice: hypothesis_to_proto(d.choice) as i32,
-            interventions: d.interventions,
-            notes: d.notes.clone(),
             step: d.step,
-            cache_chunks_before: d.cache_chunks_before,
-            peak_progress_before: d.peak_progress_before,
-            interventions_budget: d.interventions_budget,
-            choice_basis: v1::ChoiceBasis::from(d.choice_basis) as i32,
-            hypotheses_requested: d
+            admissible: true,
+            progress_invalid_reason: d.progress_invalid_reason.clone(),
+            skip_reasons: d.not_run.iter().map(|n| not_run(*n) as i32).collect(),
+            choice: v1::Hypothesis::Continue as i32,
+            choice_basis: v1::ChoiceBasis::Nominal as i32,
+            ..Default::default()
+        };
+        let mut notes = Vec::new();
+        if let Some(r) = &d.record {
+            w.accumulated_progress = r.accumulated_progress as f32;
+            w.peak_progress = r.peak_progress as f32;
+            w.peak_progress_before = r.peak_progress_before as f32;
+            w.stagnation_steps = r.stagnation_steps;
+            w.peak_stall_steps = r.peak_stall_steps;
+            w.stagnating = r.stagnant;
+            w.admissible = r.admissible;
+            w.arms = r
+                .arms
+                .iter()
+                .map(|a| v1::ArmMotion {
+                    arm: a.arm.clone(),
+                    displacement: a.displacement as f32,
+                    gripper_variation: a.gripper_variation as f32,
+                    blocks: r.blocking_arms.contains(&a.arm),
+                })
+                .collect();
+            w.triggered = r.triggered;
+            w.trigger_reason = trigger_reason(&r.trigger_causes) as i32;
+            for s in &r.skip_reasons {
+                let (reason, note) = skip_reason(s);
+                w.skip_reasons.push(reason as i32);
+                notes.extend(note);
+            }
+            if let Some(a) = &r.anchor {
+                w.beta = a.beta.map(|b| b as u64);
+                w.anchor_candidates = a.candidates.iter().map(anchor_candidate).collect();
+                w.anchor = a.anchor.map(|i| i as u64);
+                w.anchor_current_position = Some(a.current_position as u64);
+            }
+            if let Some(v) = &r.verification {
+                w.hypotheses = v
+                    .hypotheses
+                    .iter()
+                    .enumerate()
+                    .map(|(i, h)| hypothesis_score(h, d.kept_chunks.get(i).copied().unwrap_or(0)))
+                    .collect();
+                let t = &v.terms;
+                w.score_terms = Some(v1::ScoreTerms {
+                    progress: term_status(t.progress),
+                    visual: term_status(t.visual),
+                    motion: term_status(t.motion),
+                });
+                for (name, status) in [
+                    ("progress", t.progress),
+                    ("visual", t.visual),
+                    ("motion", t.motion),
+                ] {
+                    if status == TermStatus::Unavailable {
+                        notes.push(format!(
+                            "the {name} term was not computable for every hypothesis: dropped for all"
+                        ));
+                    }
+                }
+            }
+            w.choice = revision(r.choice);
+            w.interventions = r.interventions_used;
+            w.cache_chunks_before = r.cache_chunks as u64;
+            w.interventions_budget = r.interventions_budget;
+            w.choice_basis = choice_basis(r.choice_basis) as i32;
+            w.hypotheses_requested = r
                 .hypotheses_requested
                 .iter()
-                .map(|h| hypothesis_to_proto(*h) as i32)
-                .collect(),
-            score_terms: d.score_terms.as_ref().map(Into::into),
-            anchor_current_position: d.anchor_current_position,
-            progress_invalid_reason: d.progress_invalid_reason.clone(),
-            after: d.after.as_ref().map(Into::into),
+                .map(|q| revision(*q))
+                .collect();
+            w.after = Some(post_commit(&r.after));
         }
+        w.notes = d.notes.iter().cloned().chain(notes).collect();
+        w
     }
 }
 

@@ -1,5 +1,6 @@
 //! The FaRe controller `fare serve` runs: fare-controller's sans-I/O state machine behind the
-//! server's [`Controller`] boundary, and the conversion of its decision record to the wire's.
+//! server's [`Controller`] boundary; its decision record reaches the wire as it is (fare-proto
+//! converts it).
 //!
 //! - `[fare]` (plus a session's overrides) becomes a [`fare_controller::FareConfig`]
 //!   ([`ControllerLayout::fare_config`], over fare-controller's `FareSettings::config`): every
@@ -17,11 +18,11 @@
 //!   record says `disabled`.
 //!
 //! This file holds the adapter ([`ControllerLayout`], [`FareController`] and its
-//! [`Controller`] impl, [`FareControllerFactory`]); `record` converts fare-controller's decision record to the wire's;
+//! [`Controller`] impl, [`FareControllerFactory`]);
 //! `tests` holds its unit tests.
 
 use fare_controller::{ArmChannels, HypothesisResult, RecordedStep, Revision, View, ViewSpec};
-use fare_proto::domain::{self, ActionChunk, DecisionRecord, Keyframe, SkipReason};
+use fare_proto::domain::{self, ActionChunk, Keyframe, NotRun, StepDecision};
 use image::RgbImage;
 use serde::Serialize;
 
@@ -32,7 +33,6 @@ use crate::engine::{
 };
 use crate::error::EngineError;
 
-mod record;
 #[cfg(test)]
 mod tests;
 
@@ -128,11 +128,11 @@ enum ReplayRecord {
 enum Staged {
     /// Chunk 0: its record, and o_0 to start the episode on (FaRe on).
     Start {
-        record: DecisionRecord,
+        record: StepDecision,
         initial: Option<fare_controller::Observation>,
     },
     /// A step without FaRe: its record.
-    Record(DecisionRecord),
+    Record(StepDecision),
     /// A step fare-controller planned: it holds the step until `commit`.
     Step {
         pending: Pending,
@@ -154,10 +154,8 @@ struct Pending {
 pub struct FareController {
     inner: fare_controller::Controller,
     enabled: bool,
-    tau_a: f64,
-    tau_g: f64,
     views: Vec<ViewSpec>,
-    record: DecisionRecord,
+    record: StepDecision,
     pending: Option<Pending>,
     staged: Option<Staged>,
     replay: Option<ReplayRecord>,
@@ -214,10 +212,8 @@ impl FareController {
         Ok(Self {
             inner,
             enabled: s.enabled,
-            tau_a: f64::from(s.tau_a),
-            tau_g: f64::from(s.tau_g),
             views,
-            record: DecisionRecord::continue_only("none", Vec::new()),
+            record: StepDecision::not_run(0, "none", Vec::new()),
             pending: None,
             staged: None,
             replay: None,
@@ -239,12 +235,31 @@ impl FareController {
     ) -> Result<(), EngineError> {
         let rec = self.inner.commit().map_err(ctl_error)?;
         self.interventions = rec.interventions_used;
-        self.record = self.convert(&rec, &pending.backend, &pending.invalid_reason, kept);
+        let kept_chunks = rec
+            .verification
+            .iter()
+            .flat_map(|v| &v.hypotheses)
+            .map(|h| {
+                kept.iter()
+                    .find(|(rev, _)| *rev == h.revision)
+                    .map_or(0, |(_, k)| *k)
+            })
+            .collect();
         self.replay = Some(ReplayRecord::Step(RecordedStep {
             input: pending.input,
             hypotheses,
             committed: rec.choice,
         }));
+        self.record = StepDecision {
+            step: rec.step,
+            progress: rec.progress,
+            progress_backend: pending.backend,
+            progress_invalid_reason: pending.invalid_reason,
+            not_run: Vec::new(),
+            record: Some(rec),
+            kept_chunks,
+            notes: Vec::new(),
+        };
         Ok(())
     }
 }
@@ -264,21 +279,20 @@ impl Controller for FareController {
         self.abort();
         let o_t = working_views(&input.observation.current().views, &self.views)?;
         if input.chunk_index == 0 {
-            let mut record =
-                DecisionRecord::continue_only(&backend, vec![SkipReason::FirstObservation]);
+            let mut record = StepDecision::not_run(0, &backend, vec![NotRun::FirstObservation]);
             record.progress_invalid_reason = reason;
             if !self.enabled {
-                record.skip_reasons.push(SkipReason::Disabled);
+                record.not_run.push(NotRun::Disabled);
             }
             let initial = self.enabled.then_some(o_t);
             self.staged = Some(Staged::Start { record, initial });
             return Ok(Plan::Commit(Revision::Continue));
         }
         if !self.enabled {
-            let mut rec = DecisionRecord::continue_only(&backend, vec![SkipReason::Disabled]);
-            rec.progress = input.progress.value();
+            let mut rec =
+                StepDecision::not_run(input.chunk_index, &backend, vec![NotRun::Disabled]);
+            rec.progress = input.progress.value().map(f64::from);
             rec.progress_invalid_reason = reason;
-            rec.step = input.chunk_index;
             self.staged = Some(Staged::Record(rec));
             return Ok(Plan::Commit(Revision::Continue));
         }
@@ -394,7 +408,7 @@ impl Controller for FareController {
         self.inner.abort_step();
     }
 
-    fn record(&self) -> DecisionRecord {
+    fn record(&self) -> StepDecision {
         self.record.clone()
     }
 

@@ -5,9 +5,14 @@ use super::*;
 use crate::config::ServeArgs;
 use crate::engine::{CandidateSummary, ImaginedViews};
 use fare_proto::domain::{
-    ChoiceBasis, CounterPolicy, GripperMeasure, HypothesisKind, Observation, PeakPolicy,
-    TriggerReason,
+    CounterPolicy, GripperMeasure, HypothesisKind, NotRun, Observation, PeakPolicy,
 };
+use fare_proto::v1;
+
+/// The committed decision as a client receives it.
+fn wire(c: &FareController) -> v1::DecisionRecord {
+    v1::DecisionRecord::from(&c.record())
+}
 use std::sync::Arc;
 
 fn tiny() -> Config {
@@ -190,11 +195,11 @@ fn stagnation_triggers_verification_of_three_hypotheses() {
     // Nothing is recorded before the commit.
     assert_eq!(c.interventions(), 0);
     c.commit().unwrap();
-    let r = c.record();
+    let r = wire(&c);
     assert!(r.triggered);
-    assert_eq!(r.trigger_reason, TriggerReason::Stagnation);
-    assert_eq!(r.choice, HypothesisKind::Reset);
-    assert_eq!(r.choice_basis, ChoiceBasis::Verified);
+    assert_eq!(r.trigger_reason, v1::TriggerReason::Stagnation as i32);
+    assert_eq!(r.choice, v1::Hypothesis::Reset as i32);
+    assert_eq!(r.choice_basis, v1::ChoiceBasis::Verified as i32);
     assert_eq!(r.hypotheses.len(), 3);
     assert_eq!(
         r.hypotheses
@@ -264,10 +269,13 @@ fn ablations_commit_directly_and_disabled_never_runs() {
     let mut c = FareController::new(&s, &layout).unwrap();
     let plan = drive(&mut c, &cfg, &[0.3, 0.3, 0.0, 0.0]);
     assert_eq!(plan, Plan::Commit(Revision::Prefix { anchor: 1 }));
-    let r = c.record();
+    let r = wire(&c);
     assert_eq!(
         (r.choice, r.choice_basis),
-        (HypothesisKind::Prefix, ChoiceBasis::Unverified)
+        (
+            v1::Hypothesis::Prefix as i32,
+            v1::ChoiceBasis::Unverified as i32
+        )
     );
     assert!(r.hypotheses.is_empty());
     s.hypotheses = vec![HypothesisKind::Continue, HypothesisKind::Reset];
@@ -283,8 +291,12 @@ fn ablations_commit_directly_and_disabled_never_runs() {
         Plan::Commit(Revision::Continue)
     );
     let r = c.record();
-    assert!(r.skip_reasons.contains(&SkipReason::Disabled));
+    assert_eq!(r.not_run, vec![NotRun::Disabled]);
+    assert!(r.record.is_none());
     assert_eq!(r.progress, Some(0.0));
+    assert!(wire(&c)
+        .skip_reasons
+        .contains(&(v1::SkipReason::Disabled as i32)));
     assert!(c.replay_record().is_none());
 }
 
@@ -305,11 +317,13 @@ fn missing_progress_is_recorded_with_its_reason() {
         .unwrap();
     assert_eq!(plan, Plan::Commit(Revision::Continue));
     c.commit().unwrap();
-    let r = c.record();
+    let r = wire(&c);
     assert_eq!(r.progress, None);
     assert_eq!(r.progress_backend, "openai");
     assert_eq!(r.progress_invalid_reason, "timed out after 10 ms");
-    assert!(r.skip_reasons.contains(&SkipReason::NoValidProgress));
+    assert!(r
+        .skip_reasons
+        .contains(&(v1::SkipReason::NoValidProgress as i32)));
     assert_eq!(r.step, 1);
 }
 

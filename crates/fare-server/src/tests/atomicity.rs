@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use fare_proto::domain::HypothesisKind;
+use fare_proto::domain::{HypothesisKind, StepOutput};
 use tokio::time::Instant;
 
 use super::{clean_episode, image, observation, request, rig, run_episode};
@@ -141,7 +141,12 @@ fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
         .with_ansi(false)
         .with_max_level(tracing::Level::INFO)
         .finish();
-    (buf, tracing::subscriber::set_default(sub))
+    let guard = tracing::subscriber::set_default(sub);
+    // Another test thread may have registered a callsite (e.g. "step failed") while no
+    // subscriber wanted it, and cached that as "never" after our registration rebuilt the
+    // interest cache; rebuild it now that this thread's subscriber exists.
+    tracing::callsite::rebuild_interest_cache();
+    (buf, guard)
 }
 
 #[tokio::test]
@@ -319,29 +324,53 @@ fn the_observation_digest_covers_every_field_but_the_guard() {
     }
 }
 
+/// A session of seed `seed` two chunks in, whose engine then panics in `stage` of chunk 2:
+/// that step must fail as INTERNAL, naming the panic, and change nothing the session reports.
+/// The rig, the session and the two chunks it got.
+async fn a_step_that_panics(stage: PanicAt, seed: u64) -> (super::Rig, String, Vec<StepOutput>) {
+    let r = rig();
+    let id = r
+        .manager
+        .create(request(seed))
+        .await
+        .unwrap()
+        .id()
+        .to_owned();
+    let info = r.engine.info_clone();
+    let got = run_episode(&r, &id, 2).await;
+    let before = r.manager.get(&id).unwrap().status();
+    r.engine.panic_once(stage, 2);
+    let e = r
+        .manager
+        .step(&id, chunk(&info, 2), Instant::now())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("an engine job panicked"), "{e}");
+    assert_eq!(r.manager.get(&id).unwrap().status(), before);
+    (r, id, got)
+}
+
+/// Observation `k` of [`run_episode`]'s episode.
+fn chunk(info: &crate::engine::EngineInfo, k: u64) -> fare_proto::v1::Observation {
+    observation(info, k, (k * 7) as u8, Some(0.2))
+}
+
 /// A panic in `Engine::ingest`, which only reads the session's engine state: the step fails
 /// (INTERNAL), the state comes back from the pool job untouched, and the episode goes on as a
 /// clean run does.
 #[tokio::test]
 async fn a_panic_in_ingest_fails_the_step_and_keeps_the_session() {
     let want = clean_episode(13, 4).await;
-    let r = rig();
-    let id = r.manager.create(request(13)).await.unwrap().id().to_owned();
+    let (r, id, mut got) = a_step_that_panics(PanicAt::Ingest, 13).await;
     let info = r.engine.info_clone();
-    let mut got = run_episode(&r, &id, 2).await;
-    let before = r.manager.get(&id).unwrap().status();
-    r.engine.panic_once(PanicAt::Ingest, 2);
-    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
-    let e = r
-        .manager
-        .step(&id, obs(2), Instant::now())
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::Internal);
-    assert!(e.to_string().contains("an engine job panicked"), "{e}");
-    assert_eq!(r.manager.get(&id).unwrap().status(), before);
     for k in 2..4 {
-        got.push(r.manager.step(&id, obs(k), Instant::now()).await.unwrap());
+        got.push(
+            r.manager
+                .step(&id, chunk(&info, k), Instant::now())
+                .await
+                .unwrap(),
+        );
     }
     for (w, g) in want.iter().zip(&got) {
         assert_eq!(w.actions, g.actions);
@@ -353,23 +382,12 @@ async fn a_panic_in_ingest_fails_the_step_and_keeps_the_session() {
 /// the session can still be closed.
 #[tokio::test]
 async fn a_panic_in_commit_loses_the_state_and_every_later_step_says_so() {
-    let r = rig();
-    let id = r.manager.create(request(14)).await.unwrap().id().to_owned();
+    let (r, id, _) = a_step_that_panics(PanicAt::Commit, 14).await;
     let info = r.engine.info_clone();
-    run_episode(&r, &id, 2).await;
-    r.engine.panic_once(PanicAt::Commit, 2);
-    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
-    let e = r
-        .manager
-        .step(&id, obs(2), Instant::now())
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::Internal);
-    assert!(e.to_string().contains("an engine job panicked"), "{e}");
     for _ in 0..2 {
         let e = r
             .manager
-            .step(&id, obs(2), Instant::now())
+            .step(&id, chunk(&info, 2), Instant::now())
             .await
             .unwrap_err();
         assert_eq!(e.code(), tonic::Code::Internal);

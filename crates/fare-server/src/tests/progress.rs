@@ -28,8 +28,8 @@ async fn a_progress_timeout_is_invalid_progress_not_a_failed_step() {
     assert_eq!(out.chunk_index, 1);
     assert_eq!(out.decision.progress, None);
     assert_eq!(
-        out.decision.skip_reasons,
-        vec![fare_proto::domain::SkipReason::NoValidProgress]
+        fare_proto::v1::DecisionRecord::from(&out.decision).skip_reasons,
+        vec![fare_proto::v1::SkipReason::NoValidProgress as i32]
     );
     assert!(out.timing.progress_ms >= 5000.0);
 }

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use fare_controller::Revision;
 use fare_proto::domain::HypothesisKind;
 use tokio::time::Instant;
 
@@ -65,30 +66,19 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
         outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
     }
     for o in &outs[..4] {
-        assert!(!o.decision.triggered);
-        assert_eq!(o.decision.choice, HypothesisKind::Continue);
+        assert!(!o.decision.triggered());
+        assert_eq!(o.decision.choice(), Revision::Continue);
     }
     let last = &outs[4];
-    assert!(last.decision.triggered);
-    assert_eq!(last.decision.hypotheses.len(), 3);
-    let kinds: Vec<_> = last
-        .decision
-        .hypotheses
-        .iter()
-        .map(|h| h.hypothesis)
-        .collect();
-    assert_eq!(
-        kinds,
-        [
-            HypothesisKind::Continue,
-            HypothesisKind::Prefix,
-            HypothesisKind::Reset
-        ]
-    );
-    assert_eq!(last.decision.choice, HypothesisKind::Prefix);
+    assert!(last.decision.triggered());
+    let w = fare_proto::v1::DecisionRecord::from(&last.decision);
+    let kinds: Vec<_> = w.hypotheses.iter().map(|h| h.hypothesis()).collect();
+    use fare_proto::v1::Hypothesis as H;
+    assert_eq!(kinds, [H::Continue, H::Prefix, H::Reset]);
     // Anchor = 4 - 1 - r_min(2) = 1: chunks 0..=1 kept, plus this chunk.
-    assert_eq!(last.decision.anchor, Some(1));
-    assert_eq!(last.decision.hypotheses[1].kept_chunks, 2);
+    assert_eq!(last.decision.choice(), Revision::Prefix { anchor: 1 });
+    assert_eq!(w.anchor, Some(1));
+    assert_eq!(w.hypotheses[1].kept_chunks, 2);
     assert_eq!(last.cache_chunks, 3);
     assert_eq!(r.manager.get(&id).unwrap().status().cache.chunks, 3);
     assert_eq!(r.manager.get(&id).unwrap().status().interventions, 1);

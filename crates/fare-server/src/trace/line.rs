@@ -2,7 +2,7 @@
 //! they carry instead of pixels: camera, size, the SHA-256 of the raw RGB8 bytes, and the PNG
 //! file when images are stored.
 
-use fare_proto::domain::{ActionChunk, DecisionRecord, Timing};
+use fare_proto::domain::{ActionChunk, StepDecision, Timing};
 use image::RgbImage;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -48,7 +48,7 @@ pub(super) enum Line<'a> {
         robot_state: &'a Option<ActionChunk>,
         client_progress: Option<f32>,
         progress: &'a ProgressEstimate,
-        decision: &'a DecisionRecord,
+        decision: &'a StepDecision,
         actions: &'a ActionChunk,
         timing: &'a Timing,
         cache_chunks: u64,

@@ -29,7 +29,7 @@ use std::io;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
-use fare_proto::domain::{ActionChunk, DecisionRecord, Keyframe, Timing};
+use fare_proto::domain::{ActionChunk, Keyframe, StepDecision, Timing};
 
 use crate::config::FareSettings;
 use crate::engine::ProgressEstimate;
@@ -79,7 +79,7 @@ pub struct ChunkTrace {
     /// p_t as estimated.
     pub progress: ProgressEstimate,
     /// The controller's record.
-    pub decision: DecisionRecord,
+    pub decision: StepDecision,
     /// The actions sent back.
     pub actions: ActionChunk,
     /// Timing.

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use fare_proto::domain::SkipReason;
+use fare_proto::domain::{NotRun, StepDecision};
 use image::RgbImage;
 
 use super::retention::dir_bytes;
@@ -46,7 +46,7 @@ fn jsonl_trace_has_header_chunks_and_deduplicated_images() {
             robot_state: None,
             client_progress: None,
             progress: ProgressEstimate::invalid("client", "first observation"),
-            decision: DecisionRecord::continue_only("client", vec![SkipReason::FirstObservation]),
+            decision: StepDecision::not_run(0, "client", vec![NotRun::FirstObservation]),
             actions: actions.clone(),
             timing: Timing::default(),
             cache_chunks: i + 1,
@@ -62,7 +62,8 @@ fn jsonl_trace_has_header_chunks_and_deduplicated_images() {
     assert_eq!(lines[0]["instruction"], "lift");
     assert_eq!(lines[1]["kind"], "chunk");
     assert_eq!(lines[2]["chunk_index"], 1);
-    assert_eq!(lines[2]["decision"]["skip_reasons"][0], "first_observation");
+    assert_eq!(lines[2]["decision"]["not_run"][0], "first_observation");
+    assert!(lines[2]["decision"]["record"].is_null());
     assert_eq!(lines[2]["actions"]["data"][0], 0.5);
     assert_eq!(lines[3]["kind"], "closed");
     assert!(lines[1].get("replay").is_none());
@@ -100,7 +101,7 @@ fn chunk(i: u64) -> ChunkTrace {
         robot_state: None,
         client_progress: None,
         progress: ProgressEstimate::invalid("client", "first observation"),
-        decision: DecisionRecord::continue_only("client", vec![]),
+        decision: StepDecision::not_run(0, "client", vec![]),
         actions: ActionChunk {
             data: vec![0.25; 64],
             steps: 8,

@@ -28,7 +28,8 @@
 //!   state in the action array's shape (see `Observation.robot_state` in the proto). fare
 //!   runs the whole step here (cache construction, FaRe, the next chunk) and answers `{}`.
 //! - Every answer carries `server_timing: {infer_ms, prev_total_ms}`; action answers also
-//!   `fare` (the decision record) and `timing` (fare's breakdown). Errors: one text frame with
+//!   `fare` (the step's [`fare_proto::domain::StepDecision`], fare-controller's record
+//!   inside) and `timing` (fare's breakdown). Errors: one text frame with
 //!   the field-named message, then close 1011.
 
 pub mod codec;

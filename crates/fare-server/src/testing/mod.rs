@@ -19,10 +19,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use fare_proto::domain::{
-    ActionChunk, CameraSpec, DecisionRecord, HypothesisKind, HypothesisScore, Keyframe,
-    Observation, SkipReason, TriggerReason,
-};
+use fare_proto::domain::{ActionChunk, CameraSpec, HypothesisKind, Keyframe, Observation};
 use image::RgbImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,11 +27,15 @@ use tokio::sync::Notify;
 
 use crate::config::ArmLayout;
 use crate::engine::{
-    BoxFuture, CacheStats, CandidateSummary, Controller, ControllerFactory, Engine, EngineInfo,
-    ExecutedQuery, HypothesisOutcome, ImaginedQuery, ImaginedViews, ModelDescription, NoiseKey,
-    Plan, ProgressEstimate, ProgressFactory, ProgressSource, Revision, SessionSpec, StepInput,
+    BoxFuture, CacheStats, CandidateSummary, Engine, EngineInfo, ExecutedQuery, ImaginedQuery,
+    ImaginedViews, ModelDescription, NoiseKey, ProgressEstimate, ProgressFactory, ProgressSource,
+    Revision, SessionSpec,
 };
 use crate::error::EngineError;
+
+mod controller;
+
+pub use controller::{ScriptedController, ScriptedControllerFactory};
 
 /// Bytes the fake cache "holds" per chunk segment (only for the reported size).
 pub const FAKE_BYTES_PER_CHUNK: u64 = 1000;
@@ -422,183 +423,6 @@ impl Engine for ScriptedEngine {
     }
 }
 
-/// See the module docs: a rule for tests, not FaRe.
-#[derive(Debug, Clone)]
-pub struct ScriptedController {
-    epsilon: f32,
-    stall_steps: u32,
-    r_min: u64,
-    enabled: bool,
-    hypotheses: Vec<HypothesisKind>,
-    /// The committed state.
-    state: ScriptedState,
-    /// The state a decided step gives, until `commit` (or `abort`).
-    next: Option<ScriptedState>,
-}
-
-/// What the scripted rule keeps from step to step.
-#[derive(Debug, Clone)]
-struct ScriptedState {
-    stalled: u32,
-    interventions: u32,
-    record: DecisionRecord,
-}
-
-impl ScriptedController {
-    /// From the session's FaRe settings (epsilon_p, N_s as the stall count, r_min, hypotheses).
-    pub fn new(spec: &SessionSpec) -> Self {
-        Self {
-            epsilon: spec.fare.epsilon_p,
-            stall_steps: spec.fare.n_s,
-            r_min: u64::from(spec.fare.r_min),
-            enabled: spec.fare.enabled,
-            hypotheses: spec.fare.hypotheses.clone(),
-            state: ScriptedState {
-                stalled: 0,
-                interventions: 0,
-                record: DecisionRecord::continue_only("none", Vec::new()),
-            },
-            next: None,
-        }
-    }
-
-    /// The rule on the committed state; returns the plan and the state it gives.
-    fn plan(&self, input: &StepInput<'_>) -> (Plan, ScriptedState) {
-        let mut st = self.state.clone();
-        let mut rec = DecisionRecord::continue_only(input.progress.backend(), Vec::new());
-        rec.progress = input.progress.value();
-        rec.interventions = st.interventions;
-        rec.notes.push("scripted test controller (not FaRe)".into());
-        let done = |mut st: ScriptedState, rec| {
-            st.record = rec;
-            (Plan::Commit(Revision::Continue), st)
-        };
-        if input.chunk_index == 0 {
-            rec.skip_reasons.push(SkipReason::FirstObservation);
-            return done(st, rec);
-        }
-        if !self.enabled {
-            rec.skip_reasons.push(SkipReason::Disabled);
-            return done(st, rec);
-        }
-        match input.progress.value() {
-            None => {
-                rec.skip_reasons.push(SkipReason::NoValidProgress);
-                return done(st, rec);
-            }
-            Some(p) if p <= self.epsilon => st.stalled += 1,
-            Some(_) => st.stalled = 0,
-        }
-        rec.stagnation_steps = st.stalled;
-        rec.stagnating = st.stalled >= self.stall_steps;
-        if !rec.stagnating {
-            return done(st, rec);
-        }
-        rec.triggered = true;
-        rec.trigger_reason = TriggerReason::Stagnation;
-        // The chunk segments of history in the branch: one per executed chunk.
-        let anchor = input.chunk_index.checked_sub(1 + self.r_min);
-        rec.anchor = anchor;
-        let plans = self
-            .hypotheses
-            .iter()
-            .filter_map(|h| match h {
-                HypothesisKind::Continue => Some(Revision::Continue),
-                HypothesisKind::Prefix => anchor.map(|a| Revision::Prefix { anchor: a as usize }),
-                HypothesisKind::Reset => Some(Revision::Reset),
-            })
-            .collect();
-        st.record = rec;
-        (Plan::Verify(plans), st)
-    }
-}
-
-fn mean_abs_diff(a: &[RgbImage], b: &[RgbImage]) -> f32 {
-    let (mut s, mut n) = (0u64, 0u64);
-    for (x, y) in a.iter().zip(b) {
-        for (p, q) in x.as_raw().iter().zip(y.as_raw()) {
-            s += u64::from(p.abs_diff(*q));
-            n += 1;
-        }
-    }
-    if n == 0 {
-        0.0
-    } else {
-        s as f32 / n as f32 / 255.0
-    }
-}
-
-impl Controller for ScriptedController {
-    fn decide(&mut self, input: &StepInput<'_>) -> Result<Plan, EngineError> {
-        let (plan, next) = self.plan(input);
-        self.next = Some(next);
-        Ok(plan)
-    }
-
-    fn choose(
-        &mut self,
-        current: &Keyframe,
-        outcomes: &[HypothesisOutcome<'_>],
-    ) -> Result<usize, EngineError> {
-        let next = self
-            .next
-            .as_mut()
-            .ok_or_else(|| EngineError::Internal("choose without a decided step".into()))?;
-        let mut best = (0usize, f32::NEG_INFINITY);
-        next.record.hypotheses.clear();
-        for (i, o) in outcomes.iter().enumerate() {
-            let e = mean_abs_diff(&current.views, &o.imagined.first);
-            let p = o.predicted_progress.value();
-            let score = p.unwrap_or(0.0) - e;
-            next.record.hypotheses.push(HypothesisScore {
-                hypothesis: HypothesisKind::from(o.summary.plan),
-                predicted_progress: p,
-                visual_discrepancy: Some(e),
-                motion: 0.0,
-                score,
-                kept_chunks: o.summary.kept_chunks,
-                progress_term: p,
-                visual_term: Some(-e),
-                motion_term: None,
-            });
-            if score > best.1 {
-                best = (i, score);
-            }
-        }
-        let choice = outcomes
-            .get(best.0)
-            .map(|o| HypothesisKind::from(o.summary.plan))
-            .ok_or_else(|| EngineError::Internal("no outcome to choose from".into()))?;
-        next.record.choice = choice;
-        if choice != HypothesisKind::Continue {
-            next.interventions += 1;
-            next.stalled = 0;
-        }
-        next.record.interventions = next.interventions;
-        Ok(best.0)
-    }
-
-    fn commit(&mut self) -> Result<(), EngineError> {
-        self.state = self
-            .next
-            .take()
-            .ok_or_else(|| EngineError::Internal("commit without a decided step".into()))?;
-        Ok(())
-    }
-
-    fn abort(&mut self) {
-        self.next = None;
-    }
-
-    fn record(&self) -> DecisionRecord {
-        self.state.record.clone()
-    }
-
-    fn interventions(&self) -> u32 {
-        self.state.interventions
-    }
-}
-
 /// See the module docs.
 #[derive(Debug)]
 pub struct ScriptedProgress {
@@ -644,16 +468,6 @@ impl ProgressSource for ScriptedProgress {
                 })
                 .collect()
         })
-    }
-}
-
-/// Makes a [`ScriptedController`] per session.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct ScriptedControllerFactory;
-
-impl ControllerFactory for ScriptedControllerFactory {
-    fn for_session(&self, spec: &SessionSpec) -> Result<Box<dyn Controller>, EngineError> {
-        Ok(Box::new(ScriptedController::new(spec)))
     }
 }
 
