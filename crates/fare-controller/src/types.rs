@@ -278,6 +278,12 @@ impl ActionChunk {
         }
     }
 
+    /// The actions of step `t` (all channels). Panics only on an out-of-range `t`, which
+    /// callers avoid by iterating `0..steps`.
+    pub fn step(&self, t: usize) -> &[f32] {
+        &self.data[t * self.channels..(t + 1) * self.channels]
+    }
+
     /// Value of channel `c` at step `t`. Callers guarantee a validated chunk.
     pub(crate) fn at(&self, t: usize, c: usize) -> f64 {
         f64::from(self.data[t * self.channels + c])

@@ -86,24 +86,10 @@ pub struct Keyframe {
     pub capture_time_s: f64,
 }
 
-/// Actions as a flat time-major array with its shape.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ActionChunk {
-    /// Values, element (t, c) at `t * channels + c`, robot units.
-    pub data: Vec<f32>,
-    /// T.
-    pub steps: usize,
-    /// C.
-    pub channels: usize,
-}
-
-impl ActionChunk {
-    /// The actions of step `t` (all channels). Panics only on an out-of-range `t`,
-    /// which callers avoid by iterating `0..steps`.
-    pub fn step(&self, t: usize) -> &[f32] {
-        &self.data[t * self.channels..(t + 1) * self.channels]
-    }
-}
+/// Actions as a flat time-major array with its shape (`data[t * channels + c]`, robot
+/// units): fare-controller's own type, so the wire, the session loop and the controller
+/// share one action chunk.
+pub use fare_controller::ActionChunk;
 
 /// A validated observation at a chunk boundary.
 #[derive(Debug, Clone, PartialEq)]

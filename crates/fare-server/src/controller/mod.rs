@@ -22,7 +22,7 @@
 //! `tests` holds its unit tests.
 
 use fare_controller::{ArmChannels, HypothesisResult, RecordedStep, Revision, View, ViewSpec};
-use fare_proto::domain::{self, ActionChunk, Keyframe, NotRun, StepDecision};
+use fare_proto::domain::{self, Keyframe, NotRun, StepDecision};
 use image::RgbImage;
 use serde::Serialize;
 
@@ -190,10 +190,6 @@ pub fn working_views(
         .map(fare_controller::Observation::new)
 }
 
-fn actions(a: &ActionChunk) -> fare_controller::ActionChunk {
-    fare_controller::ActionChunk::new(a.data.clone(), a.steps, a.channels)
-}
-
 impl FareController {
     /// A controller for a session's settings (`spec.fare`).
     /// Every setting is range-checked first (a session's overrides included); the error
@@ -300,8 +296,8 @@ impl Controller for FareController {
             EngineError::Internal("a chunk-boundary observation without executed actions".into())
         })?;
         let step_input = fare_controller::StepInput {
-            executed_actions: actions(executed),
-            robot_state: input.observation.robot_state.as_ref().map(actions),
+            executed_actions: executed.clone(),
+            robot_state: input.observation.robot_state.clone(),
             observation: o_t,
             progress: input.progress.value(),
         };
@@ -347,7 +343,7 @@ impl Controller for FareController {
                 revision: rev,
                 first_frame: Some(working_views(&o.imagined.first, &self.views)?),
                 predicted_progress: o.predicted_progress.value(),
-                actions: actions(&o.summary.scored_actions()),
+                actions: o.summary.scored_actions(),
             });
         }
         let verdict = match self.inner.submit_hypotheses(results.clone()) {

@@ -5,7 +5,7 @@ use super::*;
 use crate::config::ServeArgs;
 use crate::engine::{CandidateSummary, ImaginedViews};
 use fare_proto::domain::{
-    CounterPolicy, GripperMeasure, HypothesisKind, NotRun, Observation, PeakPolicy,
+    ActionChunk, CounterPolicy, GripperMeasure, HypothesisKind, NotRun, Observation, PeakPolicy,
 };
 use fare_proto::v1;
 

@@ -6,9 +6,8 @@
 use std::sync::Arc;
 
 use fare_proto::domain::{HypothesisKind, StepOutput};
-use tokio::time::Instant;
 
-use super::{clean_episode, image, observation, request, rig, run_episode};
+use super::{chunk, clean_episode, image, observation, rig, run_episode};
 use crate::testing::{small_info, PanicAt};
 
 #[tokio::test]
@@ -16,13 +15,13 @@ async fn a_bad_request_changes_nothing() {
     let want = clean_episode(5, 3).await;
 
     let r = rig();
-    let id = r.manager.create(request(5)).await.unwrap().id().to_owned();
+    let id = r.open(5).await;
     let info = r.engine.info_clone();
     let mut got = run_episode(&r, &id, 1).await;
     // A wrong view size on chunk 1.
     let mut bad = observation(&info, 1, 7, Some(0.2));
     bad.keyframes[2].views[1] = image(7, 10, 7);
-    let e = r.manager.step(&id, bad, Instant::now()).await.unwrap_err();
+    let e = r.step(&id, bad).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert_eq!(
         e.to_string(),
@@ -30,8 +29,7 @@ async fn a_bad_request_changes_nothing() {
     );
     // An initial-frame observation where a chunk is expected.
     let e = r
-        .manager
-        .step(&id, observation(&info, 0, 7, None), Instant::now())
+        .step(&id, observation(&info, 0, 7, None))
         .await
         .unwrap_err();
     assert!(
@@ -42,17 +40,13 @@ async fn a_bad_request_changes_nothing() {
     // A stale resume guard.
     let mut guarded = observation(&info, 1, 7, Some(0.2));
     guarded.expected_chunk_index = Some(5);
-    let e = r
-        .manager
-        .step(&id, guarded, Instant::now())
-        .await
-        .unwrap_err();
+    let e = r.step(&id, guarded).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 1);
     for k in 1..3u64 {
         let mut obs = observation(&info, k, (k * 7) as u8, Some(0.2));
         obs.expected_chunk_index = Some(k);
-        got.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+        got.push(r.step(&id, obs).await.unwrap());
     }
     for (a, b) in want.iter().zip(&got) {
         assert_eq!(a.actions, b.actions);
@@ -65,22 +59,20 @@ async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
     let want = clean_episode(9, 3).await;
 
     let r = rig();
-    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let id = r.open(9).await;
     let info = r.engine.info_clone();
     let mut got = run_episode(&r, &id, 2).await;
     let before = r.manager.get(&id).unwrap().status();
     r.engine.fail_generate_once(2, HypothesisKind::Continue);
     let e = r
-        .manager
-        .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+        .step(&id, observation(&info, 2, 14, Some(0.2)))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::Internal);
     assert!(e.to_string().contains("injected failure"), "{e}");
     assert_eq!(r.manager.get(&id).unwrap().status(), before);
     got.push(
-        r.manager
-            .step(&id, observation(&info, 2, 14, Some(0.2)), Instant::now())
+        r.step(&id, observation(&info, 2, 14, Some(0.2)))
             .await
             .unwrap(),
     );
@@ -93,13 +85,12 @@ async fn a_failed_first_step_leaves_nothing_behind() {
     let want = clean_episode(9, 3).await;
 
     let r = rig();
-    let id = r.manager.create(request(9)).await.unwrap().id().to_owned();
+    let id = r.open(9).await;
     let info = r.engine.info_clone();
     let before = r.manager.get(&id).unwrap().status();
     r.engine.fail_generate_once(0, HypothesisKind::Continue);
     let e = r
-        .manager
-        .step(&id, observation(&info, 0, 10, None), Instant::now())
+        .step(&id, observation(&info, 0, 10, None))
         .await
         .unwrap_err();
     assert!(e.to_string().contains("injected failure"), "{e}");
@@ -155,17 +146,12 @@ async fn a_non_finite_chunk_is_never_sent_or_committed() {
 
     let (logs, _guard) = capture_logs();
     let r = rig();
-    let id = r.manager.create(request(21)).await.unwrap().id().to_owned();
+    let id = r.open(21).await;
     let info = r.engine.info_clone();
     let mut got = run_episode(&r, &id, 2).await;
     let before = r.manager.get(&id).unwrap().status();
     r.engine.poison_generate_once(2, HypothesisKind::Continue);
-    let obs = |k: u64| observation(&info, k, (k * 7) as u8, Some(0.2));
-    let e = r
-        .manager
-        .step(&id, obs(2), Instant::now())
-        .await
-        .unwrap_err();
+    let e = r.step(&id, chunk(&info, 2)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Internal);
     assert!(e.to_string().contains("non-finite action"), "{e}");
     // Nothing committed: same status, no commit for chunk 2 in the engine's log.
@@ -183,7 +169,7 @@ async fn a_non_finite_chunk_is_never_sent_or_committed() {
     );
     // The next step with good input works and is what a clean run gives.
     for k in 2..4 {
-        got.push(r.manager.step(&id, obs(k), Instant::now()).await.unwrap());
+        got.push(r.step(&id, chunk(&info, k)).await.unwrap());
     }
     for (w, g) in want.iter().zip(&got) {
         assert_eq!(w.actions, g.actions);
@@ -191,8 +177,7 @@ async fn a_non_finite_chunk_is_never_sent_or_committed() {
     }
     // A rejected request is logged at WARN.
     let e = r
-        .manager
-        .step(&id, observation(&info, 0, 0, None), Instant::now())
+        .step(&id, observation(&info, 0, 0, None))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -207,7 +192,7 @@ async fn a_non_finite_chunk_is_never_sent_or_committed() {
 #[tokio::test]
 async fn a_lost_response_is_sent_again_without_recomputing() {
     let r = rig();
-    let id = r.manager.create(request(31)).await.unwrap().id().to_owned();
+    let id = r.open(31).await;
     let info = r.engine.info_clone();
     let obs = |k: u64, v: u8| {
         let mut o = observation(&info, k, v, Some(0.2));
@@ -216,22 +201,13 @@ async fn a_lost_response_is_sent_again_without_recomputing() {
     };
     let mut outs = Vec::new();
     for k in 0..2 {
-        outs.push(
-            r.manager
-                .step(&id, obs(k, k as u8 * 7), Instant::now())
-                .await
-                .unwrap(),
-        );
+        outs.push(r.step(&id, obs(k, k as u8 * 7)).await.unwrap());
     }
     assert!(outs.iter().all(|o| !o.replayed));
     let log_before = r.engine.log();
     let status_before = r.manager.get(&id).unwrap().status();
     // The client lost chunk 1's response and sends the same observation again.
-    let again = r
-        .manager
-        .step(&id, obs(1, 7), Instant::now())
-        .await
-        .unwrap();
+    let again = r.step(&id, obs(1, 7)).await.unwrap();
     assert!(again.replayed);
     assert_eq!(again.chunk_index, 1);
     assert_eq!(again.actions, outs[1].actions);
@@ -240,47 +216,25 @@ async fn a_lost_response_is_sent_again_without_recomputing() {
     assert_eq!(r.engine.log(), log_before);
     assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
     // Twice is fine too.
-    assert!(
-        r.manager
-            .step(&id, obs(1, 7), Instant::now())
-            .await
-            .unwrap()
-            .replayed
-    );
+    assert!(r.step(&id, obs(1, 7)).await.unwrap().replayed);
     // The same index with a different observation: FAILED_PRECONDITION, nothing changes.
-    let e = r
-        .manager
-        .step(&id, obs(1, 8), Instant::now())
-        .await
-        .unwrap_err();
+    let e = r.step(&id, obs(1, 8)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
     assert!(e.to_string().contains("differs"), "{e}");
     let mut other_progress = obs(1, 7);
     other_progress.client_progress = Some(0.3);
     assert_eq!(
-        r.manager
-            .step(&id, other_progress, Instant::now())
-            .await
-            .unwrap_err()
-            .code(),
+        r.step(&id, other_progress).await.unwrap_err().code(),
         tonic::Code::FailedPrecondition
     );
     // An older chunk is not kept: FAILED_PRECONDITION.
     assert_eq!(
-        r.manager
-            .step(&id, obs(0, 0), Instant::now())
-            .await
-            .unwrap_err()
-            .code(),
+        r.step(&id, obs(0, 0)).await.unwrap_err().code(),
         tonic::Code::FailedPrecondition
     );
     assert_eq!(r.manager.get(&id).unwrap().status(), status_before);
     // The episode goes on as if nothing happened.
-    let next = r
-        .manager
-        .step(&id, obs(2, 14), Instant::now())
-        .await
-        .unwrap();
+    let next = r.step(&id, obs(2, 14)).await.unwrap();
     assert_eq!((next.chunk_index, next.replayed), (2, false));
     let want = clean_episode(31, 3).await;
     assert_eq!(want[2].actions, next.actions);
@@ -329,31 +283,16 @@ fn the_observation_digest_covers_every_field_but_the_guard() {
 /// The rig, the session and the two chunks it got.
 async fn a_step_that_panics(stage: PanicAt, seed: u64) -> (super::Rig, String, Vec<StepOutput>) {
     let r = rig();
-    let id = r
-        .manager
-        .create(request(seed))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
+    let id = r.open(seed).await;
     let info = r.engine.info_clone();
     let got = run_episode(&r, &id, 2).await;
     let before = r.manager.get(&id).unwrap().status();
     r.engine.panic_once(stage, 2);
-    let e = r
-        .manager
-        .step(&id, chunk(&info, 2), Instant::now())
-        .await
-        .unwrap_err();
+    let e = r.step(&id, chunk(&info, 2)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::Internal);
     assert!(e.to_string().contains("an engine job panicked"), "{e}");
     assert_eq!(r.manager.get(&id).unwrap().status(), before);
     (r, id, got)
-}
-
-/// Observation `k` of [`run_episode`]'s episode.
-fn chunk(info: &crate::engine::EngineInfo, k: u64) -> fare_proto::v1::Observation {
-    observation(info, k, (k * 7) as u8, Some(0.2))
 }
 
 /// A panic in `Engine::ingest`, which only reads the session's engine state: the step fails
@@ -365,12 +304,7 @@ async fn a_panic_in_ingest_fails_the_step_and_keeps_the_session() {
     let (r, id, mut got) = a_step_that_panics(PanicAt::Ingest, 13).await;
     let info = r.engine.info_clone();
     for k in 2..4 {
-        got.push(
-            r.manager
-                .step(&id, chunk(&info, k), Instant::now())
-                .await
-                .unwrap(),
-        );
+        got.push(r.step(&id, chunk(&info, k)).await.unwrap());
     }
     for (w, g) in want.iter().zip(&got) {
         assert_eq!(w.actions, g.actions);
@@ -385,11 +319,7 @@ async fn a_panic_in_commit_loses_the_state_and_every_later_step_says_so() {
     let (r, id, _) = a_step_that_panics(PanicAt::Commit, 14).await;
     let info = r.engine.info_clone();
     for _ in 0..2 {
-        let e = r
-            .manager
-            .step(&id, chunk(&info, 2), Instant::now())
-            .await
-            .unwrap_err();
+        let e = r.step(&id, chunk(&info, 2)).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::Internal);
         assert!(e.to_string().contains("engine state was lost"), "{e}");
     }

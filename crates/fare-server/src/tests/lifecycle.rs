@@ -35,12 +35,7 @@ async fn lifecycle_create_step_close() {
         tonic::Code::NotFound
     );
     let e = r
-        .manager
-        .step(
-            &id,
-            observation(&r.engine.info_clone(), 3, 0, None),
-            Instant::now(),
-        )
+        .step(&id, observation(&r.engine.info_clone(), 3, 0, None))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
@@ -55,7 +50,7 @@ async fn max_sessions_and_readiness() {
     let r = rig();
     let mut ids = Vec::new();
     for s in 0..4 {
-        ids.push(r.manager.create(request(s)).await.unwrap().id().to_owned());
+        ids.push(r.open(s).await);
     }
     let e = r.manager.create(request(9)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted);
@@ -97,8 +92,7 @@ async fn session_queue_is_bounded() {
         tokio::task::yield_now().await;
     }
     let e = r
-        .manager
-        .step(&id, observation(&info, 2, 2, Some(0.5)), Instant::now())
+        .step(&id, observation(&info, 2, 2, Some(0.5)))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted);
@@ -115,10 +109,7 @@ async fn concurrent_sessions_match_a_serial_run() {
     let want = clean_episode(11, 4).await;
 
     let r = rig();
-    let ids = [
-        r.manager.create(request(11)).await.unwrap().id().to_owned(),
-        r.manager.create(request(11)).await.unwrap().id().to_owned(),
-    ];
+    let ids = [r.open(11).await, r.open(11).await];
     let r = Arc::new(r);
     let tasks: Vec<_> = ids
         .iter()
@@ -135,7 +126,7 @@ async fn concurrent_sessions_match_a_serial_run() {
         }
     }
     // A different seed gives different actions.
-    let other = r.manager.create(request(12)).await.unwrap().id().to_owned();
+    let other = r.open(12).await;
     let o = run_episode(&r, &other, 1).await;
     assert_ne!(o[0].actions, want[0].actions);
 }
@@ -143,8 +134,8 @@ async fn concurrent_sessions_match_a_serial_run() {
 #[tokio::test(start_paused = true)]
 async fn idle_sessions_expire() {
     let r = rig();
-    let idle = r.manager.create(request(1)).await.unwrap().id().to_owned();
-    let busy = r.manager.create(request(2)).await.unwrap().id().to_owned();
+    let idle = r.open(1).await;
+    let busy = r.open(2).await;
     let _reaper = r.manager.spawn_reaper().unwrap();
     tokio::time::sleep(Duration::from_secs(40)).await;
     run_episode(&r, &busy, 1).await;

@@ -15,6 +15,7 @@ use tokio::time::Instant;
 
 use crate::config::Config;
 use crate::engine::{EngineInfo, ProgressFactory};
+use crate::error::ServerError;
 use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
 use crate::testing::{
@@ -39,6 +40,23 @@ fn settings() -> ManagerSettings {
 struct Rig {
     engine: Arc<ScriptedEngine>,
     manager: Arc<SessionManager<ScriptedEngine>>,
+}
+
+impl Rig {
+    /// Opens a session for [`request`]`(seed)`, which must succeed: its id.
+    async fn open(&self, seed: u64) -> String {
+        self.manager
+            .create(request(seed))
+            .await
+            .unwrap()
+            .id()
+            .to_owned()
+    }
+
+    /// One step of session `id` with `obs`, arriving now.
+    async fn step(&self, id: &str, obs: v1::Observation) -> Result<StepOutput, ServerError> {
+        self.manager.step(id, obs, Instant::now()).await
+    }
 }
 
 fn rig_with(
@@ -130,12 +148,16 @@ fn observation(info: &EngineInfo, k: u64, v: u8, progress: Option<f32>) -> v1::O
     }
 }
 
+/// Observation `k` of [`run_episode`]'s episode.
+fn chunk(info: &EngineInfo, k: u64) -> v1::Observation {
+    observation(info, k, (k * 7) as u8, Some(0.2))
+}
+
 async fn run_episode(r: &Rig, id: &str, chunks: u64) -> Vec<StepOutput> {
     let info = r.engine.info_clone();
     let mut out = Vec::new();
     for k in 0..chunks {
-        let obs = observation(&info, k, (k * 7) as u8, Some(0.2));
-        out.push(r.manager.step(id, obs, Instant::now()).await.unwrap());
+        out.push(r.step(id, chunk(&info, k)).await.unwrap());
     }
     out
 }
@@ -143,13 +165,7 @@ async fn run_episode(r: &Rig, id: &str, chunks: u64) -> Vec<StepOutput> {
 /// The episode a fresh rig gives for `seed` over `chunks` chunks: what a clean run returns.
 async fn clean_episode(seed: u64, chunks: u64) -> Vec<StepOutput> {
     let clean = rig();
-    let id = clean
-        .manager
-        .create(request(seed))
-        .await
-        .unwrap()
-        .id()
-        .to_owned();
+    let id = clean.open(seed).await;
     run_episode(&clean, &id, chunks).await
 }
 
@@ -167,12 +183,9 @@ async fn gated_session(
         },
         None,
     );
-    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let id = r.open(3).await;
     let info = r.engine.info_clone();
-    r.manager
-        .step(&id, observation(&info, 0, 1, None), Instant::now())
-        .await
-        .unwrap();
+    r.step(&id, observation(&info, 0, 1, None)).await.unwrap();
     (r, id, info)
 }
 

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 
-use super::{gated_session, observation, request, rig_with_factory, settings};
+use super::{gated_session, observation, rig_with_factory, settings};
 use crate::config::{Config, TraceImages};
 use crate::manager::ManagerSettings;
 use crate::testing::small_info;
@@ -20,8 +20,7 @@ async fn a_progress_timeout_is_invalid_progress_not_a_failed_step() {
     let (r, id, info) = gated_session(s, Arc::new(tokio::sync::Semaphore::new(0))).await;
     let t0 = Instant::now();
     let out = r
-        .manager
-        .step(&id, observation(&info, 1, 2, Some(0.5)), Instant::now())
+        .step(&id, observation(&info, 1, 2, Some(0.5)))
         .await
         .unwrap();
     assert!(t0.elapsed() >= Duration::from_secs(5));
@@ -76,13 +75,13 @@ async fn a_hung_progress_endpoint_costs_a_few_slow_steps_then_the_breaker_opens(
         width: 10,
     });
     let r = rig_with_factory(info, s, factory.clone(), Some(sink));
-    let id = r.manager.create(request(3)).await.unwrap().id().to_owned();
+    let id = r.open(3).await;
     let info = r.engine.info_clone();
     let steps = 8u64;
     let mut outs = Vec::new();
     for k in 0..steps {
         let obs = observation(&info, k, k as u8, None);
-        outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+        outs.push(r.step(&id, obs).await.unwrap());
     }
     assert!(r.manager.shutdown(Duration::from_secs(10)).await);
     let lines = read_trace(&dir.path().join(&id).join("trace.jsonl")).unwrap();

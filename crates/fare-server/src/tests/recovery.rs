@@ -8,7 +8,7 @@ use fare_controller::Revision;
 use fare_proto::domain::HypothesisKind;
 use tokio::time::Instant;
 
-use super::{gated_session, observation, request, rig_with, settings};
+use super::{gated_session, observation, rig_with, settings};
 use crate::testing::ScriptedProgressFactory;
 
 #[tokio::test]
@@ -56,14 +56,14 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
         },
         None,
     );
-    let id = r.manager.create(request(4)).await.unwrap().id().to_owned();
+    let id = r.open(4).await;
     let info = r.engine.info_clone();
     // Progress: good, good, then stagnating (<= epsilon_p = 0.03) twice (N_s = 2).
     let progress = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
     let mut outs = Vec::new();
     for (k, p) in progress.iter().enumerate() {
         let obs = observation(&info, k as u64, 10 + k as u8, *p);
-        outs.push(r.manager.step(&id, obs, Instant::now()).await.unwrap());
+        outs.push(r.step(&id, obs).await.unwrap());
     }
     for o in &outs[..4] {
         assert!(!o.decision.triggered());
@@ -91,8 +91,7 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
     assert!(!log.contains(&"commit 4 continue".to_owned()));
     // The committed Prefix is what the next step builds on.
     let next = r
-        .manager
-        .step(&id, observation(&info, 5, 20, Some(0.5)), Instant::now())
+        .step(&id, observation(&info, 5, 20, Some(0.5)))
         .await
         .unwrap();
     assert_eq!(next.cache_chunks, 4);

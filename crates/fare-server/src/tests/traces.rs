@@ -4,9 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::time::Instant;
-
-use super::{observation, request, rig, rig_with, run_episode, settings};
+use super::{observation, rig, rig_with, run_episode, settings};
 use crate::config::TraceImages;
 use crate::testing::ScriptedProgressFactory;
 use crate::trace::{read_trace, JsonlTraceSink};
@@ -16,16 +14,11 @@ async fn every_committed_step_is_traced() {
     let dir = tempfile::tempdir().unwrap();
     let sink = Arc::new(JsonlTraceSink::new(dir.path(), TraceImages::Png).unwrap());
     let r = rig_with(settings(), ScriptedProgressFactory::default(), Some(sink));
-    let id = r.manager.create(request(8)).await.unwrap().id().to_owned();
+    let id = r.open(8).await;
     let outs = run_episode(&r, &id, 3).await;
     // A rejected request leaves no trace line.
     let _ = r
-        .manager
-        .step(
-            &id,
-            observation(&r.engine.info_clone(), 0, 0, None),
-            Instant::now(),
-        )
+        .step(&id, observation(&r.engine.info_clone(), 0, 0, None))
         .await
         .unwrap_err();
     r.manager.close(&id, "client").unwrap();
@@ -60,15 +53,10 @@ async fn steps_emit_fare_metrics() {
     let handle = recorder.handle();
     let _guard = metrics::set_default_local_recorder(&recorder);
     let r = rig();
-    let id = r.manager.create(request(1)).await.unwrap().id().to_owned();
+    let id = r.open(1).await;
     run_episode(&r, &id, 2).await;
     let _ = r
-        .manager
-        .step(
-            &id,
-            observation(&r.engine.info_clone(), 0, 0, None),
-            Instant::now(),
-        )
+        .step(&id, observation(&r.engine.info_clone(), 0, 0, None))
         .await;
     r.manager.close(&id, "client").unwrap();
     let text = handle.render();
@@ -94,13 +82,7 @@ async fn shutdown_writes_the_last_chunk_and_closed_line_of_every_open_session() 
     let r = rig_with(settings(), ScriptedProgressFactory::default(), Some(sink));
     let mut ids = Vec::new();
     for (seed, chunks) in [(1, 2), (2, 3)] {
-        let id = r
-            .manager
-            .create(request(seed))
-            .await
-            .unwrap()
-            .id()
-            .to_owned();
+        let id = r.open(seed).await;
         run_episode(&r, &id, chunks).await;
         ids.push((id, chunks));
     }
