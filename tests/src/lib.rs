@@ -190,18 +190,34 @@ pub async fn start(
     Ok(server::start_on(engine, parts, listener).await?)
 }
 
+/// The scripted progress factory (test double) as the server takes it.
+pub fn scripted_progress() -> Arc<dyn ProgressFactory> {
+    Arc::new(fare_server::testing::ScriptedProgressFactory::default())
+}
+
 /// Starts a server over the scripted test-double engine (`small_info`) and scripted progress,
 /// with `auth`, no trace and the embedded default config.
 pub async fn start_scripted(auth: ApiKeyAuth) -> anyhow::Result<RunningServer<ScriptedEngine>> {
-    use fare_server::testing::{small_info, ScriptedProgressFactory};
+    use fare_server::testing::small_info;
     start(
         Arc::new(ScriptedEngine::new(small_info())),
-        Arc::new(ScriptedProgressFactory::default()),
+        scripted_progress(),
         auth,
         None,
         |_| {},
     )
     .await
+}
+
+/// A scripted server ([`start_scripted`], no API key), warmed up, with its clients and the
+/// engine's info: where most scripted end-to-end tests begin.
+pub async fn ready_scripted() -> anyhow::Result<(RunningServer<ScriptedEngine>, Clients, EngineInfo)>
+{
+    let server = start_scripted(ApiKeyAuth::new(None)).await?;
+    let c = connect(server.addr).await?;
+    server.manager.wait_ready().await;
+    let info = server.manager.engine().info().clone();
+    Ok((server, c, info))
 }
 
 /// Clients of one server.

@@ -13,18 +13,17 @@ use std::time::Duration;
 use fare_proto::domain::HypothesisKind;
 use fare_proto::v1;
 use fare_server::auth::ApiKeyAuth;
+use fare_server::engine::Engine;
 use fare_server::engine::EngineInfo;
-use fare_server::engine::{Engine, ProgressFactory};
 use fare_server::testing::{small_info, ScriptedEngine, ScriptedProgressFactory};
-use fare_tests::{connect, create, image, keyframe, observation, start, start_scripted};
+use fare_tests::{
+    connect, create, image, keyframe, observation, ready_scripted, scripted_progress as scripted,
+    start, start_scripted,
+};
 use tokio_stream::StreamExt;
 use tonic::{Code, Request};
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::HealthCheckRequest;
-
-fn scripted() -> Arc<dyn ProgressFactory> {
-    Arc::new(ScriptedProgressFactory::default())
-}
 
 async fn health_of(c: &mut fare_tests::Clients, service: &str) -> i32 {
     c.health
@@ -203,13 +202,7 @@ async fn the_default_engine_describes_itself_before_it_is_warm() {
 
 #[tokio::test]
 async fn session_lifecycle_step_and_errors() {
-    let engine = Arc::new(ScriptedEngine::new(small_info()));
-    let info = engine.info().clone();
-    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
-        .await
-        .unwrap();
-    let mut c = connect(server.addr).await.unwrap();
-    server.manager.wait_ready().await;
+    let (server, mut c, info) = ready_scripted().await.unwrap();
 
     let e = c.fare.create_session(create("  ", 1)).await.unwrap_err();
     assert_eq!(
@@ -346,13 +339,7 @@ async fn stream_chunks(
 
 #[tokio::test]
 async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
-    let engine = Arc::new(ScriptedEngine::new(small_info()));
-    let info = engine.info().clone();
-    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
-        .await
-        .unwrap();
-    let mut c = connect(server.addr).await.unwrap();
-    server.manager.wait_ready().await;
+    let (server, mut c, info) = ready_scripted().await.unwrap();
     let id = c.open("lift", 3).await.session_id;
 
     let first = stream_chunks(&mut c, &id, &info, 0..3, &[]).await;
@@ -415,13 +402,7 @@ async fn streams_resume_and_a_bad_turn_ends_the_stream_only() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_streams_with_one_seed_match_a_serial_run() {
-    let engine = Arc::new(ScriptedEngine::new(small_info()));
-    let info = engine.info().clone();
-    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
-        .await
-        .unwrap();
-    let c = connect(server.addr).await.unwrap();
-    server.manager.wait_ready().await;
+    let (server, c, info) = ready_scripted().await.unwrap();
     let mut serial = c.clone();
     let id = serial.open("lift", 21).await.session_id;
     let want = stream_chunks(&mut serial, &id, &info, 0..4, &[]).await;

@@ -11,17 +11,15 @@ use std::time::Duration;
 use fare_proto::v1;
 use fare_proto::v1::world_action_service_client::WorldActionServiceClient;
 use fare_server::auth::ApiKeyAuth;
-use fare_server::engine::{Engine, ProgressFactory};
-use fare_server::testing::{small_info, HeldSink, ScriptedEngine, ScriptedProgressFactory};
+use fare_server::engine::Engine;
+use fare_server::testing::{small_info, HeldSink, ScriptedEngine};
 use fare_server::trace::TraceSink;
-use fare_tests::{connect, create, observation, start, start_scripted};
+use fare_tests::{
+    connect, create, observation, scripted_progress as scripted, start, start_scripted,
+};
 use tokio_stream::StreamExt;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 use tonic::{Code, Request};
-
-fn scripted() -> Arc<dyn ProgressFactory> {
-    Arc::new(ScriptedProgressFactory::default())
-}
 
 /// Polls `cond` every 10 ms for at most 10 s (a generous bound: it only guards a hang).
 async fn eventually(what: &str, mut cond: impl FnMut() -> bool) {
@@ -342,19 +340,9 @@ fn tls_files() -> TlsFiles {
 #[tokio::test]
 async fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plaintext() {
     let files = tls_files();
-    let (cert, key) = (files.cert.clone(), files.key.clone());
-    let server = start(
-        Arc::new(ScriptedEngine::new(small_info())),
-        scripted(),
-        ApiKeyAuth::new(None),
-        None,
-        move |c| {
-            c.server.tls.cert = cert;
-            c.server.tls.key = key;
-        },
-    )
-    .await
-    .unwrap();
+    let server = start_tls(files.cert.clone(), files.key.clone())
+        .await
+        .unwrap();
     let port = server.addr.port();
     let channel = Channel::from_shared(format!("https://127.0.0.1:{port}"))
         .unwrap()
@@ -458,7 +446,18 @@ async fn bad_tls_files_stop_the_start_naming_the_key() {
 /// Starts a scripted server with `cert` and `key` as its TLS files; the start must fail,
 /// and this is its error.
 async fn tls_start_error(cert: std::path::PathBuf, key: std::path::PathBuf) -> String {
-    let r = start(
+    start_tls(cert, key)
+        .await
+        .expect_err("the start must fail")
+        .to_string()
+}
+
+/// Starts a scripted server with `cert` and `key` as its TLS files.
+async fn start_tls(
+    cert: std::path::PathBuf,
+    key: std::path::PathBuf,
+) -> anyhow::Result<fare_server::server::RunningServer<ScriptedEngine>> {
+    start(
         Arc::new(ScriptedEngine::new(small_info())),
         scripted(),
         ApiKeyAuth::new(None),
@@ -468,8 +467,7 @@ async fn tls_start_error(cert: std::path::PathBuf, key: std::path::PathBuf) -> S
             c.server.tls.key = key;
         },
     )
-    .await;
-    r.expect_err("the start must fail").to_string()
+    .await
 }
 
 /// A key that is not the certificate's: rustls refuses the pair at start-up.
