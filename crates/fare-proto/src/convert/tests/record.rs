@@ -180,12 +180,10 @@ fn skip_reasons_become_wire_reasons_with_their_details_in_notes() {
     let mut d = StepDecision::not_run(4, "goal", Vec::new());
     d.record = Some(r);
     let w = v1::DecisionRecord::from(&d);
+    use v1::SkipReason::{BudgetSpent, Inadmissible};
     assert_eq!(
-        w.skip_reasons,
-        vec![
-            v1::SkipReason::Inadmissible as i32,
-            v1::SkipReason::BudgetSpent as i32
-        ]
+        w.skip_reasons().collect::<Vec<_>>(),
+        [Inadmissible, BudgetSpent]
     );
     assert!(w.arms[0].blocks && !w.admissible);
     assert_eq!(
@@ -202,12 +200,10 @@ fn a_step_without_the_controller_is_a_nominal_continue() {
     let mut d = StepDecision::not_run(0, "none", vec![NotRun::FirstObservation, NotRun::Disabled]);
     d.progress_invalid_reason = "first observation".into();
     let w = v1::DecisionRecord::from(&d);
+    use v1::SkipReason::{Disabled, FirstObservation};
     assert_eq!(
-        w.skip_reasons,
-        vec![
-            v1::SkipReason::FirstObservation as i32,
-            v1::SkipReason::Disabled as i32
-        ]
+        w.skip_reasons().collect::<Vec<_>>(),
+        [FirstObservation, Disabled]
     );
     assert_eq!(w.choice, v1::Hypothesis::Continue as i32);
     assert_eq!(w.choice_basis, v1::ChoiceBasis::Nominal as i32);
