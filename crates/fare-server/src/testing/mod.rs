@@ -401,15 +401,15 @@ impl Engine for ScriptedEngine {
         _b: Arc<FakeBranch>,
         c: FakeCandidate,
     ) -> Result<CacheStats, EngineError> {
-        // Half-way through, as a commit that fails after it began writing would.
-        s.segments.clone_from(&c.history);
-        self.maybe_panic(PanicAt::Commit, c.predicted.chunk_index);
+        let chunk = c.predicted.chunk_index;
+        s.segments = c.history;
+        // Half-way through (history written, predicted chunk not yet), as a commit that
+        // fails after it began writing would.
+        self.maybe_panic(PanicAt::Commit, chunk);
         self.push(format!(
-            "commit {} {}",
-            c.predicted.chunk_index,
+            "commit {chunk} {}",
             HypothesisKind::from(c.summary.plan)
         ));
-        s.segments = c.history;
         s.predicted = Some(c.predicted);
         Ok(self.cache_stats(s))
     }
