@@ -1,7 +1,7 @@
 //! Helpers for the end-to-end tests of the fare server (in `tests/` of this package): start
 //! a real tonic server on 127.0.0.1:0 over a chosen engine, connect clients, and build
-//! observations for a layout. `tests/model.rs` runs the real engine (`fare serve`'s
-//! `WamEngine` on the `tiny` preset, the FaRe controller, fare-progress); `tests/e2e.rs`
+//! observations for a layout. `tests/server/model.rs` runs the real engine (`fare serve`'s
+//! `WamEngine` on the `tiny` preset, the FaRe controller, fare-progress); `tests/server/e2e.rs`
 //! checks the server's plumbing on the test doubles of `fare_server::testing`, named as such.
 //!
 //! # Layout

@@ -1,6 +1,7 @@
 //! Both CPU convolution kernels (the direct kernel and candle's conv2d summed over taps) give
 //! the reference results. Its own test binary: the kernel switch is process-wide.
 
+#[path = "encoders/common/mod.rs"]
 mod common;
 
 use candle_core::{Device, Tensor};

@@ -5,7 +5,7 @@
 //! Run: `cargo bench -p fare-progress --bench overhead` (prints medians and p90s).
 //! Timings on a shared machine are noisy; the medians over many repetitions are reported.
 
-#[path = "../tests/support/fake_openai.rs"]
+#[path = "../tests/endpoint/support/fake_openai.rs"]
 mod fake_openai;
 
 use std::time::{Duration, Instant};

@@ -1,12 +1,10 @@
 //! umT5 parity with transformers' `UMT5EncoderModel` (fixture: `tests/fixtures/gen_umt5.py`),
 //! the generated tokenizer, the precomputed backend and the LRU cache.
 
-mod common;
-
 use std::collections::HashMap;
 
+use crate::common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use candle_core::{DType, Device, Tensor};
-use common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use fare_encoders::text::tokenizer::{preset_tokenizer_json, Umt5Tokenizer};
 use fare_encoders::text::umt5::relative_position_bucket;
 use fare_encoders::text::{prompt_clean, CachedTextEncoder, PrecomputedTextEncoder, Umt5Encoder};

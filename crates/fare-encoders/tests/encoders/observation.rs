@@ -2,12 +2,10 @@
 //! Reference values come from `tests/fixtures/gen_vae.py` (LingBot-VA's observation encoding
 //! rewritten over diffusers' VAE).
 
-mod common;
-
 use std::sync::Arc;
 
+use crate::common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use candle_core::{Device, Tensor};
-use common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use fare_encoders::observation::resize_bilinear;
 use fare_encoders::vae::WanVae;
 use fare_encoders::{

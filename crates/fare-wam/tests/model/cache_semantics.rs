@@ -220,7 +220,7 @@ fn bitwise_identical_for_any_thread_count() {
         let out = std::process::Command::new(&exe)
             .args([
                 "--exact",
-                "determinism_child",
+                "cache_semantics::determinism_child",
                 "--nocapture",
                 "--test-threads",
                 "1",

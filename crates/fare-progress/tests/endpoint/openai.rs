@@ -2,18 +2,16 @@
 //! The fake checks every request (model, temperature, eight labelled images, JPEG data URLs
 //! within 320×240); each test asserts it found nothing wrong.
 
-mod support;
-
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::support::fake_openai::{decode_jpeg_url, FakeOpenAi, FakeOptions, Reply};
 use fare_progress::probe::synthetic_views;
 use fare_progress::{
     BreakerState, EpisodeContext, ManualClock, Observation, OpenAiBackend, OpenAiConfig,
     OpenAiOptions, ProgressBackend, ProgressError, RecordingSleeper, ReferenceEnd,
 };
 use image::{Rgb, RgbImage};
-use support::fake_openai::{decode_jpeg_url, FakeOpenAi, FakeOptions, Reply};
 
 const MODEL: &str = "grm-test";
 const TASK: &str = "Push the red block onto the green target.";

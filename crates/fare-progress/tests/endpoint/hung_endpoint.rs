@@ -3,17 +3,15 @@
 //! deadline — counts as a failure, so the circuit breaker opens and later estimates fail
 //! fast instead of each paying the whole deadline.
 
-mod support;
-
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::support::fake_openai::SilentEndpoint;
 use fare_progress::probe::synthetic_views;
 use fare_progress::{
     BreakerState, EpisodeContext, ManualClock, Observation, OpenAiBackend, OpenAiConfig,
     OpenAiOptions, ProgressBackend, ProgressError, RecordingSleeper,
 };
-use support::fake_openai::SilentEndpoint;
 
 const TASK: &str = "Push the red block onto the green target.";
 /// The caller's deadline in the cancellation tests. Generous, so that encoding the images

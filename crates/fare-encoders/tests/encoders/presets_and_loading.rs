@@ -1,13 +1,11 @@
 //! Presets (in memory == written to disk and loaded back, deterministic from the seed) and
 //! loader errors that name the tensor and its expected shape.
 
-mod common;
-
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+use crate::common::{fixtures_dir, rel_err};
 use candle_core::{DType, Device, Tensor};
-use common::{fixtures_dir, rel_err};
 use fare_encoders::vae::{VaeConfig, WanVae};
 use fare_encoders::weights::TensorStore;
 use fare_encoders::{
@@ -257,7 +255,7 @@ fn f16_weights_load_and_compute_in_f32() {
     std::fs::write(dir.join("config.json"), cfg.to_json().to_string()).unwrap();
     let vae = WanVae::from_dir(&dir, &Device::Cpu).unwrap();
     std::fs::remove_dir_all(&dir).ok();
-    let cases = common::load_cases("vae_cases.safetensors");
+    let cases = crate::common::load_cases("vae_cases.safetensors");
     let mut st = vae.new_encode_state();
     let out = vae
         .encode(&mut st, &cases["clip"].narrow(2, 0, 1).unwrap())

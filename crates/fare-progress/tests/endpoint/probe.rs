@@ -1,12 +1,10 @@
 //! `progress_probe` (what `fare progress-probe` runs) against the fake endpoint.
 
-mod support;
-
+use crate::support::fake_openai::{FakeOpenAi, FakeOptions, Reply};
 use fare_progress::probe::{
     progress_probe, synthetic_views, ProbeOptions, DEFAULT_PROBE_INSTRUCTION,
 };
 use fare_progress::ErrorKind;
-use support::fake_openai::{FakeOpenAi, FakeOptions, Reply};
 
 const MODEL: &str = "grm-probe";
 

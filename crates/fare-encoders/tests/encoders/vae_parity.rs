@@ -1,9 +1,7 @@
 //! Parity of the Wan2.2 VAE with diffusers' `AutoencoderKLWan` (fixture: `tests/fixtures/gen_vae.py`).
 
-mod common;
-
+use crate::common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use candle_core::Device;
-use common::{fixtures_dir, load_cases, rel_err, REL_TOL};
 use fare_encoders::vae::WanVae;
 
 fn vae() -> WanVae {

@@ -4,7 +4,7 @@
 //! Sessions here run on the TEST DOUBLES of `fare_server::testing` (ScriptedEngine /
 //! ScriptedController / ScriptedProgress): these tests check the server's plumbing (limits,
 //! streams, resumption, auth, shutdown) cheaply, not a model. The real engine, controller and
-//! progress backends are tested end to end in `tests/model.rs`.
+//! progress backends are tested end to end in `model.rs`.
 
 use std::collections::HashMap;
 use std::sync::Arc;

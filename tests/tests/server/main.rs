@@ -1,0 +1,12 @@
+//! The fare server end to end, over real gRPC on 127.0.0.1:0, in one test binary (each of
+//! these used to be its own, and each linked the whole server):
+//! - `e2e`: the server's plumbing (limits, streams, resumption, auth, shutdown) on the test
+//!   doubles of `fare_server::testing`;
+//! - `hardening_front`: the front end against hostile or unlucky clients (test doubles);
+//! - `model`: `fare serve`'s real pipeline, nothing doubled (the `tiny` preset);
+//! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint.
+
+mod bench_effect;
+mod e2e;
+mod hardening_front;
+mod model;
