@@ -124,7 +124,40 @@ impl LogBuf {
     }
 }
 
+/// The process-wide subscriber of this test binary: it enables nothing itself, but answers
+/// "sometimes" for every callsite, so that no callsite's interest is ever cached as "never".
+/// Without it, a callsite first hit on a thread with no subscriber while another thread
+/// held a capturing one could be cached as "never" and skip that capture: tracing caches
+/// interest per callsite across threads, and scoped subscribers come and go per test. That
+/// made the log-capturing tests here flake (an empty capture, twice in many runs).
+struct AskEveryTime;
+
+impl tracing::Subscriber for AskEveryTime {
+    fn register_callsite(
+        &self,
+        _: &'static tracing::Metadata<'static>,
+    ) -> tracing::subscriber::Interest {
+        tracing::subscriber::Interest::sometimes()
+    }
+    fn enabled(&self, _: &tracing::Metadata<'_>) -> bool {
+        false
+    }
+    fn new_span(&self, _: &tracing::span::Attributes<'_>) -> tracing::span::Id {
+        tracing::span::Id::from_u64(1)
+    }
+    fn record(&self, _: &tracing::span::Id, _: &tracing::span::Record<'_>) {}
+    fn record_follows_from(&self, _: &tracing::span::Id, _: &tracing::span::Id) {}
+    fn event(&self, _: &tracing::Event<'_>) {}
+    fn enter(&self, _: &tracing::span::Id) {}
+    fn exit(&self, _: &tracing::span::Id) {}
+}
+
 fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
+    static GLOBAL: std::sync::Once = std::sync::Once::new();
+    GLOBAL.call_once(|| {
+        // Fails only if something else set one first, which nothing in this binary does.
+        let _ = tracing::subscriber::set_global_default(AskEveryTime);
+    });
     let buf = LogBuf::default();
     let writer = buf.clone();
     let sub = tracing_subscriber::fmt()
@@ -133,9 +166,7 @@ fn capture_logs() -> (LogBuf, tracing::subscriber::DefaultGuard) {
         .with_max_level(tracing::Level::INFO)
         .finish();
     let guard = tracing::subscriber::set_default(sub);
-    // Another test thread may have registered a callsite (e.g. "step failed") while no
-    // subscriber wanted it, and cached that as "never" after our registration rebuilt the
-    // interest cache; rebuild it now that this thread's subscriber exists.
+    // Callsites registered before this subscriber existed get its answer too.
     tracing::callsite::rebuild_interest_cache();
     (buf, guard)
 }
