@@ -7,13 +7,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::support::fake_openai::SilentEndpoint;
-use fare_progress::probe::synthetic_views;
+use crate::support::{self, episode, obs};
 use fare_progress::{
-    BreakerState, EpisodeContext, ManualClock, Observation, OpenAiBackend, OpenAiConfig,
-    OpenAiOptions, ProgressBackend, ProgressError, RecordingSleeper,
+    BreakerState, ManualClock, Observation, OpenAiBackend, OpenAiConfig, ProgressBackend,
+    ProgressError,
 };
 
-const TASK: &str = "Push the red block onto the green target.";
 /// The caller's deadline in the cancellation tests. Generous, so that encoding the images
 /// (before the request is in flight) always finishes first on a loaded machine.
 const CALLER_DEADLINE: Duration = Duration::from_secs(2);
@@ -33,25 +32,8 @@ fn backend(
         ..OpenAiConfig::new(endpoint.base_url(), "grm-test")
     };
     edit(&mut cfg);
-    let clock = Arc::new(ManualClock::new());
-    let backend = OpenAiBackend::with_options(
-        cfg,
-        OpenAiOptions {
-            field_path: "progress.executed".into(),
-            clock: clock.clone(),
-            sleeper: Arc::new(RecordingSleeper::new()),
-        },
-    )
-    .expect("backend");
+    let (backend, clock, _) = support::backend(cfg);
     (backend, clock)
-}
-
-fn obs(t: f32) -> Observation {
-    Observation::new(synthetic_views(t)).unwrap()
-}
-
-fn episode() -> EpisodeContext {
-    EpisodeContext::new(TASK, obs(0.0), None).unwrap()
 }
 
 async fn estimate(b: &OpenAiBackend) -> Result<fare_progress::ProgressEstimate, ProgressError> {

@@ -6,15 +6,15 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::support::fake_openai::{decode_jpeg_url, FakeOpenAi, FakeOptions, Reply};
+use crate::support::{self, episode, obs, TASK};
 use fare_progress::probe::synthetic_views;
 use fare_progress::{
     BreakerState, EpisodeContext, ManualClock, Observation, OpenAiBackend, OpenAiConfig,
-    OpenAiOptions, ProgressBackend, ProgressError, RecordingSleeper, ReferenceEnd,
+    ProgressBackend, ProgressError, RecordingSleeper, ReferenceEnd,
 };
 use image::{Rgb, RgbImage};
 
 const MODEL: &str = "grm-test";
-const TASK: &str = "Push the red block onto the green target.";
 
 struct Harness {
     fake: FakeOpenAi,
@@ -45,17 +45,7 @@ async fn harness_with(edit: impl FnOnce(&mut OpenAiConfig)) -> Harness {
     let fake = fake().await;
     let mut cfg = config(&fake);
     edit(&mut cfg);
-    let sleeper = Arc::new(RecordingSleeper::new());
-    let clock = Arc::new(ManualClock::new());
-    let backend = OpenAiBackend::with_options(
-        cfg,
-        OpenAiOptions {
-            field_path: "progress.executed".into(),
-            clock: clock.clone(),
-            sleeper: sleeper.clone(),
-        },
-    )
-    .expect("backend");
+    let (backend, clock, sleeper) = support::backend(cfg);
     Harness {
         fake,
         backend,
@@ -66,14 +56,6 @@ async fn harness_with(edit: impl FnOnce(&mut OpenAiConfig)) -> Harness {
 
 async fn harness() -> Harness {
     harness_with(|_| {}).await
-}
-
-fn obs(t: f32) -> Observation {
-    Observation::new(synthetic_views(t)).unwrap()
-}
-
-fn episode() -> EpisodeContext {
-    EpisodeContext::new(TASK, obs(0.0), None).unwrap()
 }
 
 impl Harness {
