@@ -53,14 +53,18 @@ sys.exit(f'loss did not go down: {fails}' if fails else 0)
 EOF
 
 echo "== fare serves the checkpoint"
-PORT=$((20000 + RANDOM % 20000))
-"$FARE" serve --config "$TMP/ckpt/fare.toml" --port "$PORT" > "$TMP/serve.log" 2>&1 &
+# A port the system picks (the address is read back from the log), so that the checks
+# running beside this one in `.ci/run` can never take it first.
+"$FARE" serve --config "$TMP/ckpt/fare.toml" --bind 127.0.0.1:0 > "$TMP/serve.log" 2>&1 &
 SERVER=$!
+ADDR=
 for _ in $(seq 1 300); do
-  if "$FARE" health --server "http://127.0.0.1:$PORT" > /dev/null 2>&1; then break; fi
+  ADDR=${ADDR:-$(sed -n 's/^.*: listening on \([0-9.:]*\).*$/\1/p' "$TMP/serve.log" | head -1)}
+  if [ -n "$ADDR" ] && "$FARE" health --server "http://$ADDR" > /dev/null 2>&1; then break; fi
   kill -0 "$SERVER" 2>/dev/null || { cat "$TMP/serve.log"; echo "smoke: fare serve exited" >&2; exit 1; }
   sleep 1
 done
+PORT=${ADDR##*:}
 "$FARE" health --server "http://127.0.0.1:$PORT"
 INSTR=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['instruction'])" "$TMP/data/meta.json")
 "$FARE" demo --server "http://127.0.0.1:$PORT" --chunks 3 --instruction "$INSTR" --no-fare
