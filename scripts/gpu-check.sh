@@ -4,9 +4,8 @@
 #
 # Here (a CPU machine):
 #   scripts/cuda-build.sh --release -p fare-cli
-#   scripts/cuda-build.sh --release -p fare-wam --example chunk_bench
-#   mkdir -p gpu-bin && for b in fare examples/chunk_bench; do strip -o gpu-bin/${b##*/} target/cuda/release/$b; done
-# (stripped, both fit the device tool's 64 MiB carry; gpu-bin/ is ignored). They link against
+#   mkdir -p gpu-bin && strip -o gpu-bin/fare target/cuda/release/fare
+# (stripped, it fits the device tool's 64 MiB carry; gpu-bin/ is ignored). They link against
 # this machine's glibc (Debian 12: 2.36); a GPU machine with an older one refuses them.
 # There (through the device tool, carrying gpu-bin/):
 #   scripts/gpu-check.sh            # about 5 minutes; writes $OUT/gpu-check.txt when OUT is set
@@ -14,7 +13,7 @@
 # It prints the GPU and driver, then:
 #   1. `fare check-parity --device cuda:0` on the reference fixture and on the eviction fixture
 #      (candle's CUDA backend, f32);
-#   2. chunk latency of the `small` preset on cuda:0, fare (chunk_bench) and the PyTorch
+#   2. chunk latency of the `small` preset on cuda:0, fare (`fare bench --model-only`) and the PyTorch
 #      procedure of scripts/lingbot_torch.py on the same weights, f32 and bf16 autocast;
 #   3. chunk latency of a real-size LingBot-VA with random weights (`--preset full`: 30 layers,
 #      width 3072, the RoboTwin layout; f32, 21 GB), fare only.
@@ -49,11 +48,11 @@ run "$BIN/fare" check-parity --device cuda:0 "$EV"
 
 say "== 2. small preset, one chunk: fare (cuda:0, f32) against PyTorch (cuda, f32 and bf16 autocast)"
 CK=$(mktemp -d)
-"$BIN/chunk_bench" --preset small --write-checkpoint "$CK" > /dev/null
-run "$BIN/chunk_bench" --preset small --chunks 6 --device cuda:0
+"$BIN/fare" init-tiny --preset small --seed 0 --out "$CK" > /dev/null
+run "$BIN/fare" bench --preset small --chunks 6 --device cuda:0 --model-only
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda --bf16
 
 say "== 3. real-size LingBot-VA (random weights, f32), fare on cuda:0"
-STEP_TIMEOUT=300 run "$BIN/chunk_bench" --preset full --chunks 3 --device cuda:0
+STEP_TIMEOUT=300 run "$BIN/fare" bench --preset full --chunks 3 --device cuda:0 --model-only
 say "gpu-check: done"

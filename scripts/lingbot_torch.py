@@ -7,7 +7,7 @@ Three uses, one implementation:
                            what shows that this file computes the reference function (~1e-6).
   time --ckpt DIR          time the chunk procedure on a checkpoint folder (transformer/ with
                            config.json + safetensors under the reference names), e.g. one that
-                           `chunk_bench --write-checkpoint DIR` or `fare init-tiny --preset small`
+                           `fare init-tiny --preset small` (seed 0, the weights `fare bench` times)
                            wrote: the PyTorch side of fare's side-by-side speed comparison. The cost
                            does not depend on the values, so the inputs are random.
   make-fixture             write a fixture for a run the reference fixture does not cover

@@ -4,6 +4,7 @@
 //!
 //! # Layout
 //! - [`closed_loop`]: one episode of the simulated robot against a server (demo and bench).
+//! - [`bench`](mod@bench): `fare bench`, the cost of a chunk, a step and a recovery.
 //! - [`bench_effect`]: `fare bench-effect`, FaRe against the base model in closed loop.
 //! - [`demo`]: `fare demo`, streaming an episode of the simulator (`fare-sim`) to a server.
 //! - [`local`]: a server inside the process (bench-effect, demo --model-dir).
@@ -12,6 +13,7 @@
 //! - [`replay`](mod@replay): `fare replay`, a trace re-run under another FaRe config.
 //! - [`plot`]: `fare plot`, the paper's Fig. 4 for a traced episode.
 
+pub mod bench;
 pub mod bench_effect;
 pub mod closed_loop;
 pub mod demo;

@@ -47,6 +47,11 @@ impl LocalServer {
         Ok(Self { running })
     }
 
+    /// Its session manager (`fare bench` steps sessions on it directly).
+    pub fn manager(&self) -> &std::sync::Arc<fare_server::manager::SessionManager<WamEngine>> {
+        &self.running.manager
+    }
+
     /// Where it listens.
     pub fn addr(&self) -> SocketAddr {
         self.running.addr

@@ -48,6 +48,10 @@ enum Command {
     /// FaRe against the base model in closed loop on fare-sim with the trained bench model:
     /// success rates with intervals, paired differences, every ablation of the paper.
     BenchEffect(fare_cli::bench_effect::BenchEffectArgs),
+    /// What a chunk, a step and a recovery cost here: the model alone (fare-wam), then the
+    /// server's own path in this process (FaRe off, on, over gRPC, a recovery against its
+    /// parts), the machine and the resident memory; a table, or JSON with --json.
+    Bench(fare_cli::bench::BenchArgs),
     /// Ask a server's grpc.health.v1 service; exit 0 when SERVING (for container health checks).
     Health {
         /// Server address.
@@ -309,6 +313,20 @@ fn main() -> ExitCode {
                     fare_cli::bench_effect::run(&args, &mut out)
                         .await
                         .map(|_| ())
+                })
+            })
+        }
+        Command::Bench(args) => {
+            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
+            runtime().and_then(|rt| {
+                rt.block_on(async {
+                    let report = fare_cli::bench::run(&args).await?;
+                    if args.json {
+                        println!("{}", serde_json::to_string_pretty(&report)?);
+                    } else {
+                        print!("{}", fare_cli::bench::table(&report));
+                    }
+                    Ok(())
                 })
             })
         }

@@ -38,7 +38,7 @@ pub enum Preset {
     Bench,
     /// The released LingBot-VA's sizes (DESIGN.md §2: 30 layers, width 3072, FFN 14336, text
     /// 4096 x 512) with random weights: about 5.3 B parameters, 21 GB in f32. For timing on a
-    /// GPU (`chunk_bench --preset full --device cuda:0`, scripts/gpu-check.sh); the server
+    /// GPU (`fare bench --preset full --device cuda:0 --model-only`, scripts/gpu-check.sh); the server
     /// has no encoders of this size and refuses it as a preset.
     Full,
 }
