@@ -30,6 +30,7 @@ use fare_server::testing::{ScriptedControllerFactory, ScriptedEngine};
 use fare_server::trace::TraceSink;
 use fare_server::wam::WamEngine;
 use tonic::transport::Channel;
+use tonic_reflection::pb::v1 as reflection;
 
 /// `config/tiny.toml`.
 pub const TINY_TOML: &str = include_str!("../../config/tiny.toml");
@@ -249,6 +250,48 @@ pub async fn connect(addr: SocketAddr) -> anyhow::Result<Clients> {
 }
 
 impl Clients {
+    /// One reflection stream carrying `requests`; one answer per request, in order.
+    pub async fn reflect(
+        &mut self,
+        requests: Vec<reflection::server_reflection_request::MessageRequest>,
+    ) -> Vec<reflection::server_reflection_response::MessageResponse> {
+        let n = requests.len();
+        let reqs = requests
+            .into_iter()
+            .map(|m| reflection::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(m),
+            });
+        let mut stream = self
+            .reflection
+            .server_reflection_info(tokio_stream::iter(reqs))
+            .await
+            .expect("ServerReflectionInfo")
+            .into_inner();
+        let mut out = Vec::with_capacity(n);
+        for _ in 0..n {
+            let r = stream.message().await.expect("a reflection answer");
+            out.push(r.and_then(|r| r.message_response).expect("an answer"));
+        }
+        out
+    }
+
+    /// The services reflection lists.
+    pub async fn listed_services(&mut self) -> Vec<String> {
+        use reflection::server_reflection_request::MessageRequest;
+        use reflection::server_reflection_response::MessageResponse;
+        match self
+            .reflect(vec![MessageRequest::ListServices(String::new())])
+            .await
+            .remove(0)
+        {
+            MessageResponse::ListServicesResponse(list) => {
+                list.service.into_iter().map(|s| s.name).collect()
+            }
+            other => panic!("expected a service list, got {other:?}"),
+        }
+    }
+
     /// GetSession for `id`, which must succeed.
     pub async fn session(&mut self, id: &str) -> v1::SessionInfo {
         self.fare

@@ -91,34 +91,14 @@ async fn health_is_not_serving_until_warm_then_serving() {
 async fn reflection_lists_the_services_and_serves_descriptors() {
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
     let server = start_scripted(ApiKeyAuth::new(None)).await.unwrap();
     let mut c = connect(server.addr).await.unwrap();
-    let reqs = [
-        MessageRequest::ListServices(String::new()),
-        MessageRequest::FileContainingSymbol("fare.v1.WorldActionService".into()),
-    ]
-    .map(|m| ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(m),
-    });
-    let mut resp = c
-        .reflection
-        .server_reflection_info(tokio_stream::iter(reqs))
-        .await
-        .unwrap()
-        .into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) =
-        resp.next().await.unwrap().unwrap().message_response
-    else {
-        panic!("expected a service list");
-    };
-    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    let names = c.listed_services().await;
     for want in ["fare.v1.WorldActionService", "grpc.health.v1.Health"] {
         assert!(names.iter().any(|n| n == want), "{names:?}");
     }
-    let Some(MessageResponse::FileDescriptorResponse(fd)) =
-        resp.next().await.unwrap().unwrap().message_response
+    let symbol = MessageRequest::FileContainingSymbol("fare.v1.WorldActionService".into());
+    let Some(MessageResponse::FileDescriptorResponse(fd)) = c.reflect(vec![symbol]).await.pop()
     else {
         panic!("expected a file descriptor");
     };

@@ -88,9 +88,6 @@ async fn run_steps(
 
 #[tokio::test]
 async fn health_waits_for_the_model_and_reflection_lists_the_service() {
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
     let cfg = fare_tests::tiny_config().unwrap();
     let (engine, release) = fare_tests::GatedEngine::new(WamEngine::new(&cfg, None).unwrap());
     let server = fare_tests::start_with(Arc::new(engine), cfg, None, None)
@@ -100,24 +97,11 @@ async fn health_waits_for_the_model_and_reflection_lists_the_service() {
     assert_eq!(health(&mut c).await, ServingStatus::NotServing as i32);
     let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
     assert_eq!(e.code(), Code::Unavailable);
-    let mut resp = c
-        .reflection
-        .server_reflection_info(tokio_stream::iter([ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(MessageRequest::ListServices(String::new())),
-        }]))
-        .await
-        .unwrap()
-        .into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) =
-        resp.next().await.unwrap().unwrap().message_response
-    else {
-        panic!("no service list");
-    };
-    assert!(list
-        .service
-        .iter()
-        .any(|s| s.name == "fare.v1.WorldActionService"));
+    let names = c.listed_services().await;
+    assert!(
+        names.iter().any(|n| n == "fare.v1.WorldActionService"),
+        "{names:?}"
+    );
     release.send(()).unwrap();
     assert_eq!(
         server.manager.wait_ready().await,
