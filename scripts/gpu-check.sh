@@ -13,7 +13,7 @@
 # It prints the GPU and driver, then:
 #   1. `fare check-parity --device cuda:0` on the reference fixture and on the eviction fixture
 #      (candle's CUDA backend, f32);
-#   2. chunk latency of the `small` preset on cuda:0, fare (`fare bench --model-only`) and the PyTorch
+#   2. the `small` preset on cuda:0: `fare bench` (chunk latency, steps, a recovery) and the PyTorch
 #      procedure of scripts/lingbot_torch.py on the same weights, f32 and bf16 autocast;
 #   3. chunk latency of a real-size LingBot-VA with random weights (`--preset full`: 30 layers,
 #      width 3072, the RoboTwin layout; f32, 21 GB), fare only.
@@ -49,7 +49,7 @@ run "$BIN/fare" check-parity --device cuda:0 "$EV"
 say "== 2. small preset, one chunk: fare (cuda:0, f32) against PyTorch (cuda, f32 and bf16 autocast)"
 CK=$(mktemp -d)
 "$BIN/fare" init-tiny --preset small --seed 0 --out "$CK" > /dev/null
-run "$BIN/fare" bench --preset small --chunks 6 --device cuda:0 --model-only
+run "$BIN/fare" bench --preset small --chunks 6 --steps 12 --device cuda:0 --json
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda --bf16
 

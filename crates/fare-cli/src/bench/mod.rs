@@ -33,8 +33,9 @@ pub struct BenchArgs {
     /// Compute precision. Only f32 exists so far (bf16 is issue 16's open part).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
-    /// `cpu` or `cuda:N` (a binary built with `--features cuda`). On a GPU only the chunk
-    /// latency is measured.
+    /// `cpu` or `cuda:N` (a binary built with `--features cuda`). On a GPU the model half
+    /// measures the chunk latency only (the rest compares against CPU matmul or reads the CPU
+    /// path's counters); the server half runs as on the CPU.
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Closed-loop chunks of the model half (the first is left out of the medians).
@@ -115,7 +116,7 @@ pub struct Report {
     /// fare-wam alone.
     #[serde(flatten)]
     pub model: model::ModelNumbers,
-    /// The server's path (absent with `--model-only` or on a GPU).
+    /// The server's path (absent with `--model-only`).
     #[serde(flatten)]
     pub session: Option<session::SessionNumbers>,
     /// Resident memory at the end (VmRSS), MiB.
@@ -167,7 +168,7 @@ pub async fn run(a: &BenchArgs) -> Result<Report> {
     }
     let preset: fare_wam::Preset = a.preset.parse().map_err(anyhow::Error::msg)?;
     let device = fare_episode::device(&a.device).context("--device")?;
-    let session_cfg = if a.model_only || !device.is_cpu() {
+    let session_cfg = if a.model_only {
         None
     } else {
         Some(session_config(a)?)
