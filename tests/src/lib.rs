@@ -276,6 +276,15 @@ impl Clients {
         out
     }
 
+    /// GetServerInfo, which must succeed.
+    pub async fn server_info(&mut self) -> v1::ServerInfo {
+        self.fare
+            .get_server_info(v1::GetServerInfoRequest {})
+            .await
+            .expect("GetServerInfo")
+            .into_inner()
+    }
+
     /// The services reflection lists.
     pub async fn listed_services(&mut self) -> Vec<String> {
         use reflection::server_reflection_request::MessageRequest;

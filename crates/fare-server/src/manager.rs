@@ -541,25 +541,10 @@ mod tests {
     use crate::tests::request;
 
     use super::*;
-    use crate::config::Config;
-    use crate::engine::ProgressFactory;
-    use crate::testing::{
-        small_info, HeldSink, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
-    };
+    use crate::testing::{HeldSink, ScriptedEngine};
 
     fn manager(max_sessions: usize, sink: Arc<HeldSink>) -> Arc<SessionManager<ScriptedEngine>> {
-        let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
-        s.max_sessions = max_sessions;
-        let m = SessionManager::new(
-            Arc::new(ScriptedEngine::new(small_info())),
-            Arc::new(EnginePool::new(1, 4)),
-            Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
-            Arc::new(ScriptedControllerFactory),
-            Some(sink as Arc<dyn TraceSink>),
-            s,
-        );
-        m.set_readiness(Readiness::Ready);
-        Arc::new(m)
+        crate::tests::scripted_manager(max_sessions, Some(sink as Arc<dyn TraceSink>))
     }
 
     async fn wait_entered(sink: &HeldSink, n: usize) {

@@ -346,30 +346,12 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
-    use crate::config::Config;
-    use crate::engine::ProgressFactory;
-    use crate::manager::ManagerSettings;
-    use crate::pool::EnginePool;
-    use crate::testing::{
-        small_info, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
-    };
+    use crate::testing::{small_info, ScriptedEngine};
     use tonic::Code;
 
     fn service(max_sessions: usize, decodes: usize) -> FareService<ScriptedEngine> {
-        let cfg = Config::embedded().unwrap();
-        let mut s = ManagerSettings::from_config(&cfg);
-        s.max_sessions = max_sessions;
-        let m = SessionManager::new(
-            Arc::new(ScriptedEngine::new(small_info())),
-            Arc::new(EnginePool::new(1, 4)),
-            Arc::new(ScriptedProgressFactory::default()) as Arc<dyn ProgressFactory>,
-            Arc::new(ScriptedControllerFactory),
-            None,
-            s,
-        );
-        m.set_readiness(Readiness::Ready);
         FareService::new(
-            Arc::new(m),
+            crate::tests::scripted_manager(max_sessions, None),
             ServiceInfo {
                 progress: v1::ProgressInfo::default(),
                 auth_required: false,

@@ -57,12 +57,7 @@ async fn health_is_not_serving_until_warm_then_serving() {
     }
     let e = c.fare.create_session(create("lift", 1)).await.unwrap_err();
     assert_eq!(e.code(), Code::Unavailable);
-    let info = c
-        .fare
-        .get_server_info(v1::GetServerInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = c.server_info().await;
     assert!(!info.model.unwrap().ready);
 
     let mut watch = c
@@ -122,12 +117,7 @@ async fn the_default_engine_describes_itself_before_it_is_warm() {
         health_of(&mut c, "").await,
         ServingStatus::NotServing as i32
     );
-    let info = c
-        .fare
-        .get_server_info(v1::GetServerInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = c.server_info().await;
     let cams: Vec<(String, u32, u32)> = info
         .cameras
         .iter()

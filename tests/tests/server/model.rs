@@ -108,12 +108,7 @@ async fn health_waits_for_the_model_and_reflection_lists_the_service() {
         fare_server::manager::Readiness::Ready
     );
     assert_eq!(health(&mut c).await, ServingStatus::Serving as i32);
-    let info = c
-        .fare
-        .get_server_info(v1::GetServerInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = c.server_info().await;
     let m = info.model.unwrap();
     assert!(m.ready);
     assert_eq!(
@@ -388,16 +383,19 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
     assert_eq!(row.matches("triggered ").count(), 2, "{row}");
 }
 
-#[tokio::test]
-async fn ablations_are_per_session_overrides() {
-    let (server, mut c, info) = ready(None).await;
+/// A session of seed 9 opened with `fare` overrides and the master switch `enabled`, through
+/// five chunks that progress twice and then stall: FaRe's trigger condition at step 4.
+/// Returns step 4's response and its decision.
+async fn stalled_step(
+    c: &mut Clients,
+    info: &fare_server::engine::EngineInfo,
+    fare: Option<v1::FareSettings>,
+    enabled: Option<bool>,
+) -> (v1::StepResponse, v1::DecisionRecord) {
     let p = [None, Some(0.3), Some(0.3), Some(0.0), Some(0.0)];
-    // "w/o verification": the anchor's Prefix, committed without generating the others.
     let mut req = create("lift", 9);
-    req.fare = Some(v1::FareSettings {
-        verification: Some(false),
-        ..Default::default()
-    });
+    req.fare = fare;
+    req.fare_enabled = enabled;
     let id = c
         .fare
         .create_session(req)
@@ -405,8 +403,21 @@ async fn ablations_are_per_session_overrides() {
         .unwrap()
         .into_inner()
         .session_id;
-    let out = run_steps(&mut c, &info, &id, 0..5, &mut (1, 0), &p, 100).await;
-    let d = out[4].decision.clone().unwrap();
+    let out = run_steps(c, info, &id, 0..5, &mut (1, 0), &p, 100).await;
+    let last = out.into_iter().nth(4).unwrap();
+    let d = last.decision.clone().unwrap();
+    (last, d)
+}
+
+#[tokio::test]
+async fn ablations_are_per_session_overrides() {
+    let (server, mut c, info) = ready(None).await;
+    // "w/o verification": the anchor's Prefix, committed without generating the others.
+    let unverified = v1::FareSettings {
+        verification: Some(false),
+        ..Default::default()
+    };
+    let (out, d) = stalled_step(&mut c, &info, Some(unverified), None).await;
     assert_eq!(
         (d.choice, d.choice_basis),
         (
@@ -415,47 +426,25 @@ async fn ablations_are_per_session_overrides() {
         )
     );
     assert!(d.hypotheses.is_empty());
-    assert_eq!(out[4].cache_chunks, d.anchor.unwrap() + 2);
-    assert_eq!(d.after.unwrap().cache_chunks, out[4].cache_chunks);
+    assert_eq!(out.cache_chunks, d.anchor.unwrap() + 2);
+    assert_eq!(d.after.unwrap().cache_chunks, out.cache_chunks);
     // {Continue, Reset} without verification: Reset, the cache restarts with one chunk.
-    let mut req = create("lift", 9);
-    req.fare = Some(v1::FareSettings {
+    let continue_or_reset = v1::FareSettings {
         verification: Some(false),
         hypotheses: vec![
             v1::Hypothesis::Continue as i32,
             v1::Hypothesis::Reset as i32,
         ],
         ..Default::default()
-    });
-    let id = c
-        .fare
-        .create_session(req)
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
-    let out = run_steps(&mut c, &info, &id, 0..5, &mut (1, 0), &p, 100).await;
-    let d = out[4].decision.clone().unwrap();
+    };
+    let (out, d) = stalled_step(&mut c, &info, Some(continue_or_reset), None).await;
     assert_eq!(d.choice, v1::Hypothesis::Reset as i32);
-    assert_eq!(
-        (out[4].cache_chunks, out[4].pinned_steps),
-        (1, PINNED_STEPS)
-    );
+    assert_eq!((out.cache_chunks, out.pinned_steps), (1, PINNED_STEPS));
     // FaRe off: the same stall is never acted on.
-    let mut req = create("lift", 9);
-    req.fare_enabled = Some(false);
-    let id = c
-        .fare
-        .create_session(req)
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
-    let out = run_steps(&mut c, &info, &id, 0..5, &mut (1, 0), &p, 100).await;
-    let d = out[4].decision.clone().unwrap();
+    let (out, d) = stalled_step(&mut c, &info, None, Some(false)).await;
     assert!(!d.triggered);
     assert!(d.skip_reasons.contains(&(v1::SkipReason::Disabled as i32)));
-    assert_eq!(out[4].cache_chunks, 5);
+    assert_eq!(out.cache_chunks, 5);
     server.shutdown().await.unwrap();
 }
 

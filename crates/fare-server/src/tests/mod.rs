@@ -90,6 +90,26 @@ fn rig() -> Rig {
     rig_with(settings(), ScriptedProgressFactory::default(), None)
 }
 
+/// A ready manager on the scripted engine with the embedded settings but `max_sessions`, and a
+/// one-thread pool: the rig of the manager's and the service's own tests.
+pub(crate) fn scripted_manager(
+    max_sessions: usize,
+    trace: Option<Arc<dyn TraceSink>>,
+) -> Arc<SessionManager<ScriptedEngine>> {
+    let mut s = ManagerSettings::from_config(&Config::embedded().unwrap());
+    s.max_sessions = max_sessions;
+    let manager = Arc::new(SessionManager::new(
+        Arc::new(ScriptedEngine::new(small_info())),
+        Arc::new(EnginePool::new(1, 4)),
+        Arc::new(ScriptedProgressFactory::default()),
+        Arc::new(ScriptedControllerFactory),
+        trace,
+        s,
+    ));
+    manager.set_readiness(Readiness::Ready);
+    manager
+}
+
 /// A plain session request (also the manager's tests').
 pub(crate) fn request(seed: u64) -> SessionRequest {
     SessionRequest {

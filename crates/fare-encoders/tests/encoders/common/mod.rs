@@ -24,29 +24,23 @@ pub fn load_cases(name: &str) -> HashMap<String, Tensor> {
         .unwrap_or_else(|e| panic!("cannot load {}: {e}", path.display()))
 }
 
+/// `max |t|` over every element.
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 /// `max |a - b| / max |b|`.
 pub fn rel_err(ours: &Tensor, reference: &Tensor) -> f32 {
     assert_eq!(ours.dims(), reference.dims(), "shape mismatch");
-    let diff = (ours - reference)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let scale = reference
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    diff / scale.max(f32::MIN_POSITIVE)
+    let diff = max_abs(&(ours - reference).unwrap());
+    diff / max_abs(reference).max(f32::MIN_POSITIVE)
 }
 
 /// Parity threshold of issue 3.
