@@ -328,8 +328,14 @@ impl Clients {
     /// CreateSession for `instruction` and `seed` (every other field at its default), which
     /// must succeed: the opened session's info.
     pub async fn open(&mut self, instruction: &str, seed: u64) -> v1::SessionInfo {
+        self.open_with(create(instruction, seed)).await
+    }
+
+    /// CreateSession with `req`, which must succeed.
+    pub async fn open_with(&mut self, req: v1::CreateSessionRequest) -> v1::SessionInfo {
+        let instruction = req.instruction.clone();
         self.fare
-            .create_session(create(instruction, seed))
+            .create_session(req)
             .await
             .unwrap_or_else(|e| panic!("CreateSession {instruction:?}: {e}"))
             .into_inner()

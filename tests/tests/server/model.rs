@@ -252,13 +252,7 @@ async fn fare_recovers_end_to_end_and_the_trace_replays() {
     let mut req = create("put the red block on the green pad", 5);
     // The goal backend judges imagined frames against this goal view.
     req.goal = Some(textured_keyframe(&info, 200, 0.0));
-    let id = c
-        .fare
-        .create_session(req)
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open_with(req).await.session_id;
     // Progress for chunks 0 and 1, then stagnation for 2 and 3: N_s = 2 at step 4.
     let p = [None, Some(0.3), Some(0.3), Some(0.0), Some(0.0)];
     let mut next = (1, 0);
@@ -396,13 +390,7 @@ async fn stalled_step(
     let mut req = create("lift", 9);
     req.fare = fare;
     req.fare_enabled = enabled;
-    let id = c
-        .fare
-        .create_session(req)
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = c.open_with(req).await.session_id;
     let out = run_steps(c, info, &id, 0..5, &mut (1, 0), &p, 100).await;
     let last = out.into_iter().nth(4).unwrap();
     let d = last.decision.clone().unwrap();
