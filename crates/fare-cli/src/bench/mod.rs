@@ -133,13 +133,9 @@ fn status_mib(key: &str) -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-/// The middle value (the upper one of an even count); NaN when empty.
-pub(crate) fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+/// The median (nearest rank, as bench-effect's statistics); 0 for none.
+pub(crate) fn median(v: Vec<f64>) -> f64 {
+    crate::bench_effect::stats::quantile(&v, 0.5)
 }
 
 /// The server half's config: `--config`, else the preset's own run settings (the embedded

@@ -25,6 +25,7 @@ use image::{Rgb, RgbImage};
 use serde::Serialize;
 
 use super::median;
+use crate::bench_effect::stats::mean;
 use crate::closed_loop::{encode_view, WireEncoding};
 use crate::local::LocalServer;
 
@@ -68,7 +69,9 @@ pub struct SessionNumbers {
     /// cache construction), each hypothesis's generation and imagined-frame decode, plus
     /// the step's own progress time (the scoring, as the server reported it).
     pub recovery_parts_ms: Option<f64>,
-    /// The first recovery step against `recovery_parts_ms`: waste shows as a ratio above 1.
+    /// The first recovery step against `recovery_parts_ms`: waste shows as a ratio above 1
+    /// (the step also decodes the wire images and runs the controller, which the parts leave
+    /// out, so a step without waste or overlap comes out slightly above 1).
     pub recovery_work_ratio: Option<f64>,
     /// The recovery session's mean step (every step after the warm ones, recoveries
     /// included) against the base session's mean: the paper's per-chunk latency comparison
@@ -158,10 +161,6 @@ fn observation(info: &EngineInfo, k: u64, next: NextObservation) -> Observation 
         client_progress: None,
         expected_chunk_index: Some(k),
     }
-}
-
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len() as f64
 }
 
 fn ms(t: Instant) -> f64 {
