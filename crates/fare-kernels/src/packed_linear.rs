@@ -12,6 +12,14 @@
 //! call reads the weight as one sequential stream. The buffer starts on a cache line; the bias
 //! is padded with zeros to whole panels.
 //!
+//! # Storage: f32 or bf16
+//! The panels hold f32 ([`PackedLinear::new`]) or bf16 ([`PackedLinear::new_bf16`], half the
+//! bytes, e.g. a bf16 checkpoint's weights as they are). With bf16 the kernel widens each weight
+//! vector as it loads it (exact: a bf16 is an f32 with 16 zero mantissa bits) and computes in
+//! f32 as before: `x` is not rounded, the accumulation stays f32. This is the portable path for
+//! bf16 weights; it halves the weight stream, not the arithmetic (a bf16 dot-product
+//! instruction, AVX512-BF16 or AMX, would round `x` to bf16 as well).
+//!
 //! # Kernel
 //! A micro-tile is `MR` rows x `NV` vectors of outputs held in registers (6 x 4 zmm on
 //! AVX-512, 6 x 2 ymm on AVX2, 4 x 4 on scalar). For each `k` it loads `NV` vectors of the
@@ -36,11 +44,12 @@
 //! Called from inside an already parallel task whose peers are busy, the caller simply runs
 //! the tasks itself (a few microseconds of rayon bookkeeping per call).
 
-use crate::aligned::{AlignedBuf, LINE_F32};
+use crate::aligned::{Aligned, AlignedBuf};
 use crate::error::{exact, mul, positive, strided, KernelError};
 use crate::par::SharedMut;
-use crate::simd::{simd_entry, F32x};
+use crate::simd::{simd_entry, Elem, F32x};
 use crate::Isa;
+use half::bf16;
 use rayon::prelude::*;
 
 /// Depth (`in_dim`) block: with 64-column panels a block is 32 KiB, inside a 48 KiB L1 with
@@ -71,6 +80,13 @@ fn geometry(isa: Isa) -> (usize, usize, usize) {
     }
 }
 
+/// The packed weight, in the element type it is stored in.
+#[derive(Clone, Debug)]
+enum Panels {
+    F32(AlignedBuf),
+    Bf16(Aligned<bf16>),
+}
+
 /// A linear layer `y = x W^T + b` with its weight packed once (see the module docs): build it
 /// at model load, call [`forward`](PackedLinear::forward) per pass. Immutable and `Sync`;
 /// share it between threads freely.
@@ -83,7 +99,7 @@ pub struct PackedLinear {
     nr: usize,
     /// Lanes of the instruction set the panels were packed for.
     lanes: usize,
-    panels: AlignedBuf,
+    panels: Panels,
     /// Bias padded with zeros to whole panels (zeros when the layer has none).
     bias: AlignedBuf,
     has_bias: bool,
@@ -110,6 +126,39 @@ impl PackedLinear {
         in_dim: usize,
         bias: Option<&[f32]>,
     ) -> Result<Self, KernelError> {
+        Self::build(isa, weight, out_dim, in_dim, bias, Panels::F32)
+    }
+
+    /// [`PackedLinear::new`] with the weight stored in bf16, as given (see the module docs'
+    /// "Storage"); the bias stays f32.
+    pub fn new_bf16(
+        weight: &[bf16],
+        out_dim: usize,
+        in_dim: usize,
+        bias: Option<&[f32]>,
+    ) -> Result<Self, KernelError> {
+        Self::with_isa_bf16(Isa::active(), weight, out_dim, in_dim, bias)
+    }
+
+    /// [`PackedLinear::new_bf16`] for a given instruction set (as [`PackedLinear::with_isa`]).
+    pub fn with_isa_bf16(
+        isa: Isa,
+        weight: &[bf16],
+        out_dim: usize,
+        in_dim: usize,
+        bias: Option<&[f32]>,
+    ) -> Result<Self, KernelError> {
+        Self::build(isa, weight, out_dim, in_dim, bias, Panels::Bf16)
+    }
+
+    fn build<E: Elem>(
+        isa: Isa,
+        weight: &[E],
+        out_dim: usize,
+        in_dim: usize,
+        bias: Option<&[f32]>,
+        wrap: fn(Aligned<E>) -> Panels,
+    ) -> Result<Self, KernelError> {
         positive("in_dim", in_dim)?;
         positive("out_dim", out_dim)?;
         exact("weight", weight.len(), mul(out_dim, in_dim, "weight")?)?;
@@ -122,7 +171,7 @@ impl PackedLinear {
         let n_panels = out_dim.div_ceil(nr);
         let last_w = (out_dim - (n_panels - 1) * nr).div_ceil(lanes) * lanes;
         let len = mul((n_panels - 1) * nr + last_w, in_dim, "weight")?;
-        let mut panels = AlignedBuf::zeroed(len);
+        let mut panels = Aligned::<E>::zeroed(len);
         let dst = panels.as_mut_slice();
         let total_w = (n_panels - 1) * nr + last_w;
         let mut k0 = 0;
@@ -151,7 +200,7 @@ impl PackedLinear {
             out_dim,
             nr,
             lanes,
-            panels,
+            panels: wrap(panels),
             bias: b,
             has_bias: bias.is_some(),
         })
@@ -182,9 +231,18 @@ impl PackedLinear {
         self.nr
     }
 
+    /// Whether the weight is stored in bf16 ([`PackedLinear::new_bf16`]).
+    pub fn is_bf16(&self) -> bool {
+        matches!(self.panels, Panels::Bf16(_))
+    }
+
     /// Heap bytes of the packed weight and bias.
     pub fn bytes(&self) -> usize {
-        self.panels.capacity_bytes() + self.bias.capacity_bytes()
+        let panels = match &self.panels {
+            Panels::F32(p) => p.capacity_bytes(),
+            Panels::Bf16(p) => p.capacity_bytes(),
+        };
+        panels + self.bias.capacity_bytes()
     }
 
     /// `out[rows, out_dim] = x[rows, in_dim] W^T + b`, both contiguous row-major.
@@ -310,7 +368,7 @@ enum Init {
 
 simd_entry!(unsafe fn run_tile(layer: &PackedLinear, tile: &Tile) => run_tile_v);
 
-/// Picks the register tile of the instruction set.
+/// Picks the storage type of the weight.
 ///
 /// # Safety
 /// As [`run_tile_g`].
@@ -318,10 +376,25 @@ simd_entry!(unsafe fn run_tile(layer: &PackedLinear, tile: &Tile) => run_tile_v)
 unsafe fn run_tile_v<V: F32x>(layer: &PackedLinear, tile: &Tile) {
     // SAFETY: forwarded.
     unsafe {
+        match &layer.panels {
+            Panels::F32(p) => run_tile_e::<V, f32>(layer, p.as_slice(), tile),
+            Panels::Bf16(p) => run_tile_e::<V, bf16>(layer, p.as_slice(), tile),
+        }
+    }
+}
+
+/// Picks the register tile of the instruction set.
+///
+/// # Safety
+/// As [`run_tile_g`].
+#[inline(always)]
+unsafe fn run_tile_e<V: F32x, E: Elem>(layer: &PackedLinear, panels: &[E], tile: &Tile) {
+    // SAFETY: forwarded.
+    unsafe {
         match V::LANES {
-            16 => run_tile_g::<V, 6, 4>(layer, tile),
-            8 => run_tile_g::<V, 6, 2>(layer, tile),
-            _ => run_tile_g::<V, 4, 4>(layer, tile),
+            16 => run_tile_g::<V, E, 6, 4>(layer, panels, tile),
+            8 => run_tile_g::<V, E, 6, 2>(layer, panels, tile),
+            _ => run_tile_g::<V, E, 4, 4>(layer, panels, tile),
         }
     }
 }
@@ -329,11 +402,16 @@ unsafe fn run_tile_v<V: F32x>(layer: &PackedLinear, tile: &Tile) {
 /// Depth blocks, panels, row tiles of one task (see the module docs).
 ///
 /// # Safety
-/// `layer` was packed for `V`'s instruction set with `(MR, NV)` = its [`geometry`]; the tile's
+/// `layer` was packed for `V`'s instruction set with `(MR, NV)` = its [`geometry`], `panels`
+/// are its packed weight; the tile's
 /// rows of `x` (`in_dim` readable floats each, `lda` apart) and of the output (`out_dim`
 /// writable floats each, `ldc` apart) exist, and no other thread touches its output part.
 #[inline(always)]
-unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLinear, tile: &Tile) {
+unsafe fn run_tile_g<V: F32x, E: Elem, const MR: usize, const NV: usize>(
+    layer: &PackedLinear,
+    panels: &[E],
+    tile: &Tile,
+) {
     let l = V::LANES;
     debug_assert_eq!(layer.lanes, l);
     debug_assert_eq!(layer.nr, NV * l);
@@ -341,7 +419,7 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
     let nr = layer.nr;
     let n_panels = layer.out_dim.div_ceil(nr);
     let last_w = (layer.out_dim - (n_panels - 1) * nr).div_ceil(l) * l;
-    let panels = layer.panels.as_slice().as_ptr();
+    let panels = panels.as_ptr();
     let total_w = (n_panels - 1) * nr + last_w;
     let bias = layer.bias.as_slice().as_ptr();
     let mut k0 = 0;
@@ -352,7 +430,7 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
             let cols = (layer.out_dim - p * nr).min(nr);
             let nv = w / l;
             // SAFETY (block): block (k0, p) starts at k0*total_w + kc*p*nr and holds kc rows of
-            // w floats; the bias holds n_panels*nr floats; row/column offsets stay inside the
+            // w elements; the bias holds n_panels*nr floats; row/column offsets stay inside the
             // tile's validated rows and the panel's columns. The prefetch address may point
             // past the buffer: it is formed with wrapping arithmetic and never dereferenced.
             unsafe {
@@ -365,11 +443,12 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
                 } else {
                     Init::Load
                 };
-                // The next block's `nv * kc` cache lines are split over the first row tiles,
-                // `lines` per depth step each: software prefetches hold a fill buffer until
-                // their line arrives, so issuing them all at once would stall the kernel.
+                // The next block's `row_lines * kc` cache lines are split over the first row
+                // tiles, `lines` per depth step each: software prefetches hold a fill buffer
+                // until their line arrives, so issuing them all at once would stall the kernel.
+                let row_lines = w.div_ceil(E::PER_LINE);
                 let row_tiles = (tile.rows.end - tile.rows.start).div_ceil(MR);
-                let lines = nv.div_ceil(row_tiles);
+                let lines = row_lines.div_ceil(row_tiles);
                 let mut i0 = tile.rows.start;
                 let mut ti = 0;
                 while i0 < tile.rows.end {
@@ -377,15 +456,19 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
                     let a = tile.x.0.add(i0 * tile.lda + k0);
                     let c = tile.out.0.add(i0 * tile.ldc + p * nr);
                     let (lda, ldc) = (tile.lda, tile.ldc);
-                    let first = ti * lines < nv;
-                    let pf = (next.wrapping_add(ti * lines * kc * LINE_F32), lines);
+                    let first = ti * lines < row_lines;
+                    let pf = (next.wrapping_add(ti * lines * kc * E::PER_LINE), lines);
                     ti += 1;
                     macro_rules! call {
                         ($m:literal, $n:literal) => {
                             if first {
-                                micro::<V, $m, $n, true>(a, lda, b, w, kc, c, ldc, cols, init, pf)
+                                micro::<V, E, $m, $n, true>(
+                                    a, lda, b, w, kc, c, ldc, cols, init, pf,
+                                )
                             } else {
-                                micro::<V, $m, $n, false>(a, lda, b, w, kc, c, ldc, cols, init, pf)
+                                micro::<V, E, $m, $n, false>(
+                                    a, lda, b, w, kc, c, ldc, cols, init, pf,
+                                )
                             }
                         };
                     }
@@ -401,9 +484,9 @@ unsafe fn run_tile_g<V: F32x, const MR: usize, const NV: usize>(layer: &PackedLi
                     }
                     if mr == MR && nv == NV {
                         if first {
-                            micro::<V, MR, NV, true>(a, lda, b, w, kc, c, ldc, cols, init, pf);
+                            micro::<V, E, MR, NV, true>(a, lda, b, w, kc, c, ldc, cols, init, pf);
                         } else {
-                            micro::<V, MR, NV, false>(a, lda, b, w, kc, c, ldc, cols, init, pf);
+                            micro::<V, E, MR, NV, false>(a, lda, b, w, kc, c, ldc, cols, init, pf);
                         }
                     } else {
                         match mr {
@@ -442,23 +525,23 @@ unsafe fn load_n<V: F32x>(p: *const f32, n: usize) -> V {
 ///
 /// # Safety
 /// `a` has `MR` rows `lda` apart with `kc` readable floats each; `b` has `kc` rows `ldb`
-/// apart with `NV * LANES` readable floats each; `c` has `MR` rows `ldc` apart with `cols`
+/// apart with `NV * LANES` readable elements each; `c` has `MR` rows `ldc` apart with `cols`
 /// writable floats each, `(NV - 1) * LANES < cols <= NV * LANES`; a bias pointer has
 /// `NV * LANES` readable floats.
 // Index loops over the const-size accumulator arrays read like the math and unroll fully.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 #[inline(always)]
-unsafe fn micro<V: F32x, const MR: usize, const NV: usize, const PF: bool>(
+unsafe fn micro<V: F32x, E: Elem, const MR: usize, const NV: usize, const PF: bool>(
     a: *const f32,
     lda: usize,
-    b: *const f32,
+    b: *const E,
     ldb: usize,
     kc: usize,
     c: *mut f32,
     ldc: usize,
     cols: usize,
     init: Init,
-    pf: (*const f32, usize),
+    pf: (*const E, usize),
 ) {
     let l = V::LANES;
     // SAFETY: per the contract above; the instruction set is forwarded.
@@ -487,13 +570,13 @@ unsafe fn micro<V: F32x, const MR: usize, const NV: usize, const PF: bool>(
         for _ in 0..kc {
             if PF {
                 for j in 0..lines {
-                    V::prefetch_l2(pk.wrapping_add(j * LINE_F32));
+                    V::prefetch_l2(pk.wrapping_add(j * E::PER_LINE).cast());
                 }
-                pk = pk.wrapping_add(lines * LINE_F32);
+                pk = pk.wrapping_add(lines * E::PER_LINE);
             }
             let mut bv = [V::splat(0.0); NV];
             for v in 0..NV {
-                bv[v] = V::load(bk.add(v * l));
+                bv[v] = E::load::<V>(bk.add(v * l));
             }
             for i in 0..MR {
                 let x = V::splat(*ak.add(i * lda));
@@ -555,6 +638,42 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn bf16_weights_give_the_bits_of_their_widened_f32_on_every_isa() {
+        // Widening a bf16 is exact, and the kernel's chain of f32 FMAs is the same: so a layer
+        // stored in bf16 must give bit for bit what the f32 layer of the widened weights gives.
+        let mut rng = Rng::new(74);
+        for isa in Isa::supported() {
+            for (rows, k, n) in SHAPES {
+                let x = rng.normals(rows * k, 1.0);
+                let w: Vec<bf16> = rng
+                    .normals(n * k, 1.0)
+                    .into_iter()
+                    .map(bf16::from_f32)
+                    .collect();
+                let wide: Vec<f32> = w.iter().map(|v| v.to_f32()).collect();
+                let b = rng.normals(n, 1.0);
+                let half = PackedLinear::with_isa_bf16(isa, &w, n, k, Some(&b)).unwrap();
+                let full = PackedLinear::with_isa(isa, &wide, n, k, Some(&b)).unwrap();
+                assert!(half.is_bf16() && !full.is_bf16());
+                assert_eq!(half.isa(), isa);
+                let (mut o1, mut o2) = (vec![f32::NAN; rows * n], vec![0.0; rows * n]);
+                half.forward(&x, rows, &mut o1).unwrap();
+                full.forward(&x, rows, &mut o2).unwrap();
+                assert_eq!(bits(&o1), bits(&o2), "{isa:?} {rows}x{k}x{n}");
+                check_linear(&x, rows, k, &wide, Some(&b), &o1);
+            }
+        }
+        // Half the weight bytes (the bias stays f32).
+        let (k, n) = (256, 1024);
+        let w = vec![bf16::ONE; n * k];
+        let half = PackedLinear::new_bf16(&w, n, k, None).unwrap();
+        let full = PackedLinear::new(&vec![1.0; n * k], n, k, None).unwrap();
+        let bias = 4 * n + 64;
+        assert!(half.bytes() - bias <= (full.bytes() - bias) / 2 + 64);
+        assert!(PackedLinear::new_bf16(&w[1..], n, k, None).is_err());
     }
 
     #[test]

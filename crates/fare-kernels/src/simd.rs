@@ -26,6 +26,9 @@ pub(crate) trait F32x: Copy {
     unsafe fn load(p: *const f32) -> Self;
     /// Loads `n < LANES` elements, the other lanes set to `fill`.
     unsafe fn load_partial(p: *const f32, n: usize, fill: f32) -> Self;
+    /// Loads `LANES` bf16 values (their bit patterns, no alignment needed) widened to f32:
+    /// exact, since every bf16 is an f32 with the low 16 mantissa bits zero.
+    unsafe fn load_bf16(p: *const u16) -> Self;
     /// Stores `LANES` elements.
     unsafe fn store(self, p: *mut f32);
     /// Stores the first `n < LANES` lanes.
@@ -80,6 +83,37 @@ pub(crate) trait F32x: Copy {
     }
 }
 
+/// An element type a packed operand may be stored in: `f32`, or `bf16` (half the bytes, widened
+/// to f32 as it is loaded; the arithmetic stays f32).
+pub(crate) trait Elem: Copy + Default + Send + Sync + 'static {
+    /// Elements per cache line.
+    const PER_LINE: usize;
+    /// Loads `V::LANES` elements at `p` as f32.
+    ///
+    /// # Safety
+    /// As [`F32x::load`]: `V`'s instruction set is available and `V::LANES` elements are
+    /// readable at `p`.
+    unsafe fn load<V: F32x>(p: *const Self) -> V;
+}
+
+impl Elem for f32 {
+    const PER_LINE: usize = crate::aligned::LINE_F32;
+    #[inline(always)]
+    unsafe fn load<V: F32x>(p: *const f32) -> V {
+        // SAFETY: forwarded.
+        unsafe { V::load(p) }
+    }
+}
+
+impl Elem for half::bf16 {
+    const PER_LINE: usize = crate::aligned::CACHE_LINE / 2;
+    #[inline(always)]
+    unsafe fn load<V: F32x>(p: *const half::bf16) -> V {
+        // SAFETY: forwarded; `bf16` is a transparent `u16` (its bit pattern).
+        unsafe { V::load_bf16(p.cast::<u16>()) }
+    }
+}
+
 /// Lane-pair operations used by the interleaved RoPE (vectors of at least 2 lanes).
 pub(crate) trait PairOps: F32x {
     /// Loads `LANES / 2` elements into the low half (the high half is unspecified).
@@ -111,6 +145,11 @@ impl F32x for Scalar {
     unsafe fn load_partial(_p: *const f32, _n: usize, fill: f32) -> Self {
         // n < LANES = 1, so no element is read.
         Scalar(fill)
+    }
+    #[inline(always)]
+    unsafe fn load_bf16(p: *const u16) -> Self {
+        // SAFETY: the caller guarantees one readable element.
+        Scalar(f32::from_bits(u32::from(unsafe { *p }) << 16))
     }
     #[inline(always)]
     unsafe fn store(self, p: *mut f32) {

@@ -37,6 +37,17 @@ impl F32x for F32x16 {
         F32x16(unsafe { _mm512_mask_loadu_ps(_mm512_set1_ps(fill), low_mask16(n), p) })
     }
     #[inline(always)]
+    unsafe fn load_bf16(p: *const u16) -> Self {
+        // SAFETY: 16 readable u16 per the trait contract; zero-extend each to 32 bits and move
+        // it to the high half, which is the f32 of the same value.
+        unsafe {
+            let h = _mm256_loadu_si256(p.cast());
+            F32x16(_mm512_castsi512_ps(_mm512_slli_epi32::<16>(
+                _mm512_cvtepu16_epi32(h),
+            )))
+        }
+    }
+    #[inline(always)]
     unsafe fn store(self, p: *mut f32) {
         // SAFETY: 16 writable elements per the trait contract.
         unsafe { _mm512_storeu_ps(p, self.0) }
@@ -199,6 +210,16 @@ impl F32x for F32x8 {
         unsafe {
             std::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), n);
             F32x8(_mm256_loadu_ps(buf.as_ptr()))
+        }
+    }
+    #[inline(always)]
+    unsafe fn load_bf16(p: *const u16) -> Self {
+        // SAFETY: 8 readable u16 per the trait contract; as the AVX-512 version.
+        unsafe {
+            let h = _mm_loadu_si128(p.cast());
+            F32x8(_mm256_castsi256_ps(_mm256_slli_epi32::<16>(
+                _mm256_cvtepu16_epi32(h),
+            )))
         }
     }
     #[inline(always)]
