@@ -1,7 +1,7 @@
 """The LingBot-VA transformer and its chunk procedure in plain PyTorch: fare's independent
 reference implementation, written from the design notes (not from the reference code).
 
-Three uses, one implementation:
+Four uses, one implementation:
   check --fixture DIR      run a parity fixture's cases (crates/fare-wam/tests/fixtures/lingbot-va-tiny)
                            and compare every output with the recorded reference outputs; this is
                            what shows that this file computes the reference function (~1e-6).
@@ -12,6 +12,12 @@ Three uses, one implementation:
                            does not depend on the values, so the inputs are random.
   make-fixture             write a fixture for a run the reference fixture does not cover
                            (crates/fare-wam/tests/fixtures/make_fixture.py calls this).
+  yardstick --fixture DIR  run a fixture's cases in bf16 (bf16 weights for every linear layer,
+                           CPU autocast, as `time --bf16`) and write DIR/bf16_yardstick.json:
+                           per output tensor, the error PyTorch's own bf16 run makes against the
+                           f32 reference. `fare check-parity --dtype bf16` holds fare's bf16
+                           error to 1.5x of it (--weights DIR: a fixture that borrows another's
+                           transformer/, e.g. lingbot-va-tiny-evict).
 
 Conventions (DESIGN.md §2): keys are cached after QK-RMSNorm and RoPE (RoPE in float64), a
 pass attends to every valid cache entry plus its own tokens with no mask, partial eviction of
@@ -279,11 +285,26 @@ def run_episode(cfg, W, run, C, chunks):
     return out, model.events
 
 
-def cmd_check(a):
-    torch.set_grad_enabled(False)
-    cfg, W = load_weights(a.fixture)
-    C = load_file(os.path.join(a.fixture, 'cases.safetensors'))
-    run = json.load(open(os.path.join(a.fixture, 'case_config.json')))
+def bf16_weights(W):
+    """Every linear layer's weight (the 2-d tensors) in bf16, the rest as it is: the released
+    checkpoint's format, and what fare's `model.dtype = "bf16"` converts."""
+    return {k: v.to(torch.bfloat16) if v.dim() == 2 else v for k, v in W.items()}
+
+
+def fixture_outputs(fixture, weights=None, bf16=False):
+    """Our outputs for every reference output of a fixture (weights from `weights`, by default
+    the fixture itself), and the fixture's tensors."""
+    cfg, W = load_weights(weights or fixture)
+    if bf16:
+        W = bf16_weights(W)
+    C = load_file(os.path.join(fixture, 'cases.safetensors'))
+    run = json.load(open(os.path.join(fixture, 'case_config.json')))
+    with torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
+        ours = _fixture_outputs(cfg, W, C, run)
+    return {k: v.float() for k, v in ours.items()}, C
+
+
+def _fixture_outputs(cfg, W, C, run):
     ours = {}
     if 'fwd.video_in' in C:
         m = Transformer(cfg, W, run['cache_capacity_tokens'])
@@ -300,14 +321,47 @@ def cmd_check(a):
     chunks = run.get('chunks', 3)
     out, _ = run_episode(cfg, W, run, C, chunks)
     ours.update({k: v for k, v in out.items() if not k.endswith('frame_st_id')})
+    return ours
+
+
+def max_rel(v, ref):
+    """max |v - ref| / max |ref|, the measure of fare's parity report."""
+    ref = ref.double()
+    return ((v.double() - ref).abs().max() / ref.abs().max().clamp_min(1e-30)).item()
+
+
+def cmd_check(a):
+    torch.set_grad_enabled(False)
+    ours, C = fixture_outputs(a.fixture, a.weights)
     worst = 0.0
     for name, v in ours.items():
-        ref = C[name].float()
-        rel = ((v - ref).abs().max() / ref.abs().max().clamp_min(1e-30)).item()
+        rel = max_rel(v, C[name].float())
         worst = max(worst, rel)
         print(f'{name:<24} max_rel {rel:.3e}')
     print(f'worst {worst:.3e}: ' + ('parity passed' if worst <= 1e-4 else 'PARITY FAILED'))
     return 0 if worst <= 1e-4 else 1
+
+
+def cmd_yardstick(a):
+    torch.set_grad_enabled(False)
+    ours, C = fixture_outputs(a.fixture, a.weights, bf16=True)
+    tensors = {}
+    for name, v in ours.items():
+        tensors[name] = max_rel(v, C[name].float())
+        print(f'{name:<24} bf16 max_rel {tensors[name]:.3e}')
+    doc = {
+        'what': "per output tensor, max|ours - ref| / max|ref| of PyTorch's bf16 run (bf16 weights for "
+                'every 2-d tensor, torch.autocast("cpu", bfloat16)) against the fixture\'s f32 reference; '
+                'written by scripts/lingbot_torch.py yardstick',
+        'torch': torch.__version__,
+        'tensors': tensors,
+    }
+    path = os.path.join(a.fixture, 'bf16_yardstick.json')
+    with open(path, 'w') as f:
+        json.dump(doc, f, indent=1)
+        f.write('\n')
+    print(f'wrote {path}')
+    return 0
 
 
 def cmd_time(a):
@@ -396,6 +450,7 @@ def main():
     sub = ap.add_subparsers(dest='cmd', required=True)
     c = sub.add_parser('check', help='run a parity fixture and compare with its reference outputs')
     c.add_argument('--fixture', required=True)
+    c.add_argument('--weights', help="a folder whose transformer/ to use (default: the fixture's)")
     t = sub.add_parser('time', help='time the chunk procedure on a checkpoint folder')
     t.add_argument('--ckpt', required=True)
     t.add_argument('--threads', type=int, default=2)
@@ -410,6 +465,9 @@ def main():
     t.add_argument('--attn-window', type=int, default=72)
     t.add_argument('--bf16', action='store_true', help='bf16 weights and autocast (the reference runs bf16)')
     t.add_argument('--device', default='cpu', help='cpu or cuda (scripts/gpu-check.sh)')
+    y = sub.add_parser('yardstick', help="record PyTorch's bf16 error on a fixture (bf16_yardstick.json)")
+    y.add_argument('--fixture', required=True)
+    y.add_argument('--weights', help="a folder whose transformer/ to use (default: the fixture's)")
     m = sub.add_parser('make-fixture', help='write a fixture for another run configuration')
     m.add_argument('--weights', required=True, help='a fixture folder whose transformer/ and case_config.json are reused')
     m.add_argument('--out', required=True)
@@ -426,7 +484,7 @@ def main():
     m.add_argument('--first-real-frames', type=int, default=2,
                    help='latent frames observed during chunk 0 (the reference: 1); 2 misaligns the cache so evictions cut entries')
     a = ap.parse_args()
-    return {'check': cmd_check, 'time': cmd_time, 'make-fixture': cmd_make_fixture}[a.cmd](a)
+    return {'check': cmd_check, 'time': cmd_time, 'make-fixture': cmd_make_fixture, 'yardstick': cmd_yardstick}[a.cmd](a)
 
 
 if __name__ == '__main__':

@@ -73,6 +73,60 @@ fn default_attn_mode() -> String {
     "torch".to_string()
 }
 
+/// The number format of the transformer's linear-layer weights (`model.dtype`). f32 is the
+/// default and the parity path; bf16 halves the weights' memory (see [`crate::model`] for what
+/// runs in which format).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Dtype {
+    /// 32-bit floats.
+    #[default]
+    F32,
+    /// bfloat16 (8 exponent bits, 7 mantissa bits), the released checkpoint's format.
+    Bf16,
+}
+
+impl Dtype {
+    /// The names accepted in config and on the command line.
+    pub const NAMES: [&'static str; 2] = ["f32", "bf16"];
+
+    /// The name in config (`f32`, `bf16`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Dtype::F32 => "f32",
+            Dtype::Bf16 => "bf16",
+        }
+    }
+
+    /// candle's dtype of the same format.
+    pub fn candle(self) -> candle_core::DType {
+        match self {
+            Dtype::F32 => candle_core::DType::F32,
+            Dtype::Bf16 => candle_core::DType::BF16,
+        }
+    }
+}
+
+impl std::fmt::Display for Dtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Dtype {
+    type Err = WamError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" => Ok(Dtype::F32),
+            "bf16" => Ok(Dtype::Bf16),
+            other => Err(WamError::invalid(
+                "dtype",
+                format!("`{other}` is not a dtype (expected f32 or bf16)"),
+            )),
+        }
+    }
+}
+
 /// How the head dimension is split between the frame, height and width axes of 3D RoPE.
 ///
 /// The reference splits d into f = d − 2·(d/3), h = w = d/3 (integer division) and rotates

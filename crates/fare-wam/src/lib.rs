@@ -48,11 +48,11 @@ use candle_core::{Device, Tensor};
 
 pub use actions::{ActionChunk, ActionCodec};
 pub use cache::{ChunkRecord, EntryKind, KvCache, KvStore, Modality};
-pub use config::{RunConfig, WanConfig};
+pub use config::{Dtype, RunConfig, WanConfig};
 pub use error::{Result, WamError};
 pub use model::{Backend, TextCond, Transformer};
 pub use noise::{chunk_seed, ChunkNoise, NoiseRng};
-pub use parity::{check_parity, check_parity_on, ParityReport, TensorError};
+pub use parity::{check_parity, check_parity_as, check_parity_on, ParityReport, TensorError};
 pub use preset::{write_preset_checkpoint, Preset};
 pub use sampler::{ChunkOutput, ChunkRequest};
 
@@ -112,10 +112,25 @@ impl WorldActionModel {
         device: &Device,
         backend: Backend,
     ) -> Result<Self> {
+        Self::load_as(dir, run, device, backend, Dtype::F32)
+    }
+
+    /// [`WorldActionModel::load_with_backend`] with the linear layers' weights in `dtype`
+    /// (a bf16 checkpoint's weights are kept as stored).
+    pub fn load_as(
+        dir: &Path,
+        run: RunConfig,
+        device: &Device,
+        backend: Backend,
+        dtype: Dtype,
+    ) -> Result<Self> {
         let tdir = transformer_dir(dir);
         let cfg = WanConfig::from_file(&tdir.join("config.json"))?;
         let src = weights::TensorSource::from_dir(&tdir)?;
-        Self::new(Transformer::load_with(&cfg, &src, device, backend)?, run)
+        Self::new(
+            Transformer::load_as(&cfg, &src, device, backend, dtype)?,
+            run,
+        )
     }
 
     /// A preset with deterministic random weights generated in memory from `seed`.

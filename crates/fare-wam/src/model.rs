@@ -13,6 +13,13 @@
 //! weight is held in: candle tensors for candle's ops (any device), or packed once for the CPU
 //! kernels (the tensors are dropped after packing). The prologue (embeddings, time embedding)
 //! and the output head are written once ([`crate::prologue`]) over each backend's primitives.
+//!
+//! The dtype ([`Dtype`]) fixes the number format of the linear layers' weights: f32, or bf16
+//! (half the memory; a bf16 checkpoint's weights are kept as stored). Norm weights, modulation
+//! tables, biases, activations, the KV cache and the sampler stay f32. On the kernels backend a
+//! bf16 weight is widened as the kernel loads it (exact) and the arithmetic is f32; on candle's
+//! backend a bf16 layer multiplies in bf16 (the input rounded to bf16, as PyTorch's autocast
+//! does; natively on CUDA) and returns f32.
 
 use std::sync::Arc;
 
@@ -20,7 +27,7 @@ use candle_core::{DType, Device, IndexOp, Tensor, D};
 use fare_kernels::{PackedKv, PackedLinear};
 
 use crate::cache::{EntryKind, KvCache, KvStore, Modality, SegmentData};
-use crate::config::WanConfig;
+use crate::config::{Dtype, WanConfig};
 use crate::error::{Result, WamError};
 use crate::ops;
 use crate::prologue::{CandleOps, Prologue};
@@ -53,6 +60,24 @@ impl Backend {
     }
 }
 
+/// The form a linear layer is loaded in: packed for the kernels or kept as candle tensors, and
+/// the dtype of its weight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Form {
+    pack: bool,
+    dtype: Dtype,
+}
+
+impl Form {
+    /// The same dtype as candle tensors (layers that run with candle's ops on either backend).
+    fn unpacked(self) -> Form {
+        Form {
+            pack: false,
+            ..self
+        }
+    }
+}
+
 /// A linear layer in PyTorch layout (`weight [out, in]`, `bias [out]`), held in one form.
 #[derive(Debug, Clone)]
 pub struct Linear {
@@ -71,22 +96,28 @@ enum LinearWeights {
 }
 
 impl Linear {
-    /// Loads `name.weight` and `name.bias`; with `pack`, packs them for the CPU kernels and
-    /// keeps only the packed form.
+    /// Loads `name.weight` (in the form's dtype) and `name.bias` (f32); with `form.pack`,
+    /// packs them for the CPU kernels and keeps only the packed form.
     fn load(
         src: &TensorSource,
         name: &str,
         (out, inp): (usize, usize),
         dev: &Device,
-        pack: bool,
+        form: Form,
     ) -> Result<Self> {
-        let weight = src.get(&format!("{name}.weight"), &[out, inp], dev)?;
+        let wname = format!("{name}.weight");
+        let weight = src.get_as(&wname, &[out, inp], dev, form.dtype.candle())?;
         let bias = src.get(&format!("{name}.bias"), &[out], dev)?;
-        let weights = if pack {
-            let w: Vec<f32> = weight.flatten_all()?.to_vec1()?;
+        let weights = if form.pack {
             let b: Vec<f32> = bias.to_vec1()?;
-            let p = PackedLinear::new(&w, out, inp, Some(&b))
-                .map_err(|e| WamError::invalid(name, e.to_string()))?;
+            let flat = weight.flatten_all()?;
+            let p = match form.dtype {
+                Dtype::F32 => PackedLinear::new(&flat.to_vec1::<f32>()?, out, inp, Some(&b)),
+                Dtype::Bf16 => {
+                    PackedLinear::new_bf16(&flat.to_vec1::<half::bf16>()?, out, inp, Some(&b))
+                }
+            }
+            .map_err(|e| WamError::invalid(name, e.to_string()))?;
             LinearWeights::Packed(Arc::new(p))
         } else {
             LinearWeights::Tensors { weight, bias }
@@ -162,11 +193,11 @@ impl TimeEmbedder {
         prefix: &str,
         cfg: &WanConfig,
         dev: &Device,
-        pack: bool,
+        form: Form,
     ) -> Result<Self> {
         let dim = cfg.dim();
         let lin =
-            |name: &str, shape| Linear::load(src, &format!("{prefix}.{name}"), shape, dev, pack);
+            |name: &str, shape| Linear::load(src, &format!("{prefix}.{name}"), shape, dev, form);
         Ok(TimeEmbedder {
             linear_1: lin("time_embedder.linear_1", (dim, cfg.freq_dim))?,
             linear_2: lin("time_embedder.linear_2", (dim, dim))?,
@@ -208,23 +239,23 @@ pub(crate) struct Attention {
 }
 
 impl Attention {
-    /// `pack` packs q and out for the CPU kernels, `pack_kv` k and v (the cross-attention's k
-    /// and v only ever project the text, once per session, with candle's ops).
+    /// `form` is q's and out's, `form_kv` k's and v's (the cross-attention's k and v only ever
+    /// project the text, once per session, with candle's ops).
     fn load(
         src: &TensorSource,
         prefix: &str,
         dim: usize,
         dev: &Device,
-        (pack, pack_kv): (bool, bool),
+        (form, form_kv): (Form, Form),
     ) -> Result<Self> {
-        let lin = |name: &str, pack| {
-            Linear::load(src, &format!("{prefix}.{name}"), (dim, dim), dev, pack)
+        let lin = |name: &str, form| {
+            Linear::load(src, &format!("{prefix}.{name}"), (dim, dim), dev, form)
         };
         Ok(Attention {
-            to_q: lin("to_q", pack)?,
-            to_k: lin("to_k", pack_kv)?,
-            to_v: lin("to_v", pack_kv)?,
-            to_out: lin("to_out.0", pack)?,
+            to_q: lin("to_q", form)?,
+            to_k: lin("to_k", form_kv)?,
+            to_v: lin("to_v", form_kv)?,
+            to_out: lin("to_out.0", form)?,
             norm_q: src.get(&format!("{prefix}.norm_q.weight"), &[dim], dev)?,
             norm_k: src.get(&format!("{prefix}.norm_k.weight"), &[dim], dev)?,
         })
@@ -248,7 +279,7 @@ impl Block {
         i: usize,
         cfg: &WanConfig,
         dev: &Device,
-        pack: bool,
+        form: Form,
     ) -> Result<Self> {
         let dim = cfg.dim();
         let p = format!("blocks.{i}");
@@ -261,22 +292,28 @@ impl Block {
             None
         };
         Ok(Block {
-            attn1: Attention::load(src, &format!("{p}.attn1"), dim, dev, (pack, pack))?,
-            attn2: Attention::load(src, &format!("{p}.attn2"), dim, dev, (pack, false))?,
+            attn1: Attention::load(src, &format!("{p}.attn1"), dim, dev, (form, form))?,
+            attn2: Attention::load(
+                src,
+                &format!("{p}.attn2"),
+                dim,
+                dev,
+                (form, form.unpacked()),
+            )?,
             norm2,
             ffn_in: Linear::load(
                 src,
                 &format!("{p}.ffn.net.0.proj"),
                 (cfg.ffn_dim, dim),
                 dev,
-                pack,
+                form,
             )?,
             ffn_out: Linear::load(
                 src,
                 &format!("{p}.ffn.net.2"),
                 (dim, cfg.ffn_dim),
                 dev,
-                pack,
+                form,
             )?,
             modulation: src
                 .get(&format!("{p}.scale_shift_table"), &[1, 6, dim], dev)?
@@ -348,6 +385,8 @@ pub struct Transformer {
     pub(crate) out_modulation: Tensor,
     /// The backend chosen at load; it fixed the form of the weights.
     pub(crate) backend: Backend,
+    /// The dtype of the linear layers' weights, chosen at load.
+    pub(crate) dtype: Dtype,
 }
 
 impl Transformer {
@@ -357,12 +396,23 @@ impl Transformer {
         Self::load_with(cfg, src, dev, Backend::default_for(dev))
     }
 
-    /// [`Transformer::load`] for a chosen backend ([`Backend::Kernels`] needs the CPU).
+    /// [`Transformer::load`] for a chosen backend ([`Backend::Kernels`] needs the CPU), in f32.
     pub fn load_with(
         cfg: &WanConfig,
         src: &TensorSource,
         dev: &Device,
         backend: Backend,
+    ) -> Result<Self> {
+        Self::load_as(cfg, src, dev, backend, Dtype::F32)
+    }
+
+    /// [`Transformer::load_with`] with the linear layers' weights in `dtype`.
+    pub fn load_as(
+        cfg: &WanConfig,
+        src: &TensorSource,
+        dev: &Device,
+        backend: Backend,
+        dtype: Dtype,
     ) -> Result<Self> {
         if backend == Backend::Kernels && !dev.is_cpu() {
             return Err(WamError::invalid(
@@ -370,13 +420,16 @@ impl Transformer {
                 "the kernels backend runs on the CPU only; use Backend::Candle on this device",
             ));
         }
-        let pack = backend == Backend::Kernels;
+        let pack = Form {
+            pack: backend == Backend::Kernels,
+            dtype,
+        };
         let dim = cfg.dim();
         let blocks = (0..cfg.num_layers)
             .map(|i| Block::load(src, i, cfg, dev, pack))
             .collect::<Result<Vec<_>>>()?;
         // The text projections run once per session, with candle's ops on either backend.
-        let text = |name: &str, shape| Linear::load(src, name, shape, dev, false);
+        let text = |name: &str, shape| Linear::load(src, name, shape, dev, pack.unpacked());
         Ok(Transformer {
             cfg: cfg.clone(),
             device: dev.clone(),
@@ -414,6 +467,7 @@ impl Transformer {
                 .get("scale_shift_table", &[1, 2, dim], dev)?
                 .reshape((2, dim))?,
             backend,
+            dtype,
         })
     }
 
@@ -502,6 +556,11 @@ impl Transformer {
     /// The backend chosen at load.
     pub fn backend(&self) -> Backend {
         self.backend
+    }
+
+    /// The dtype of the linear layers' weights, chosen at load.
+    pub fn dtype(&self) -> Dtype {
+        self.dtype
     }
 
     /// Runs one forward pass over `cache`, evicting first as the reference does, and writing

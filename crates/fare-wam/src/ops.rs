@@ -9,7 +9,9 @@ use candle_core::{DType, Tensor, D};
 use crate::error::{Result, WamError};
 use crate::rope::RopeTable;
 
-/// `x · Wᵀ + b` over the last dimension; `w` is `[out, in]` (PyTorch layout).
+/// `x · Wᵀ + b` over the last dimension; `w` is `[out, in]` (PyTorch layout). A `w` held in
+/// another dtype than `x` (bf16) multiplies in `w`'s dtype, `x` rounded to it, as PyTorch's
+/// autocast does; the product comes back in `x`'s dtype before the bias is added.
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let inp = *dims
@@ -17,7 +19,15 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
         .ok_or_else(|| WamError::invalid("x", "rank 0"))?;
     let n = x.elem_count() / inp.max(1);
     let out = w.dim(0)?;
-    let y = x.reshape((n, inp))?.matmul(&w.t()?)?.broadcast_add(b)?;
+    let x2 = x.reshape((n, inp))?;
+    let prod = if w.dtype() == x.dtype() {
+        x2.matmul(&w.t()?)?
+    } else {
+        x2.to_dtype(w.dtype())?
+            .matmul(&w.t()?)?
+            .to_dtype(x.dtype())?
+    };
+    let y = prod.broadcast_add(b)?;
     let mut od = dims;
     *od.last_mut().expect("rank checked") = out;
     Ok(y.reshape(od)?)

@@ -5,8 +5,14 @@
 //! reference outputs): optional single forward passes `fwd.video_*` / `fwd.action_*`, and an
 //! episode of chunks `chunkK.*` run closed-loop through the cache. Nothing about the fixture's
 //! sizes, guidance or window is assumed: everything comes from its files.
+//!
+//! In f32 every tensor must agree to [`PARITY_REL_TOLERANCE`]. In bf16 ([`check_parity_as`]
+//! with [`Dtype::Bf16`]) the error is judged against the precision itself: the fixture's
+//! [`BF16_YARDSTICK_FILE`] holds, per tensor, the error PyTorch's own bf16 run makes against
+//! the f32 reference (`scripts/lingbot_torch.py yardstick`), and ours may be at most
+//! [`BF16_YARDSTICK_FACTOR`] times it.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -14,13 +20,43 @@ use serde::{Deserialize, Serialize};
 
 use crate::actions::ActionChunk;
 use crate::cache::Modality;
-use crate::config::RunConfig;
+use crate::config::{Dtype, RunConfig};
 use crate::error::{Result, WamError};
 use crate::sampler::ChunkRequest;
 use crate::{Backend, ChunkNoise, WorldActionModel};
 
 /// The agreement the fixtures ask for: max |ours − ref| / max |ref|.
 pub const PARITY_REL_TOLERANCE: f64 = 1e-4;
+
+/// The file of a fixture folder holding PyTorch's own bf16 error per output tensor.
+pub const BF16_YARDSTICK_FILE: &str = "bf16_yardstick.json";
+
+/// How many times PyTorch's bf16 error ours may be, per tensor, in bf16.
+pub const BF16_YARDSTICK_FACTOR: f64 = 1.5;
+
+/// `bf16_yardstick.json`: per output tensor, max |torch bf16 − ref| / max |ref|.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Yardstick {
+    /// By fixture tensor name.
+    pub tensors: BTreeMap<String, f64>,
+}
+
+impl Yardstick {
+    /// Reads `dir/bf16_yardstick.json`.
+    pub fn load(dir: &Path) -> Result<Yardstick> {
+        let path = dir.join(BF16_YARDSTICK_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| WamError::Checkpoint {
+            path: path.display().to_string(),
+            message: format!(
+                "{e} (record it with `scripts/lingbot_torch.py yardstick --fixture {}`)",
+                dir.display()
+            ),
+        })?;
+        serde_json::from_str(&text).map_err(|e| {
+            WamError::config(path.display().to_string(), "bf16_yardstick", e.to_string())
+        })
+    }
+}
 
 /// Error of one output tensor.
 #[derive(Debug, Clone, Serialize)]
@@ -31,6 +67,16 @@ pub struct TensorError {
     pub max_abs: f64,
     /// max |ours − ref| / max |ref|.
     pub max_rel: f64,
+    /// The largest `max_rel` that passes: [`PARITY_REL_TOLERANCE`] in f32,
+    /// [`BF16_YARDSTICK_FACTOR`] × PyTorch's bf16 error in bf16.
+    pub tolerance: f64,
+}
+
+impl TensorError {
+    /// Whether the tensor is within its tolerance.
+    pub fn passed(&self) -> bool {
+        self.max_rel <= self.tolerance
+    }
 }
 
 /// Errors of every output tensor of a fixture.
@@ -46,11 +92,9 @@ impl ParityReport {
         self.tensors.iter().map(|t| t.max_rel).fold(0.0, f64::max)
     }
 
-    /// Whether every tensor is within [`PARITY_REL_TOLERANCE`].
+    /// Whether every tensor is within its tolerance.
     pub fn passed(&self) -> bool {
-        self.tensors
-            .iter()
-            .all(|t| t.max_rel <= PARITY_REL_TOLERANCE)
+        self.tensors.iter().all(TensorError::passed)
     }
 }
 
@@ -149,6 +193,7 @@ pub fn compare(name: &str, ours: &Tensor, reference: &Tensor) -> Result<TensorEr
         name: name.to_string(),
         max_abs,
         max_rel,
+        tolerance: PARITY_REL_TOLERANCE,
     })
 }
 
@@ -167,6 +212,38 @@ pub fn check_parity_with(dir: &Path, backend: Backend) -> Result<ParityReport> {
 /// [`check_parity`] on `device` (a GPU: `Backend::Candle`, the only backend there), with the
 /// fixture's inputs on that device and the comparison in f64 on the host.
 pub fn check_parity_on(dir: &Path, device: &Device, backend: Backend) -> Result<ParityReport> {
+    check_parity_as(dir, device, backend, Dtype::F32)
+}
+
+/// [`check_parity_on`] with the model's weights in `dtype`. In bf16 each tensor's tolerance
+/// is [`BF16_YARDSTICK_FACTOR`] × the fixture's [`Yardstick`] (an error when the fixture has
+/// none, or misses a tensor).
+pub fn check_parity_as(
+    dir: &Path,
+    device: &Device,
+    backend: Backend,
+    dtype: Dtype,
+) -> Result<ParityReport> {
+    let yardstick = match dtype {
+        Dtype::F32 => None,
+        Dtype::Bf16 => Some(Yardstick::load(dir)?),
+    };
+    let mut report = run_cases(dir, device, backend, dtype)?;
+    if let Some(y) = yardstick {
+        for t in &mut report.tensors {
+            let torch = y.tensors.get(&t.name).ok_or_else(|| {
+                WamError::invalid(
+                    BF16_YARDSTICK_FILE,
+                    format!("has no entry for `{}`; record it again", t.name),
+                )
+            })?;
+            t.tolerance = BF16_YARDSTICK_FACTOR * torch;
+        }
+    }
+    Ok(report)
+}
+
+fn run_cases(dir: &Path, device: &Device, backend: Backend, dtype: Dtype) -> Result<ParityReport> {
     let dev = device.clone();
     let case_path = dir.join("case_config.json");
     let text = std::fs::read_to_string(&case_path).map_err(|e| WamError::Checkpoint {
@@ -180,11 +257,12 @@ pub fn check_parity_on(dir: &Path, device: &Device, backend: Backend) -> Result<
             e.to_string(),
         )
     })?;
-    let model = WorldActionModel::load_with_backend(
+    let model = WorldActionModel::load_as(
         &dir.join("transformer"),
         case.run_config(),
         &dev,
         backend,
+        dtype,
     )?;
     if let Some(cap) = case.cache_capacity_tokens {
         let ours = model.new_cache().capacity();

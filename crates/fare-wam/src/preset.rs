@@ -18,7 +18,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{RunConfig, WanConfig, MODEL_CLASS_NAME};
+use crate::config::{Dtype, RunConfig, WanConfig, MODEL_CLASS_NAME};
 use crate::error::{Result, WamError};
 use crate::model::{Backend, Transformer};
 use crate::weights::TensorSource;
@@ -141,8 +141,20 @@ pub fn preset_transformer_with(
     device: &Device,
     backend: Backend,
 ) -> Result<Transformer> {
+    preset_transformer_as(preset, seed, device, backend, Dtype::F32)
+}
+
+/// [`preset_transformer_with`] with the linear layers' weights in `dtype` (the f32 weights of
+/// the seed, rounded).
+pub fn preset_transformer_as(
+    preset: Preset,
+    seed: u64,
+    device: &Device,
+    backend: Backend,
+    dtype: Dtype,
+) -> Result<Transformer> {
     let src = TensorSource::random(seed);
-    Transformer::load_with(&preset.config(), &src, device, backend)
+    Transformer::load_as(&preset.config(), &src, device, backend, dtype)
 }
 
 /// The preset's tensors by reference name, as the checkpoint writer stores them. Besides what

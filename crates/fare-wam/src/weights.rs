@@ -234,4 +234,37 @@ impl TensorSource {
         };
         Ok(t.to_dtype(DType::F32)?.contiguous()?)
     }
+
+    /// [`TensorSource::get`] in `dtype`: a tensor stored in that dtype is returned as stored;
+    /// another is converted (f32 to bf16 rounds to nearest, ties to even).
+    pub fn get_as(
+        &self,
+        name: &str,
+        shape: &[usize],
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Tensor> {
+        if dtype == DType::F32 {
+            return self.get(name, shape, device);
+        }
+        let stored = match self {
+            TensorSource::Files { st, .. } => st
+                .get(name)
+                .ok()
+                .filter(|v| format!("{:?}", v.dtype()) == format!("{dtype:?}"))
+                .map(|v| v.load(device))
+                .transpose()?
+                .filter(|t| t.dims() == shape),
+            TensorSource::Memory(map) => map
+                .get(name)
+                .filter(|t| t.dtype() == dtype && t.dims() == shape)
+                .map(|t| t.to_device(device))
+                .transpose()?,
+            TensorSource::Random { .. } => None,
+        };
+        match stored {
+            Some(t) => Ok(t.contiguous()?),
+            None => Ok(self.get(name, shape, device)?.to_dtype(dtype)?),
+        }
+    }
 }

@@ -2,7 +2,8 @@
 
 use std::path::PathBuf;
 
-use fare_wam::Backend;
+use candle_core::Device;
+use fare_wam::{Backend, Dtype};
 
 fn fixture(name: &str) -> PathBuf {
     let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures")).join(name);
@@ -49,6 +50,41 @@ fn check(backend: Backend) {
     assert!(
         report.passed(),
         "worst relative error {:.3e}",
+        report.worst_rel()
+    );
+}
+
+/// bf16 weights on the kernels backend (f32 arithmetic over exactly widened bf16 weights): each
+/// tensor within 1.5x PyTorch's own bf16 error (the fixture's `bf16_yardstick.json`).
+#[test]
+fn lingbot_va_tiny_in_bf16_is_within_the_yardstick() {
+    check_bf16(&fixture("lingbot-va-tiny"), Backend::Kernels);
+}
+
+/// bf16 on candle's ops: the layers multiply in bf16 (the path CUDA takes).
+#[test]
+fn lingbot_va_tiny_in_bf16_with_generic_ops_is_within_the_yardstick() {
+    check_bf16(&fixture("lingbot-va-tiny"), Backend::Candle);
+}
+
+/// Runs `dir` in bf16 and checks every tensor against its yardstick bound; also that bf16 is
+/// really in use (the error is above f32's, so the weights were rounded).
+pub(crate) fn check_bf16(dir: &std::path::Path, backend: Backend) {
+    let report = fare_wam::check_parity_as(dir, &Device::Cpu, backend, Dtype::Bf16).unwrap();
+    for t in &report.tensors {
+        println!(
+            "{:<24} max_rel {:.3e} bound {:.3e} ({:.2} of it)",
+            t.name,
+            t.max_rel,
+            t.tolerance,
+            t.max_rel / t.tolerance
+        );
+        assert!(t.tolerance > fare_wam::parity::PARITY_REL_TOLERANCE);
+    }
+    assert!(report.passed(), "{backend:?}: over the bf16 yardstick");
+    assert!(
+        report.worst_rel() > 1e-4,
+        "{backend:?}: worst {:.3e}, no bf16 rounding seen",
         report.worst_rel()
     );
 }
