@@ -12,12 +12,13 @@
 #
 # It prints the GPU and driver, then:
 #   1. `fare check-parity --device cuda:0` on the reference fixture and on the eviction fixture
-#      (candle's CUDA backend, f32);
-#   2. the `small` preset on cuda:0: `fare bench` (chunk latency, steps, a recovery) and the PyTorch
-#      procedure of scripts/lingbot_torch.py on the same weights, f32 and bf16 autocast;
+#      (candle's CUDA backend), in f32 and in bf16 (against PyTorch's own bf16 error, the
+#      fixtures' bf16_yardstick.json);
+#   2. the `small` preset on cuda:0: `fare bench` in f32 (chunk latency, steps, a recovery) and
+#      bf16 (the model half), and the PyTorch procedure of scripts/lingbot_torch.py on the same
+#      weights, f32 and bf16 autocast;
 #   3. chunk latency of a real-size LingBot-VA with random weights (`--preset full`: 30 layers,
-#      width 3072, the RoboTwin layout; f32, 21 GB), fare only.
-# bf16 in fare itself does not exist yet (issue 16), so there is no fare bf16 row.
+#      width 3072, the RoboTwin layout), fare only: bf16 (about 11 GB of weights), then f32.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-gpu-bin}
@@ -39,20 +40,24 @@ if ! ldd "$BIN/fare" | grep -q "not found"; then say "libraries: all found"; els
   say "gpu-check: the binary needs CUDA 13 libraries (PyTorch's cu13 wheels have them)"; exit 1
 fi
 
-say "== 1. parity on cuda:0 (f32)"
-run "$BIN/fare" check-parity --device cuda:0 crates/fare-wam/tests/fixtures/lingbot-va-tiny
+say "== 1. parity on cuda:0 (f32, then bf16 against PyTorch's bf16 error)"
 EV=$(mktemp -d)
-cp crates/fare-wam/tests/fixtures/lingbot-va-tiny-evict/{case_config.json,cases.safetensors} "$EV/"
+cp crates/fare-wam/tests/fixtures/lingbot-va-tiny-evict/{case_config.json,cases.safetensors,bf16_yardstick.json} "$EV/"
 ln -s "$PWD/crates/fare-wam/tests/fixtures/lingbot-va-tiny/transformer" "$EV/transformer"
-run "$BIN/fare" check-parity --device cuda:0 "$EV"
+for DT in f32 bf16; do
+  run "$BIN/fare" check-parity --device cuda:0 --dtype $DT crates/fare-wam/tests/fixtures/lingbot-va-tiny
+  run "$BIN/fare" check-parity --device cuda:0 --dtype $DT "$EV"
+done
 
-say "== 2. small preset, one chunk: fare (cuda:0, f32) against PyTorch (cuda, f32 and bf16 autocast)"
+say "== 2. small preset, one chunk: fare (cuda:0, f32 and bf16) against PyTorch (cuda, f32 and bf16 autocast)"
 CK=$(mktemp -d)
 "$BIN/fare" init-tiny --preset small --seed 0 --out "$CK" > /dev/null
 run "$BIN/fare" bench --preset small --chunks 6 --steps 12 --device cuda:0 --json
+run "$BIN/fare" bench --preset small --chunks 6 --device cuda:0 --dtype bf16 --model-only --json
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda
 run "$PY" scripts/lingbot_torch.py time --ckpt "$CK" --chunks 6 --device cuda --bf16
 
-say "== 3. real-size LingBot-VA (random weights, f32), fare on cuda:0"
+say "== 3. real-size LingBot-VA (random weights), fare on cuda:0, bf16 then f32"
+STEP_TIMEOUT=300 run "$BIN/fare" bench --preset full --chunks 3 --device cuda:0 --model-only --dtype bf16
 STEP_TIMEOUT=300 run "$BIN/fare" bench --preset full --chunks 3 --device cuda:0 --model-only
 say "gpu-check: done"

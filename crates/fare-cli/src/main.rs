@@ -83,6 +83,10 @@ enum Command {
         /// the `cuda` feature, e.g. by scripts/cuda-build.sh).
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// The weights' format: f32 (1e-4 relative) or bf16 (judged against PyTorch's own
+        /// bf16 error, the fixture's bf16_yardstick.json).
+        #[arg(long, default_value = "f32")]
+        dtype: fare_wam::Dtype,
     },
     /// Ask an OpenAI-compatible progress endpoint (GRM on vLLM) for one estimate; prints
     /// one JSON line, exit 0 when the answer held a score.
@@ -257,11 +261,11 @@ fn main() -> ExitCode {
                 out.join(tools::CHECKPOINT_CONFIG).display()
             );
         }),
-        Command::CheckParity { dir, device } => {
+        Command::CheckParity { dir, device, dtype } => {
             let dir = dir.unwrap_or_else(fare_cli::reference_fixture_dir);
             let mut out = std::io::stdout();
             return match with_spinner("running the parity cases", || {
-                tools::check_parity(&dir, &device, &mut out)
+                tools::check_parity(&dir, &device, dtype, &mut out)
             }) {
                 Ok(true) => ExitCode::SUCCESS,
                 Ok(false) => ExitCode::FAILURE,

@@ -71,39 +71,53 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> 
     Ok(())
 }
 
-/// Runs the parity check on a fixture folder on `device` (`cpu` or `cuda:N`) and prints one
-/// line per tensor. Returns whether every tensor is within the tolerance.
-pub fn check_parity(dir: &Path, device: &str, out: &mut dyn Write) -> Result<bool> {
+/// Runs the parity check on a fixture folder on `device` (`cpu` or `cuda:N`) with the weights
+/// in `dtype` and prints one line per tensor. Returns whether every tensor is within its
+/// tolerance (f32: 1e-4 relative; bf16: 1.5x PyTorch's own bf16 error, from the fixture's
+/// `bf16_yardstick.json`).
+pub fn check_parity(
+    dir: &Path,
+    device: &str,
+    dtype: fare_wam::Dtype,
+    out: &mut dyn Write,
+) -> Result<bool> {
     let dev = fare_episode::device(device).context("--device")?;
     let backend = fare_wam::Backend::default_for(&dev);
-    let report = fare_wam::check_parity_on(dir, &dev, backend)
-        .with_context(|| format!("parity fixture {} on {device}", dir.display()))?;
+    let report = fare_wam::check_parity_as(dir, &dev, backend, dtype)
+        .with_context(|| format!("parity fixture {} on {device} in {dtype}", dir.display()))?;
     if report.tensors.is_empty() {
         bail!("the fixture {} holds no cases", dir.display());
     }
     writeln!(
         out,
-        "{:<32} {:>12} {:>12}  result",
-        "tensor", "max_abs", "max_rel"
+        "{:<32} {:>12} {:>12} {:>12}  result",
+        "tensor", "max_abs", "max_rel", "tolerance"
     )?;
     for t in &report.tensors {
-        let ok = t.max_rel <= fare_wam::parity::PARITY_REL_TOLERANCE;
         writeln!(
             out,
-            "{:<32} {:>12.3e} {:>12.3e}  {}",
+            "{:<32} {:>12.3e} {:>12.3e} {:>12.3e}  {}",
             t.name,
             t.max_abs,
             t.max_rel,
-            if ok { "ok" } else { "FAIL" }
+            t.tolerance,
+            if t.passed() { "ok" } else { "FAIL" }
         )?;
     }
     let passed = report.passed();
+    let rule = match dtype {
+        fare_wam::Dtype::F32 => format!("tolerance {:.0e}", fare_wam::parity::PARITY_REL_TOLERANCE),
+        fare_wam::Dtype::Bf16 => format!(
+            "tolerance {}x PyTorch's bf16 error, {}",
+            fare_wam::parity::BF16_YARDSTICK_FACTOR,
+            fare_wam::parity::BF16_YARDSTICK_FILE
+        ),
+    };
     writeln!(
         out,
-        "parity {}: worst relative error {:.3e} (tolerance {:.0e}) over {} tensors",
+        "parity {} in {dtype}: worst relative error {:.3e} ({rule}) over {} tensors",
         if passed { "passed" } else { "FAILED" },
         report.worst_rel(),
-        fare_wam::parity::PARITY_REL_TOLERANCE,
         report.tensors.len()
     )?;
     Ok(passed)
@@ -190,13 +204,30 @@ mod tests {
     #[test]
     fn check_parity_reports_the_fixture() {
         let dir = crate::reference_fixture_dir();
-        let mut out = Vec::new();
-        assert!(check_parity(&dir, "cpu", &mut out).unwrap());
-        let text = String::from_utf8(out).unwrap();
-        assert!(text.contains("parity passed"), "{text}");
-        assert!(check_parity(Path::new("/nonexistent"), "cpu", &mut Vec::new()).is_err());
-        let e = check_parity(&dir, "gpu", &mut Vec::new()).unwrap_err();
+        let (f32, bf16) = (fare_wam::Dtype::F32, fare_wam::Dtype::Bf16);
+        for dtype in [f32, bf16] {
+            let mut out = Vec::new();
+            assert!(check_parity(&dir, "cpu", dtype, &mut out).unwrap());
+            let text = String::from_utf8(out).unwrap();
+            assert!(
+                text.contains(&format!("parity passed in {dtype}")),
+                "{text}"
+            );
+        }
+        let nowhere = Path::new("/nonexistent");
+        assert!(check_parity(nowhere, "cpu", f32, &mut Vec::new()).is_err());
+        let e = check_parity(&dir, "gpu", f32, &mut Vec::new()).unwrap_err();
         assert!(format!("{e:#}").contains("--device"), "{e:#}");
+        // bf16 needs the fixture's yardstick: a copy without it is refused, naming the file.
+        let tmp = tempfile::tempdir().unwrap();
+        for f in ["case_config.json", "cases.safetensors"] {
+            std::fs::copy(dir.join(f), tmp.path().join(f)).unwrap();
+        }
+        std::os::unix::fs::symlink(dir.join("transformer"), tmp.path().join("transformer"))
+            .unwrap();
+        assert!(check_parity(tmp.path(), "cpu", f32, &mut Vec::new()).unwrap());
+        let e = check_parity(tmp.path(), "cpu", bf16, &mut Vec::new()).unwrap_err();
+        assert!(format!("{e:#}").contains("bf16_yardstick.json"), "{e:#}");
     }
 
     #[tokio::test]

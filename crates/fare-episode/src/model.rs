@@ -9,7 +9,7 @@ use fare_encoders::observation::{CameraLayout, ObservationEncoder};
 use fare_encoders::{
     CachedTextEncoder, PrecomputedTextEncoder, TextEncoder, Umt5TextEncoder, VaeObservationEncoder,
 };
-use fare_wam::{RunConfig, WamError, WanConfig, WorldActionModel};
+use fare_wam::{Backend, Dtype, RunConfig, WamError, WanConfig, WorldActionModel};
 
 use crate::error::{internal, EpisodeError, Result};
 
@@ -44,6 +44,8 @@ pub struct ModelSpec {
     pub weights: Weights,
     /// `cpu` or `cuda:N`.
     pub device: String,
+    /// The number format of the transformer's linear-layer weights.
+    pub dtype: Dtype,
     /// fare-wam's chunk procedure (its `text_len` is the padded instruction length).
     pub run: RunConfig,
     /// How the camera views tile the latent canvas.
@@ -150,10 +152,17 @@ impl EpisodeModel {
                 let wp = wam_preset(name)?;
                 let ep = encoder_preset(name)?;
                 stage(format!(
-                    "generating transformer weights (preset {name}, seed {seed})"
+                    "generating transformer weights (preset {name}, seed {seed}, {})",
+                    s.dtype
                 ));
-                let t = fare_wam::preset::preset_transformer(wp, *seed, &dev)
-                    .map_err(internal("transformer preset"))?;
+                let t = fare_wam::preset::preset_transformer_as(
+                    wp,
+                    *seed,
+                    &dev,
+                    Backend::default_for(&dev),
+                    s.dtype,
+                )
+                .map_err(internal("transformer preset"))?;
                 let model =
                     WorldActionModel::new(t, s.run.clone()).map_err(internal("run config"))?;
                 stage(format!("generating VAE weights (preset {name})"));
@@ -173,9 +182,19 @@ impl EpisodeModel {
                 let unavailable = |what: &str, e: &dyn std::fmt::Display| {
                     EpisodeError::Unavailable(format!("cannot load {what}: {e}"))
                 };
-                stage(format!("loading transformer from {}", dir.display()));
-                let model = WorldActionModel::load(dir, s.run.clone(), &dev)
-                    .map_err(|e| unavailable("the transformer", &e))?;
+                stage(format!(
+                    "loading transformer from {} ({})",
+                    dir.display(),
+                    s.dtype
+                ));
+                let model = WorldActionModel::load_as(
+                    dir,
+                    s.run.clone(),
+                    &dev,
+                    Backend::default_for(&dev),
+                    s.dtype,
+                )
+                .map_err(|e| unavailable("the transformer", &e))?;
                 let vae_dir = dir.join("vae");
                 stage(format!("loading VAE from {}", vae_dir.display()));
                 let vae = fare_encoders::vae::WanVae::from_dir(&vae_dir, &dev)

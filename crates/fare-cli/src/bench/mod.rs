@@ -30,7 +30,9 @@ pub struct BenchArgs {
     /// also full (the released LingBot-VA's sizes; chunk latency only).
     #[arg(long, default_value = "small")]
     pub preset: String,
-    /// Compute precision. Only f32 exists so far (bf16 is issue 16's open part).
+    /// The transformer's weight format (model.dtype): f32 or bf16. On the CPU bf16 halves
+    /// the weight memory and stream; the arithmetic stays f32 (no bf16 dot-product kernels
+    /// yet, see BENCHMARKS.md).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
     /// `cpu` or `cuda:N` (a binary built with `--features cuda`). On a GPU the model half
@@ -140,7 +142,7 @@ pub(crate) fn median(v: Vec<f64>) -> f64 {
 
 /// The server half's config: `--config`, else the preset's own run settings (the embedded
 /// default for small, `config/tiny.toml`, `config/bench.toml`).
-fn session_config(a: &BenchArgs) -> Result<Config> {
+fn session_config(a: &BenchArgs, dtype: fare_wam::Dtype) -> Result<Config> {
     let args = ServeArgs::default();
     let mut cfg = match (&a.config, a.preset.as_str()) {
         (Some(path), _) => Config::layered(Some(path), &args)?,
@@ -150,27 +152,22 @@ fn session_config(a: &BenchArgs) -> Result<Config> {
         (None, other) => bail!("--preset {other}: the server half runs tiny, small or bench"),
     };
     cfg.model.device = a.device.clone();
+    cfg.model.dtype = dtype;
     Ok(cfg)
 }
 
 /// Runs the benchmark.
 pub async fn run(a: &BenchArgs) -> Result<Report> {
-    if a.dtype != "f32" {
-        bail!(
-            "--dtype {}: only f32 is implemented (bf16 storage and AMX kernels are issue 16's \
-             open part)",
-            a.dtype
-        );
-    }
+    let dtype: fare_wam::Dtype = a.dtype.parse().context("--dtype")?;
     let preset: fare_wam::Preset = a.preset.parse().map_err(anyhow::Error::msg)?;
     let device = fare_episode::device(&a.device).context("--device")?;
     let session_cfg = if a.model_only {
         None
     } else {
-        Some(session_config(a)?)
+        Some(session_config(a, dtype)?)
     };
     let chunks = a.chunks;
-    let model = tokio::task::spawn_blocking(move || model::measure(preset, &device, chunks))
+    let model = tokio::task::spawn_blocking(move || model::measure(preset, &device, chunks, dtype))
         .await
         .context("the model half panicked")??;
     let session = match session_cfg {
@@ -281,11 +278,13 @@ mod tests {
         assert!(table(&r).contains("recovery_work_ratio"));
     }
 
+    /// The model half in bf16 holds its linear layers in half the bytes of f32; an unknown
+    /// dtype is refused by name.
     #[tokio::test]
-    async fn bf16_is_refused_by_name() {
-        let args = BenchArgs {
+    async fn bf16_halves_the_weights_and_unknown_dtypes_are_refused() {
+        let args = |dtype: &str| BenchArgs {
             preset: "tiny".into(),
-            dtype: "bf16".into(),
+            dtype: dtype.into(),
             device: "cpu".into(),
             chunks: 2,
             steps: 4,
@@ -293,7 +292,16 @@ mod tests {
             model_only: true,
             json: false,
         };
-        let e = run(&args).await.unwrap_err().to_string();
-        assert!(e.contains("--dtype bf16"), "{e}");
+        let f32 = run(&args("f32")).await.unwrap().model.weight_bytes;
+        let bf16 = run(&args("bf16")).await.unwrap();
+        assert_eq!(bf16.dtype, "bf16");
+        let ratio = bf16.model.weight_bytes as f64 / f32 as f64;
+        assert!(
+            ratio > 0.45 && ratio < 0.6,
+            "bf16 / f32 weight bytes {ratio}"
+        );
+        assert!(bf16.model.chunk_ms > 0.0);
+        let e = format!("{:#}", run(&args("f16")).await.unwrap_err());
+        assert!(e.contains("--dtype") && e.contains("f16"), "{e}");
     }
 }

@@ -6,7 +6,9 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Result};
 use candle_core::{Device, Tensor};
-use fare_wam::{ActionChunk, ChunkRequest, KvCache, NoiseRng, Preset, TextCond, WorldActionModel};
+use fare_wam::{
+    ActionChunk, ChunkRequest, Dtype, KvCache, NoiseRng, Preset, TextCond, WorldActionModel,
+};
 use serde::Serialize;
 
 use super::median;
@@ -70,8 +72,8 @@ struct Episode {
 }
 
 impl Episode {
-    fn new(preset: Preset, dev: &Device) -> Result<Self> {
-        let model = WorldActionModel::from_preset(preset, 0, dev)?;
+    fn new(preset: Preset, dev: &Device, dtype: Dtype) -> Result<Self> {
+        let model = WorldActionModel::from_preset_as(preset, 0, dev, dtype)?;
         let mut data = NoiseRng::new(1);
         let td = model.config().text_dim;
         let tl = preset.text_len();
@@ -167,9 +169,14 @@ fn best_of(n: usize, f: &mut dyn FnMut() -> Result<()>) -> Result<f64> {
 /// passes, the FLOP rate against plain matmul, snapshots, truncate against replay and the
 /// KV bytes. On a GPU only the chunk latency is measured (the rest compares against CPU
 /// matmul or reads the CPU path's counters).
-pub fn measure(preset: Preset, device: &Device, chunks: usize) -> Result<ModelNumbers> {
+pub fn measure(
+    preset: Preset,
+    device: &Device,
+    chunks: usize,
+    dtype: Dtype,
+) -> Result<ModelNumbers> {
     let chunks = chunks.max(2);
-    let mut ep = Episode::new(preset, device)?;
+    let mut ep = Episode::new(preset, device, dtype)?;
     let mut cache = ep.model.new_cache();
     let (mut gens, mut cons, mut flops, mut every) = (vec![], vec![], vec![], vec![]);
     fare_wam::cpu::profile::take();

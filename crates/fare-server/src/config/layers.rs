@@ -30,6 +30,9 @@ pub struct ServeArgs {
     /// Compute device (model.device): cpu or cuda:N.
     #[arg(long, env = "FARE_DEVICE")]
     pub device: Option<String>,
+    /// Weight format (model.dtype): f32 or bf16.
+    #[arg(long, env = "FARE_DTYPE")]
+    pub dtype: Option<fare_wam::Dtype>,
     /// Most sessions at once (server.max_sessions).
     #[arg(long, env = "FARE_MAX_SESSIONS")]
     pub max_sessions: Option<usize>,
@@ -72,6 +75,9 @@ impl ServeArgs {
         }
         if let Some(s) = self.model_seed {
             cfg.model.seed = s;
+        }
+        if let Some(d) = self.dtype {
+            cfg.model.dtype = d;
         }
         if let Some(d) = &self.device {
             cfg.model.device = d.clone();

@@ -77,6 +77,7 @@ impl WamSettings {
             model: ModelSpec {
                 weights,
                 device: m.device.clone(),
+                dtype: m.dtype,
                 run: m.run.clone(),
                 layout: camera_layout(cfg)?,
                 channel_names,
