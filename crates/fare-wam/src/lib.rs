@@ -138,6 +138,26 @@ impl WorldActionModel {
         Self::from_preset_with_backend(preset, seed, device, Backend::default_for(device))
     }
 
+    /// [`WorldActionModel::from_preset`] with the linear layers' weights in `dtype` (the
+    /// device's default backend).
+    pub fn from_preset_as(
+        preset: Preset,
+        seed: u64,
+        device: &Device,
+        dtype: Dtype,
+    ) -> Result<Self> {
+        Self::new(
+            preset::preset_transformer_as(
+                preset,
+                seed,
+                device,
+                Backend::default_for(device),
+                dtype,
+            )?,
+            preset.run_config(),
+        )
+    }
+
     /// [`WorldActionModel::from_preset`] for a chosen backend.
     pub fn from_preset_with_backend(
         preset: Preset,

@@ -347,6 +347,16 @@ impl TextCond {
     }
 }
 
+/// Sizes of one pass: tokens per row, width, heads, head dimension and the norms' epsilon.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Geometry {
+    pub(crate) seq: usize,
+    pub(crate) c: usize,
+    pub(crate) heads: usize,
+    pub(crate) hd: usize,
+    pub(crate) eps: f32,
+}
+
 /// One forward pass to run.
 #[derive(Debug)]
 pub(crate) struct Pass {
@@ -587,6 +597,18 @@ impl Transformer {
         }
     }
 
+    /// The sizes of `pass` on this model.
+    pub(crate) fn geometry(&self, pass: &Pass) -> Result<Geometry> {
+        let (_, seq, _) = pass.tokens.dims3()?;
+        Ok(Geometry {
+            seq,
+            c: self.cfg.dim(),
+            heads: self.cfg.num_attention_heads,
+            hd: self.cfg.attention_head_dim,
+            eps: self.cfg.eps as f32,
+        })
+    }
+
     /// The forward pass with candle's ops (any device).
     pub(crate) fn run_pass_generic(
         &self,
@@ -595,10 +617,13 @@ impl Transformer {
         pass: Pass,
     ) -> Result<Option<Tensor>> {
         let cfg = &self.cfg;
-        let dim = cfg.dim();
-        let heads = cfg.num_attention_heads;
-        let eps = cfg.eps as f32;
-        let (_, seq, _) = pass.tokens.dims3()?;
+        let Geometry {
+            seq,
+            c: dim,
+            heads,
+            eps,
+            ..
+        } = self.geometry(&pass)?;
         let rows = pass.rows;
         let TextKv::Tensors {
             k: text_k,

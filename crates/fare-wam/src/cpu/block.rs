@@ -9,18 +9,8 @@ use super::linear::{linear, rms_norm_inplace};
 use super::pool::Buf;
 use super::{kernel, profile, Host};
 use crate::error::{Result, WamError};
-use crate::model::{Block, Linear};
+use crate::model::{Block, Geometry, Linear};
 use crate::rope::RopeTable;
-
-/// Sizes of one pass.
-#[derive(Clone, Copy)]
-pub(super) struct Geometry {
-    pub(super) seq: usize,
-    pub(super) c: usize,
-    pub(super) heads: usize,
-    pub(super) hd: usize,
-    pub(super) eps: f32,
-}
 
 /// What every row task of a layer shares.
 pub(super) struct LayerCtx<'a> {

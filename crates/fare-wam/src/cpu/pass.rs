@@ -6,14 +6,14 @@ use fare_kernels::{KvBlock, KvSegment, PackedKv};
 use rayon::prelude::*;
 
 use super::attention::SegmentView;
-use super::block::{layer_row, layer_split, project_qkv, Geometry, LayerCtx, SPLIT_MIN_TOKENS};
+use super::block::{layer_row, layer_split, project_qkv, LayerCtx, SPLIT_MIN_TOKENS};
 use super::linear::modulation_tables;
 use super::linear::KernelOps;
 use super::pool::Buf;
 use super::{kernel, profile, Host};
 use crate::cache::{KvCache, KvStore, SegmentData};
 use crate::error::Result;
-use crate::model::{Pass, TextCond, TextKv, Transformer};
+use crate::model::{Geometry, Pass, TextCond, TextKv, Transformer};
 use crate::prologue::Prologue;
 use crate::rope::RopeTable;
 
@@ -44,11 +44,15 @@ impl Transformer {
         pass: Pass,
     ) -> Result<Option<Tensor>> {
         let cfg = &self.cfg;
-        let c = cfg.dim();
-        let heads = cfg.num_attention_heads;
-        let hd = cfg.attention_head_dim;
-        let eps = cfg.eps as f32;
-        let (_, seq, feat) = pass.tokens.dims3()?;
+        let geo = self.geometry(&pass)?;
+        let Geometry {
+            seq,
+            c,
+            heads,
+            hd,
+            eps,
+        } = geo;
+        let feat = pass.tokens.dim(2)?;
         let rows = pass.rows;
         let n = rows * seq;
         cache.make_room(seq)?;
@@ -67,13 +71,6 @@ impl Transformer {
         let rope_host = (&rope.cos_host[..], &rope.sin_host[..]);
         let mut written: Vec<Vec<PackedKv>> = Vec::new();
         let last = self.blocks.len() - 1;
-        let geo = Geometry {
-            seq,
-            c,
-            heads,
-            hd,
-            eps,
-        };
         for (li, b) in self.blocks.iter().enumerate() {
             let base = Host::new(&b.modulation)?;
             let m = modulation_tables(base.slice(), &tproj, groups, c, 6);
