@@ -58,6 +58,16 @@ async fn harness() -> Harness {
     harness_with(|_| {}).await
 }
 
+/// A harness whose circuit breaker opens after `threshold` failures and cools down for
+/// `cooldown_ms`.
+async fn breaker_harness(threshold: u32, cooldown_ms: u64) -> Harness {
+    harness_with(|c| {
+        c.breaker_failure_threshold = threshold;
+        c.breaker_cooldown_ms = cooldown_ms;
+    })
+    .await
+}
+
 impl Harness {
     async fn estimate(&self) -> Result<fare_progress::ProgressEstimate, ProgressError> {
         self.backend
@@ -96,20 +106,19 @@ async fn valid_positive_score() {
 }
 
 #[tokio::test]
-async fn negative_score() {
+async fn answers_give_their_scores() {
     let h = harness().await;
-    h.fake.push([Reply::answer("<score>-40%</score>")]);
-    assert_eq!(h.estimate().await.unwrap().value, -0.4);
-    h.assert_clean();
-}
-
-#[tokio::test]
-async fn score_over_100_is_clamped() {
-    let h = harness().await;
-    h.fake.push([Reply::answer("<score>+180%</score>")]);
-    assert_eq!(h.estimate().await.unwrap().value, 1.0);
-    h.fake.push([Reply::answer("<score>-300%</score>")]);
-    assert_eq!(h.estimate().await.unwrap().value, -1.0);
+    for (answer, value) in [
+        ("<score>-40%</score>", -0.4),
+        // Scores over 100 % are clamped.
+        ("<score>+180%</score>", 1.0),
+        ("<score>-300%</score>", -1.0),
+        // The fallback format: a bare percentage.
+        ("The AFTER set is roughly 22% closer to done.", 0.22),
+    ] {
+        h.fake.push([Reply::answer(answer)]);
+        assert_eq!(h.estimate().await.unwrap().value, value, "{answer}");
+    }
     h.assert_clean();
 }
 
@@ -133,16 +142,6 @@ async fn garbage_is_invalid_not_zero() {
         }
     );
     assert_eq!(h.backend.stats().unparsable, 1);
-    h.assert_clean();
-}
-
-#[tokio::test]
-async fn fallback_format() {
-    let h = harness().await;
-    h.fake.push([Reply::answer(
-        "The AFTER set is roughly 22% closer to done.",
-    )]);
-    assert_eq!(h.estimate().await.unwrap().value, 0.22);
     h.assert_clean();
 }
 
@@ -326,11 +325,7 @@ async fn malformed_json_and_empty_choices() {
 
 #[tokio::test]
 async fn circuit_opens_and_later_closes() {
-    let h = harness_with(|c| {
-        c.breaker_failure_threshold = 2;
-        c.breaker_cooldown_ms = 30_000;
-    })
-    .await;
+    let h = breaker_harness(2, 30_000).await;
     h.fake.push([
         Reply::Status(500, "down".into()),
         Reply::Status(500, "down".into()),
@@ -376,11 +371,7 @@ async fn circuit_opens_and_later_closes() {
 
 #[tokio::test]
 async fn failed_trial_reopens_the_circuit() {
-    let h = harness_with(|c| {
-        c.breaker_failure_threshold = 1;
-        c.breaker_cooldown_ms = 1_000;
-    })
-    .await;
+    let h = breaker_harness(1, 1_000).await;
     h.fake.push([Reply::Drop, Reply::Drop]);
     assert!(h.estimate().await.is_err());
     h.clock.advance(Duration::from_secs(1));
@@ -405,6 +396,15 @@ fn solid(rgb: [u8; 3]) -> Observation {
     .unwrap()
 }
 
+/// Solid red, green and blue observations: the fake tells them apart by `dominant`.
+fn primaries() -> [Observation; 3] {
+    [
+        solid([220, 20, 20]),
+        solid([20, 220, 20]),
+        solid([20, 20, 220]),
+    ]
+}
+
 fn dominant(m: [f64; 3]) -> usize {
     (0..3).max_by(|&a, &b| m[a].total_cmp(&m[b])).unwrap_or(0)
 }
@@ -424,11 +424,7 @@ async fn batch_of_three_with_one_failing() {
     });
     let ctx = episode();
     let current = obs(0.3);
-    let (red, green, blue) = (
-        solid([220, 20, 20]),
-        solid([20, 220, 20]),
-        solid([20, 20, 220]),
-    );
+    let [red, green, blue] = primaries();
     let pairs = [(&current, &red), (&current, &green), (&current, &blue)];
     let out =
         fare_progress::estimate_batch(&h.backend, &ctx, &pairs, Duration::from_secs(20)).await;
@@ -463,11 +459,7 @@ async fn batch_deadline_cancels_the_straggler() {
         });
     let ctx = episode();
     let current = obs(0.3);
-    let (red, green, blue) = (
-        solid([220, 20, 20]),
-        solid([20, 220, 20]),
-        solid([20, 20, 220]),
-    );
+    let [red, green, blue] = primaries();
     let pairs = [(&current, &red), (&current, &blue), (&current, &green)];
     let out = fare_progress::estimate_batch(&h.backend, &ctx, &pairs, Duration::from_secs(6)).await;
     assert_eq!(out[0].as_ref().unwrap().value, 0.01);
