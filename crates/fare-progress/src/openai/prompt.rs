@@ -144,29 +144,13 @@ mod tests {
         assert_eq!(t.views(), 3);
         let urls: Vec<Arc<str>> = (0..8).map(|i| Arc::from(format!("u{i}"))).collect();
         let parts = t.render("open the drawer", &urls);
+        // The images go in order. The label line before each is checked against the GRM
+        // labels (`DEFAULT_LABELS`) by the endpoint tests' fake server, on every request.
         let mut seen = 0;
-        let mut last_text = String::new();
-        let labels = [
-            "REFERENCE START, front camera, the task has just begun:",
-            "REFERENCE END, front camera, the task is complete:",
-            "BEFORE, front camera:",
-            "BEFORE, left wrist camera:",
-            "BEFORE, right wrist camera:",
-            "AFTER, front camera:",
-            "AFTER, left wrist camera:",
-            "AFTER, right wrist camera:",
-        ];
         for p in &parts {
-            match p {
-                ContentPart::Text { text } => last_text = text.to_string(),
-                ContentPart::ImageUrl { image_url } => {
-                    assert_eq!(&*image_url.url, format!("u{seen}"));
-                    assert!(
-                        last_text.trim_end().ends_with(labels[seen]),
-                        "{last_text:?}"
-                    );
-                    seen += 1;
-                }
+            if let ContentPart::ImageUrl { image_url } = p {
+                assert_eq!(&*image_url.url, format!("u{seen}"));
+                seen += 1;
             }
         }
         assert_eq!(seen, 8);
