@@ -5,6 +5,7 @@
 use anyhow::Result;
 use fare_proto::domain::HypothesisKind;
 use image::RgbImage;
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
@@ -22,6 +23,40 @@ use super::{
 /// Where a thumbnail goes: its top-left pixel and its place in the thumbnail rows.
 pub(super) type Slot = (i32, i32, usize, usize);
 
+/// The plot's text in `size` px.
+fn text(size: u32) -> TextStyle<'static> {
+    TextStyle::from((FONT, size).into_font()).color(&BLACK)
+}
+
+/// A y label: two decimals, and no "-0.00".
+fn y_label(y: &f64) -> String {
+    format!("{:.2}", if y.abs() < 1e-9 { 0.0 } else { *y })
+}
+
+/// A panel's axes, the same in every panel: no vertical grid lines, light grey ones at the
+/// `y_labels` labelled values (no minor lines), 11 px labels; `x` is how many x labels and
+/// how each reads, `x_desc` names the x axis where there is one.
+fn draw_mesh<DB: DrawingBackend>(
+    chart: &mut ChartContext<'_, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    x: (usize, &dyn Fn(&f64) -> String),
+    y_labels: usize,
+    x_desc: Option<&str>,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let mut mesh = chart.configure_mesh();
+    mesh.disable_x_mesh()
+        .x_labels(x.0)
+        .x_label_formatter(x.1)
+        .y_labels(y_labels)
+        .y_label_formatter(&y_label)
+        .bold_line_style(RGBColor(228, 228, 228))
+        .light_line_style(TRANSPARENT)
+        .label_style(text(11));
+    if let Some(desc) = x_desc {
+        mesh.x_desc(desc);
+    }
+    mesh.draw()
+}
+
 /// Draws the plot onto `root` (any plotters backend); returns what it drew and where each
 /// thumbnail goes (the caller blits them: the backends differ in how).
 pub(super) fn draw<DB: DrawingBackend>(
@@ -32,7 +67,6 @@ pub(super) fn draw<DB: DrawingBackend>(
     let de = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("drawing: {e:?}");
     let (width, height) = root.dim_in_pixel();
     root.fill(&WHITE).map_err(de)?;
-    let text = |size: u32| TextStyle::from((FONT, size).into_font()).color(&BLACK);
     let bold = |size: u32| TextStyle::from((FONT, size, FontStyle::Bold).into_font()).color(&BLACK);
     let n = ep.steps.len();
     let recoveries: Vec<&TracedStep> = ep.steps.iter().filter(|s| s.decision.triggered).collect();
@@ -59,8 +93,6 @@ pub(super) fn draw<DB: DrawingBackend>(
     let inner_w = width - 2 * MARGIN;
     let x_range = -0.5f64..(n as f64 - 0.5);
     let x_fmt = |x: &f64| format!("{x:.0}");
-    let y_fmt = |y: &f64| format!("{:.2}", if y.abs() < 1e-9 { 0.0 } else { *y });
-    let grid = RGBColor(228, 228, 228);
     let eps = ep.epsilon_p;
 
     // Panel 1: p_t bars.
@@ -80,18 +112,7 @@ pub(super) fn draw<DB: DrawingBackend>(
         .caption("local progress p_t (dashed: ±ε_p)", text(13))
         .build_cartesian_2d(x_range.clone(), -pmax..pmax)
         .map_err(de)?;
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(n.min(25))
-        .x_label_formatter(&x_fmt)
-        .y_labels(5)
-        .y_label_formatter(&y_fmt)
-        .bold_line_style(grid)
-        .light_line_style(TRANSPARENT)
-        .label_style(text(11))
-        .draw()
-        .map_err(de)?;
+    draw_mesh(&mut chart, (n.min(25), &x_fmt), 5, None).map_err(de)?;
     for y in [eps, -eps] {
         chart
             .draw_series(std::iter::once(DashedPathElement::new(
@@ -170,19 +191,13 @@ pub(super) fn draw<DB: DrawingBackend>(
         )
         .build_cartesian_2d(x_range.clone(), -0.12 * amax..amax)
         .map_err(de)?;
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(n.min(25))
-        .x_label_formatter(&x_fmt)
-        .x_desc("chunk (decision step t)")
-        .y_labels(5)
-        .y_label_formatter(&y_fmt)
-        .bold_line_style(grid)
-        .light_line_style(TRANSPARENT)
-        .label_style(text(11))
-        .draw()
-        .map_err(de)?;
+    draw_mesh(
+        &mut chart,
+        (n.min(25), &x_fmt),
+        5,
+        Some("chunk (decision step t)"),
+    )
+    .map_err(de)?;
     let acc: Vec<(f64, f64)> = ep
         .steps
         .iter()
@@ -350,18 +365,7 @@ pub(super) fn draw<DB: DrawingBackend>(
                     String::new()
                 }
             };
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .x_labels(k)
-                .x_label_formatter(&label_of)
-                .y_labels(4)
-                .y_label_formatter(&y_fmt)
-                .bold_line_style(grid)
-                .light_line_style(TRANSPARENT)
-                .label_style(text(11))
-                .draw()
-                .map_err(de)?;
+            draw_mesh(&mut chart, (k, &label_of), 4, None).map_err(de)?;
             chart
                 .draw_series(std::iter::once(PathElement::new(
                     vec![(-0.5, 0.0), (k as f64 - 0.5, 0.0)],
