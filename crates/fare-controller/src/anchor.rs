@@ -108,6 +108,7 @@ pub fn retrieve_anchor(
 mod tests {
     use super::*;
     use crate::types::View;
+    use CandidateStatus::*;
 
     const PARAMS: AnchorParams = AnchorParams {
         epsilon_p: 0.03,
@@ -149,14 +150,13 @@ mod tests {
         let r = run(&h, 4, 0.5);
         assert_eq!(r.beta, Some(1));
         assert_eq!(r.anchor, Some(1));
-        let st: Vec<_> = r.candidates.iter().map(|c| c.status).collect();
         assert_eq!(
-            st,
-            vec![
-                CandidateStatus::Outranked,
-                CandidateStatus::Chosen,
-                CandidateStatus::AfterProgressBoundary,
-                CandidateStatus::AfterProgressBoundary
+            r.statuses(),
+            [
+                Outranked,
+                Chosen,
+                AfterProgressBoundary,
+                AfterProgressBoundary
             ]
         );
         assert!((r.candidates[0].distance.unwrap() - 0.01).abs() < 1e-7);
@@ -173,7 +173,7 @@ mod tests {
         assert!(r
             .candidates
             .iter()
-            .all(|c| c.status == CandidateStatus::NoProgressBoundary && c.distance.is_none()));
+            .all(|c| c.status == NoProgressBoundary && c.distance.is_none()));
     }
 
     #[test]
@@ -187,7 +187,7 @@ mod tests {
         let r = run(&h, 3, 0.5);
         assert_eq!(r.beta, Some(2));
         assert_eq!(r.anchor, None);
-        assert_eq!(r.candidates[0].status, CandidateStatus::TooRecent);
+        assert_eq!(r.candidates[0].status, TooRecent);
     }
 
     #[test]
@@ -207,7 +207,7 @@ mod tests {
         };
         let r = retrieve_anchor(&refs, 2, &obs(0.5), 2, below).unwrap();
         assert_eq!(r.anchor, None);
-        assert_eq!(r.candidates[0].status, CandidateStatus::TooDissimilar);
+        assert_eq!(r.candidates[0].status, TooDissimilar);
         assert_eq!(r.candidates[0].distance, Some(0.0625));
     }
 
@@ -225,15 +225,7 @@ mod tests {
         let d: Vec<_> = r.candidates.iter().map(|c| c.distance).collect();
         assert_eq!(d, vec![Some(0.015625), Some(0.015625), Some(0.03515625)]);
         assert_eq!(r.anchor, Some(1));
-        let st: Vec<_> = r.candidates.iter().map(|c| c.status).collect();
-        assert_eq!(
-            st,
-            vec![
-                CandidateStatus::Outranked,
-                CandidateStatus::Chosen,
-                CandidateStatus::Outranked
-            ]
-        );
+        assert_eq!(r.statuses(), [Outranked, Chosen, Outranked]);
         // The older candidate wins when it is closer by any margin.
         let h = vec![
             entry(0, Some(0.5), 0.5),
@@ -245,6 +237,6 @@ mod tests {
         let h = vec![entry(0, Some(0.5), 0.3), entry(1, Some(0.5), 0.3)];
         let r = run(&h, 3, 0.5);
         assert_eq!(r.anchor, Some(1));
-        assert_eq!(r.candidates[0].status, CandidateStatus::Outranked);
+        assert_eq!(r.candidates[0].status, Outranked);
     }
 }

@@ -97,6 +97,13 @@ pub struct AnchorRecord {
     pub anchor: Option<usize>,
 }
 
+impl AnchorRecord {
+    /// Each candidate's outcome, oldest first.
+    pub fn statuses(&self) -> Vec<CandidateStatus> {
+        self.candidates.iter().map(|c| c.status).collect()
+    }
+}
+
 /// Whether a score term entered `J`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

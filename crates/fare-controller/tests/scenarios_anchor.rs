@@ -5,7 +5,8 @@
 mod common;
 
 use common::*;
-use fare_controller::{CandidateStatus, Controller, FareConfig, Plan, Revision, TriggerCause};
+use fare_controller::CandidateStatus::*;
+use fare_controller::{Controller, FareConfig, Plan, Revision, TriggerCause};
 
 /// No progress above epsilon_p ever: beta does not exist, so there is no Prefix.
 #[test]
@@ -36,10 +37,7 @@ fn no_anchor_path() {
     let a = r.anchor.as_ref().unwrap();
     assert_eq!(a.beta, None);
     assert_eq!(a.anchor, None);
-    assert!(a
-        .candidates
-        .iter()
-        .all(|c| c.status == CandidateStatus::NoProgressBoundary));
+    assert!(a.candidates.iter().all(|c| c.status == NoProgressBoundary));
     assert_eq!(r.choice, Revision::Reset);
     // Reset: history emptied, the new chunk is position 0; P kept by default.
     assert_eq!(r.after.cache_chunks, 1);
@@ -63,10 +61,7 @@ fn anchor_too_recent_gives_no_prefix_and_r_min_boundary() {
     let a = r.anchor.as_ref().unwrap();
     assert_eq!(a.beta, Some(0));
     assert_eq!(a.anchor, Some(0), "distance exactly r_min is allowed");
-    assert_eq!(
-        a.candidates[1].status,
-        CandidateStatus::AfterProgressBoundary
-    );
+    assert_eq!(a.candidates[1].status, AfterProgressBoundary);
 
     // r_min = 3: the same situation has no admissible anchor.
     cfg.anchor.r_min = 3;
@@ -75,7 +70,7 @@ fn anchor_too_recent_gives_no_prefix_and_r_min_boundary() {
     let r = d.nominal(0.2, Some(0.0));
     let a = r.anchor.as_ref().unwrap();
     assert_eq!(a.anchor, None);
-    assert_eq!(a.candidates[0].status, CandidateStatus::TooRecent);
+    assert_eq!(a.candidates[0].status, TooRecent);
     assert_eq!(
         r.hypotheses_requested,
         vec![Revision::Continue, Revision::Reset]
@@ -104,7 +99,7 @@ fn tau_v_boundary_in_the_controller() {
     assert_eq!(r.anchor.as_ref().unwrap().anchor, None);
     assert_eq!(
         r.anchor.as_ref().unwrap().candidates[0].status,
-        CandidateStatus::TooDissimilar
+        TooDissimilar
     );
 }
 
@@ -160,14 +155,11 @@ fn anchor_distance_is_max_over_views() {
     let r = s(&mut ctl, obs(&cfg, 0.5), 0.0);
     let a = r.anchor.as_ref().unwrap();
     assert_eq!(a.beta, Some(1));
-    assert_eq!(a.candidates[0].status, CandidateStatus::TooDissimilar);
+    assert_eq!(a.candidates[0].status, TooDissimilar);
     close(a.candidates[0].distance.unwrap(), 0.09);
-    assert_eq!(a.candidates[1].status, CandidateStatus::Chosen);
+    assert_eq!(a.candidates[1].status, Chosen);
     close(a.candidates[1].distance.unwrap(), 0.01);
-    assert_eq!(
-        a.candidates[2].status,
-        CandidateStatus::AfterProgressBoundary
-    );
+    assert_eq!(a.candidates[2].status, AfterProgressBoundary);
     assert_eq!(a.anchor, Some(1));
 }
 
@@ -193,16 +185,7 @@ fn beta_is_the_last_chunk_when_it_progressed() {
     assert_eq!(a.current_position, 4);
     assert_eq!(a.beta, Some(3), "beta_t = t - 1");
     // ō = (0.625 + 0.625) / 2; d = 0.140625, 0.015625, 0, (too recent).
-    let st: Vec<_> = a.candidates.iter().map(|c| c.status).collect();
-    assert_eq!(
-        st,
-        vec![
-            CandidateStatus::TooDissimilar,
-            CandidateStatus::Outranked,
-            CandidateStatus::Chosen,
-            CandidateStatus::TooRecent,
-        ]
-    );
+    assert_eq!(a.statuses(), [TooDissimilar, Outranked, Chosen, TooRecent]);
     close(a.candidates[0].distance.unwrap(), 0.140625);
     close(a.candidates[1].distance.unwrap(), 0.015625);
     assert_eq!(a.candidates[2].distance, Some(0.0));
@@ -250,15 +233,7 @@ fn anchor_search_after_a_committed_prefix() {
     );
     assert_eq!(a.beta, Some(1));
     // ō = (0.625 + 0.625) / 2: d_0 = 0.015625, d_1 = 0 (3 - 1 = 2 >= r_min in positions).
-    let st: Vec<_> = a.candidates.iter().map(|c| c.status).collect();
-    assert_eq!(
-        st,
-        vec![
-            CandidateStatus::Outranked,
-            CandidateStatus::Chosen,
-            CandidateStatus::AfterProgressBoundary,
-        ]
-    );
+    assert_eq!(a.statuses(), [Outranked, Chosen, AfterProgressBoundary]);
     close(a.candidates[0].distance.unwrap(), 0.015625);
     assert_eq!(a.anchor, Some(1));
     assert_eq!(r.after.cache_chunks, 3);

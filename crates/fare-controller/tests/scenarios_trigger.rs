@@ -67,10 +67,9 @@ fn fig4_intermittent_progress_triggers_by_k_and_prefix_wins() {
     assert_eq!(a.beta, Some(3));
     assert_eq!(a.current_position, 5);
     assert_eq!(a.reference_observations, 2);
-    let st: Vec<_> = a.candidates.iter().map(|c| c.status).collect();
     assert_eq!(
-        st,
-        vec![
+        a.statuses(),
+        [
             CandidateStatus::Outranked,             // o_1 = 0.2: d = 0.01
             CandidateStatus::Chosen,                // o_2 = 0.3: d = 0
             CandidateStatus::TooDissimilar,         // o_3 = 0.6: d = 0.09 > 0.06
