@@ -342,53 +342,8 @@ impl Clients {
     }
 }
 
-/// A raw RGB8 image filled with `v`.
-pub fn image(h: u32, w: u32, v: u8) -> v1::Image {
-    v1::Image {
-        width: w,
-        height: h,
-        encoding: v1::ImageEncoding::Rgb8 as i32,
-        data: vec![v; (h * w * 3) as usize],
-    }
-}
-
-/// One keyframe of every camera, filled with `v`.
-pub fn keyframe(info: &EngineInfo, v: u8, t: f64) -> v1::Keyframe {
-    v1::Keyframe {
-        views: info
-            .cameras
-            .iter()
-            .map(|c| image(c.height, c.width, v))
-            .collect(),
-        capture_time_s: t,
-    }
-}
-
-/// The observation of step `k` (0: the initial frame) with pixel value `v` and the
-/// client-reported progress `p`.
-pub fn observation(info: &EngineInfo, k: u64, v: u8, p: Option<f32>) -> v1::Observation {
-    if k == 0 {
-        return v1::Observation {
-            keyframes: vec![keyframe(info, v, 0.0)],
-            ..Default::default()
-        };
-    }
-    let steps = info.actions_per_chunk();
-    let channels = info.channels.len();
-    v1::Observation {
-        keyframes: (0..info.keyframes_per_chunk)
-            .map(|i| keyframe(info, v, k as f64 + f64::from(i) * 0.01))
-            .collect(),
-        executed_actions: Some(v1::ActionChunk {
-            data: vec![0.01; steps * channels],
-            steps: steps as u32,
-            channels: channels as u32,
-        }),
-        robot_state: None,
-        client_progress: p,
-        expected_chunk_index: Some(k),
-    }
-}
+/// Uniform wire images, keyframes and observations (shared with the server's own tests).
+pub use fare_server::testing::wire::{image, keyframe, observation};
 
 /// A keyframe whose views have a horizontal gradient over `v` (so the VAE sees structure).
 pub fn textured_keyframe(info: &EngineInfo, v: u8, t: f64) -> v1::Keyframe {

@@ -34,6 +34,7 @@ use crate::engine::{
 use crate::error::EngineError;
 
 mod controller;
+pub mod wire;
 
 pub use controller::{ScriptedController, ScriptedControllerFactory};
 

@@ -18,6 +18,7 @@ use crate::engine::{EngineInfo, ProgressFactory};
 use crate::error::ServerError;
 use crate::manager::{ManagerSettings, Readiness, SessionManager};
 use crate::pool::EnginePool;
+use crate::testing::wire::{self, image};
 use crate::testing::{
     small_info, ScriptedControllerFactory, ScriptedEngine, ScriptedProgressFactory,
 };
@@ -122,49 +123,13 @@ pub(crate) fn request(seed: u64) -> SessionRequest {
     }
 }
 
-fn image(h: u32, w: u32, v: u8) -> v1::Image {
-    v1::Image {
-        width: w,
-        height: h,
-        encoding: v1::ImageEncoding::Rgb8 as i32,
-        data: vec![v; (h * w * 3) as usize],
-    }
-}
-
-fn keyframe(info: &EngineInfo, v: u8, t: f64) -> v1::Keyframe {
-    v1::Keyframe {
-        views: info
-            .cameras
-            .iter()
-            .map(|c| image(c.height, c.width, v))
-            .collect(),
-        capture_time_s: t,
-    }
-}
-
-/// The observation of step `k` (0: the initial frame), with pixel value `v`.
+/// The observation of step `k` (0: the initial frame), with pixel value `v`, as
+/// [`wire::observation`] builds it but without an `expected_chunk_index`: these tests also
+/// step sessions out of turn.
 fn observation(info: &EngineInfo, k: u64, v: u8, progress: Option<f32>) -> v1::Observation {
-    if k == 0 {
-        return v1::Observation {
-            keyframes: vec![keyframe(info, v, 0.0)],
-            ..Default::default()
-        };
-    }
-    let n = info.keyframes_per_chunk as usize;
-    let steps = info.actions_per_chunk();
-    let channels = info.channels.len();
     v1::Observation {
-        keyframes: (0..n)
-            .map(|i| keyframe(info, v, k as f64 + i as f64 * 0.1))
-            .collect(),
-        executed_actions: Some(v1::ActionChunk {
-            data: vec![0.01; steps * channels],
-            steps: steps as u32,
-            channels: channels as u32,
-        }),
-        robot_state: None,
-        client_progress: progress,
         expected_chunk_index: None,
+        ..wire::observation(info, k, v, progress)
     }
 }
 
