@@ -1,7 +1,9 @@
 //! Unit tests of the conversions, one file per module of `convert`; the shared fixtures
 //! (a two-camera spec, raw RGB8 views, keyframes and a chunk-boundary observation) are here.
 
-use super::observation_from_proto;
+use image::{Rgb, RgbImage};
+
+use super::{observation_from_proto, rgb8_to_proto};
 use crate::domain::{CameraSpec, ObservationKind, ObservationSpec};
 use crate::v1;
 
@@ -31,13 +33,9 @@ fn spec() -> ObservationSpec {
     }
 }
 
+/// A raw RGB8 image of `h` × `w` filled with `v`.
 fn rgb(h: u32, w: u32, v: u8) -> v1::Image {
-    v1::Image {
-        width: w,
-        height: h,
-        encoding: v1::ImageEncoding::Rgb8 as i32,
-        data: vec![v; (h * w * 3) as usize],
-    }
+    rgb8_to_proto(&RgbImage::from_pixel(w, h, Rgb([v, v, v])))
 }
 
 fn keyframe(t: f64) -> v1::Keyframe {
