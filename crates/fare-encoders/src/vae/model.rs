@@ -10,6 +10,23 @@ use super::layers::{
 use crate::error::{EncoderError, Result};
 use crate::weights::{Scope, TensorStore};
 
+/// A block's `n` residual blocks `resnets.{j}`, the first from `in_c` to `out_c` channels,
+/// the others at `out_c`.
+fn residual_blocks(
+    vb: &Scope,
+    n: usize,
+    in_c: usize,
+    out_c: usize,
+    slots: &mut SlotCounter,
+) -> Result<Vec<ResidualBlock>> {
+    (0..n)
+        .map(|j| {
+            let c = if j == 0 { in_c } else { out_c };
+            ResidualBlock::new(&vb.pp(format!("resnets.{j}")), c, out_c, slots)
+        })
+        .collect()
+}
+
 /// `WanResidualDownBlock`: residual blocks, optional downsampler, plus the average-down shortcut.
 #[derive(Debug)]
 struct DownBlock {
@@ -82,17 +99,7 @@ impl WanEncoder {
             let last = i == levels - 1;
             let t_down = !last && cfg.temperal_downsample[i];
             let bvb = enc.pp(format!("down_blocks.{i}"));
-            let mut resnets = Vec::new();
-            let mut c = in_c;
-            for j in 0..cfg.num_res_blocks {
-                resnets.push(ResidualBlock::new(
-                    &bvb.pp(format!("resnets.{j}")),
-                    c,
-                    out_c,
-                    &mut slots,
-                )?);
-                c = out_c;
-            }
+            let resnets = residual_blocks(&bvb, cfg.num_res_blocks, in_c, out_c, &mut slots)?;
             let down_s = if last {
                 None
             } else {
@@ -190,17 +197,7 @@ impl WanDecoder {
             let up_flag = i != levels - 1;
             let temporal = up_flag && t_up[i];
             let bvb = dec.pp(format!("up_blocks.{i}"));
-            let mut resnets = Vec::new();
-            let mut c = in_c;
-            for j in 0..=cfg.num_res_blocks {
-                resnets.push(ResidualBlock::new(
-                    &bvb.pp(format!("resnets.{j}")),
-                    c,
-                    out_c,
-                    &mut slots,
-                )?);
-                c = out_c;
-            }
+            let resnets = residual_blocks(&bvb, cfg.num_res_blocks + 1, in_c, out_c, &mut slots)?;
             let (ups, shortcut) = if up_flag {
                 (
                     Some(Upsample::new(
