@@ -48,6 +48,55 @@ fn to_vec(x: &Tensor) -> Result<Vec<f32>> {
     Ok(x.flatten_all()?.to_vec1::<f32>()?)
 }
 
+/// A convolution as the direct CPU kernel takes it: the geometry, and the weight and bias
+/// flattened.
+#[derive(Debug)]
+struct Direct {
+    geometry: DirectConv,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl Direct {
+    fn new(geometry: DirectConv, weight: &Tensor, bias: &Tensor) -> Result<Self> {
+        Ok(Self {
+            geometry,
+            weight: to_vec(weight)?,
+            bias: to_vec(bias)?,
+        })
+    }
+
+    /// Whether `x` goes through this kernel rather than candle's `conv2d` (see [`use_direct`]).
+    fn applies(&self, x: &Tensor) -> bool {
+        use_direct(x, self.geometry.k)
+    }
+
+    /// [`DirectConv::run`] on `x`, `b` × `t_in` frames `[I, H, W]`, for the output frames
+    /// `windows`: `[b, windows.len(), O, H', W']`.
+    fn run(
+        &self,
+        x: &Tensor,
+        b: usize,
+        t_in: usize,
+        windows: &[Vec<Option<usize>>],
+    ) -> Result<Tensor> {
+        let (h, w) = (x.dim(D::Minus2)?, x.dim(D::Minus1)?);
+        let out = self.geometry.run(
+            &to_vec(x)?,
+            b,
+            t_in,
+            h,
+            w,
+            windows,
+            &self.weight,
+            &self.bias,
+        );
+        let (ho, wo) = self.geometry.out_size(h, w);
+        let shape = (b, windows.len(), self.geometry.co, ho, wo);
+        Ok(Tensor::from_vec(out, shape, x.device())?)
+    }
+}
+
 /// Frames of history the causal convolutions keep (the reference's `CACHE_T`).
 pub const CACHE_T: usize = 2;
 /// `F.normalize`'s epsilon (the RMS norm divides by `max(||x||, eps)`).
@@ -119,10 +168,8 @@ pub struct CausalConv3d {
     spatial_pad: usize,
     stride_t: usize,
     out_channels: usize,
-    /// The weight `[O, I, kt, k, k]` and bias, flattened, for the direct CPU kernel.
-    flat_weight: Vec<f32>,
-    flat_bias: Vec<f32>,
-    geometry: DirectConv,
+    /// The weight `[O, I, kt, k, k]` and bias for the direct CPU kernel.
+    direct: Direct,
 }
 
 impl CausalConv3d {
@@ -154,14 +201,12 @@ impl CausalConv3d {
         };
         Ok(Self {
             taps,
-            flat_weight: to_vec(&weight)?,
-            flat_bias: to_vec(&bias)?,
+            direct: Direct::new(geometry, &weight, &bias)?,
             bias: bias.reshape((1, out_c, 1, 1))?,
             time_pad: 2 * padding.0,
             spatial_pad: padding.1,
             stride_t,
             out_channels: out_c,
-            geometry,
         })
     }
 
@@ -186,8 +231,7 @@ impl CausalConv3d {
             .into());
         }
         let t_out = (t_total - kt) / self.stride_t + 1;
-        if use_direct(&x, self.geometry.k) {
-            let (_, _, _, h, w) = x.dims5()?;
+        if self.direct.applies(&x) {
             let windows: Vec<Vec<Option<usize>>> = (0..t_out)
                 .map(|j| {
                     (0..kt)
@@ -195,23 +239,7 @@ impl CausalConv3d {
                         .collect()
                 })
                 .collect();
-            let data = to_vec(&x)?;
-            let out = self.geometry.run(
-                &data,
-                b,
-                t_in,
-                h,
-                w,
-                &windows,
-                &self.flat_weight,
-                &self.flat_bias,
-            );
-            let (ho, wo) = self.geometry.out_size(h, w);
-            return Ok(Tensor::from_vec(
-                out,
-                (b, t_out, self.out_channels, ho, wo),
-                x.device(),
-            )?);
+            return self.direct.run(&x, b, t_in, &windows);
         }
         let mut acc: Option<Tensor> = None;
         for (k, tap) in self.taps.iter().enumerate() {
@@ -264,9 +292,7 @@ pub struct FrameConv2d {
     bias: Tensor,
     padding: (usize, usize, usize, usize),
     stride: usize,
-    flat_weight: Vec<f32>,
-    flat_bias: Vec<f32>,
-    geometry: DirectConv,
+    direct: Direct,
 }
 
 impl FrameConv2d {
@@ -281,20 +307,19 @@ impl FrameConv2d {
     ) -> Result<Self> {
         let weight = vb.get("weight", &[out_c, in_c, k, k])?;
         let bias = vb.get("bias", &[out_c])?;
+        let geometry = DirectConv {
+            ci: in_c,
+            co: out_c,
+            kt: 1,
+            k,
+            stride,
+            pad_top: padding.0,
+            pad_left: padding.1,
+            pad_bottom: padding.2,
+            pad_right: padding.3,
+        };
         Ok(Self {
-            flat_weight: to_vec(&weight)?,
-            flat_bias: to_vec(&bias)?,
-            geometry: DirectConv {
-                ci: in_c,
-                co: out_c,
-                kt: 1,
-                k,
-                stride,
-                pad_top: padding.0,
-                pad_left: padding.1,
-                pad_bottom: padding.2,
-                pad_right: padding.3,
-            },
+            direct: Direct::new(geometry, &weight, &bias)?,
             weight,
             bias: bias.reshape((1, out_c, 1, 1))?,
             padding,
@@ -304,25 +329,11 @@ impl FrameConv2d {
 
     /// Applies to images `[N, I, H, W]`.
     pub fn forward_images(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, _, h, w) = x.dims4()?;
-        if use_direct(x, self.geometry.k) {
+        let (n, _, _, _) = x.dims4()?;
+        if self.direct.applies(x) {
+            // The images as one batch of frames, each output frame reading its own image.
             let windows: Vec<Vec<Option<usize>>> = (0..n).map(|i| vec![Some(i)]).collect();
-            let out = self.geometry.run(
-                &to_vec(x)?,
-                1,
-                n,
-                h,
-                w,
-                &windows,
-                &self.flat_weight,
-                &self.flat_bias,
-            );
-            let (ho, wo) = self.geometry.out_size(h, w);
-            return Ok(Tensor::from_vec(
-                out,
-                (n, self.geometry.co, ho, wo),
-                x.device(),
-            )?);
+            return Ok(self.direct.run(x, 1, n, &windows)?.squeeze(0)?);
         }
         let (t, l, b, r) = self.padding;
         let (x, pad) = if t == l && l == b && b == r {
