@@ -121,7 +121,7 @@ pub fn device(name: &str) -> Result<Device> {
 pub struct EpisodeModel {
     pub(crate) model: WorldActionModel,
     pub(crate) encoder: VaeObservationEncoder,
-    pub(crate) text: CachedTextEncoder<Box<dyn TextEncoder>>,
+    pub(crate) text: CachedTextEncoder<Arc<dyn TextEncoder>>,
     pub(crate) negative: Tensor,
     pub(crate) channel_names: Vec<String>,
     pub(crate) max_normalized_abs: f32,
@@ -145,7 +145,7 @@ impl EpisodeModel {
         let wan = spec.wan_config()?;
         let dev = device(&spec.device)?;
         let s = spec;
-        let (model, encoder, text): (_, _, Box<dyn TextEncoder>) = match &s.weights {
+        let (model, encoder, text): (_, _, Arc<dyn TextEncoder>) = match &s.weights {
             Weights::Preset { name, seed } => {
                 let wp = wam_preset(name)?;
                 let ep = encoder_preset(name)?;
@@ -164,7 +164,7 @@ impl EpisodeModel {
                 stage(format!("generating umT5 text encoder (preset {name})"));
                 let text = fare_encoders::presets::text_encoder(ep, *seed, s.run.text_len, &dev)
                     .map_err(internal("text encoder preset"))?;
-                (model, encoder, Box::new(text))
+                (model, encoder, Arc::new(text))
             }
             Weights::Dir {
                 dir,
@@ -182,13 +182,13 @@ impl EpisodeModel {
                     .map_err(|e| unavailable("the VAE", &e))?;
                 let encoder = VaeObservationEncoder::new(Arc::new(vae), s.layout.clone())
                     .map_err(|e| unavailable("the camera layout", &e))?;
-                let text: Box<dyn TextEncoder> = match text_embeddings {
+                let text: Arc<dyn TextEncoder> = match text_embeddings {
                     Some(path) => {
                         stage(format!(
                             "loading precomputed instruction embeddings from {}",
                             path.display()
                         ));
-                        Box::new(
+                        Arc::new(
                             PrecomputedTextEncoder::from_file(path, s.run.text_len, &dev)
                                 .map_err(|e| unavailable("the text embeddings", &e))?,
                         )
@@ -198,7 +198,7 @@ impl EpisodeModel {
                             "loading umT5 text encoder from {}",
                             dir.join("text_encoder").display()
                         ));
-                        Box::new(
+                        Arc::new(
                             Umt5TextEncoder::from_checkpoint(dir, s.run.text_len, &dev)
                                 .map_err(|e| unavailable("the text encoder", &e))?,
                         )

@@ -334,19 +334,8 @@ impl<E: TextEncoder> TextEncoder for CachedTextEncoder<E> {
     }
 }
 
+/// A shared encoder, as a model holds one (`Arc<dyn TextEncoder>`).
 impl<T: TextEncoder + ?Sized> TextEncoder for Arc<T> {
-    fn text_len(&self) -> usize {
-        (**self).text_len()
-    }
-    fn text_dim(&self) -> usize {
-        (**self).text_dim()
-    }
-    fn encode(&self, instruction: &str) -> Result<Tensor> {
-        (**self).encode(instruction)
-    }
-}
-
-impl TextEncoder for Box<dyn TextEncoder> {
     fn text_len(&self) -> usize {
         (**self).text_len()
     }
