@@ -190,6 +190,20 @@ def sample_clip(eps, latent_frames, rng):
     return high, wr
 
 
+def budget_used(step, steps, t0, minutes):
+    """How much of a training loop's budget is used: of its steps or of its wall-clock
+    minutes since `t0`, whichever is more."""
+    return max(step / steps, (time.time() - t0) / (60 * minutes))
+
+
+def clipped_step(opt, params, loss):
+    """One optimiser step on `loss`, with the gradient of `params` clipped to norm 1."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+
+
 def train_vae(a, eps, fh, tqdm):
     vae = make_vae(a.vae_base, a.vae_dec_base, a.vae_res_blocks)
     n = sum(p.numel() for p in vae.parameters())
@@ -199,7 +213,7 @@ def train_vae(a, eps, fh, tqdm):
     t0 = time.time(); hist = []
     bar = tqdm(total=a.vae_steps, desc='vae', dynamic_ncols=True)
     for step in range(a.vae_steps):
-        frac = max(step / a.vae_steps, (time.time() - t0) / (60 * a.vae_minutes))
+        frac = budget_used(step, a.vae_steps, t0, a.vae_minutes)
         if frac >= 1: break
         lr = a.vae_lr * min(1.0, (step + 1) / a.warmup) * 0.5 * (1 + math.cos(math.pi * frac))
         for g in opt.param_groups: g['lr'] = lr
@@ -214,9 +228,7 @@ def train_vae(a, eps, fh, tqdm):
         target = canvas_pixels(high, wr)
         l_rec = Fn.mse_loss(rec, target)
         l_kl = 0.5 * (mu.float() ** 2 + lv.exp() - 1 - lv).mean()
-        loss = l_rec + a.vae_kl * l_kl
-        opt.zero_grad(set_to_none=True); loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0); opt.step()
+        clipped_step(opt, vae.parameters(), l_rec + a.vae_kl * l_kl)
         hist.append((step, l_rec.item(), l_kl.item()))
         bar.update(1); bar.set_postfix(rec=f'{l_rec.item():.4f}', kl=f'{l_kl.item():.3f}')
         if step % 50 == 0:
@@ -353,7 +365,7 @@ def train_transformer(a, run, cfg, text, train_items, n_max, fh, tqdm, eval_fn):
     t0 = time.time(); hist = []
     bar = tqdm(total=a.steps, desc='transformer', dynamic_ncols=True)
     for step in range(a.steps):
-        frac = max(step / a.steps, (time.time() - t0) / (60 * a.minutes))
+        frac = budget_used(step, a.steps, t0, a.minutes)
         if frac >= 1: break
         lr = a.lr * min(1.0, (step + 1) / a.warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
         for g_ in opt.param_groups: g_['lr'] = lr
@@ -364,9 +376,7 @@ def train_transformer(a, run, cfg, text, train_items, n_max, fh, tqdm, eval_fn):
         batch = make_batch([(it[0], it[1], it[2]) for it in items], nb, gen, run, cfg)
         with torch.autocast('cpu', dtype=torch.bfloat16, enabled=a.amp == 'bf16'):
             lv, la = sequence_loss(model, batch, text, masks[nb], run)
-        loss = lv + a.action_weight * la
-        opt.zero_grad(set_to_none=True); loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0); opt.step()
+        clipped_step(opt, model.parameters(), lv + a.action_weight * la)
         hist.append((step, lv.item(), la.item()))
         bar.update(1); bar.set_postfix(video=f'{lv.item():.4f}', action=f'{la.item():.4f}')
         if step % 50 == 0:
