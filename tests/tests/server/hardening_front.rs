@@ -344,18 +344,9 @@ async fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plaintext()
         .await
         .unwrap();
     let port = server.addr.port();
-    let channel = Channel::from_shared(format!("https://127.0.0.1:{port}"))
-        .unwrap()
-        .tls_config(
-            ClientTlsConfig::new()
-                .ca_certificate(Certificate::from_pem(&files.ca_pem))
-                .domain_name("localhost"),
-        )
-        .unwrap()
-        .connect()
+    let mut tls = client(port, Some(Certificate::from_pem(&files.ca_pem)))
         .await
         .unwrap();
-    let mut tls = WorldActionServiceClient::new(channel);
     let info = tls
         .get_server_info(v1::GetServerInfoRequest {})
         .await
@@ -365,10 +356,8 @@ async fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plaintext()
 
     // Plaintext to the TLS port: the call fails (the connection may fail first).
     let plain = async {
-        let channel = Channel::from_shared(format!("http://127.0.0.1:{port}"))?
-            .connect()
-            .await?;
-        WorldActionServiceClient::new(channel)
+        client(port, None)
+            .await?
             .get_server_info(v1::GetServerInfoRequest {})
             .await?;
         anyhow::Ok(())
@@ -381,15 +370,8 @@ async fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plaintext()
     // A client that does not trust the certificate fails too.
     let other = rcgen::generate_simple_self_signed(vec!["localhost".into()]).unwrap();
     let untrusted = async {
-        let channel = Channel::from_shared(format!("https://127.0.0.1:{port}"))?
-            .tls_config(
-                ClientTlsConfig::new()
-                    .ca_certificate(Certificate::from_pem(other.cert.pem()))
-                    .domain_name("localhost"),
-            )?
-            .connect()
-            .await?;
-        WorldActionServiceClient::new(channel)
+        client(port, Some(Certificate::from_pem(other.cert.pem())))
+            .await?
             .get_server_info(v1::GetServerInfoRequest {})
             .await?;
         anyhow::Ok(())
@@ -403,41 +385,45 @@ async fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plaintext()
     server.shutdown().await.unwrap();
 }
 
+/// A client of 127.0.0.1:`port`: over TLS for "localhost", trusting `ca`, or in plaintext
+/// (`None`).
+async fn client(
+    port: u16,
+    ca: Option<Certificate>,
+) -> anyhow::Result<WorldActionServiceClient<Channel>> {
+    let endpoint = match ca {
+        Some(ca) => Channel::from_shared(format!("https://127.0.0.1:{port}"))?.tls_config(
+            ClientTlsConfig::new()
+                .ca_certificate(ca)
+                .domain_name("localhost"),
+        )?,
+        None => Channel::from_shared(format!("http://127.0.0.1:{port}"))?,
+    };
+    Ok(WorldActionServiceClient::new(endpoint.connect().await?))
+}
+
 #[tokio::test]
 async fn bad_tls_files_stop_the_start_naming_the_key() {
     let files = tls_files();
     let garbage = files._dir.path().join("garbage.pem");
     std::fs::write(&garbage, "not a pem file\n").unwrap();
     let missing = files._dir.path().join("missing.pem");
+    // Which of the two files is bad, what it is instead, and what the error says of it.
     let cases = [
-        (
-            missing.clone(),
-            files.key.clone(),
-            "config key server.tls.cert: cannot read",
-        ),
-        (
-            files.cert.clone(),
-            missing,
-            "config key server.tls.key: cannot read",
-        ),
-        (
-            garbage.clone(),
-            files.key.clone(),
-            "config key server.tls.cert: no PEM certificate",
-        ),
-        (
-            files.cert.clone(),
-            garbage,
-            "config key server.tls.key: no usable PEM private key",
-        ),
+        ("cert", missing.clone(), "cannot read"),
+        ("key", missing, "cannot read"),
+        ("cert", garbage.clone(), "no PEM certificate"),
+        ("key", garbage, "no usable PEM private key"),
         // A certificate file given as the key.
-        (
-            files.cert.clone(),
-            files.cert.clone(),
-            "config key server.tls.key:",
-        ),
+        ("key", files.cert.clone(), ""),
     ];
-    for (cert, key, want) in cases {
+    for (bad, file, detail) in cases {
+        let (cert, key) = match bad {
+            "cert" => (file, files.key.clone()),
+            _ => (files.cert.clone(), file),
+        };
+        let want = format!("config key server.tls.{bad}: {detail}");
+        let want = want.trim_end();
         let e = tls_start_error(cert, key).await;
         assert!(e.contains(want), "want {want:?}, got {e:?}");
     }
