@@ -2,6 +2,7 @@
 typed session API over Step, the raw stubs over StreamSession, field-named errors, API keys,
 and resuming after a new channel or a dropped connection."""
 
+import contextlib
 import queue
 import socket
 import threading
@@ -369,24 +370,31 @@ def wait_until(pred, timeout=900, what="condition"):
         time.sleep(0.05)
 
 
-def test_step_retries_after_the_connection_drops_before_the_request(serving, reference):
-    """The connection is gone and the next two connection attempts are refused: the step
-    fails with UNAVAILABLE, reconnects, sends the same observation, and the episode goes on
-    exactly as an uninterrupted one."""
+@contextlib.contextmanager
+def episode_through_a_proxy(serving):
+    """A client of ``serving`` through a ``Proxy`` and a session of its SyntheticRobot with
+    chunk 0 stepped: yields ``(proxy, session, robot, [chunk 0's result])``."""
     proxy = Proxy(serving)
     try:
         with FareClient(proxy.addr) as c:
             robot = SyntheticRobot(c.cameras(), SEED)
             with c.session("lift the cup", SEED) as s:
-                got = [s.step([robot.capture()], None)]
-                proxy.drop(refuse=2)
-                got += drive(s, robot, got[0], 1)
-                assert proxy.refused == 2
-                assert got[1].attempts >= 2 and not got[1].replayed
-                assert s.refresh().next_chunk_index == 2
-        assert_same_chunks(got, reference[:2])
+                yield proxy, s, robot, [s.step([robot.capture()], None)]
     finally:
         proxy.close()
+
+
+def test_step_retries_after_the_connection_drops_before_the_request(serving, reference):
+    """The connection is gone and the next two connection attempts are refused: the step
+    fails with UNAVAILABLE, reconnects, sends the same observation, and the episode goes on
+    exactly as an uninterrupted one."""
+    with episode_through_a_proxy(serving) as (proxy, s, robot, got):
+        proxy.drop(refuse=2)
+        got += drive(s, robot, got[0], 1)
+        assert proxy.refused == 2
+        assert got[1].attempts >= 2 and not got[1].replayed
+        assert s.refresh().next_chunk_index == 2
+    assert_same_chunks(got, reference[:2])
 
 
 def lose_the_response_of_chunk_1(serving, check):
@@ -394,22 +402,17 @@ def lose_the_response_of_chunk_1(serving, check):
     server commits chunk 1 (GetSession on a direct channel shows it), and the connection
     drops. The step reconnects and sends the same observation with the same
     expected_chunk_index. ``check(session, robot, got, wait)`` judges the outcome."""
-    proxy = Proxy(serving)
     direct = FareClient(serving)
     try:
-        with FareClient(proxy.addr) as c:
-            robot = SyntheticRobot(c.cameras(), SEED)
-            with c.session("lift the cup", SEED) as s:
-                got = [s.step([robot.capture()], None)]
-                proxy.hold()
-                keyframes, times, executed = robot.execute(got[-1].actions, got[-1].next_keyframes)
-                wait = in_thread(lambda: s.step(keyframes, executed, capture_times=times))
-                wait_until(lambda: direct.get_session(s.id).next_chunk_index == 2, what="chunk 1's commit")
-                proxy.drop()
-                check(s, robot, got, wait)
+        with episode_through_a_proxy(serving) as (proxy, s, robot, got):
+            proxy.hold()
+            keyframes, times, executed = robot.execute(got[-1].actions, got[-1].next_keyframes)
+            wait = in_thread(lambda: s.step(keyframes, executed, capture_times=times))
+            wait_until(lambda: direct.get_session(s.id).next_chunk_index == 2, what="chunk 1's commit")
+            proxy.drop()
+            check(s, robot, got, wait)
     finally:
         direct.close()
-        proxy.close()
 
 
 def test_a_response_lost_after_the_commit_is_replayed(serving, reference):
