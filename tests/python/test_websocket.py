@@ -90,7 +90,10 @@ def observation(rng, h=240, w=320):
 
 class Client:
     def __init__(self, addr):
-        self.ws = connect(f"ws://{addr}/", compression=None, max_size=None, ping_interval=None)
+        # A connection held across calls and closed by close(): websockets' direct
+        # ("legacy") form of connect(), which does not warn that it wants a `with`.
+        self.ws = connect(f"ws://{addr}/", compression=None, max_size=None, ping_interval=None,
+                          legacy=True)
         self.metadata = unpackb(self.ws.recv())
 
     def infer(self, msg):
