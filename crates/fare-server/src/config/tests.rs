@@ -59,6 +59,19 @@ fn flags_beat_file_beat_default() {
     assert_eq!(c.model.seed, 11); // flag over file
     let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
     assert_eq!(c.model.seed, 9);
+    // model.dtype: f32 by default, bf16 from the file, f32 again from the flag.
+    assert_eq!(c.model.dtype, fare_wam::Dtype::F32);
+    let file = "[model]\ndtype = \"bf16\"\n";
+    let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
+    assert_eq!(c.model.dtype, fare_wam::Dtype::Bf16);
+    let args = Cli::try_parse_from(["x", "--dtype", "f32"]).unwrap().serve;
+    let c = Config::from_layers(Some(("f.toml", file)), &args).unwrap();
+    assert_eq!(c.model.dtype, fare_wam::Dtype::F32);
+    assert!(Cli::try_parse_from(["x", "--dtype", "f16"]).is_err());
+    let file = "[model]\ndtype = \"f16\"\n";
+    let e = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap_err();
+    let e = e.to_string();
+    assert!(e.contains("`f16`") && e.contains("`model.dtype`"), "{e}");
 }
 
 #[test]
