@@ -16,10 +16,11 @@
 //!
 //! The dtype ([`Dtype`]) fixes the number format of the linear layers' weights: f32, or bf16
 //! (half the memory; a bf16 checkpoint's weights are kept as stored). Norm weights, modulation
-//! tables, biases, activations, the KV cache and the sampler stay f32. On the kernels backend a
-//! bf16 weight is widened as the kernel loads it (exact) and the arithmetic is f32; on candle's
-//! backend a bf16 layer multiplies in bf16 (the input rounded to bf16, as PyTorch's autocast
-//! does; natively on CUDA) and returns f32.
+//! tables, biases, activations, the KV cache and the sampler stay f32. A layer packed for the
+//! kernels widens its bf16 weight as the kernel loads it (exact) and computes in f32; a layer
+//! run with candle's ops (every layer on candle's backend; on the kernels backend the text
+//! projection and the cross-attention's K/V, which run once per session) multiplies in bf16,
+//! its input rounded to bf16 as PyTorch's autocast does (natively on CUDA), and returns f32.
 
 use std::sync::Arc;
 

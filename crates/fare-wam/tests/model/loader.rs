@@ -6,7 +6,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use fare_wam::preset::{preset_tensors, write_preset_checkpoint, WEIGHTS_FILE};
-use fare_wam::{Modality, Preset, RunConfig, WorldActionModel};
+use fare_wam::{Backend, Dtype, Modality, Preset, RunConfig, WorldActionModel};
 
 fn write_tiny(dir: &Path) {
     write_preset_checkpoint(Preset::Tiny, 5, dir).unwrap();
@@ -117,6 +117,46 @@ fn sharded_and_bf16_checkpoints_load() {
         worst > 0.0 && worst < 0.05 * scale,
         "bf16 drift {worst} of {scale}"
     );
+
+    // A checkpoint with its linear weights (the 2-d tensors) in bf16 computes what the f32
+    // preset computes when it rounds them at load (so the stored bits are used as they are),
+    // on both backends, in half the bytes.
+    let run = Preset::Tiny.run_config();
+    rewrite(tmp.path(), |t| {
+        for v in t.values_mut() {
+            if v.rank() == 2 {
+                *v = v.to_dtype(DType::BF16).unwrap();
+            }
+        }
+    });
+    for backend in [Backend::Kernels, Backend::Candle] {
+        let stored =
+            WorldActionModel::load_as(tmp.path(), run.clone(), &Device::Cpu, backend, Dtype::Bf16)
+                .unwrap();
+        let rounded = WorldActionModel::new(
+            fare_wam::preset::preset_transformer_as(
+                Preset::Tiny,
+                5,
+                &Device::Cpu,
+                backend,
+                Dtype::Bf16,
+            )
+            .unwrap(),
+            run.clone(),
+        )
+        .unwrap();
+        assert_eq!(stored.transformer().dtype(), Dtype::Bf16);
+        assert!(
+            probe(&stored) == probe(&rounded),
+            "{backend:?}: stored != rounded"
+        );
+        let f32 =
+            WorldActionModel::from_preset_with_backend(Preset::Tiny, 5, &Device::Cpu, backend)
+                .unwrap();
+        let ratio =
+            stored.transformer().weight_bytes() as f64 / f32.transformer().weight_bytes() as f64;
+        assert!(ratio < 0.6, "{backend:?}: bf16 / f32 weight bytes {ratio}");
+    }
 }
 
 #[test]
