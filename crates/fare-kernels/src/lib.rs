@@ -10,10 +10,6 @@
 //! - [`residual`] - `gated_residual_add`.
 //! - [`rope`] - `rope_interleaved_inplace`.
 //! - [`matmul`](mod@matmul) - `linear` (PyTorch weight layout, bias folded in), `matmul`.
-//! - `attention` (feature `reference-attention`, on for this crate's tests and benchmark) -
-//!   `attention`, `attention_batched` over a list of [`KvBlock`]s, the plain reference kernel
-//!   (flash-style, own register-blocked micro-kernels; `gemm` for unusual head dims); not on
-//!   the production path.
 //! - [`packed_linear`] - [`PackedLinear`]: a linear layer packed once at model load, run by
 //!   our own AVX-512 / AVX2 / scalar micro-kernels (no per-call packing of the weight).
 //! - [`packed_attention`] - [`PackedKv`] (an immutable cache segment packed once when it is
@@ -35,23 +31,22 @@
 //!   exp/silu relative `<= 1e-6`; gelu `<= 1e-6 |ref| + 1e-7 |x|` (relative `<= 1e-6` for
 //!   `x >= -2`); norms `<= 1e-6 (M + 1)` with `M` the magnitude of the output's terms; RoPE `<= 2.5e-7` of the pair norm; gated
 //!   residual one rounding; linear/matmul/[`PackedLinear`] `<= 1e-5` of `sum |a||b|`;
-//!   attention (both) `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
+//!   attention `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
 //!   [`PackedLinear`] and [`attention_packed`] are moreover independent of the tiling: a row
 //!   (a query) gives the same bits alone or in a batch, and packed or plain keys give the
-//!   same bits. They differ in the last bits from `linear` / `attention_batched`.
+//!   same bits. [`PackedLinear`] differs in the last bits from `linear`.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
 //!   one); small inputs stay on the calling thread (`PackedLinear` below 4 MFLOP,
 //!   `attention_packed` below 8 MFLOP). `gemm` is always called single-threaded inside our
 //!   own tiles.
 //! - **Speed**: `gemm` is built with its `x86-v4` feature (AVX-512 micro-kernels, chosen at
 //!   run time). `cargo run --release -p fare-kernels --example bench` measures every kernel on
-//!   the small preset's shapes (`-- --only packed` compares the packed kernels with `linear`
-//!   and `attention_batched`); `bench/torch_bench.py` gives PyTorch's numbers for the same.
+//!   the small preset's shapes (`-- --only packed` compares [`PackedLinear`] with `linear` and
+//!   [`attention_packed`] over pre-packed segments with the same call on plain blocks);
+//!   `bench/torch_bench.py` gives PyTorch's numbers for the same.
 
 pub mod activation;
 mod aligned;
-#[cfg(feature = "reference-attention")]
-pub mod attention;
 mod error;
 pub mod isa;
 pub mod matmul;
@@ -66,8 +61,6 @@ mod simd;
 mod testutil;
 
 pub use activation::{exp_inplace, gelu_tanh_inplace, silu_inplace};
-#[cfg(feature = "reference-attention")]
-pub use attention::{attention, attention_batched, AttentionJob, Tiling};
 pub use error::KernelError;
 pub use isa::Isa;
 pub use matmul::{linear, matmul};

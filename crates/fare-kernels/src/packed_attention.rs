@@ -1,15 +1,13 @@
 //! Exact softmax attention over pre-packed, immutable key/value segments ([`PackedKv`]), mixed
 //! with plain row-major blocks ([`KvBlock`], e.g. the current pass's own tokens), through
-//! [`attention_packed`]. Same semantics as the plain reference kernel `attention_batched`
-//! (feature `reference-attention`):
-//! per batch row, head `h` and query `i`,
+//! [`attention_packed`]: per batch row, head `h` and query `i`,
 //! `out[i, h] = sum_j softmax_j(scale * q[i, h] . k[j, h]) v[j, h]` over the concatenation of
 //! the segments in order (no mask); head `h` occupies columns `h*head_dim..(h+1)*head_dim` of
 //! every q, k, v and out row.
 //!
 //! This file is long (about 1000 lines of kernel, 500 of tests): the packing, the micro-kernels
-//! for each instruction set (AVX-512, AVX2, scalar) and the tests that hold them against the
-//! reference kernel belong together, so a change to the layout is made and checked in one place.
+//! for each instruction set (AVX-512, AVX2, scalar) and the tests that hold them against an f64
+//! reference belong together, so a change to the layout is made and checked in one place.
 //!
 //! # Layout of a packed segment
 //! Per head, keys are grouped by [`KEY_GROUP`] (8): group `g` stores `k[8g..8g+8, c]` for
@@ -1258,37 +1256,6 @@ mod tests {
     }
 
     #[test]
-    #[cfg(feature = "reference-attention")]
-    fn agrees_with_attention_batched() {
-        let mut rng = Rng::new(82);
-        let case = Case::new(
-            &mut rng,
-            240,
-            &[(240, 0, 240), (32, 0, 32), (240, 0, 240)],
-            2,
-            128,
-            0,
-        );
-        let blocks: Vec<KvBlock<'_>> = case
-            .rows
-            .iter()
-            .map(|r| KvBlock {
-                k: &r.k,
-                v: &r.v,
-                len: r.len,
-                row_stride: r.rs,
-            })
-            .collect();
-        let mut old = vec![0.0; 240 * 256];
-        let scale = 1.0 / (128f32).sqrt();
-        crate::attention(&case.q, 240, 256, &blocks, 2, 128, scale, &mut old, 256).unwrap();
-        let new = case.run(Isa::active(), 256, false);
-        for (i, (a, b)) in old.iter().zip(&new).enumerate() {
-            assert!((a - b).abs() <= 2e-6, "{i}: {a} vs {b}");
-        }
-    }
-
-    #[test]
     fn large_scores_stay_accurate() {
         let mut rng = Rng::new(83);
         let mut case = Case::new(
@@ -1387,6 +1354,33 @@ mod tests {
     }
 
     #[test]
+    fn nan_in_a_key_or_value_reaches_every_row() {
+        let mut rng = Rng::new(86);
+        for isa in Isa::supported() {
+            for (seg, in_v) in [(0, false), (1, false), (1, true), (2, true)] {
+                let mut case =
+                    Case::new(&mut rng, 5, &[(20, 0, 20), (9, 0, 9), (3, 0, 3)], 1, 16, 0);
+                let r = &mut case.rows[seg];
+                let at = r.rs + 5;
+                if in_v {
+                    r.v[at] = f32::NAN;
+                } else {
+                    r.k[at] = f32::NAN;
+                }
+                case.packed[seg] = PackedKv::new(&r.k, &r.v, r.len, r.rs, 1, 16).unwrap();
+                for all_packed in [false, true] {
+                    let got = case.run(isa, 16, all_packed);
+                    for (i, row) in got.chunks(16).enumerate() {
+                        let what =
+                            format!("{isa:?} seg {seg} v {in_v} packed {all_packed} row {i}");
+                        assert!(row.iter().any(|x| x.is_nan()), "{what}: {row:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn bad_arguments_are_typed_errors_and_write_nothing() {
         let q = vec![0.0f32; 8];
         let k = vec![0.0f32; 8];
@@ -1454,8 +1448,24 @@ mod tests {
         );
         let e = call(&[(&kv).into()], 2, 4, 1.0, &mut out).unwrap_err();
         assert!(matches!(e, KernelError::Stride { .. }), "{e}");
-        let e = call(&[(&kv).into()], 1, 4, f32::INFINITY, &mut out).unwrap_err();
-        assert!(matches!(e, KernelError::Param { name: "scale", .. }), "{e}");
+        for scale in [f32::INFINITY, f32::NAN] {
+            let e = call(&[(&kv).into()], 1, 4, scale, &mut out).unwrap_err();
+            assert!(matches!(e, KernelError::Param { name: "scale", .. }), "{e}");
+        }
+        let segs = [KvSegment::from(&kv)];
+        let mut jobs = [PackedAttentionJob {
+            q: &q[..7],
+            q_len: 2,
+            q_row_stride: 4,
+            segments: &segs,
+            out: &mut out,
+            out_row_stride: 4,
+        }];
+        let e = attention_packed(&mut jobs, 1, 4, 1.0).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, .. } if name == "jobs[0].q"),
+            "{e}"
+        );
         let e = call(&[(&kv).into()], 0, 4, 1.0, &mut out).unwrap_err();
         assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
         assert_eq!(out, vec![5.0; 8]);

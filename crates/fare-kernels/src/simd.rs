@@ -68,19 +68,6 @@ pub(crate) trait F32x: Copy {
         unsafe { self.store(buf.as_mut_ptr()) };
         buf[..Self::LANES].iter().map(|&v| f64::from(v)).sum()
     }
-
-    /// Maximum of the lanes (a NaN lane gives NaN or is skipped, depending on its position).
-    #[inline(always)]
-    // used by the reference attention kernel only
-    #[cfg_attr(not(feature = "reference-attention"), allow(dead_code))]
-    unsafe fn hmax(self) -> f32 {
-        let mut buf = [0.0f32; MAX_LANES];
-        // SAFETY: buf holds MAX_LANES >= LANES elements.
-        unsafe { self.store(buf.as_mut_ptr()) };
-        buf[1..Self::LANES]
-            .iter()
-            .fold(buf[0], |m, &v| if m > v { m } else { v })
-    }
 }
 
 /// An element type a packed operand may be stored in: `f32`, or `bf16` (half the bytes, widened

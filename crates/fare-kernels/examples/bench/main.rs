@@ -4,19 +4,19 @@
 //!
 //! Prints median and best wall time per call (ms) on the current rayon pool (set
 //! `RAYON_NUM_THREADS`), GFLOP/s for the products, and the fraction of the machine's measured
-//! f32 matmul peak. `--sweep` also tries other tile sizes for `linear` and attention.
-//! `--only packed` compares [`PackedLinear`] with `linear` on the model's 4 blocks x 8 weights
-//! (called in model order, so weights come from L2/L3) and [`attention_packed`] with
-//! `attention_batched` over 4 layers' caches, printing best and mean per sweep as single-thread
-//! CPU time and as 2-thread wall time.
+//! f32 matmul peak. `--sweep` also tries other tile sizes for `linear`. The attention section
+//! times [`attention_packed`] on plain blocks (packed by each call) against a naive explicit
+//! attention. `--only packed` compares [`PackedLinear`] with `linear` on the model's 4 blocks
+//! x 8 weights (called in model order, so weights come from L2/L3) and [`attention_packed`] over
+//! pre-packed segments with the same call on plain blocks, over 4 layers' caches, printing best
+//! and mean per sweep as single-thread CPU time and as 2-thread wall time.
 //! Timings on a shared machine are noisy: compare medians of repeated runs.
 
-use fare_kernels::attention::attention_batched_with_tiling;
 use fare_kernels::matmul::{linear_with_tile, tile_shape};
 use fare_kernels::{
-    attention_batched, attention_packed, gated_residual_add, gelu_tanh_inplace,
-    layer_norm_modulate, linear, rms_norm, rope_interleaved_inplace, silu_inplace, AttentionJob,
-    Isa, KvBlock, KvSegment, PackedAttentionJob, PackedKv, PackedLinear, Tiling,
+    attention_packed, gated_residual_add, gelu_tanh_inplace, layer_norm_modulate, linear, rms_norm,
+    rope_interleaved_inplace, silu_inplace, Isa, KvBlock, KvSegment, PackedAttentionJob, PackedKv,
+    PackedLinear,
 };
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -482,7 +482,7 @@ fn main() {
         }
     }
     if want("attention") {
-        println!("\n-- attention (2 heads x 128, scale 1/sqrt(128)) --");
+        println!("\n-- attention_packed on plain blocks (2 heads x 128, scale 1/sqrt(128)) --");
         let (heads, d) = (2, 128);
         let hd = heads * d;
         for (batch, q_len, keys) in [
@@ -512,60 +512,30 @@ fn main() {
             let mut outs: Vec<Vec<f32>> = (0..batch).map(|_| vec![0.0f32; q_len * hd]).collect();
             let fl = Some(batch as f64 * 4.0 * (q_len * keys * d * heads) as f64);
             let scale = 1.0 / (d as f32).sqrt();
-            let mut run = |tiling: Option<Tiling>| {
-                let mut jobs: Vec<AttentionJob<'_>> = qs
+            // Plain blocks, packed by each call (the form the pass's own keys take).
+            let segments: Vec<KvSegment<'_>> =
+                blocks.iter().copied().map(KvSegment::from).collect();
+            let run = || {
+                let mut jobs: Vec<PackedAttentionJob<'_>> = qs
                     .iter()
                     .zip(outs.iter_mut())
-                    .map(|(q, o)| AttentionJob {
+                    .map(|(q, o)| PackedAttentionJob {
                         q,
                         q_len,
                         q_row_stride: hd,
-                        blocks: &blocks,
+                        segments: &segments,
                         out: o,
                         out_row_stride: hd,
                     })
                     .collect();
-                match tiling {
-                    None => attention_batched(&mut jobs, heads, d, scale).unwrap(),
-                    Some(t) => {
-                        attention_batched_with_tiling(t, &mut jobs, heads, d, scale).unwrap()
-                    }
-                }
+                attention_packed(&mut jobs, heads, d, scale).unwrap();
                 black_box(&jobs);
             };
             let name = format!(
                 "attention b{batch} q{q_len} k{keys} ({} blocks)",
                 lens.len()
             );
-            row(&name, time(|| run(None), quick), fl, peak);
-            if sweep {
-                for (qt, kt) in [
-                    (32, 256),
-                    (64, 256),
-                    (64, 512),
-                    (120, 512),
-                    (128, 256),
-                    (128, 1024),
-                    (240, 512),
-                    (240, 1024),
-                    (64, 1024),
-                ] {
-                    row(
-                        &format!("  q_tile {qt} k_tile {kt}"),
-                        time(
-                            || {
-                                run(Some(Tiling {
-                                    q_tile: qt,
-                                    k_tile: kt,
-                                }))
-                            },
-                            quick,
-                        ),
-                        fl,
-                        peak,
-                    );
-                }
-            }
+            row(&name, time(run, quick), fl, peak);
             if batch == 1 && keys <= 1056 {
                 let mut o = vec![0.0f32; q_len * hd];
                 row(

@@ -1,5 +1,6 @@
 //! The `--only packed` group: [`PackedLinear`] against `linear` on the model's 4 blocks x 8
-//! weights, and [`attention_packed`] against `attention_batched` over 4 layers' caches.
+//! weights, and [`attention_packed`] over pre-packed segments against the same call on plain
+//! blocks (packed by each call) over 4 layers' caches.
 
 use super::*;
 
@@ -68,6 +69,19 @@ fn print_sweep(name: &str, s: [(f64, f64, f64); 2], flops: f64) {
     );
 }
 
+/// How many times faster `new` is than `old` (best and mean, 1 and 2 threads); `what` names
+/// the variant.
+fn print_speedup(what: &str, old: [(f64, f64, f64); 2], new: [(f64, f64, f64); 2]) {
+    println!(
+        "{:<34} speedup{what} 1t best {:.2}x mean {:.2}x, 2t best {:.2}x mean {:.2}x",
+        "",
+        old[0].0 / new[0].0,
+        old[0].1 / new[0].1,
+        old[1].0 / new[1].0,
+        old[1].1 / new[1].1
+    );
+}
+
 /// `linear` (gemm, per-call packing) against [`PackedLinear`] on the model's 4 blocks x 8
 /// weights, called in model order so the weights come from L2/L3 as in a pass.
 pub(super) fn packed_linear_section(quick: bool) {
@@ -105,14 +119,7 @@ pub(super) fn packed_linear_section(quick: bool) {
         let s_new = sweep_stats(&mut new, quick);
         print_sweep(&format!("m {m:>3}: linear (gemm)"), s_old, flops);
         print_sweep(&format!("m {m:>3}: PackedLinear"), s_new, flops);
-        println!(
-            "{:<34} speedup 1t best {:.2}x mean {:.2}x, 2t best {:.2}x mean {:.2}x",
-            "",
-            s_old[0].0 / s_new[0].0,
-            s_old[0].1 / s_new[0].1,
-            s_old[1].0 / s_new[1].0,
-            s_old[1].1 / s_new[1].1
-        );
+        print_speedup("", s_old, s_new);
     }
     // The video step's shape: two batch rows of 240 tokens as two parallel tasks.
     let m = 240;
@@ -161,12 +168,12 @@ pub(super) fn packed_linear_section(quick: bool) {
 /// One batch row's cache of one layer: (keys, values, rows) per block.
 type RowBlocks = Vec<(Vec<f32>, Vec<f32>, usize)>;
 
-/// `attention_batched` (plain blocks) against [`attention_packed`] (the cache's segments
-/// packed, the pass's own last block plain, or everything packed) on the model's shapes,
-/// cycling through the caches of the 4 blocks as a pass does.
+/// [`attention_packed`] on plain blocks only (each packed by the call) against the same call
+/// with the cache's segments pre-packed (the pass's own last block plain, or everything
+/// packed) on the model's shapes, cycling through the caches of the 4 blocks as a pass does.
 pub(super) fn packed_attention_section(quick: bool) {
     println!(
-        "\n-- packed attention vs attention_batched: 2 heads x 128, 4 layers' caches cycled --"
+        "\n-- pre-packed vs plain attention_packed: 2 heads x 128, 4 layers' caches cycled --"
     );
     let (heads, d) = (2, 128);
     let hd = heads * d;
@@ -206,76 +213,17 @@ pub(super) fn packed_attention_section(quick: bool) {
                     .collect()
             })
             .collect();
-        let blocks: Vec<Vec<Vec<KvBlock<'_>>>> = kv
-            .iter()
-            .map(|rows| {
-                rows.iter()
-                    .map(|bl| {
-                        bl.iter()
-                            .map(|(k, v, l)| KvBlock {
-                                k,
-                                v,
-                                len: *l,
-                                row_stride: hd,
-                            })
-                            .collect()
-                    })
-                    .collect()
-            })
-            .collect();
-        // The last block is the pass's own tokens: plain in the mixed variant.
-        let mixed: Vec<Vec<Vec<KvSegment<'_>>>> = (0..BLOCKS)
-            .map(|li| {
-                (0..batch)
-                    .map(|r| {
-                        let n = lens.len();
-                        (0..n)
-                            .map(|b| {
-                                if b + 1 == n {
-                                    KvSegment::Plain(blocks[li][r][b])
-                                } else {
-                                    (&packed[li][r][b]).into()
-                                }
-                            })
-                            .collect()
-                    })
-                    .collect()
-            })
-            .collect();
-        let all: Vec<Vec<Vec<KvSegment<'_>>>> = packed
-            .iter()
-            .map(|rows| {
-                rows.iter()
-                    .map(|p| p.iter().map(KvSegment::from).collect())
-                    .collect()
-            })
-            .collect();
         let qs: Vec<Vec<f32>> = (0..batch).map(|_| rng.vec(q_len * hd)).collect();
         let mut outs: Vec<Vec<f32>> = (0..batch).map(|_| vec![0.0f32; q_len * hd]).collect();
         let flops = (BLOCKS * batch) as f64 * 4.0 * (q_len * keys * hd) as f64;
-        let mut old = || {
-            for layer in &blocks {
-                let mut jobs: Vec<AttentionJob<'_>> = qs
-                    .iter()
-                    .zip(outs.iter_mut())
-                    .zip(layer)
-                    .map(|((q, o), bl)| AttentionJob {
-                        q,
-                        q_len,
-                        q_row_stride: hd,
-                        blocks: bl,
-                        out: o,
-                        out_row_stride: hd,
-                    })
-                    .collect();
-                attention_batched(&mut jobs, heads, d, scale).unwrap();
-            }
-        };
-        let s_old = sweep_stats(&mut old, quick);
+        let n = lens.len();
+        // Plain blocks only; the cache packed and the pass's own last block plain; all packed.
+        let variants = [("plain", 0), ("packed+own plain", n - 1), ("all packed", n)];
         let mut results = Vec::new();
-        for segs in [&mixed, &all] {
-            let mut new = || {
-                for layer in segs.iter() {
+        for (_, packed_below) in variants {
+            let segs = layer_segments(&kv, &packed, hd, packed_below);
+            let mut f = || {
+                for layer in &segs {
                     let mut jobs: Vec<PackedAttentionJob<'_>> = qs
                         .iter()
                         .zip(outs.iter_mut())
@@ -292,19 +240,49 @@ pub(super) fn packed_attention_section(quick: bool) {
                     attention_packed(&mut jobs, heads, d, scale).unwrap();
                 }
             };
-            results.push(sweep_stats(&mut new, quick));
+            results.push(sweep_stats(&mut f, quick));
         }
-        let name = format!("b{batch} q{q_len} k{keys} ({} segs)", lens.len());
-        print_sweep(&format!("{name}: batched"), s_old, flops);
-        print_sweep(&format!("{name}: packed+own plain"), results[0], flops);
-        print_sweep(&format!("{name}: all packed"), results[1], flops);
-        println!(
-            "{:<34} speedup (packed+own plain) 1t best {:.2}x mean {:.2}x, 2t best {:.2}x mean {:.2}x",
-            "",
-            s_old[0].0 / results[0][0].0,
-            s_old[0].1 / results[0][0].1,
-            s_old[1].0 / results[0][1].0,
-            s_old[1].1 / results[0][1].1
-        );
+        let name = format!("b{batch} q{q_len} k{keys} ({n} segs)");
+        for ((what, _), s) in variants.iter().zip(&results) {
+            print_sweep(&format!("{name}: {what}"), *s, flops);
+        }
+        print_speedup(" (packed+own plain)", results[0], results[1]);
     }
+}
+
+/// Each layer's and batch row's segments: blocks below `packed_below` as their packings, the
+/// rest as plain blocks (packed by each call).
+fn layer_segments<'a>(
+    kv: &'a [Vec<RowBlocks>],
+    packed: &'a [Vec<Vec<PackedKv>>],
+    hd: usize,
+    packed_below: usize,
+) -> Vec<Vec<Vec<KvSegment<'a>>>> {
+    kv.iter()
+        .zip(packed)
+        .map(|(rows, prows)| {
+            rows.iter()
+                .zip(prows)
+                .map(|(blocks, pk)| {
+                    blocks
+                        .iter()
+                        .zip(pk)
+                        .enumerate()
+                        .map(|(b, ((k, v, len), p))| {
+                            if b < packed_below {
+                                p.into()
+                            } else {
+                                KvSegment::Plain(KvBlock {
+                                    k,
+                                    v,
+                                    len: *len,
+                                    row_stride: hd,
+                                })
+                            }
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
 }
