@@ -29,7 +29,7 @@
 //!    running sum in f64), all vertical vector operations,
 //! 3. `O^T = alpha O^T + V^T P^T` by micro-tiles of 8 value columns x 3 query vectors (per
 //!    key, 3 vector loads of `P^T` and 8 broadcasts of `v`), the rescaling folded into the
-//!    accumulator load;
+//!    accumulator load: the micro-kernel of step 1, with other operands;
 //!
 //! the first query block also prefetches the next tile into L2. Finally `O^T / l` is written
 //! back through register transposes. Plain blocks are packed per call (into reused per-thread
@@ -146,9 +146,13 @@ impl PackedKv {
         heads: usize,
         head_dim: usize,
     ) -> Result<Self, KernelError> {
-        let mut p = PackedKv::default();
-        p.repack(k, v, len, row_stride, heads, head_dim)?;
-        Ok(p)
+        let block = KvBlock {
+            k,
+            v,
+            len,
+            row_stride,
+        };
+        Self::from_block(&block, heads, head_dim)
     }
 
     /// Packs a [`KvBlock`] (see [`PackedKv::new`]).
@@ -157,27 +161,25 @@ impl PackedKv {
         heads: usize,
         head_dim: usize,
     ) -> Result<Self, KernelError> {
-        Self::new(
-            block.k,
-            block.v,
-            block.len,
-            block.row_stride,
-            heads,
-            head_dim,
-        )
+        let mut p = PackedKv::default();
+        p.repack(block, heads, head_dim)?;
+        Ok(p)
     }
 
-    /// Packs new rows into `self`, reusing its buffers (see [`PackedKv::new`]). On error
-    /// `self` is unchanged.
+    /// Packs the rows of `block` into `self`, reusing its buffers (see [`PackedKv::new`]). On
+    /// error `self` is unchanged.
     pub fn repack(
         &mut self,
-        k: &[f32],
-        v: &[f32],
-        len: usize,
-        row_stride: usize,
+        block: &KvBlock<'_>,
         heads: usize,
         head_dim: usize,
     ) -> Result<(), KernelError> {
+        let KvBlock {
+            k,
+            v,
+            len,
+            row_stride,
+        } = *block;
         positive("heads", heads)?;
         positive("head_dim", head_dim)?;
         let used = mul(heads, head_dim, "heads")?;
@@ -405,6 +407,26 @@ fn key_tiles(segs: &[Seg<'_>]) -> Vec<KeyTile> {
     tiles
 }
 
+/// Validates two buffers `(name, len, stride name, stride)` of job `ji` (of its segment `seg`,
+/// if given), each `rows` rows of `used` values; errors name them `jobs[ji].name` or
+/// `jobs[ji].segments[seg].name`.
+fn check_rows(
+    ji: usize,
+    seg: Option<usize>,
+    bufs: [(&str, usize, &str, usize); 2],
+    rows: usize,
+    used: usize,
+) -> Result<(), KernelError> {
+    let at = |name: &str| match seg {
+        Some(si) => format!("jobs[{ji}].segments[{si}].{name}"),
+        None => format!("jobs[{ji}].{name}"),
+    };
+    for (name, len, stride_name, stride) in bufs {
+        strided(|| at(name), || at(stride_name), len, rows, stride, used)?;
+    }
+    Ok(())
+}
+
 /// Validates one job; returns its key count.
 fn check_job(
     job: &PackedAttentionJob<'_>,
@@ -413,22 +435,13 @@ fn check_job(
     head_dim: usize,
     used: usize,
 ) -> Result<usize, KernelError> {
-    strided(
-        || format!("jobs[{ji}].q"),
-        || format!("jobs[{ji}].q_row_stride"),
-        job.q.len(),
-        job.q_len,
-        job.q_row_stride,
-        used,
-    )?;
-    strided(
-        || format!("jobs[{ji}].out"),
-        || format!("jobs[{ji}].out_row_stride"),
-        job.out.len(),
-        job.q_len,
-        job.out_row_stride,
-        used,
-    )?;
+    let (q, out) = (job.q.len(), job.out.len());
+    let (q_rs, out_rs) = (job.q_row_stride, job.out_row_stride);
+    let bufs = [
+        ("q", q, "q_row_stride", q_rs),
+        ("out", out, "out_row_stride", out_rs),
+    ];
+    check_rows(ji, None, bufs, job.q_len, used)?;
     let mut total = 0usize;
     for (si, s) in job.segments.iter().enumerate() {
         let len = match *s {
@@ -459,16 +472,12 @@ fn check_job(
                 len
             }
             KvSegment::Plain(b) => {
-                for (what, buf) in [("k", b.k), ("v", b.v)] {
-                    strided(
-                        || format!("jobs[{ji}].segments[{si}].{what}"),
-                        || format!("jobs[{ji}].segments[{si}].row_stride"),
-                        buf.len(),
-                        b.len,
-                        b.row_stride,
-                        used,
-                    )?;
-                }
+                let rs = b.row_stride;
+                let bufs = [
+                    ("k", b.k.len(), "row_stride", rs),
+                    ("v", b.v.len(), "row_stride", rs),
+                ];
+                check_rows(ji, Some(si), bufs, b.len, used)?;
                 b.len
             }
         };
@@ -533,8 +542,7 @@ pub(crate) fn attention_packed_with(
                 if pool.len() <= n_plain {
                     pool.push(PackedKv::default());
                 }
-                if let Err(e) = pool[n_plain].repack(b.k, b.v, b.len, b.row_stride, heads, head_dim)
-                {
+                if let Err(e) = pool[n_plain].repack(b, heads, head_dim) {
                     PLAIN.with(|c| c.replace(pool));
                     return Err(e);
                 }
@@ -739,25 +747,18 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
             // nq <= NQ vectors of a row of ld floats; prefetch addresses are never dereferenced.
             unsafe {
                 let q = qt.add(b * d * ld);
+                // S^T = K Q^T, one key group (8 rows of S^T) at a time.
                 for gi in g0..g1 {
-                    let s = st.add((gi - g0) * g * ld);
-                    let k = kv.k_group(h, gi);
-                    let nk = next_k.wrapping_add((gi - g0) * d * g);
-                    macro_rules! s_call {
-                        ($n:literal) => {
-                            if pf {
-                                s_block::<V, $n, true>(k, q, d, ld, s, nk)
-                            } else {
-                                s_block::<V, $n, false>(k, q, d, ld, s, nk)
-                            }
-                        };
-                    }
-                    match nq {
-                        1 => s_call!(1),
-                        2 => s_call!(2),
-                        3 => s_call!(3),
-                        _ => s_call!(4),
-                    }
+                    let op = Outer {
+                        b: kv.k_group(h, gi),
+                        a: q,
+                        steps: d,
+                        ld,
+                        out: st.add((gi - g0) * g * ld),
+                        rescale: None,
+                        next: next_k.wrapping_add((gi - g0) * d * g),
+                    };
+                    outer_tile::<V>(nq, pf, op);
                 }
                 let p = st.add(r0 * ld);
                 softmax_cols::<V>(
@@ -774,28 +775,23 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
                 }
                 let o_blk = ot.add(b * dpad * ld);
                 let a = alpha.as_ptr().add(b * ld);
+                // O^T = alpha O^T + V^T P^T, one value column group (8 rows of O^T) at a time;
+                // the first tile starts from zero.
+                let rescale = (!first).then_some(a);
                 for cg in 0..dpad / g {
-                    let v = kv.v_at(h, cg, tile.t0);
-                    let nv = match next_v {
-                        Some((nkv, t)) => nkv.v_at(h, cg, t),
-                        None => std::ptr::null(),
+                    let op = Outer {
+                        b: kv.v_at(h, cg, tile.t0),
+                        a: p,
+                        steps: n,
+                        ld,
+                        out: o_blk.add(cg * g * ld),
+                        rescale,
+                        next: match next_v {
+                            Some((nkv, t)) => nkv.v_at(h, cg, t),
+                            None => std::ptr::null(),
+                        },
                     };
-                    let o = o_blk.add(cg * g * ld);
-                    macro_rules! pv_call {
-                        ($n:literal) => {
-                            if pf {
-                                pv_block::<V, $n, true>(v, p, n, ld, o, a, first, nv)
-                            } else {
-                                pv_block::<V, $n, false>(v, p, n, ld, o, a, first, nv)
-                            }
-                        };
-                    }
-                    match nq {
-                        1 => pv_call!(1),
-                        2 => pv_call!(2),
-                        3 => pv_call!(3),
-                        _ => pv_call!(4),
-                    }
+                    outer_tile::<V>(nq, pf, op);
                 }
             }
         }
@@ -850,49 +846,109 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
     SCRATCH.with(|c| c.replace(buf));
 }
 
-/// `S^T[i][..] = sum_c k[c][i] * Q^T[c][..]` for the 8 keys of one packed group and `NQ`
-/// query vectors. With `PF`, also prefetches the `d * KEY_GROUP` floats at `next` into L2.
+/// The operands of one [`outer_block`]: `out[i][..] = r * out[i][..] + sum_t b[t][i] *
+/// a[t][..]` over `steps` steps, `a` and `out` rows `ld` apart, `r = rescale` per query lane
+/// (`None`: start from zero), prefetching from `next`.
+#[derive(Clone, Copy)]
+struct Outer {
+    b: *const f32,
+    a: *const f32,
+    steps: usize,
+    ld: usize,
+    out: *mut f32,
+    rescale: Option<*const f32>,
+    next: *const f32,
+}
+
+/// [`outer_block`] for `nq` (1 to 4) query vectors, prefetching when `pf`.
 ///
 /// # Safety
-/// `k` holds `d * KEY_GROUP` floats; `qt` has `d` rows `ld` apart and `st` `KEY_GROUP` rows
-/// `ld` apart, each with `NQ * LANES` valid floats.
+/// As [`outer_block`] with `NQ = nq`.
+#[inline(always)]
+unsafe fn outer_tile<V: F32x>(nq: usize, pf: bool, op: Outer) {
+    macro_rules! call {
+        ($n:literal) => {
+            if pf {
+                outer_block::<V, $n, true>(op)
+            } else {
+                outer_block::<V, $n, false>(op)
+            }
+        };
+    }
+    // SAFETY: forwarded; nq <= NQ of every call below.
+    unsafe {
+        match nq {
+            1 => call!(1),
+            2 => call!(2),
+            3 => call!(3),
+            _ => call!(4),
+        }
+    }
+}
+
+/// The micro-kernel of both tile products ([`Outer`]) for the `KEY_GROUP` rows `i` of one
+/// packed group and `NQ` query vectors, by `KEY_GROUP` broadcasts of `b` and `NQ` vector loads
+/// of `a` per step `t`:
+/// - `S^T` for 8 keys: `b` a packed key group, `a = Q^T`, `steps = d`, no rescale;
+/// - `O^T` for 8 value columns: `b` a packed value column group, `a = P^T`, `steps` = the
+///   tile's keys, `rescale = alpha` (none on the first tile).
+///
+/// With `PF`, also prefetches the `steps * KEY_GROUP` floats at `next` into L2.
+///
+/// # Safety
+/// `b` holds `steps * KEY_GROUP` floats; `a` has `steps` rows `ld` apart and `out` `KEY_GROUP`
+/// rows `ld` apart, each with `NQ * LANES` valid floats; `rescale`, when given, holds
+/// `NQ * LANES` floats.
 // Index loops over the const-size accumulator arrays read like the math and unroll fully.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-unsafe fn s_block<V: F32x, const NQ: usize, const PF: bool>(
-    k: *const f32,
-    qt: *const f32,
-    d: usize,
-    ld: usize,
-    st: *mut f32,
-    next: *const f32,
-) {
+unsafe fn outer_block<V: F32x, const NQ: usize, const PF: bool>(op: Outer) {
+    let Outer {
+        b,
+        a,
+        steps,
+        ld,
+        out,
+        rescale,
+        next,
+    } = op;
     let l = V::LANES;
     // SAFETY: per the contract above; the instruction set is forwarded.
     unsafe {
         let mut acc = [[V::splat(0.0); NQ]; KEY_GROUP];
-        let (mut kc, mut qc, mut pc) = (k, qt, next);
-        for _ in 0..d {
-            if PF {
-                V::prefetch_l2(pc);
-                pc = pc.wrapping_add(KEY_GROUP);
-            }
-            let mut qv = [V::splat(0.0); NQ];
-            for v in 0..NQ {
-                qv[v] = V::load(qc.add(v * l));
+        if let Some(r) = rescale {
+            let mut rv = [V::splat(0.0); NQ];
+            for j in 0..NQ {
+                rv[j] = V::load(r.add(j * l));
             }
             for i in 0..KEY_GROUP {
-                let kb = V::splat(*kc.add(i));
-                for v in 0..NQ {
-                    acc[i][v] = kb.mul_add(qv[v], acc[i][v]);
+                for j in 0..NQ {
+                    acc[i][j] = V::load(out.add(i * ld + j * l)).mul(rv[j]);
                 }
             }
-            kc = kc.add(KEY_GROUP);
-            qc = qc.add(ld);
+        }
+        let (mut bt, mut at, mut nc) = (b, a, next);
+        for _ in 0..steps {
+            if PF {
+                V::prefetch_l2(nc);
+                nc = nc.wrapping_add(KEY_GROUP);
+            }
+            let mut av = [V::splat(0.0); NQ];
+            for j in 0..NQ {
+                av[j] = V::load(at.add(j * l));
+            }
+            for i in 0..KEY_GROUP {
+                let bb = V::splat(*bt.add(i));
+                for j in 0..NQ {
+                    acc[i][j] = bb.mul_add(av[j], acc[i][j]);
+                }
+            }
+            bt = bt.add(KEY_GROUP);
+            at = at.add(ld);
         }
         for i in 0..KEY_GROUP {
-            for v in 0..NQ {
-                acc[i][v].store(st.add(i * ld + v * l));
+            for j in 0..NQ {
+                acc[i][j].store(out.add(i * ld + j * l));
             }
         }
     }
@@ -934,67 +990,6 @@ unsafe fn softmax_cols<V: F32x>(
             exp(m_old.sub(m_new)).store(alpha.as_mut_ptr().add(v * l));
             m_new.store(m.as_mut_ptr().add(v * l));
             sum.store(tsum.as_mut_ptr().add(v * l));
-        }
-    }
-}
-
-/// `O^T[i][..] = alpha * O^T[i][..] + sum_t v[t][i] * P^T[t][..]` for the 8 value columns of
-/// one packed column group and `NQ` query vectors (`first`: start from zero). With `PF`, also
-/// prefetches `n * KEY_GROUP` floats at `next` into L2.
-///
-/// # Safety
-/// `v` holds `n * KEY_GROUP` floats; `p` has `n` rows `ld` apart, `o` `KEY_GROUP` rows `ld`
-/// apart, each with `NQ * LANES` valid floats; `alpha` holds `NQ * LANES` floats.
-#[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
-#[inline(always)]
-unsafe fn pv_block<V: F32x, const NQ: usize, const PF: bool>(
-    v: *const f32,
-    p: *const f32,
-    n: usize,
-    ld: usize,
-    o: *mut f32,
-    alpha: *const f32,
-    first: bool,
-    next: *const f32,
-) {
-    let l = V::LANES;
-    // SAFETY: per the contract above; the instruction set is forwarded.
-    unsafe {
-        let mut acc = [[V::splat(0.0); NQ]; KEY_GROUP];
-        if !first {
-            let mut a = [V::splat(0.0); NQ];
-            for j in 0..NQ {
-                a[j] = V::load(alpha.add(j * l));
-            }
-            for i in 0..KEY_GROUP {
-                for j in 0..NQ {
-                    acc[i][j] = V::load(o.add(i * ld + j * l)).mul(a[j]);
-                }
-            }
-        }
-        let (mut vt, mut pt, mut nc) = (v, p, next);
-        for _ in 0..n {
-            if PF {
-                V::prefetch_l2(nc);
-                nc = nc.wrapping_add(KEY_GROUP);
-            }
-            let mut pv = [V::splat(0.0); NQ];
-            for j in 0..NQ {
-                pv[j] = V::load(pt.add(j * l));
-            }
-            for i in 0..KEY_GROUP {
-                let vb = V::splat(*vt.add(i));
-                for j in 0..NQ {
-                    acc[i][j] = vb.mul_add(pv[j], acc[i][j]);
-                }
-            }
-            vt = vt.add(KEY_GROUP);
-            pt = pt.add(ld);
-        }
-        for i in 0..KEY_GROUP {
-            for j in 0..NQ {
-                acc[i][j].store(o.add(i * ld + j * l));
-            }
         }
     }
 }
@@ -1481,7 +1476,13 @@ mod tests {
             "{e}"
         );
         let mut p = kv.clone();
-        assert!(p.repack(&k, &k, 3, 4, 1, 4).is_err());
+        let long = KvBlock {
+            k: &k,
+            v: &k,
+            len: 3,
+            row_stride: 4,
+        };
+        assert!(p.repack(&long, 1, 4).is_err());
         assert_eq!(p.len(), 2, "a failed repack leaves the packing as it was");
         // No queries: nothing to do, even without keys; equal keys give the mean of the values.
         let mut jobs = [PackedAttentionJob {
