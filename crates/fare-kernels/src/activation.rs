@@ -103,31 +103,19 @@ simd_entry!(fn exp_isa(x: &mut [f32]) => exp_slice);
 
 /// `x <- gelu_tanh(x)`, PyTorch's `gelu(x, approximate='tanh')`. Parallel over fixed chunks.
 pub fn gelu_tanh_inplace(x: &mut [f32]) {
-    gelu_tanh_inplace_isa(Isa::active(), x);
+    let isa = Isa::active();
+    for_chunks(x, |c| gelu_isa(isa, c));
 }
 
 /// `x <- x * sigmoid(x)`, PyTorch's `silu`. Parallel over fixed chunks.
 pub fn silu_inplace(x: &mut [f32]) {
-    silu_inplace_isa(Isa::active(), x);
+    let isa = Isa::active();
+    for_chunks(x, |c| silu_isa(isa, c));
 }
 
 /// `x <- e^x`, the vectorised exponential the attention softmax uses.
 pub fn exp_inplace(x: &mut [f32]) {
-    exp_inplace_isa(Isa::active(), x);
-}
-
-/// [`gelu_tanh_inplace`] on a chosen instruction set (falls back when unsupported).
-pub(crate) fn gelu_tanh_inplace_isa(isa: Isa, x: &mut [f32]) {
-    for_chunks(x, |c| gelu_isa(isa, c));
-}
-
-/// [`silu_inplace`] on a chosen instruction set.
-pub(crate) fn silu_inplace_isa(isa: Isa, x: &mut [f32]) {
-    for_chunks(x, |c| silu_isa(isa, c));
-}
-
-/// [`exp_inplace`] on a chosen instruction set.
-pub(crate) fn exp_inplace_isa(isa: Isa, x: &mut [f32]) {
+    let isa = Isa::active();
     for_chunks(x, |c| exp_isa(isa, c));
 }
 
@@ -161,7 +149,7 @@ mod tests {
         let xs = inputs();
         for isa in Isa::supported() {
             let mut y = xs.clone();
-            gelu_tanh_inplace_isa(isa, &mut y);
+            isa.pinned(|| gelu_tanh_inplace(&mut y));
             for (&x, &y) in xs.iter().zip(&y) {
                 let r = gelu_ref(f64::from(x));
                 let err = (f64::from(y) - r).abs();
@@ -187,7 +175,7 @@ mod tests {
         for isa in Isa::supported() {
             let xs = grid(-3.0, 12.0, 30_001);
             let mut y = xs.clone();
-            gelu_tanh_inplace_isa(isa, &mut y);
+            isa.pinned(|| gelu_tanh_inplace(&mut y));
             for (&x, &y) in xs.iter().zip(&y) {
                 let x = f64::from(x);
                 let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
@@ -202,7 +190,7 @@ mod tests {
         let xs = inputs();
         for isa in Isa::supported() {
             let mut y = xs.clone();
-            silu_inplace_isa(isa, &mut y);
+            isa.pinned(|| silu_inplace(&mut y));
             for (&x, &y) in xs.iter().zip(&y) {
                 let r = silu_ref(f64::from(x));
                 let err = (f64::from(y) - r).abs();
@@ -220,7 +208,7 @@ mod tests {
         xs.extend(grid(-1.0, 1.0, 10_001));
         for isa in Isa::supported() {
             let mut y = xs.clone();
-            exp_inplace_isa(isa, &mut y);
+            isa.pinned(|| exp_inplace(&mut y));
             for (&x, &y) in xs.iter().zip(&y) {
                 let r = f64::from(x).exp();
                 let rel = (f64::from(y) - r).abs() / r;
@@ -243,11 +231,11 @@ mod tests {
         ];
         for isa in Isa::supported() {
             let mut g = xs;
-            gelu_tanh_inplace_isa(isa, &mut g);
+            isa.pinned(|| gelu_tanh_inplace(&mut g));
             let mut s = xs;
-            silu_inplace_isa(isa, &mut s);
+            isa.pinned(|| silu_inplace(&mut s));
             let mut e = xs;
-            exp_inplace_isa(isa, &mut e);
+            isa.pinned(|| exp_inplace(&mut e));
             for (i, v) in [g, s].into_iter().enumerate() {
                 assert!(v[0].is_nan(), "{isa:?} #{i} at -inf: {}", v[0]);
                 assert!(
@@ -278,7 +266,7 @@ mod tests {
         for isa in Isa::supported() {
             let xs = grid(-103.0, -87.5, 1001);
             let mut y = xs.clone();
-            exp_inplace_isa(isa, &mut y);
+            isa.pinned(|| exp_inplace(&mut y));
             for (&x, &y) in xs.iter().zip(&y) {
                 let r = f64::from(x).exp();
                 // Subnormals keep an absolute accuracy of about one subnormal step.
@@ -297,11 +285,11 @@ mod tests {
         let xs: Vec<f32> = (0..103).map(|_| rng.normal() * 4.0).collect();
         for isa in Isa::supported() {
             let mut full = xs.clone();
-            gelu_tanh_inplace_isa(isa, &mut full);
+            isa.pinned(|| gelu_tanh_inplace(&mut full));
             for start in 0..20 {
                 for len in [1, 5, 16, 17, 33] {
                     let mut part = xs[start..start + len].to_vec();
-                    gelu_tanh_inplace_isa(isa, &mut part);
+                    isa.pinned(|| gelu_tanh_inplace(&mut part));
                     assert_eq!(
                         part.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
                         full[start..start + len]

@@ -42,8 +42,14 @@ impl Isa {
 
     /// The instruction set every public kernel uses: the best one this CPU supports, capped by
     /// [`ISA_ENV_VAR`] when that is set. Detected on first use and fixed for the process, so
-    /// results never change between calls.
+    /// results never change between calls. (Each kernel reads it once per call, on the calling
+    /// thread; only this crate's own unit tests can pin another one for a thread, to run the
+    /// public kernels on every instruction set.)
     pub fn active() -> Isa {
+        #[cfg(test)]
+        if let Some(isa) = PINNED.with(std::cell::Cell::get) {
+            return isa;
+        }
         static ACTIVE: OnceLock<Isa> = OnceLock::new();
         *ACTIVE.get_or_init(|| {
             let cap = std::env::var(ISA_ENV_VAR)
@@ -56,6 +62,15 @@ impl Isa {
                 .find(|isa| *isa <= cap && isa.is_supported())
                 .unwrap_or(Isa::Scalar)
         })
+    }
+
+    /// Runs `f` with [`Isa::active`] returning `self` on this thread (for this crate's tests).
+    #[cfg(test)]
+    pub(crate) fn pinned<R>(self, f: impl FnOnce() -> R) -> R {
+        let old = PINNED.with(|p| p.replace(Some(self)));
+        let r = f();
+        PINNED.with(|p| p.set(old));
+        r
     }
 
     /// The supported instruction sets (for tests and benchmarks that compare them).
@@ -81,4 +96,10 @@ impl Isa {
             Isa::Avx512 => "avx512",
         }
     }
+}
+
+#[cfg(test)]
+thread_local! {
+    /// The calling thread's instruction set while a test runs [`Isa::pinned`].
+    static PINNED: std::cell::Cell<Option<Isa>> = const { std::cell::Cell::new(None) };
 }

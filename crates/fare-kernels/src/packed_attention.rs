@@ -371,7 +371,93 @@ pub fn attention_packed(
     head_dim: usize,
     scale: f32,
 ) -> Result<(), KernelError> {
-    attention_packed_with(Isa::active(), jobs, heads, head_dim, scale)
+    positive("heads", heads)?;
+    positive("head_dim", head_dim)?;
+    if !scale.is_finite() {
+        return Err(KernelError::Param {
+            name: "scale",
+            requirement: "finite",
+        });
+    }
+    let used = mul(heads, head_dim, "heads")?;
+    let mut flops = 0u128;
+    for (ji, job) in jobs.iter().enumerate() {
+        let keys = check_job(job, ji, heads, head_dim, used)?;
+        flops += 4 * job.q_len as u128 * keys as u128 * used as u128;
+    }
+    // Pack the plain blocks into this thread's reusable buffers.
+    let mut pool = PLAIN.with(|c| c.take());
+    let mut n_plain = 0;
+    for job in jobs.iter() {
+        for s in job.segments {
+            if let KvSegment::Plain(b) = s {
+                if pool.len() <= n_plain {
+                    pool.push(PackedKv::default());
+                }
+                if let Err(e) = pool[n_plain].repack(b, heads, head_dim) {
+                    PLAIN.with(|c| c.replace(pool));
+                    return Err(e);
+                }
+                n_plain += 1;
+            }
+        }
+    }
+    let isa = crate::simd::usable(Isa::active());
+    {
+        let mut plain = pool.iter();
+        let ctxs: Vec<JobCtx<'_>> = jobs
+            .iter_mut()
+            .map(|j| {
+                let segs: Vec<Seg<'_>> = j
+                    .segments
+                    .iter()
+                    .map(|s| match *s {
+                        KvSegment::Packed { kv, start, len } => Seg { kv, start, len },
+                        KvSegment::Plain(b) => Seg {
+                            // One packing per plain segment was made above, in this order.
+                            kv: plain.next().unwrap_or(&EMPTY),
+                            start: 0,
+                            len: b.len,
+                        },
+                    })
+                    .collect();
+                let tiles = key_tiles(&segs);
+                JobCtx {
+                    q: j.q.as_ptr(),
+                    q_rs: j.q_row_stride,
+                    out: SharedMut(j.out.as_mut_ptr()),
+                    out_rs: j.out_row_stride,
+                    segs,
+                    tiles,
+                }
+            })
+            .collect();
+        let qb = super_block(isa);
+        let mut tasks = Vec::new();
+        for (ji, j) in jobs.iter().enumerate() {
+            for h in 0..heads {
+                let mut q0 = 0;
+                while q0 < j.q_len {
+                    let mq = qb.min(j.q_len - q0);
+                    tasks.push((ji, h, q0, mq));
+                    q0 += mq;
+                }
+            }
+        }
+        let run = |&(ji, h, q0, mq): &(usize, usize, usize, usize)| {
+            // SAFETY: every job was validated for (heads, head_dim); the task reads rows
+            // q0..q0+mq <= q_len of its job's queries and writes only those rows' columns of
+            // head h, disjoint from every other task; its tiles lie inside its segments.
+            unsafe { task_entry(isa, &ctxs[ji], h, q0, mq, head_dim, scale) }
+        };
+        if tasks.len() <= 1 || flops < PARALLEL_MIN_FLOPS as u128 {
+            tasks.iter().for_each(run);
+        } else {
+            tasks.par_iter().for_each(run);
+        }
+    }
+    PLAIN.with(|c| c.replace(pool));
+    Ok(())
 }
 
 /// Visible rows of one packed segment.
@@ -511,102 +597,6 @@ struct JobCtx<'a> {
 // SAFETY: `q` points into a slice borrowed for the whole call and is only read; `out` is only
 // written through disjoint (query rows x head columns) rectangles, one per task.
 unsafe impl Sync for JobCtx<'_> {}
-
-pub(crate) fn attention_packed_with(
-    isa: Isa,
-    jobs: &mut [PackedAttentionJob<'_>],
-    heads: usize,
-    head_dim: usize,
-    scale: f32,
-) -> Result<(), KernelError> {
-    positive("heads", heads)?;
-    positive("head_dim", head_dim)?;
-    if !scale.is_finite() {
-        return Err(KernelError::Param {
-            name: "scale",
-            requirement: "finite",
-        });
-    }
-    let used = mul(heads, head_dim, "heads")?;
-    let mut flops = 0u128;
-    for (ji, job) in jobs.iter().enumerate() {
-        let keys = check_job(job, ji, heads, head_dim, used)?;
-        flops += 4 * job.q_len as u128 * keys as u128 * used as u128;
-    }
-    // Pack the plain blocks into this thread's reusable buffers.
-    let mut pool = PLAIN.with(|c| c.take());
-    let mut n_plain = 0;
-    for job in jobs.iter() {
-        for s in job.segments {
-            if let KvSegment::Plain(b) = s {
-                if pool.len() <= n_plain {
-                    pool.push(PackedKv::default());
-                }
-                if let Err(e) = pool[n_plain].repack(b, heads, head_dim) {
-                    PLAIN.with(|c| c.replace(pool));
-                    return Err(e);
-                }
-                n_plain += 1;
-            }
-        }
-    }
-    let isa = crate::simd::usable(isa);
-    {
-        let mut plain = pool.iter();
-        let ctxs: Vec<JobCtx<'_>> = jobs
-            .iter_mut()
-            .map(|j| {
-                let segs: Vec<Seg<'_>> = j
-                    .segments
-                    .iter()
-                    .map(|s| match *s {
-                        KvSegment::Packed { kv, start, len } => Seg { kv, start, len },
-                        KvSegment::Plain(b) => Seg {
-                            // One packing per plain segment was made above, in this order.
-                            kv: plain.next().unwrap_or(&EMPTY),
-                            start: 0,
-                            len: b.len,
-                        },
-                    })
-                    .collect();
-                let tiles = key_tiles(&segs);
-                JobCtx {
-                    q: j.q.as_ptr(),
-                    q_rs: j.q_row_stride,
-                    out: SharedMut(j.out.as_mut_ptr()),
-                    out_rs: j.out_row_stride,
-                    segs,
-                    tiles,
-                }
-            })
-            .collect();
-        let qb = super_block(isa);
-        let mut tasks = Vec::new();
-        for (ji, j) in jobs.iter().enumerate() {
-            for h in 0..heads {
-                let mut q0 = 0;
-                while q0 < j.q_len {
-                    let mq = qb.min(j.q_len - q0);
-                    tasks.push((ji, h, q0, mq));
-                    q0 += mq;
-                }
-            }
-        }
-        let run = |&(ji, h, q0, mq): &(usize, usize, usize, usize)| {
-            // SAFETY: every job was validated for (heads, head_dim); the task reads rows
-            // q0..q0+mq <= q_len of its job's queries and writes only those rows' columns of
-            // head h, disjoint from every other task; its tiles lie inside its segments.
-            unsafe { task_entry(isa, &ctxs[ji], h, q0, mq, head_dim, scale) }
-        };
-        if tasks.len() <= 1 || flops < PARALLEL_MIN_FLOPS as u128 {
-            tasks.iter().for_each(run);
-        } else {
-            tasks.par_iter().for_each(run);
-        }
-    }
-    PLAIN.with(|c| c.replace(pool));
-    Ok(())
-}
 
 /// Stands in for a missing plain packing (never used: there is one per plain segment).
 static EMPTY: PackedKv = PackedKv {
@@ -1102,7 +1092,8 @@ mod tests {
                 out_row_stride: out_rs,
             }];
             let scale = 1.0 / (self.d as f32).sqrt();
-            attention_packed_with(isa, &mut jobs, self.heads, self.d, scale).unwrap();
+            isa.pinned(|| attention_packed(&mut jobs, self.heads, self.d, scale))
+                .unwrap();
             out
         }
 
