@@ -48,70 +48,120 @@ pub(crate) unsafe fn row_sum<V: F32x>(x: &[f32]) -> f64 {
     }
 }
 
-/// `(sum(x - m), sum((x - m)^2))` of a row.
-#[inline(always)]
-unsafe fn row_dev_moments<V: F32x>(x: &[f32], m: f32) -> (f64, f64) {
-    let n = x.len();
-    let p = x.as_ptr();
-    let l = V::LANES;
-    // SAFETY: loads stay inside x; tail lanes are filled with `m`, so their deviation is 0.
-    unsafe {
-        let mv = V::splat(m);
-        let (mut s0, mut s1, mut q0, mut q1) =
-            (V::splat(0.0), V::splat(0.0), V::splat(0.0), V::splat(0.0));
-        let mut j = 0;
-        while j + 2 * l <= n {
-            let d0 = V::load(p.add(j)).sub(mv);
-            let d1 = V::load(p.add(j + l)).sub(mv);
-            s0 = s0.add(d0);
-            s1 = s1.add(d1);
-            q0 = d0.mul_add(d0, q0);
-            q1 = d1.mul_add(d1, q1);
-            j += 2 * l;
-        }
-        while j < n {
-            let d = if j + l <= n {
-                V::load(p.add(j))
-            } else {
-                V::load_partial(p.add(j), n - j, m)
-            }
-            .sub(mv);
-            s0 = s0.add(d);
-            q0 = d.mul_add(d, q0);
-            j += l;
-        }
-        (s0.add(s1).hsum_f64(), q0.add(q1).hsum_f64())
-    }
+/// The running per-lane state of a row reduction ([`fold_row`]).
+trait Fold<V: F32x>: Copy {
+    /// Takes in the next vector of the row.
+    unsafe fn step(self, v: V) -> Self;
+    /// Combines the two accumulators at the end.
+    unsafe fn merge(self, o: Self) -> Self;
 }
 
-/// Sum of squares of a row.
+/// Folds a row into `zero`-started accumulators: two vectors at a time into two of them, then
+/// the rest one vector at a time (the last one partial, its other lanes `fill`) into the first;
+/// returns their merge.
 #[inline(always)]
-unsafe fn row_sum_sq<V: F32x>(x: &[f32]) -> f64 {
+unsafe fn fold_row<V: F32x, A: Fold<V>>(x: &[f32], fill: f32, zero: A) -> A {
     let n = x.len();
     let p = x.as_ptr();
     let l = V::LANES;
     // SAFETY: loads stay inside x (full vectors while in range, then a partial one).
     unsafe {
-        let (mut a0, mut a1) = (V::splat(0.0), V::splat(0.0));
+        let (mut a0, mut a1) = (zero, zero);
         let mut j = 0;
         while j + 2 * l <= n {
-            let v0 = V::load(p.add(j));
-            let v1 = V::load(p.add(j + l));
-            a0 = v0.mul_add(v0, a0);
-            a1 = v1.mul_add(v1, a1);
+            a0 = a0.step(V::load(p.add(j)));
+            a1 = a1.step(V::load(p.add(j + l)));
             j += 2 * l;
         }
         while j < n {
             let v = if j + l <= n {
                 V::load(p.add(j))
             } else {
-                V::load_partial(p.add(j), n - j, 0.0)
+                V::load_partial(p.add(j), n - j, fill)
             };
-            a0 = v.mul_add(v, a0);
+            a0 = a0.step(v);
             j += l;
         }
-        a0.add(a1).hsum_f64()
+        a0.merge(a1)
     }
+}
+
+/// Sums of `x - m` and of `(x - m)^2`.
+#[derive(Clone, Copy)]
+struct DevMoments<V> {
+    m: V,
+    s: V,
+    q: V,
+}
+
+impl<V: F32x> Fold<V> for DevMoments<V> {
+    #[inline(always)]
+    unsafe fn step(self, v: V) -> Self {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe {
+            let d = v.sub(self.m);
+            DevMoments {
+                m: self.m,
+                s: self.s.add(d),
+                q: d.mul_add(d, self.q),
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn merge(self, o: Self) -> Self {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe {
+            DevMoments {
+                m: self.m,
+                s: self.s.add(o.s),
+                q: self.q.add(o.q),
+            }
+        }
+    }
+}
+
+/// `(sum(x - m), sum((x - m)^2))` of a row.
+#[inline(always)]
+unsafe fn row_dev_moments<V: F32x>(x: &[f32], m: f32) -> (f64, f64) {
+    // SAFETY: forwarded; tail lanes are filled with `m`, so their deviation is 0.
+    unsafe {
+        let zero = V::splat(0.0);
+        let mv = V::splat(m);
+        let acc = fold_row::<V, _>(
+            x,
+            m,
+            DevMoments {
+                m: mv,
+                s: zero,
+                q: zero,
+            },
+        );
+        (acc.s.hsum_f64(), acc.q.hsum_f64())
+    }
+}
+
+/// Sum of squares.
+#[derive(Clone, Copy)]
+struct SumSq<V>(V);
+
+impl<V: F32x> Fold<V> for SumSq<V> {
+    #[inline(always)]
+    unsafe fn step(self, v: V) -> Self {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { SumSq(v.mul_add(v, self.0)) }
+    }
+    #[inline(always)]
+    unsafe fn merge(self, o: Self) -> Self {
+        // SAFETY: forwarded instruction-set guarantee.
+        unsafe { SumSq(self.0.add(o.0)) }
+    }
+}
+
+/// Sum of squares of a row.
+#[inline(always)]
+unsafe fn row_sum_sq<V: F32x>(x: &[f32]) -> f64 {
+    // SAFETY: forwarded; tail lanes are 0.
+    unsafe { fold_row::<V, _>(x, 0.0, SumSq(V::splat(0.0))).0.hsum_f64() }
 }
 
 /// Loads `cnt` elements of `s` at `j` (a full vector when `cnt == LANES`, zero-filled otherwise).
@@ -124,6 +174,20 @@ pub(crate) unsafe fn load_at<V: F32x>(s: &[f32], j: usize, cnt: usize) -> V {
             V::load(s.as_ptr().add(j))
         } else {
             V::load_partial(s.as_ptr().add(j), cnt, 0.0)
+        }
+    }
+}
+
+/// Stores the first `cnt` lanes of `v` into `s` at `j` (all of them when `cnt == LANES`).
+#[inline(always)]
+pub(crate) unsafe fn store_at<V: F32x>(v: V, s: &mut [f32], j: usize, cnt: usize) {
+    debug_assert!(j + cnt <= s.len());
+    // SAFETY: the caller guarantees j + cnt <= s.len().
+    unsafe {
+        if cnt == V::LANES {
+            v.store(s.as_mut_ptr().add(j));
+        } else {
+            v.store_partial(s.as_mut_ptr().add(j), cnt);
         }
     }
 }
@@ -254,68 +318,50 @@ unsafe fn ln_stats<V: F32x>(x: &[f32], eps: f32) -> (f32, f32, f32) {
     }
 }
 
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn ln_modulate_rows<V: F32x>(
-    x: &[f32],
-    width: usize,
-    eps: f32,
-    shift: &[f32],
-    scale: &[f32],
-    groups: &[u32],
-    first_row: usize,
-    out: &mut [f32],
-) {
-    for (i, o) in out.chunks_exact_mut(width).enumerate() {
-        let r = first_row + i;
-        let xr = &x[r * width..(r + 1) * width];
-        let g = groups[r] as usize;
-        let sh = &shift[g * width..(g + 1) * width];
-        let sc = &scale[g * width..(g + 1) * width];
-        // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
-        unsafe {
-            let op = Modulate {
-                norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
-                shift: sh,
-                scale: sc,
-            };
-            map_row::<V, _>(xr, o, &op);
+/// A row normalisation and its tables (all `[width]`, or `[G, width]` picked per row by
+/// `groups` for the modulation).
+#[derive(Clone, Copy)]
+enum Norm<'a> {
+    /// `LN(x) * (1 + scale[g]) + shift[g]`, `g = groups[r]`.
+    Modulate {
+        shift: &'a [f32],
+        scale: &'a [f32],
+        groups: &'a [u32],
+    },
+    /// `LN(x) * weight + bias`.
+    Affine { weight: &'a [f32], bias: &'a [f32] },
+    /// `x * rsqrt(mean(x^2) + eps) * weight`.
+    Rms { weight: &'a [f32] },
+}
+
+impl Norm<'_> {
+    /// Validates the tables for `rows` rows of `width` (after `x`, `out` and `eps`).
+    fn check(&self, rows: usize, width: usize) -> Result<(), KernelError> {
+        match *self {
+            Norm::Modulate {
+                shift,
+                scale,
+                groups,
+            } => {
+                let tables = [("shift_table", shift), ("scale_table", scale)];
+                check_groups(&tables, groups, rows, width).map(|_| ())
+            }
+            Norm::Affine { weight, bias } => {
+                exact("weight", weight.len(), width)?;
+                exact("bias", bias.len(), width)
+            }
+            Norm::Rms { weight } => exact("weight", weight.len(), width),
         }
     }
 }
 
+/// Normalises rows `first_row..` of `x` (`[rows, width]`) into `out` (whole rows).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn ln_affine_rows<V: F32x>(
+unsafe fn norm_rows<V: F32x>(
     x: &[f32],
     width: usize,
     eps: f32,
-    weight: &[f32],
-    bias: &[f32],
-    first_row: usize,
-    out: &mut [f32],
-) {
-    for (i, o) in out.chunks_exact_mut(width).enumerate() {
-        let r = first_row + i;
-        let xr = &x[r * width..(r + 1) * width];
-        // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
-        unsafe {
-            let op = Affine {
-                norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
-                weight,
-                bias,
-            };
-            map_row::<V, _>(xr, o, &op);
-        }
-    }
-}
-
-#[inline(always)]
-unsafe fn rms_rows<V: F32x>(
-    x: &[f32],
-    width: usize,
-    eps: f32,
-    weight: &[f32],
+    norm: Norm<'_>,
     first_row: usize,
     out: &mut [f32],
 ) {
@@ -324,22 +370,62 @@ unsafe fn rms_rows<V: F32x>(
         let xr = &x[r * width..(r + 1) * width];
         // SAFETY: forwarded instruction-set guarantee; load_at stays within the width.
         unsafe {
-            let ms = row_sum_sq::<V>(xr) / width as f64;
-            let op = Rms {
-                inv: V::splat((1.0 / (ms + f64::from(eps)).sqrt()) as f32),
-                weight,
-            };
-            map_row::<V, _>(xr, o, &op);
+            match norm {
+                Norm::Modulate {
+                    shift,
+                    scale,
+                    groups,
+                } => {
+                    let g = groups[r] as usize;
+                    let op = Modulate {
+                        norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
+                        shift: &shift[g * width..(g + 1) * width],
+                        scale: &scale[g * width..(g + 1) * width],
+                    };
+                    map_row::<V, _>(xr, o, &op);
+                }
+                Norm::Affine { weight, bias } => {
+                    let op = Affine {
+                        norm: Normalise::<V>::new(ln_stats::<V>(xr, eps)),
+                        weight,
+                        bias,
+                    };
+                    map_row::<V, _>(xr, o, &op);
+                }
+                Norm::Rms { weight } => {
+                    let ms = row_sum_sq::<V>(xr) / width as f64;
+                    let op = Rms {
+                        inv: V::splat((1.0 / (ms + f64::from(eps)).sqrt()) as f32),
+                        weight,
+                    };
+                    map_row::<V, _>(xr, o, &op);
+                }
+            }
         }
     }
 }
 
-simd_entry!(fn ln_modulate_isa(x: &[f32], width: usize, eps: f32, shift: &[f32], scale: &[f32],
-    groups: &[u32], first_row: usize, out: &mut [f32]) => ln_modulate_rows);
-simd_entry!(fn ln_affine_isa(x: &[f32], width: usize, eps: f32, weight: &[f32], bias: &[f32],
-    first_row: usize, out: &mut [f32]) => ln_affine_rows);
-simd_entry!(fn rms_isa(x: &[f32], width: usize, eps: f32, weight: &[f32], first_row: usize,
-    out: &mut [f32]) => rms_rows);
+simd_entry!(fn norm_isa(x: &[f32], width: usize, eps: f32, norm: Norm<'_>, first_row: usize,
+    out: &mut [f32]) => norm_rows);
+
+/// Validates, then normalises every row of `x` (`[rows, width]`) into `out`.
+fn normalise(
+    x: &[f32],
+    rows: usize,
+    width: usize,
+    eps: f32,
+    norm: Norm<'_>,
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    check_rows(x, out, rows, width)?;
+    check_eps(eps)?;
+    norm.check(rows, width)?;
+    let isa = Isa::active();
+    for_row_chunks(out, rows, width, |first, _n, chunk| {
+        norm_isa(isa, x, width, eps, norm, first, chunk)
+    });
+    Ok(())
+}
 
 /// Validates `x` and `out` of shape `[rows, width]`; returns `rows * width`.
 fn check_rows(x: &[f32], out: &[f32], rows: usize, width: usize) -> Result<usize, KernelError> {
@@ -394,53 +480,12 @@ pub fn layer_norm_modulate(
     row_group: &[u32],
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    layer_norm_modulate_isa(
-        Isa::active(),
-        x,
-        rows,
-        width,
-        eps,
-        shift_table,
-        scale_table,
-        row_group,
-        out,
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn layer_norm_modulate_isa(
-    isa: Isa,
-    x: &[f32],
-    rows: usize,
-    width: usize,
-    eps: f32,
-    shift_table: &[f32],
-    scale_table: &[f32],
-    row_group: &[u32],
-    out: &mut [f32],
-) -> Result<(), KernelError> {
-    check_rows(x, out, rows, width)?;
-    check_eps(eps)?;
-    check_groups(
-        &[("shift_table", shift_table), ("scale_table", scale_table)],
-        row_group,
-        rows,
-        width,
-    )?;
-    for_row_chunks(out, rows, width, |first, _n, chunk| {
-        ln_modulate_isa(
-            isa,
-            x,
-            width,
-            eps,
-            shift_table,
-            scale_table,
-            row_group,
-            first,
-            chunk,
-        )
-    });
-    Ok(())
+    let norm = Norm::Modulate {
+        shift: shift_table,
+        scale: scale_table,
+        groups: row_group,
+    };
+    normalise(x, rows, width, eps, norm, out)
 }
 
 /// `out[r] = LN(x[r]) * weight + bias` (PyTorch `layer_norm` with elementwise affine);
@@ -454,28 +499,7 @@ pub fn layer_norm_affine(
     bias: &[f32],
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    layer_norm_affine_isa(Isa::active(), x, rows, width, eps, weight, bias, out)
-}
-
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn layer_norm_affine_isa(
-    isa: Isa,
-    x: &[f32],
-    rows: usize,
-    width: usize,
-    eps: f32,
-    weight: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-) -> Result<(), KernelError> {
-    check_rows(x, out, rows, width)?;
-    check_eps(eps)?;
-    exact("weight", weight.len(), width)?;
-    exact("bias", bias.len(), width)?;
-    for_row_chunks(out, rows, width, |first, _n, chunk| {
-        ln_affine_isa(isa, x, width, eps, weight, bias, first, chunk)
-    });
-    Ok(())
+    normalise(x, rows, width, eps, Norm::Affine { weight, bias }, out)
 }
 
 /// `out[r] = x[r] * rsqrt(mean(x[r]^2) + eps) * weight` (PyTorch `rms_norm`);
@@ -488,25 +512,7 @@ pub fn rms_norm(
     weight: &[f32],
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    rms_norm_isa(Isa::active(), x, rows, width, eps, weight, out)
-}
-
-pub(crate) fn rms_norm_isa(
-    isa: Isa,
-    x: &[f32],
-    rows: usize,
-    width: usize,
-    eps: f32,
-    weight: &[f32],
-    out: &mut [f32],
-) -> Result<(), KernelError> {
-    check_rows(x, out, rows, width)?;
-    check_eps(eps)?;
-    exact("weight", weight.len(), width)?;
-    for_row_chunks(out, rows, width, |first, _n, chunk| {
-        rms_isa(isa, x, width, eps, weight, first, chunk)
-    });
-    Ok(())
+    normalise(x, rows, width, eps, Norm::Rms { weight }, out)
 }
 
 #[cfg(test)]
@@ -562,9 +568,11 @@ mod tests {
                     let scale = rng.normals(g * width, 0.5);
                     let groups: Vec<u32> = (0..rows).map(|_| rng.range(0, g - 1) as u32).collect();
                     let mut out = vec![0.0; rows * width];
-                    layer_norm_modulate_isa(
-                        isa, &x, rows, width, 1e-6, &shift, &scale, &groups, &mut out,
-                    )
+                    isa.pinned(|| {
+                        layer_norm_modulate(
+                            &x, rows, width, 1e-6, &shift, &scale, &groups, &mut out,
+                        )
+                    })
                     .unwrap();
                     for r in 0..rows {
                         let gi = groups[r] as usize;
@@ -599,7 +607,8 @@ mod tests {
                 let w = rng.normals(width, 1.0);
                 let b = rng.normals(width, 1.0);
                 let mut out = vec![0.0; rows * width];
-                layer_norm_affine_isa(isa, &x, rows, width, 1e-5, &w, &b, &mut out).unwrap();
+                isa.pinned(|| layer_norm_affine(&x, rows, width, 1e-5, &w, &b, &mut out))
+                    .unwrap();
                 for r in 0..rows {
                     let want: Vec<(f64, f64)> = ln_ref(&x[r * width..(r + 1) * width], 1e-5)
                         .iter()
@@ -611,7 +620,8 @@ mod tests {
                         .collect();
                     check(&out[r * width..(r + 1) * width], &want, "affine");
                 }
-                rms_norm_isa(isa, &x, rows, width, 1e-6, &w, &mut out).unwrap();
+                isa.pinned(|| rms_norm(&x, rows, width, 1e-6, &w, &mut out))
+                    .unwrap();
                 for r in 0..rows {
                     let xr = &x[r * width..(r + 1) * width];
                     let ms = xr.iter().map(|&v| f64::from(v).powi(2)).sum::<f64>() / width as f64;
@@ -636,10 +646,12 @@ mod tests {
         for isa in Isa::supported() {
             let x = vec![5.0f32; 40];
             let mut out = vec![1.0; 40];
-            layer_norm_affine_isa(isa, &x, 2, 20, 1e-6, &[1.0; 20], &[0.25; 20], &mut out).unwrap();
+            isa.pinned(|| layer_norm_affine(&x, 2, 20, 1e-6, &[1.0; 20], &[0.25; 20], &mut out))
+                .unwrap();
             assert!(out.iter().all(|&v| v == 0.25), "{out:?}");
             let mut out = vec![1.0; 40];
-            rms_norm_isa(isa, &[0.0; 40], 2, 20, 1e-6, &[1.0; 20], &mut out).unwrap();
+            isa.pinned(|| rms_norm(&[0.0; 40], 2, 20, 1e-6, &[1.0; 20], &mut out))
+                .unwrap();
             assert!(out.iter().all(|&v| v == 0.0));
         }
     }

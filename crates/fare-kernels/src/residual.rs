@@ -5,7 +5,7 @@
 //! Determinism: elementwise, fixed row groups per task.
 
 use crate::error::{exact, mul, positive, KernelError};
-use crate::norm::{check_groups, load_at};
+use crate::norm::{check_groups, load_at, store_at};
 use crate::par::for_row_chunks;
 use crate::simd::{simd_entry, F32x};
 use crate::Isa;
@@ -31,11 +31,7 @@ unsafe fn gated_rows<V: F32x>(
             unsafe {
                 let v = load_at::<V>(gr, j, cnt)
                     .mul_add(load_at::<V>(yr, j, cnt), load_at::<V>(xr, j, cnt));
-                if cnt == V::LANES {
-                    v.store(xr.as_mut_ptr().add(j));
-                } else {
-                    v.store_partial(xr.as_mut_ptr().add(j), cnt);
-                }
+                store_at(v, xr, j, cnt);
             }
             j += cnt;
         }
@@ -55,23 +51,12 @@ pub fn gated_residual_add(
     gate_table: &[f32],
     row_group: &[u32],
 ) -> Result<(), KernelError> {
-    gated_residual_add_isa(Isa::active(), x, y, rows, width, gate_table, row_group)
-}
-
-pub(crate) fn gated_residual_add_isa(
-    isa: Isa,
-    x: &mut [f32],
-    y: &[f32],
-    rows: usize,
-    width: usize,
-    gate_table: &[f32],
-    row_group: &[u32],
-) -> Result<(), KernelError> {
     positive("width", width)?;
     let n = mul(rows, width, "x")?;
     exact("x", x.len(), n)?;
     exact("y", y.len(), n)?;
     check_groups(&[("gate_table", gate_table)], row_group, rows, width)?;
+    let isa = Isa::active();
     for_row_chunks(x, rows, width, |first, _n, chunk| {
         gated_isa(isa, chunk, y, width, gate_table, row_group, first)
     });
@@ -93,7 +78,8 @@ mod tests {
                 let gate = rng.normals(2 * width, 1.0);
                 let groups: Vec<u32> = (0..rows).map(|r| (r % 2) as u32).collect();
                 let mut x = x0.clone();
-                gated_residual_add_isa(isa, &mut x, &y, rows, width, &gate, &groups).unwrap();
+                isa.pinned(|| gated_residual_add(&mut x, &y, rows, width, &gate, &groups))
+                    .unwrap();
                 for r in 0..rows {
                     for j in 0..width {
                         let i = r * width + j;
