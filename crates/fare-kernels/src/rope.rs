@@ -9,65 +9,66 @@
 //! AVX2/AVX-512). Determinism: elementwise per row; fixed row groups per task.
 
 use crate::error::{exact, mul, positive, strided, KernelError};
-use crate::norm::load_at;
+use crate::norm::{load_at, store_at};
 use crate::par::for_row_chunks;
-use crate::simd::{simd_entry, PairOps};
+use crate::simd::{simd_entry, PairOps, Scalar};
 use crate::Isa;
 
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-unsafe fn rope_rows<V: PairOps>(
-    x: &mut [f32],
-    n_rows: usize,
-    row_stride: usize,
-    heads: usize,
-    head_dim: usize,
-    cos: &[f32],
-    sin: &[f32],
-    first_row: usize,
-) {
-    let half = head_dim / 2;
-    let l = V::LANES;
-    for i in 0..n_rows {
-        let r = first_row + i;
-        let c_row = &cos[r * half..(r + 1) * half];
-        let s_row = &sin[r * half..(r + 1) * half];
-        let row = &mut x[i * row_stride..i * row_stride + heads * head_dim];
-        for xh in row.chunks_exact_mut(head_dim) {
-            let mut j = 0;
-            while j < head_dim {
-                let cnt = l.min(head_dim - j);
-                // SAFETY: j + cnt <= head_dim and (j + cnt) / 2 <= half, so every load and store
-                // is in bounds (cnt is even); the instruction set is forwarded.
-                unsafe {
-                    let (cv, sv) = if cnt == l {
-                        (
-                            V::load_half(c_row.as_ptr().add(j / 2)),
-                            V::load_half(s_row.as_ptr().add(j / 2)),
-                        )
-                    } else {
-                        (
-                            V::load_partial(c_row.as_ptr().add(j / 2), cnt / 2, 0.0),
-                            V::load_partial(s_row.as_ptr().add(j / 2), cnt / 2, 0.0),
-                        )
-                    };
-                    let xv = load_at::<V>(xh, j, cnt);
-                    let rot =
-                        xv.fmaddsub(cv.dup_low_pairs(), xv.swap_pairs().mul(sv.dup_low_pairs()));
-                    if cnt == l {
-                        rot.store(xh.as_mut_ptr().add(j));
-                    } else {
-                        rot.store_partial(xh.as_mut_ptr().add(j), cnt);
-                    }
-                }
-                j += cnt;
+/// Rotates one head's `head_dim` values (`xh`) by one table row (`c_row`, `s_row`:
+/// `head_dim / 2` entries each): the vector kernel on AVX2 / AVX-512, the plain formula on the
+/// scalar path, where one lane cannot hold a pair. A trait, not a closure, so the intrinsics
+/// inline.
+trait RotateHead {
+    /// # Safety
+    /// The instruction set of `Self` is available; `head_dim` is even.
+    unsafe fn rotate(xh: &mut [f32], c_row: &[f32], s_row: &[f32]);
+}
+
+impl<V: PairOps> RotateHead for V {
+    #[inline(always)]
+    unsafe fn rotate(xh: &mut [f32], c_row: &[f32], s_row: &[f32]) {
+        let head_dim = xh.len();
+        let l = V::LANES;
+        let mut j = 0;
+        while j < head_dim {
+            let cnt = l.min(head_dim - j);
+            // SAFETY: j + cnt <= head_dim and (j + cnt) / 2 <= half, so every load and store
+            // is in bounds (cnt is even); the instruction set is forwarded.
+            unsafe {
+                let (cv, sv) = if cnt == l {
+                    (
+                        V::load_half(c_row.as_ptr().add(j / 2)),
+                        V::load_half(s_row.as_ptr().add(j / 2)),
+                    )
+                } else {
+                    (
+                        V::load_partial(c_row.as_ptr().add(j / 2), cnt / 2, 0.0),
+                        V::load_partial(s_row.as_ptr().add(j / 2), cnt / 2, 0.0),
+                    )
+                };
+                let xv = load_at::<V>(xh, j, cnt);
+                let rot = xv.fmaddsub(cv.dup_low_pairs(), xv.swap_pairs().mul(sv.dup_low_pairs()));
+                store_at(rot, xh, j, cnt);
             }
+            j += cnt;
+        }
+    }
+}
+
+impl RotateHead for Scalar {
+    #[inline(always)]
+    unsafe fn rotate(xh: &mut [f32], c_row: &[f32], s_row: &[f32]) {
+        for ((p, &c), &s) in xh.chunks_exact_mut(2).zip(c_row).zip(s_row) {
+            let (x0, x1) = (p[0], p[1]);
+            p[0] = x0 * c - x1 * s;
+            p[1] = x1 * c + x0 * s;
         }
     }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rope_rows_scalar(
+#[inline(always)]
+unsafe fn rope_rows<R: RotateHead>(
     x: &mut [f32],
     n_rows: usize,
     row_stride: usize,
@@ -84,46 +85,20 @@ fn rope_rows_scalar(
         let s_row = &sin[r * half..(r + 1) * half];
         let row = &mut x[i * row_stride..i * row_stride + heads * head_dim];
         for xh in row.chunks_exact_mut(head_dim) {
-            for ((p, &c), &s) in xh.chunks_exact_mut(2).zip(c_row).zip(s_row) {
-                let (x0, x1) = (p[0], p[1]);
-                p[0] = x0 * c - x1 * s;
-                p[1] = x1 * c + x0 * s;
-            }
+            // SAFETY: forwarded instruction-set guarantee; head_dim is even (validated).
+            unsafe { R::rotate(xh, c_row, s_row) }
         }
     }
 }
 
 simd_entry!(fn rope_isa(x: &mut [f32], n_rows: usize, row_stride: usize, heads: usize,
-    head_dim: usize, cos: &[f32], sin: &[f32], first_row: usize) => rope_rows, scalar rope_rows_scalar);
+    head_dim: usize, cos: &[f32], sin: &[f32], first_row: usize) => rope_rows);
 
 /// Rotates `heads` interleaved-pair heads of each of `rows` rows of `x` (rows `row_stride`
 /// apart, head `h` at columns `h*head_dim..(h+1)*head_dim`) by the `[rows, head_dim/2]`
 /// tables `cos`, `sin`. `head_dim` must be even.
 #[allow(clippy::too_many_arguments)]
 pub fn rope_interleaved_inplace(
-    x: &mut [f32],
-    rows: usize,
-    row_stride: usize,
-    heads: usize,
-    head_dim: usize,
-    cos: &[f32],
-    sin: &[f32],
-) -> Result<(), KernelError> {
-    rope_interleaved_inplace_isa(
-        Isa::active(),
-        x,
-        rows,
-        row_stride,
-        heads,
-        head_dim,
-        cos,
-        sin,
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn rope_interleaved_inplace_isa(
-    isa: Isa,
     x: &mut [f32],
     rows: usize,
     row_stride: usize,
@@ -153,6 +128,7 @@ pub(crate) fn rope_interleaved_inplace_isa(
     let table = mul(rows, head_dim / 2, "cos")?;
     exact("cos", cos.len(), table)?;
     exact("sin", sin.len(), table)?;
+    let isa = Isa::active();
     for_row_chunks(x, rows, row_stride, |first, n, chunk| {
         rope_isa(isa, chunk, n, row_stride, heads, head_dim, cos, sin, first)
     });
@@ -188,7 +164,8 @@ mod tests {
                 let x0 = rng.normals((rows - 1) * stride + heads * d, 1.0);
                 let (c, s, _) = tables(&mut rng, rows, half);
                 let mut x = x0.clone();
-                rope_interleaved_inplace_isa(isa, &mut x, rows, stride, heads, d, &c, &s).unwrap();
+                isa.pinned(|| rope_interleaved_inplace(&mut x, rows, stride, heads, d, &c, &s))
+                    .unwrap();
                 for r in 0..rows {
                     for h in 0..heads {
                         for j in 0..half {

@@ -101,7 +101,8 @@ impl Elem for half::bf16 {
     }
 }
 
-/// Lane-pair operations used by the interleaved RoPE (vectors of at least 2 lanes).
+/// Lane-pair operations used by the interleaved RoPE (vectors of at least 2 lanes; the scalar
+/// path rotates its pairs without them).
 pub(crate) trait PairOps: F32x {
     /// Loads `LANES / 2` elements into the low half (the high half is unspecified).
     unsafe fn load_half(p: *const f32) -> Self;
@@ -215,8 +216,7 @@ pub(crate) const F32_MANTISSA_BITS: u32 = 23;
 /// AVX-512 and AVX2 variants are compiled with their `#[target_feature]`s; an unsupported `isa`
 /// falls back to the best supported one below it, so the entry point is safe for any `isa`
 /// (the `unsafe fn` form is for kernels that take raw pointers; its caller upholds their
-/// contract). `=> generic, scalar f` calls the separate function `f` on the scalar path (for
-/// kernels needing [`PairOps`]).
+/// contract).
 macro_rules! simd_entry {
     ($(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $(-> $ret:ty)? => $generic:ident) => {
         $crate::simd::simd_entry!(@emit [] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
@@ -227,10 +227,6 @@ macro_rules! simd_entry {
         $crate::simd::simd_entry!(@emit [unsafe] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
             // SAFETY: the scalar "vector" needs no CPU feature; other contracts are the caller's.
             scalar_body unsafe { $generic::<$crate::simd::Scalar>($($arg),*) });
-    };
-    ($(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* $(,)? ) $(-> $ret:ty)? => $generic:ident, scalar $scalar:ident) => {
-        $crate::simd::simd_entry!(@emit [] $(#[$meta])* $vis fn $name($($arg: $ty),*) $(-> $ret)? => $generic,
-            scalar_body $scalar($($arg),*));
     };
     (@emit [$($q:tt)*] $(#[$meta:meta])* $vis:vis fn $name:ident ( $($arg:ident : $ty:ty),* ) $(-> $ret:ty)? => $generic:ident, scalar_body $scalar_body:expr) => {
         $(#[$meta])*
