@@ -116,6 +116,46 @@ fn row(name: &str, t: Stats, flops: Option<f64>, peak: Option<f64>) {
     println!("{s}");
 }
 
+/// `out[m x n] = a[m x k] * b` through `gemm` with its own threading; `a` row-major, element
+/// `(kk, j)` of `b` at `b[kk * b_stride.0 + j * b_stride.1]`.
+fn gemm_own_threads(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    b_stride: (usize, usize),
+    out: &mut [f32],
+) {
+    let (rs, cs) = b_stride;
+    assert!(a.len() >= m * k && out.len() >= m * n);
+    assert!(m * n * k == 0 || b.len() > (k - 1) * rs + (n - 1) * cs);
+    // SAFETY: the asserts above keep every access inside a, b and out.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            cs as isize,
+            rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(0),
+        );
+    }
+}
+
 fn naive_gelu(x: &mut [f32]) {
     let c = (2.0f32 / std::f32::consts::PI).sqrt();
     for v in x {
@@ -241,33 +281,8 @@ fn main() {
     let a = rng.vec(n * n);
     let b = rng.vec(n * n);
     let mut c = vec![0.0f32; n * n];
-    let tp = time(
-        || unsafe {
-            // SAFETY: a, b, c are n x n row-major.
-            gemm::gemm(
-                n,
-                n,
-                n,
-                c.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                1,
-                n as isize,
-                b.as_ptr(),
-                1,
-                n as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::Rayon(0),
-            );
-        },
-        quick,
-    );
+    // b row-major: element (kk, j) at kk * n + j.
+    let tp = time(|| gemm_own_threads(n, n, n, &a, &b, (n, 1), &mut c), quick);
     let peak = 2.0 * (n * n * n) as f64 / tp.cpu1 / 1e6;
     row(
         &format!("peak: gemm {n}^3 (gemm's own threading)"),
@@ -420,31 +435,9 @@ fn main() {
                 fl,
                 peak,
             );
+            // W^T: element (kk, j) at j * k + kk.
             let t_own = time(
-                || unsafe {
-                    // SAFETY: shapes as above; out is m x nn.
-                    gemm::gemm(
-                        m,
-                        nn,
-                        k,
-                        out.as_mut_ptr(),
-                        1,
-                        nn as isize,
-                        false,
-                        x.as_ptr(),
-                        1,
-                        k as isize,
-                        w.as_ptr(),
-                        k as isize,
-                        1,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::Rayon(0),
-                    );
-                },
+                || gemm_own_threads(m, nn, k, &x, &w, (1, k), &mut out),
                 quick,
             );
             row("  gemm's own threading, no bias", t_own, fl, peak);
