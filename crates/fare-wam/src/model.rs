@@ -378,6 +378,21 @@ pub(crate) struct Pass {
     pub need_output: bool,
 }
 
+impl Pass {
+    /// The cache entry this pass writes (`rows` rows of `len` tokens holding `kv`), when it
+    /// writes one.
+    pub(crate) fn entry(&self, rows: usize, len: usize, kv: KvStore) -> Option<SegmentData> {
+        self.write.map(|(kind, chunk)| SegmentData {
+            chunk,
+            kind,
+            modality: self.mode,
+            rows,
+            len,
+            kv,
+        })
+    }
+}
+
 /// The LingBot-VA transformer's weights.
 #[derive(Debug, Clone)]
 pub struct Transformer {
@@ -723,18 +738,12 @@ impl Transformer {
             x = ops::gated_residual(&x, &ff, &c_gate)?;
         }
 
-        if let Some((kind, chunk)) = pass.write {
-            cache.push(SegmentData {
-                chunk,
-                kind,
-                modality: pass.mode,
-                rows,
-                len: seq,
-                kv: KvStore::Tensors {
-                    k: written_k,
-                    v: written_v,
-                },
-            })?;
+        let kv = KvStore::Tensors {
+            k: written_k,
+            v: written_v,
+        };
+        if let Some(entry) = pass.entry(rows, seq, kv) {
+            cache.push(entry)?;
         }
         if !pass.need_output {
             return Ok(None);

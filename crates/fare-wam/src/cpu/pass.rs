@@ -11,7 +11,7 @@ use super::linear::modulation_tables;
 use super::linear::KernelOps;
 use super::pool::Buf;
 use super::{kernel, profile, Host};
-use crate::cache::{KvCache, KvStore, SegmentData};
+use crate::cache::{KvCache, KvStore};
 use crate::error::Result;
 use crate::model::{Geometry, Pass, TextCond, TextKv, Transformer};
 use crate::prologue::Prologue;
@@ -179,15 +179,8 @@ impl Transformer {
             }
         }
 
-        if let Some((kind, chunk)) = pass.write {
-            cache.push(SegmentData {
-                chunk,
-                kind,
-                modality: pass.mode,
-                rows,
-                len: seq,
-                kv: KvStore::Packed(written),
-            })?;
+        if let Some(entry) = pass.entry(rows, seq, KvStore::Packed(written)) {
+            cache.push(entry)?;
         }
         if !pass.need_output {
             return Ok(None);
