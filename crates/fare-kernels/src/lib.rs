@@ -63,7 +63,7 @@ mod testutil;
 pub use activation::{exp_inplace, gelu_tanh_inplace, silu_inplace};
 pub use error::KernelError;
 pub use isa::Isa;
-pub use matmul::{linear, matmul};
+pub use matmul::{linear, matmul, Tile};
 pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
 pub use packed_attention::{attention_packed, KvBlock, KvSegment, PackedAttentionJob, PackedKv};
 pub use packed_linear::PackedLinear;

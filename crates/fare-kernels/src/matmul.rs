@@ -162,6 +162,17 @@ pub fn matmul(
     Ok(())
 }
 
+/// The output tile of [`linear`]: chosen from the shape alone ([`tile_shape`]), or fixed, for
+/// tuning the tiler on a given machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tile {
+    /// [`tile_shape`] of the product.
+    Auto,
+    /// An explicit `(rows, cols)` tile. Results are deterministic for any fixed tile, but differ
+    /// in the last bits between tiles of different shapes.
+    Fixed(usize, usize),
+}
+
 /// `out[rows x out_dim] = x[rows x in_dim] * weight^T + bias`, PyTorch's `F.linear` with the
 /// weight in its `[out_dim, in_dim]` layout; `out_dim = weight.len() / in_dim`.
 pub fn linear(
@@ -171,27 +182,17 @@ pub fn linear(
     weight: &[f32],
     bias: Option<&[f32]>,
     out: &mut [f32],
+    tile: Tile,
 ) -> Result<(), KernelError> {
-    let (out_dim, tile) = check_linear(x, rows, in_dim, weight, bias, out)?;
-    linear_tiled(x, rows, in_dim, weight, out_dim, bias, out, tile);
-    Ok(())
-}
-
-/// [`linear`] with an explicit output tile `(rows, cols)`, for tuning the tiler on a given
-/// machine. Results are deterministic for any fixed tile, but differ in the last bits between
-/// tiles of different shapes.
-pub fn linear_with_tile(
-    x: &[f32],
-    rows: usize,
-    in_dim: usize,
-    weight: &[f32],
-    bias: Option<&[f32]>,
-    out: &mut [f32],
-    tile: (usize, usize),
-) -> Result<(), KernelError> {
-    let (out_dim, _) = check_linear(x, rows, in_dim, weight, bias, out)?;
-    positive("tile rows", tile.0)?;
-    positive("tile cols", tile.1)?;
+    let (out_dim, auto) = check_linear(x, rows, in_dim, weight, bias, out)?;
+    let tile = match tile {
+        Tile::Auto => auto,
+        Tile::Fixed(r, c) => {
+            positive("tile rows", r)?;
+            positive("tile cols", c)?;
+            (r, c)
+        }
+    };
     linear_tiled(x, rows, in_dim, weight, out_dim, bias, out, tile);
     Ok(())
 }
@@ -273,10 +274,10 @@ mod tests {
             let w = rng.normals(n * k, 1.0);
             let b = rng.normals(n, 1.0);
             let mut out = vec![f32::NAN; rows * n];
-            linear(&x, rows, k, &w, Some(&b), &mut out).unwrap();
+            linear(&x, rows, k, &w, Some(&b), &mut out, Tile::Auto).unwrap();
             check_linear(&x, rows, k, &w, Some(&b), &out);
             let mut out = vec![f32::NAN; rows * n];
-            linear(&x, rows, k, &w, None, &mut out).unwrap();
+            linear(&x, rows, k, &w, None, &mut out, Tile::Auto).unwrap();
             check_linear(&x, rows, k, &w, None, &out);
         }
     }
@@ -298,17 +299,79 @@ mod tests {
     #[test]
     fn zero_rows_and_bad_shapes() {
         let mut out: Vec<f32> = vec![];
-        linear(&[], 0, 4, &[1.0; 8], None, &mut out).unwrap();
+        linear(&[], 0, 4, &[1.0; 8], None, &mut out, Tile::Auto).unwrap();
         let mut out = vec![3.0f32; 4];
-        let e = linear(&[1.0; 8], 2, 4, &[1.0; 7], None, &mut out).unwrap_err();
+        let e = linear(&[1.0; 8], 2, 4, &[1.0; 7], None, &mut out, Tile::Auto).unwrap_err();
         assert!(matches!(e, KernelError::Length { name: "weight", .. }));
-        let e = linear(&[1.0; 8], 2, 4, &[1.0; 8], Some(&[0.0; 3]), &mut out).unwrap_err();
+        let e = linear(
+            &[1.0; 8],
+            2,
+            4,
+            &[1.0; 8],
+            Some(&[0.0; 3]),
+            &mut out,
+            Tile::Auto,
+        )
+        .unwrap_err();
         assert!(matches!(e, KernelError::Length { name: "bias", .. }));
-        let e = linear(&[1.0; 8], 2, 4, &[1.0; 12], None, &mut out).unwrap_err();
+        let e = linear(&[1.0; 8], 2, 4, &[1.0; 12], None, &mut out, Tile::Auto).unwrap_err();
         assert!(matches!(e, KernelError::Length { name: "out", .. }));
         let e = matmul(&[1.0; 8], &[1.0; 8], 2, 4, 3, &mut out).unwrap_err();
         assert!(matches!(e, KernelError::Length { name: "b", .. }));
+        let e = linear(
+            &[1.0; 8],
+            2,
+            4,
+            &[1.0; 8],
+            None,
+            &mut out,
+            Tile::Fixed(0, 2),
+        )
+        .unwrap_err();
+        assert!(matches!(
+            e,
+            KernelError::Dim {
+                name: "tile rows",
+                ..
+            }
+        ));
+        let e = linear(
+            &[1.0; 8],
+            2,
+            4,
+            &[1.0; 8],
+            None,
+            &mut out,
+            Tile::Fixed(2, 0),
+        )
+        .unwrap_err();
+        assert!(matches!(
+            e,
+            KernelError::Dim {
+                name: "tile cols",
+                ..
+            }
+        ));
         assert_eq!(out, vec![3.0; 4]);
+    }
+
+    #[test]
+    fn any_fixed_tile_computes_the_product() {
+        let mut rng = Rng::new(47);
+        let (rows, k, n) = (37, 24, 50);
+        let x = rng.normals(rows * k, 1.0);
+        let w = rng.normals(n * k, 1.0);
+        let b = rng.normals(n, 1.0);
+        for tile in [
+            Tile::Fixed(1, 1),
+            Tile::Fixed(16, 16),
+            Tile::Fixed(37, 7),
+            Tile::Fixed(64, 64),
+        ] {
+            let mut out = vec![0.0; rows * n];
+            linear(&x, rows, k, &w, Some(&b), &mut out, tile).unwrap();
+            check_linear(&x, rows, k, &w, Some(&b), &out);
+        }
     }
 
     #[test]
@@ -320,7 +383,7 @@ mod tests {
             let b = rng.normals(n, 1.0);
             let run = || {
                 let mut out = vec![0.0; rows * n];
-                linear(&x, rows, k, &w, Some(&b), &mut out).unwrap();
+                linear(&x, rows, k, &w, Some(&b), &mut out, Tile::Auto).unwrap();
                 bits(&out)
             };
             assert!(

@@ -147,7 +147,8 @@ fn matmul_gflops(m: usize, k: usize, n: usize, reps: usize) -> Result<f64> {
         std::hint::black_box(&c);
         best = best.min(t.elapsed().as_secs_f64());
         let t = Instant::now();
-        fare_kernels::linear(&av, m, k, &bv, None, &mut out).map_err(|e| anyhow!("{e}"))?;
+        fare_kernels::linear(&av, m, k, &bv, None, &mut out, fare_kernels::Tile::Auto)
+            .map_err(|e| anyhow!("{e}"))?;
         std::hint::black_box(&out);
         best = best.min(t.elapsed().as_secs_f64());
     }

@@ -12,7 +12,7 @@
 //! and mean per sweep as single-thread CPU time and as 2-thread wall time.
 //! Timings on a shared machine are noisy: compare medians of repeated runs.
 
-use fare_kernels::matmul::{linear_with_tile, tile_shape};
+use fare_kernels::matmul::{tile_shape, Tile};
 use fare_kernels::{
     attention_packed, gated_residual_add, gelu_tanh_inplace, layer_norm_modulate, linear, rms_norm,
     rope_interleaved_inplace, silu_inplace, Isa, KvBlock, KvSegment, PackedAttentionJob, PackedKv,
@@ -212,7 +212,7 @@ fn naive_attention(
             }
         }
         let mut s = vec![0.0f32; q_len * n];
-        linear(&qh, q_len, d, &kh, None, &mut s).unwrap();
+        linear(&qh, q_len, d, &kh, None, &mut s, Tile::Auto).unwrap();
         for row in s.chunks_mut(n) {
             let m = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b * scale));
             let mut sum = 0.0;
@@ -225,7 +225,7 @@ fn naive_attention(
             }
         }
         let mut oh = vec![0.0f32; q_len * d];
-        linear(&s, q_len, n, &vt, None, &mut oh).unwrap();
+        linear(&s, q_len, n, &vt, None, &mut oh, Tile::Auto).unwrap();
         for i in 0..q_len {
             out[i * hd + h * d..i * hd + (h + 1) * d].copy_from_slice(&oh[i * d..(i + 1) * d]);
         }
@@ -429,7 +429,7 @@ fn main() {
             row(
                 &format!("linear {m}x{k} * {k}x{nn} (tile {}x{})", tile.0, tile.1),
                 time(
-                    || linear(&x, m, k, &w, Some(&bias), &mut out).unwrap(),
+                    || linear(&x, m, k, &w, Some(&bias), &mut out, Tile::Auto).unwrap(),
                     quick,
                 ),
                 fl,
@@ -464,7 +464,10 @@ fn main() {
                     row(
                         &format!("  tile {}x{}", t.0, t.1),
                         time(
-                            || linear_with_tile(&x, m, k, &w, Some(&bias), &mut out, t).unwrap(),
+                            || {
+                                linear(&x, m, k, &w, Some(&bias), &mut out, Tile::Fixed(t.0, t.1))
+                                    .unwrap()
+                            },
                             quick,
                         ),
                         fl,

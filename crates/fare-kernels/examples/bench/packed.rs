@@ -82,12 +82,29 @@ fn print_speedup(what: &str, old: [(f64, f64, f64); 2], new: [(f64, f64, f64); 2
     );
 }
 
+/// A weight, its bias, and its `(out_dim, in_dim)`.
+type Weight = (Vec<f32>, Vec<f32>, usize, usize);
+
+/// One of the model's linears on `m` rows through `linear` (gemm, per-call packing).
+fn gemm_linear(x: &[f32], m: usize, (w, b, n, k): &Weight, out: &mut [f32]) {
+    linear(
+        &x[..m * k],
+        m,
+        *k,
+        w,
+        Some(b),
+        &mut out[..m * n],
+        Tile::Auto,
+    )
+    .unwrap();
+}
+
 /// `linear` (gemm, per-call packing) against [`PackedLinear`] on the model's 4 blocks x 8
 /// weights, called in model order so the weights come from L2/L3 as in a pass.
 pub(super) fn packed_linear_section(quick: bool) {
     println!("\n-- packed linear vs linear: 4 blocks x 8 weights cycled, x [m, 256] --");
     let mut rng = Rng(7);
-    let weights: Vec<(Vec<f32>, Vec<f32>, usize, usize)> = (0..BLOCKS)
+    let weights: Vec<Weight> = (0..BLOCKS)
         .flat_map(|_| BLOCK_LINEARS)
         .map(|(n, k)| (rng.vec(n * k), rng.vec(n), n, k))
         .collect();
@@ -103,8 +120,8 @@ pub(super) fn packed_linear_section(quick: bool) {
             .map(|(_, _, n, k)| 2.0 * (m * n * k) as f64)
             .sum();
         let mut old = || {
-            for (w, b, n, k) in &weights {
-                linear(&x[..m * k], m, *k, w, Some(b), &mut out[..m * n]).unwrap();
+            for weight in &weights {
+                gemm_linear(&x, m, weight, &mut out);
             }
             black_box(&out);
         };
@@ -140,13 +157,14 @@ pub(super) fn packed_linear_section(quick: bool) {
         let (o0, o1) = outs.split_at_mut(1);
         let mut f = || {
             let run = |x: &[f32], out: &mut [f32]| {
-                for (i, (w, b, n, k)) in weights.iter().enumerate() {
+                for (i, weight) in weights.iter().enumerate() {
                     if packed_path {
+                        let (_, _, n, k) = weight;
                         packed[i]
                             .forward(&x[..m * k], m, &mut out[..m * n])
                             .unwrap();
                     } else {
-                        linear(&x[..m * k], m, *k, w, Some(b), &mut out[..m * n]).unwrap();
+                        gemm_linear(x, m, weight, out);
                     }
                 }
             };
