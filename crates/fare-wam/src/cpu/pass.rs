@@ -32,8 +32,9 @@ impl Transformer {
         // The whole pass runs on a rayon worker: its kernels' splits then go through the
         // worker's own deque instead of each being injected from outside the pool and waited
         // for (measured: an action pass, 32 tokens over 1088 cached, 3.2 ms -> 2.7 ms).
+        let geo = self.geometry(&pass)?;
         profile::time(kind, || {
-            rayon::scope(|_| self.run_pass_cpu_inner(cache, text, pass))
+            rayon::scope(|_| self.run_pass_cpu_inner(cache, text, pass, geo))
         })
     }
 
@@ -42,9 +43,9 @@ impl Transformer {
         cache: &mut KvCache,
         text: &TextCond,
         pass: Pass,
+        geo: Geometry,
     ) -> Result<Option<Tensor>> {
         let cfg = &self.cfg;
-        let geo = self.geometry(&pass)?;
         let Geometry {
             seq,
             c,
