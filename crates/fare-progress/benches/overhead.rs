@@ -107,7 +107,7 @@ async fn run() {
         let ctx = EpisodeContext::new("push the block", start.clone(), None).unwrap();
         let t0 = Instant::now();
         let est = backend
-            .estimate(&ctx, before, after)
+            .estimate(ctx.hop(before, after).unwrap())
             .await
             .expect("estimate");
         let dt = t0.elapsed();
@@ -129,7 +129,7 @@ async fn run() {
     for (i, w) in chain.windows(2).enumerate() {
         let t0 = Instant::now();
         backend
-            .estimate(&ctx, &w[0], &w[1])
+            .estimate(ctx.hop(&w[0], &w[1]).unwrap())
             .await
             .expect("estimate");
         if i >= WARMUP {
@@ -146,7 +146,10 @@ async fn run() {
     let mut cached = Vec::new();
     for i in 0..n {
         let t0 = Instant::now();
-        backend.estimate(&ctx, b, a).await.expect("estimate");
+        backend
+            .estimate(ctx.hop(b, a).unwrap())
+            .await
+            .expect("estimate");
         if i >= WARMUP {
             cached.push(t0.elapsed());
         }

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::breaker::BreakerSnapshot;
 use crate::error::ProgressError;
-use crate::observation::{EpisodeContext, Observation};
+use crate::observation::{EpisodeContext, Hop, Observation};
 
 /// Which backend produced (or failed to produce) an estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -128,16 +128,12 @@ pub trait ProgressBackend: Send + Sync + fmt::Debug {
     /// The backend's kind.
     fn kind(&self) -> BackendKind;
 
-    /// Estimate the hop p ∈ [−1, 1] from `before` to `after` for the episode `ctx`.
+    /// Estimate the progress p ∈ [−1, 1] of a hop from BEFORE to AFTER within its episode.
     ///
     /// In incremental use (BEFORE = the previous observation) this is exactly p_t of
-    /// Eq. 2; for a hypothesis, BEFORE = o_t and AFTER = its last imagined frame.
-    async fn estimate(
-        &self,
-        ctx: &EpisodeContext,
-        before: &Observation,
-        after: &Observation,
-    ) -> Result<ProgressEstimate, ProgressError>;
+    /// Eq. 2; for a hypothesis, BEFORE = o_t and AFTER = its last imagined frame. The hop's
+    /// views already match the episode's layout ([`EpisodeContext::hop`] checked them).
+    async fn estimate(&self, hop: Hop<'_>) -> Result<ProgressEstimate, ProgressError>;
 
     /// Check whether the backend can serve estimates (for `openai`: GET /v1/models).
     async fn health(&self) -> HealthReport;
@@ -161,7 +157,8 @@ pub async fn estimate_batch(
     let until = tokio::time::Instant::now() + deadline;
     let deadline_ms = u64::try_from(deadline.as_millis()).unwrap_or(u64::MAX);
     let calls = pairs.iter().map(|(before, after)| async move {
-        match tokio::time::timeout_at(until, backend.estimate(ctx, before, after)).await {
+        let hop = ctx.hop(before, after)?;
+        match tokio::time::timeout_at(until, backend.estimate(hop)).await {
             Ok(result) => result,
             Err(_elapsed) => Err(ProgressError::DeadlineExceeded { deadline_ms }),
         }

@@ -6,7 +6,7 @@ use async_trait::async_trait;
 
 use crate::backend::{BackendKind, HealthReport, ProgressBackend, ProgressEstimate};
 use crate::error::ProgressError;
-use crate::observation::{EpisodeContext, Observation};
+use crate::observation::Hop;
 
 /// Returns the progress the AFTER observation carries.
 #[derive(Debug, Clone, Copy, Default)]
@@ -18,15 +18,10 @@ impl ProgressBackend for ClientBackend {
         BackendKind::Client
     }
 
-    async fn estimate(
-        &self,
-        ctx: &EpisodeContext,
-        before: &Observation,
-        after: &Observation,
-    ) -> Result<ProgressEstimate, ProgressError> {
-        ctx.check_pair(before, after)?;
+    async fn estimate(&self, hop: Hop<'_>) -> Result<ProgressEstimate, ProgressError> {
         // The value was range-checked when it was attached to the observation.
-        let value = after
+        let value = hop
+            .after()
             .reported_progress()
             .ok_or(ProgressError::NotReported)?;
         Ok(ProgressEstimate {
@@ -49,6 +44,7 @@ impl ProgressBackend for ClientBackend {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::observation::{EpisodeContext, Observation};
     use image::RgbImage;
 
     #[tokio::test]
@@ -56,11 +52,17 @@ mod tests {
         let o = Observation::new(vec![RgbImage::new(2, 2)]).unwrap();
         let ctx = EpisodeContext::new("t", o.clone(), None).unwrap();
         let after = o.clone().with_reported_progress(-0.25).unwrap();
-        let est = ClientBackend.estimate(&ctx, &o, &after).await.unwrap();
+        let est = ClientBackend
+            .estimate(ctx.hop(&o, &after).unwrap())
+            .await
+            .unwrap();
         assert_eq!(est.value, -0.25);
         assert_eq!(est.backend, BackendKind::Client);
         assert_eq!(
-            ClientBackend.estimate(&ctx, &after, &o).await.unwrap_err(),
+            ClientBackend
+                .estimate(ctx.hop(&after, &o).unwrap())
+                .await
+                .unwrap_err(),
             ProgressError::NotReported
         );
         let two = Observation::new(vec![RgbImage::new(2, 2); 2])
@@ -68,7 +70,7 @@ mod tests {
             .with_reported_progress(0.5)
             .unwrap();
         assert!(matches!(
-            ClientBackend.estimate(&ctx, &o, &two).await.unwrap_err(),
+            ctx.hop(&o, &two).unwrap_err(),
             ProgressError::InvalidInput { .. }
         ));
         assert!(ClientBackend.health().await.healthy);

@@ -19,7 +19,7 @@ use crate::backend::{BackendKind, HealthReport, ProgressBackend, ProgressEstimat
 use crate::config::GoalConfig;
 use crate::error::ProgressError;
 use crate::imaging::resize_triangle;
-use crate::observation::{EpisodeContext, Observation};
+use crate::observation::{EpisodeContext, Hop, Observation};
 
 /// Below this d_0 the first observation is taken to equal the goal: one 8-bit level of
 /// difference in a single pixel of a 160×128 view already gives d ≈ 2.5e-10.
@@ -192,17 +192,17 @@ impl ProgressBackend for GoalBackend {
         BackendKind::Goal
     }
 
-    async fn estimate(
-        &self,
-        ctx: &EpisodeContext,
-        before: &Observation,
-        after: &Observation,
-    ) -> Result<ProgressEstimate, ProgressError> {
+    async fn estimate(&self, pair: Hop<'_>) -> Result<ProgressEstimate, ProgressError> {
         let started = std::time::Instant::now();
-        let state = self.state(ctx)?;
-        ctx.check_pair(before, after)?;
-        let phi_b = phi(mean_view_mse(&self.working(before), &state.goal), state.d0);
-        let phi_a = phi(mean_view_mse(&self.working(after), &state.goal), state.d0);
+        let state = self.state(pair.ctx())?;
+        let phi_b = phi(
+            mean_view_mse(&self.working(pair.before()), &state.goal),
+            state.d0,
+        );
+        let phi_a = phi(
+            mean_view_mse(&self.working(pair.after()), &state.goal),
+            state.d0,
+        );
         Ok(ProgressEstimate {
             value: hop(phi_b, phi_a) as f32,
             backend: BackendKind::Goal,
@@ -346,7 +346,7 @@ mod tests {
         let traj: Vec<Observation> = ts.iter().map(|&t| obs_at(&start, &goal, t)).collect();
         let mut p_acc = 0.0f64;
         for w in traj.windows(2) {
-            let est = b.estimate(&ctx, &w[0], &w[1]).await.unwrap();
+            let est = b.estimate(ctx.hop(&w[0], &w[1]).unwrap()).await.unwrap();
             assert_eq!(est.backend, BackendKind::Goal);
             assert!((-1.0..=1.0).contains(&est.value));
             p_acc = integrate(p_acc, f64::from(est.value));
@@ -354,7 +354,10 @@ mod tests {
             assert!((p_acc - phi_a).abs() < 1e-6, "P = {p_acc}, Φ = {phi_a}");
         }
         // Moving away from the goal gives a negative hop.
-        let back = b.estimate(&ctx, &traj[2], &traj[1]).await.unwrap();
+        let back = b
+            .estimate(ctx.hop(&traj[2], &traj[1]).unwrap())
+            .await
+            .unwrap();
         assert!(back.value < 0.0);
     }
 
@@ -365,7 +368,7 @@ mod tests {
         let o = Observation::new(start.clone()).unwrap();
         let no_goal = EpisodeContext::new("t", o.clone(), None).unwrap();
         assert_eq!(
-            b.estimate(&no_goal, &o, &o).await.unwrap_err(),
+            b.estimate(no_goal.hop(&o, &o).unwrap()).await.unwrap_err(),
             ProgressError::NoGoalObservation
         );
         let degenerate = EpisodeContext::new(
@@ -375,12 +378,14 @@ mod tests {
         )
         .unwrap();
         assert!(matches!(
-            b.estimate(&degenerate, &o, &o).await.unwrap_err(),
+            b.estimate(degenerate.hop(&o, &o).unwrap())
+                .await
+                .unwrap_err(),
             ProgressError::DegenerateGoal { .. }
         ));
         let two = Observation::new(start[..2].to_vec()).unwrap();
         assert!(matches!(
-            b.estimate(&ctx, &o, &two).await.unwrap_err(),
+            ctx.hop(&o, &two).unwrap_err(),
             ProgressError::InvalidInput { ref field, .. } if field == "after.views"
         ));
     }

@@ -94,7 +94,7 @@ pub use config::{BackendConfig, GoalConfig, OpenAiConfig, ProgressConfig, Refere
 pub use error::{ConfigError, ErrorKind, ProgressError};
 pub use goal::GoalBackend;
 pub use none::NoneBackend;
-pub use observation::{EpisodeContext, Observation};
+pub use observation::{EpisodeContext, Hop, Observation};
 pub use openai::{OpenAiBackend, OpenAiOptions, OpenAiStats};
 pub use probe::{progress_probe, ProbeOptions, ProbeResult};
 pub use retry::{RecordingSleeper, Sleeper, TokioSleeper};

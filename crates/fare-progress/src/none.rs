@@ -5,7 +5,7 @@ use async_trait::async_trait;
 
 use crate::backend::{BackendKind, HealthReport, ProgressBackend, ProgressEstimate};
 use crate::error::ProgressError;
-use crate::observation::{EpisodeContext, Observation};
+use crate::observation::Hop;
 
 /// Always answers [`ProgressError::Disabled`].
 #[derive(Debug, Clone, Copy, Default)]
@@ -17,12 +17,7 @@ impl ProgressBackend for NoneBackend {
         BackendKind::None
     }
 
-    async fn estimate(
-        &self,
-        _ctx: &EpisodeContext,
-        _before: &Observation,
-        _after: &Observation,
-    ) -> Result<ProgressEstimate, ProgressError> {
+    async fn estimate(&self, _hop: Hop<'_>) -> Result<ProgressEstimate, ProgressError> {
         Err(ProgressError::Disabled)
     }
 
@@ -34,6 +29,7 @@ impl ProgressBackend for NoneBackend {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::observation::{EpisodeContext, Observation};
     use image::RgbImage;
 
     #[tokio::test]
@@ -43,7 +39,10 @@ mod tests {
             .with_reported_progress(0.5)
             .unwrap();
         let ctx = EpisodeContext::new("t", o.clone(), None).unwrap();
-        let e = NoneBackend.estimate(&ctx, &o, &o).await.unwrap_err();
+        let e = NoneBackend
+            .estimate(ctx.hop(&o, &o).unwrap())
+            .await
+            .unwrap_err();
         assert_eq!(e, ProgressError::Disabled);
         assert!(e.is_disabled());
     }

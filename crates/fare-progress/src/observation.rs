@@ -124,6 +124,33 @@ pub struct EpisodeContext {
     goal_states: Mutex<GoalStates>,
 }
 
+/// One hop of an episode: BEFORE and AFTER, of the episode's camera layout (made only by
+/// [`EpisodeContext::hop`]). In incremental use BEFORE is the previous observation; for a
+/// hypothesis, BEFORE = o_t and AFTER = its last imagined frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Hop<'a> {
+    ctx: &'a EpisodeContext,
+    before: &'a Observation,
+    after: &'a Observation,
+}
+
+impl<'a> Hop<'a> {
+    /// The episode (instruction, first observation, goal).
+    pub fn ctx(&self) -> &'a EpisodeContext {
+        self.ctx
+    }
+
+    /// The observation the hop starts from.
+    pub fn before(&self) -> &'a Observation {
+        self.before
+    }
+
+    /// The observation the hop ends at.
+    pub fn after(&self) -> &'a Observation {
+        self.after
+    }
+}
+
 impl EpisodeContext {
     /// Validate and build a context.
     ///
@@ -176,12 +203,13 @@ impl EpisodeContext {
         self.reference_start.num_views()
     }
 
-    /// Check that a (BEFORE, AFTER) pair matches this episode's camera layout.
-    pub fn check_pair(
-        &self,
-        before: &Observation,
-        after: &Observation,
-    ) -> Result<(), ProgressError> {
+    /// The (BEFORE, AFTER) pair `before -> after` of this episode, checked against its camera
+    /// layout: the one value a progress model scores. The error names the observation.
+    pub fn hop<'a>(
+        &'a self,
+        before: &'a Observation,
+        after: &'a Observation,
+    ) -> Result<Hop<'a>, ProgressError> {
         for (name, obs) in [("before", before), ("after", after)] {
             if obs.num_views() != self.num_views() {
                 return Err(ProgressError::invalid(
@@ -194,7 +222,11 @@ impl EpisodeContext {
                 ));
             }
         }
-        Ok(())
+        Ok(Hop {
+            ctx: self,
+            before,
+            after,
+        })
     }
 
     /// The memoised goal state for a working resolution, computing it with `make` on first
@@ -278,14 +310,15 @@ mod tests {
         );
         let ctx = EpisodeContext::new("task", start.clone(), None).unwrap();
         let one = Observation::new(vec![img(4, 4)]).unwrap();
-        let e = ctx.check_pair(&start, &one).unwrap_err();
+        let e = ctx.hop(&start, &one).unwrap_err();
         assert!(
             matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "after.views")
         );
-        let e = ctx.check_pair(&one, &start).unwrap_err();
+        let e = ctx.hop(&one, &start).unwrap_err();
         assert!(
             matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "before.views")
         );
-        ctx.check_pair(&start, &start).unwrap();
+        let hop = ctx.hop(&start, &start).unwrap();
+        assert!(std::ptr::eq(hop.before(), &start) && std::ptr::eq(hop.ctx(), &ctx));
     }
 }

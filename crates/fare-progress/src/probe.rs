@@ -238,7 +238,7 @@ pub async fn progress_probe(opts: &ProbeOptions) -> Result<ProbeResult, ProbeErr
             reason: e.to_string(),
         })?;
     let started = Instant::now();
-    let outcome = backend.estimate(&ctx, &before, &after).await;
+    let outcome = async { backend.estimate(ctx.hop(&before, &after)?).await }.await;
     let latency_ms = started.elapsed().as_secs_f64() * 1e3;
     Ok(match outcome {
         Ok(est) => ProbeResult {

@@ -108,7 +108,7 @@ impl ProgressModels {
         before: &Observation,
         after: &Observation,
     ) -> Result<ProgressEstimate, ProgressError> {
-        self.executed.estimate(ctx, before, after).await
+        self.executed.estimate(ctx.hop(before, after)?).await
     }
 
     /// p̂_q = R(o_t, ô^q_{t,H}, ℓ) for each hypothesis' last imagined frame, concurrently

@@ -25,7 +25,7 @@ use crate::backend::{BackendKind, HealthReport, ProgressBackend, ProgressEstimat
 use crate::breaker::{BreakerConfig, BreakerSnapshot, CircuitBreaker, Clock, SystemClock};
 use crate::config::{OpenAiConfig, ReferenceEnd};
 use crate::error::{ConfigError, ProgressError};
-use crate::observation::{EpisodeContext, Observation, FRONT_VIEW};
+use crate::observation::{EpisodeContext, Hop, Observation, FRONT_VIEW};
 use crate::retry::{parse_retry_after, Backoff, Sleeper, TokioSleeper};
 
 use encode::{ImageEncoder, ViewRef};
@@ -493,15 +493,10 @@ impl ProgressBackend for OpenAiBackend {
         BackendKind::Openai
     }
 
-    async fn estimate(
-        &self,
-        ctx: &EpisodeContext,
-        before: &Observation,
-        after: &Observation,
-    ) -> Result<ProgressEstimate, ProgressError> {
+    async fn estimate(&self, hop: Hop<'_>) -> Result<ProgressEstimate, ProgressError> {
         let started = Instant::now();
         bump(&self.counters.estimates);
-        ctx.check_pair(before, after)?;
+        let ctx = hop.ctx();
         if ctx.instruction().trim().is_empty() {
             return Err(ProgressError::invalid(
                 "instruction",
@@ -523,7 +518,7 @@ impl ProgressBackend for OpenAiBackend {
         })?;
         // Encoding failures are ours, not the endpoint's: the permit is released (and a
         // cancellation while encoding is not counted either: nothing was sent).
-        let body = match self.images(ctx, before, after).await {
+        let body = match self.images(ctx, hop.before(), hop.after()).await {
             Ok(images) => self.body(ctx.instruction(), &images),
             Err(e) => Err(e),
         };

@@ -37,7 +37,8 @@ fn backend(
 }
 
 async fn estimate(b: &OpenAiBackend) -> Result<fare_progress::ProgressEstimate, ProgressError> {
-    b.estimate(&episode(), &obs(0.2), &obs(0.4)).await
+    b.estimate(episode().hop(&obs(0.2), &obs(0.4)).unwrap())
+        .await
 }
 
 #[tokio::test]

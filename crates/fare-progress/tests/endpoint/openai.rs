@@ -71,7 +71,7 @@ async fn breaker_harness(threshold: u32, cooldown_ms: u64) -> Harness {
 impl Harness {
     async fn estimate(&self) -> Result<fare_progress::ProgressEstimate, ProgressError> {
         self.backend
-            .estimate(&episode(), &obs(0.2), &obs(0.4))
+            .estimate(episode().hop(&obs(0.2), &obs(0.4)).unwrap())
             .await
     }
 
@@ -295,7 +295,7 @@ async fn connection_refused() {
     })
     .unwrap();
     let e = backend
-        .estimate(&episode(), &obs(0.2), &obs(0.4))
+        .estimate(episode().hop(&obs(0.2), &obs(0.4)).unwrap())
         .await
         .unwrap_err();
     assert!(matches!(e, ProgressError::Connect { .. }), "{e:?}");
@@ -488,8 +488,14 @@ async fn repeated_images_are_byte_identical() {
     let h = harness().await;
     let ctx = episode();
     let (o0, o1, o2) = (obs(0.0), obs(0.1), obs(0.2));
-    h.backend.estimate(&ctx, &o0, &o1).await.unwrap();
-    h.backend.estimate(&ctx, &o1, &o2).await.unwrap();
+    h.backend
+        .estimate(ctx.hop(&o0, &o1).unwrap())
+        .await
+        .unwrap();
+    h.backend
+        .estimate(ctx.hop(&o1, &o2).unwrap())
+        .await
+        .unwrap();
     h.assert_clean();
     let reqs = h.fake.requests();
     let (a, b) = (&reqs[0].image_urls, &reqs[1].image_urls);
@@ -513,7 +519,7 @@ async fn reference_end_can_be_the_session_goal() {
     let goal = solid([10, 200, 10]);
     let ctx = EpisodeContext::new(TASK, obs(0.0), Some(goal)).unwrap();
     h.backend
-        .estimate(&ctx, &obs(0.1), &obs(0.2))
+        .estimate(ctx.hop(&obs(0.1), &obs(0.2)).unwrap())
         .await
         .unwrap();
     h.assert_clean();
@@ -528,7 +534,11 @@ async fn wrong_view_count_is_rejected_before_sending() {
     let h = harness().await;
     let two = Observation::new(synthetic_views(0.0)[..2].to_vec()).unwrap();
     let ctx = EpisodeContext::new(TASK, two.clone(), None).unwrap();
-    let e = h.backend.estimate(&ctx, &two, &two).await.unwrap_err();
+    let e = h
+        .backend
+        .estimate(ctx.hop(&two, &two).unwrap())
+        .await
+        .unwrap_err();
     assert!(matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "after.views"));
     assert_eq!(h.fake.chat_requests(), 0);
 }
@@ -539,7 +549,7 @@ async fn empty_instruction_is_rejected_before_sending() {
     let ctx = EpisodeContext::new(" ", obs(0.0), None).unwrap();
     let e = h
         .backend
-        .estimate(&ctx, &obs(0.1), &obs(0.2))
+        .estimate(ctx.hop(&obs(0.1), &obs(0.2)).unwrap())
         .await
         .unwrap_err();
     assert!(matches!(e, ProgressError::InvalidInput { ref field, .. } if field == "instruction"));
@@ -602,7 +612,11 @@ async fn custom_template_file() {
     let ctx = EpisodeContext::new(TASK, one.clone(), None).unwrap();
     fake.push([Reply::answer("<score>+3%</score>")]);
     assert_eq!(
-        backend.estimate(&ctx, &one, &one).await.unwrap().value,
+        backend
+            .estimate(ctx.hop(&one, &one).unwrap())
+            .await
+            .unwrap()
+            .value,
         0.03
     );
     assert!(fake.violations().is_empty(), "{:?}", fake.violations());
