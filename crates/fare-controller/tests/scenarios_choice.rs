@@ -139,6 +139,7 @@ fn after_recovery_policies() {
 /// over views gives another number.
 #[test]
 fn default_working_resolution_end_to_end() {
+    use Revision::{Continue, Prefix, Reset};
     let cfg = FareConfig::default();
     let sizes: Vec<(usize, usize)> = cfg
         .observation
@@ -185,14 +186,7 @@ fn default_working_resolution_end_to_end() {
     let Plan::Verify(req) = plan.action else {
         panic!("expected verification, got {:?}", plan.action)
     };
-    assert_eq!(
-        req,
-        vec![
-            Revision::Continue,
-            Revision::Prefix { anchor: 0 },
-            Revision::Reset
-        ]
-    );
+    assert_eq!(req, [Continue, Prefix { anchor: 0 }, Reset]);
     // Every hypothesis imagines the scene without the patch: e_q = max_v MSE(o_3, ô) is
     // the wrist's 8*8*3 * 0.5^2 / (40*32*3) = 0.0125 (the top view gives 0.003125).
     let results: Vec<HypothesisResult> = req

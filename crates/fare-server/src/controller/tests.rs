@@ -133,6 +133,7 @@ fn the_config_reaches_every_switch() {
 
 #[test]
 fn stagnation_triggers_verification_of_three_hypotheses() {
+    use Revision::{Continue, Prefix, Reset};
     let cfg = tiny();
     let layout = ControllerLayout::from_config(&cfg);
     let mut c = FareController::new(&cfg.fare, &layout).unwrap();
@@ -143,14 +144,7 @@ fn stagnation_triggers_verification_of_three_hypotheses() {
     };
     // beta = 1; anchors at most 1 and >= 2 back from position 4: the identical
     // views give d = 0 everywhere, ties go to the more recent one.
-    assert_eq!(
-        plans,
-        vec![
-            Revision::Continue,
-            Revision::Prefix { anchor: 1 },
-            Revision::Reset
-        ]
-    );
+    assert_eq!(plans, [Continue, Prefix { anchor: 1 }, Reset]);
     let summaries: Vec<CandidateSummary> = plans
         .iter()
         .zip([4u64, 2, 0])

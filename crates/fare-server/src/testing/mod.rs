@@ -252,10 +252,7 @@ impl Engine for ScriptedEngine {
     type Branch = FakeBranch;
     type Candidate = FakeCandidate;
 
-    fn info(&self) -> &EngineInfo {
-        &self.info
-    }
-
+    // Warm-up first: the script's gate (`warm_gate`) holds the server at NOT_SERVING here.
     fn warm_up(&self) -> Result<(), EngineError> {
         let gate = self.warm_gate.lock().unwrap().take();
         if let Some(rx) = gate {
@@ -263,6 +260,10 @@ impl Engine for ScriptedEngine {
         }
         self.push("warm_up".into());
         Ok(())
+    }
+
+    fn info(&self) -> &EngineInfo {
+        &self.info
     }
 
     fn open_session(&self, spec: &SessionSpec) -> Result<FakeSession, EngineError> {
