@@ -10,7 +10,8 @@
 //! - [`config`]: `WanConfig` (the reference `transformer/config.json`) and `RunConfig` (chunk
 //!   layout, sampler, guidance, window, action statistics).
 //! - [`weights`]: safetensors loading by reference name (single file or sharded; bf16/f16/f32).
-//! - [`model`]: the transformer and its forward pass; patchify / token layouts.
+//! - [`model`]: the transformer and its forward pass; [`tokens`]: patchify and the other token
+//!   layouts.
 //! - [`model`]: also [`Backend`], chosen at load: the CPU kernels (the default on CPU, weights
 //!   packed once) or candle's ops (any device); a model holds each weight in one form.
 //! - `prologue`: the embeddings, time embedding and output head, written once for both
@@ -40,6 +41,7 @@ pub mod preset;
 pub(crate) mod prologue;
 pub mod rope;
 pub mod sampler;
+pub mod tokens;
 pub mod weights;
 
 use std::path::Path;

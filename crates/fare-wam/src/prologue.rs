@@ -12,8 +12,9 @@ use candle_core::{Device, IndexOp, Tensor};
 
 use crate::cache::Modality;
 use crate::error::Result;
-use crate::model::{sinusoidal_embedding, Linear, TimeEmbedder, Transformer};
+use crate::model::{Linear, TimeEmbedder, Transformer};
 use crate::ops;
+use crate::tokens::sinusoidal_embedding;
 
 /// The primitives the prologue and head need, per backend.
 pub(crate) trait PassOps {

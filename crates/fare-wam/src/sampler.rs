@@ -19,9 +19,10 @@ use candle_core::Tensor;
 use crate::actions::ActionChunk;
 use crate::cache::{ChunkRecord, EntryKind, KvCache, Modality};
 use crate::error::{Result, WamError};
-use crate::model::{action_tokens, action_untokens, patchify, unpatchify, Pass, TextCond};
+use crate::model::{Pass, TextCond};
 use crate::noise::{ChunkNoise, NoiseRng};
 use crate::rope::{action_positions, video_positions};
+use crate::tokens::{action_tokens, action_untokens, patchify, unpatchify};
 use crate::WorldActionModel;
 
 /// Timesteps are `1000 · sigma`.
