@@ -1,9 +1,7 @@
 //! The measured robot state (proprioception), when the step input carries it, is what the
 //! admissibility gate and `m_q` read; without it the executed actions stand in.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     ActionChunk, DecisionRecord, Error, FareConfig, HypothesisResult, Revision, StepInput,
 };

@@ -2,9 +2,7 @@
 //! path, the `r_min` and `tau_v` boundaries, the bounded history, the maximum over views,
 //! `beta_t` at the last chunk and the search after a committed Prefix.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::CandidateStatus::*;
 use fare_controller::{Controller, FareConfig, Plan, Revision, TriggerCause};
 

@@ -4,9 +4,7 @@
 //! robot stalls (p = 0). With N_s = 2 the full method triggers at decision step 4 with
 //! beta = 1 and anchor i* = 1 (all distances 0, ties to the more recent).
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     Ablation, ChoiceBasis, Controller, FareConfig, Plan, Revision, SkipReason, StepPlan,
     TermStatus, TriggerCause,

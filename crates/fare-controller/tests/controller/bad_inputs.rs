@@ -1,8 +1,6 @@
 //! Bad inputs give typed errors naming the field, never panics, and change no state.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     vision, ActionChunk, Controller, Error, FareConfig, HypothesisResult, Observation, Phase, Plan,
     Revision, StepInput, View,

@@ -2,9 +2,7 @@
 //! Fig. 4 situation, slow oscillation, admissibility deferral, the budget, the cool-down
 //! and missing progress.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     CandidateStatus, ChoiceBasis, CounterPolicy, DecisionRecord, FareConfig, PeakPolicy, Revision,
     SkipReason, TermStatus, TriggerCause,

@@ -1,9 +1,7 @@
 //! Offline replay: same config reproduces the live decisions; other configs re-decide,
 //! report divergence, and stop (never invent) when recorded hypotheses are missing.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     replay, Ablation, Controller, DecisionRecord, FareConfig, MissingReason, Plan, RecordedStep,
     Recording, ReplayEnd, ReplayError, Revision, TriggerCause,

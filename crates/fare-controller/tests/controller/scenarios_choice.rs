@@ -2,9 +2,7 @@
 //! leaves: ties, a missing p̂, the after-recovery policies, the default working resolution
 //! end to end, and the record and plan contracts with the server.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     Controller, CounterPolicy, DecisionRecord, FareConfig, HypothesisResult, Observation,
     PeakPolicy, Plan, PrefixProgressPolicy, ResetProgressPolicy, Revision, SkipReason, TermStatus,

@@ -6,9 +6,7 @@
 //! The agreement with a reference model of the trigger and of anchor retrieval is in
 //! `properties_reference.rs`.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::trigger::integrate_progress;
 use fare_controller::{
     Ablation, ActionChunk, ChoiceBasis, CounterPolicy, DecisionRecord, FareConfig,

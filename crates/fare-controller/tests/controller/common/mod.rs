@@ -2,7 +2,6 @@
 //! observations, action chunks and hypothesis results with hand-chosen numbers, a
 //! controller started on a uniform scene, one scripted step, the scenario [`Driver`] and
 //! the tolerance of [`close`].
-#![allow(dead_code)]
 
 use fare_controller::{
     ActionChunk, Controller, DecisionRecord, FareConfig, HypothesisResult, Observation, Revision,

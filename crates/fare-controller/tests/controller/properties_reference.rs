@@ -4,9 +4,7 @@
 //! loops over the episode's history, sharing no code with the crate, on random progress
 //! sequences, motions and view histories.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use fare_controller::{
     ActionChunk, Controller, CounterPolicy, FareConfig, HypothesisResult, Observation, PeakPolicy,
     PrefixProgressPolicy, ResetProgressPolicy, Revision, View,
