@@ -36,6 +36,7 @@ pub mod config;
 pub mod controller;
 pub mod engine;
 pub mod error;
+pub mod heap;
 pub mod manager;
 pub mod metrics;
 pub mod pool;

@@ -372,9 +372,20 @@ pub async fn start_on<E: Engine>(
     {
         let (engine, manager, health) = (engine.clone(), manager.clone(), health.clone());
         tokio::spawn(async move {
-            let r = tokio::task::spawn_blocking(move || engine.warm_up()).await;
+            // Once warm, the load's transient buffers are free: their pages go back to the OS.
+            let r = tokio::task::spawn_blocking(move || {
+                engine.warm_up().map(|()| crate::heap::release_freed_heap())
+            })
+            .await;
             match r {
-                Ok(Ok(())) => {
+                Ok(Ok(trimmed)) => {
+                    if let Some(t) = trimmed {
+                        tracing::info!(
+                            rss_before_mb = t.before as f64 / 1e6,
+                            rss_after_mb = t.after as f64 / 1e6,
+                            "returned the heap the warm-up freed to the OS"
+                        );
+                    }
                     manager.set_readiness(Readiness::Ready);
                     for name in [OVERALL, fare_proto::SERVICE_NAME] {
                         health
