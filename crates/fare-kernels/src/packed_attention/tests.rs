@@ -1,0 +1,504 @@
+//! Tests of the packed attention kernel: against an f64 reference, bitwise invariances, special
+//! values and bad arguments.
+
+use super::*;
+use crate::testutil::{bits, check_attention, in_pool, Rng};
+
+/// A segment's rows as plain data: (k, v, rows, row_stride) and the visible range.
+struct Rows {
+    k: Vec<f32>,
+    v: Vec<f32>,
+    len: usize,
+    rs: usize,
+    start: usize,
+    visible: usize,
+}
+
+struct Case {
+    q: Vec<f32>,
+    q_len: usize,
+    q_rs: usize,
+    heads: usize,
+    d: usize,
+    rows: Vec<Rows>,
+    packed: Vec<PackedKv>,
+}
+
+impl Case {
+    /// `segs`: (rows, start, visible); odd-numbered segments are given plain (start 0).
+    fn new(
+        rng: &mut Rng,
+        q_len: usize,
+        segs: &[(usize, usize, usize)],
+        heads: usize,
+        d: usize,
+        pad: usize,
+    ) -> Case {
+        let q_rs = heads * d + pad;
+        let q = rng.normals(q_len.max(1) * q_rs, 1.0);
+        let rows: Vec<Rows> = segs
+            .iter()
+            .map(|&(len, start, visible)| {
+                let rs = heads * d + pad + (len % 3);
+                let n = if len == 0 {
+                    0
+                } else {
+                    (len - 1) * rs + heads * d
+                };
+                Rows {
+                    k: rng.normals(n, 1.0),
+                    v: rng.normals(n, 1.0),
+                    len,
+                    rs,
+                    start,
+                    visible,
+                }
+            })
+            .collect();
+        let packed = rows
+            .iter()
+            .map(|r| PackedKv::new(&r.k, &r.v, r.len, r.rs, heads, d).unwrap())
+            .collect();
+        Case {
+            q,
+            q_len,
+            q_rs,
+            heads,
+            d,
+            rows,
+            packed,
+        }
+    }
+
+    /// Even segments packed, odd ones plain (plain ones must show all their rows).
+    fn segments(&self, all_packed: bool) -> Vec<KvSegment<'_>> {
+        self.rows
+            .iter()
+            .zip(&self.packed)
+            .enumerate()
+            .map(|(i, (r, p))| {
+                if all_packed || i % 2 == 0 || r.start != 0 || r.visible != r.len {
+                    KvSegment::Packed {
+                        kv: p,
+                        start: r.start,
+                        len: r.visible,
+                    }
+                } else {
+                    KvSegment::Plain(KvBlock {
+                        k: &r.k,
+                        v: &r.v,
+                        len: r.len,
+                        row_stride: r.rs,
+                    })
+                }
+            })
+            .collect()
+    }
+
+    fn run(&self, isa: Isa, out_rs: usize, all_packed: bool) -> Vec<f32> {
+        let segs = self.segments(all_packed);
+        let mut out = vec![f32::NAN; self.q_len.max(1) * out_rs];
+        let mut jobs = [PackedAttentionJob {
+            q: &self.q,
+            q_len: self.q_len,
+            q_row_stride: self.q_rs,
+            segments: &segs,
+            out: &mut out,
+            out_row_stride: out_rs,
+        }];
+        let scale = 1.0 / (self.d as f32).sqrt();
+        isa.pinned(|| attention_packed(&mut jobs, self.heads, self.d, scale))
+            .unwrap();
+        out
+    }
+
+    /// Straightforward f64 attention over the visible rows, in order.
+    fn reference(&self) -> Vec<f64> {
+        let (heads, d) = (self.heads, self.d);
+        let scale = 1.0 / (d as f64).sqrt();
+        let scale = f64::from(scale as f32);
+        let mut out = vec![0.0; self.q_len * heads * d];
+        for h in 0..heads {
+            for i in 0..self.q_len {
+                let qi = &self.q[i * self.q_rs + h * d..][..d];
+                let mut scores = Vec::new();
+                let mut vals = Vec::new();
+                for r in &self.rows {
+                    for t in r.start..r.start + r.visible {
+                        let kr = &r.k[t * r.rs + h * d..][..d];
+                        let dot: f64 = qi
+                            .iter()
+                            .zip(kr)
+                            .map(|(&a, &c)| f64::from(a) * f64::from(c))
+                            .sum();
+                        scores.push(dot * scale);
+                        vals.push(&r.v[t * r.rs + h * d..][..d]);
+                    }
+                }
+                let mx = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let w: Vec<f64> = scores.iter().map(|s| (s - mx).exp()).collect();
+                let sum: f64 = w.iter().sum();
+                for (wj, vr) in w.iter().zip(&vals) {
+                    for c in 0..d {
+                        out[(i * heads + h) * d + c] += wj / sum * f64::from(vr[c]);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn check(&self, got: &[f32], out_rs: usize, what: &str) {
+        let want = self.reference();
+        let vmax = self
+            .rows
+            .iter()
+            .flat_map(|r| r.v.iter())
+            .fold(0.0f32, |m, &x| m.max(x.abs()));
+        let hd = self.heads * self.d;
+        check_attention(got, &want, self.q_len, hd, out_rs, vmax, what);
+    }
+}
+
+#[test]
+fn key_tiles_cover_each_segment_in_group_aligned_steps() {
+    let kv = PackedKv::default();
+    let segs = [
+        Seg {
+            kv: &kv,
+            start: 0,
+            len: 300,
+        },
+        Seg {
+            kv: &kv,
+            start: 5,
+            len: 0,
+        },
+        Seg {
+            kv: &kv,
+            start: 13,
+            len: 250,
+        },
+        Seg {
+            kv: &kv,
+            start: 3,
+            len: 4,
+        },
+    ];
+    let tiles = key_tiles(&segs);
+    for (si, s) in segs.iter().enumerate() {
+        let mine: Vec<_> = tiles.iter().filter(|t| t.seg == si).collect();
+        let mut at = s.start;
+        for t in &mine {
+            assert_eq!(t.t0, at, "{si}: contiguous");
+            assert!(t.t1 > t.t0);
+            // Rows of S^T the tile needs, from its first group on.
+            assert!(
+                t.t1.div_ceil(KEY_GROUP) * KEY_GROUP - t.t0 / KEY_GROUP * KEY_GROUP <= KEY_TILE
+            );
+            if t.t1 != s.start + s.len {
+                assert_eq!(t.t1 % KEY_GROUP, 0, "{si}: inner boundary on a group");
+            }
+            at = t.t1;
+        }
+        assert_eq!(at, s.start + s.len, "{si}: covered");
+    }
+    assert_eq!(tiles.iter().filter(|t| t.seg == 0).count(), 3);
+}
+
+/// (q_len, segments as (rows, start, visible), heads, head_dim).
+type Spec = (usize, Vec<(usize, usize, usize)>, usize, usize);
+
+#[test]
+fn matches_f64_reference_on_mixed_segments() {
+    let mut rng = Rng::new(81);
+    // (q_len, segments (rows, start, visible), heads, head_dim)
+    let cases: Vec<Spec> = vec![
+        (1, vec![(1, 0, 1)], 1, 8),
+        (3, vec![(1, 0, 1), (1, 0, 1), (1, 0, 1)], 2, 16),
+        (
+            17,
+            vec![(5, 0, 5), (40, 0, 40), (1, 0, 1), (9, 0, 9)],
+            2,
+            24,
+        ),
+        (32, vec![(240, 0, 240), (32, 0, 32), (240, 0, 240)], 2, 128),
+        (49, vec![(64, 0, 64)], 3, 40),
+        (7, vec![(0, 0, 0), (13, 0, 13), (0, 0, 0), (2, 0, 2)], 1, 12),
+        (9, vec![(3, 0, 3), (17, 0, 17), (1, 0, 1)], 2, 5),
+        (20, vec![(100, 0, 100), (1, 0, 1), (50, 0, 50)], 1, 48),
+        // Partly evicted packed segments: starts off the key groups.
+        (
+            33,
+            vec![(240, 37, 203), (32, 3, 20), (300, 0, 300), (11, 10, 1)],
+            2,
+            32,
+        ),
+        (
+            240,
+            vec![(240, 0, 240), (32, 0, 32), (240, 0, 240), (32, 0, 32)],
+            2,
+            128,
+        ),
+        (5, vec![(130, 0, 130), (129, 1, 128)], 1, 3),
+    ];
+    for isa in Isa::supported() {
+        for (q_len, segs, heads, d) in &cases {
+            let case = Case::new(&mut rng, *q_len, segs, *heads, *d, 3);
+            let out_rs = heads * d + 2;
+            for all_packed in [false, true] {
+                let got = case.run(isa, out_rs, all_packed);
+                let what = format!("{isa:?} packed={all_packed} q{q_len} {segs:?} h{heads} d{d}");
+                case.check(&got, out_rs, &what);
+            }
+        }
+    }
+}
+
+#[test]
+fn large_scores_stay_accurate() {
+    let mut rng = Rng::new(83);
+    let mut case = Case::new(
+        &mut rng,
+        9,
+        &[(50, 0, 50), (70, 3, 60), (3, 0, 3)],
+        2,
+        16,
+        0,
+    );
+    for x in case.q.iter_mut() {
+        *x *= 12.0;
+    }
+    for isa in Isa::supported() {
+        let got = case.run(isa, 32, false);
+        case.check(&got, 32, &format!("{isa:?} large"));
+    }
+}
+
+#[test]
+fn bitwise_identical_for_threads_batches_and_packing() {
+    let mut rng = Rng::new(84);
+    let segs = [
+        (240, 0, 240),
+        (32, 0, 32),
+        (240, 5, 235),
+        (32, 0, 32),
+        (240, 0, 240),
+    ];
+    let case = Case::new(&mut rng, 240, &segs, 2, 128, 0);
+    let run = || bits(&case.run(Isa::active(), 256, false));
+    let one = in_pool(1, run);
+    assert_eq!(one, in_pool(2, run));
+    assert_eq!(one, in_pool(3, run));
+    assert_eq!(one, in_pool(2, run), "same call, same bits");
+    let (a, b) = in_pool(2, || rayon::join(run, run));
+    assert!(a == one && b == one, "called from inside parallel tasks");
+    // The same keys packed or plain.
+    assert_eq!(one, bits(&case.run(Isa::active(), 256, true)));
+    // One query alone (a different query block and lane) and a batch of two jobs.
+    let all = case.segments(false);
+    for i in [0usize, 47, 48, 239] {
+        let mut out = vec![0.0; 256];
+        let mut jobs = [PackedAttentionJob {
+            q: &case.q[i * 256..(i + 1) * 256],
+            q_len: 1,
+            q_row_stride: 256,
+            segments: &all,
+            out: &mut out,
+            out_row_stride: 256,
+        }];
+        attention_packed(&mut jobs, 2, 128, 1.0 / (128f32).sqrt()).unwrap();
+        assert_eq!(bits(&out), one[i * 256..(i + 1) * 256], "query {i}");
+    }
+    let other = Case::new(&mut rng, 100, &[(64, 0, 64), (7, 0, 7)], 2, 128, 0);
+    let (sa, sb) = (case.segments(false), other.segments(false));
+    let mut oa = vec![0.0; 240 * 256];
+    let mut ob = vec![0.0; 100 * 256];
+    let mut jobs = [
+        PackedAttentionJob {
+            q: &case.q,
+            q_len: 240,
+            q_row_stride: 256,
+            segments: &sa,
+            out: &mut oa,
+            out_row_stride: 256,
+        },
+        PackedAttentionJob {
+            q: &other.q,
+            q_len: 100,
+            q_row_stride: 256,
+            segments: &sb,
+            out: &mut ob,
+            out_row_stride: 256,
+        },
+    ];
+    in_pool(2, || {
+        attention_packed(&mut jobs, 2, 128, 1.0 / (128f32).sqrt())
+    })
+    .unwrap();
+    assert_eq!(bits(&oa), one);
+    assert_eq!(bits(&ob), bits(&other.run(Isa::active(), 256, false)));
+}
+
+#[test]
+fn nan_in_a_query_row_stays_in_that_row() {
+    let mut rng = Rng::new(85);
+    let mut case = Case::new(&mut rng, 6, &[(20, 0, 20)], 1, 16, 0);
+    case.q[2 * 16 + 3] = f32::NAN;
+    let got = case.run(Isa::active(), 16, false);
+    for i in 0..6 {
+        let row = &got[i * 16..(i + 1) * 16];
+        assert_eq!(row.iter().all(|v| v.is_nan()), i == 2, "row {i}: {row:?}");
+        assert!(i == 2 || row.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn nan_in_a_key_or_value_reaches_every_row() {
+    let mut rng = Rng::new(86);
+    for isa in Isa::supported() {
+        for (seg, in_v) in [(0, false), (1, false), (1, true), (2, true)] {
+            let mut case = Case::new(&mut rng, 5, &[(20, 0, 20), (9, 0, 9), (3, 0, 3)], 1, 16, 0);
+            let r = &mut case.rows[seg];
+            let at = r.rs + 5;
+            if in_v {
+                r.v[at] = f32::NAN;
+            } else {
+                r.k[at] = f32::NAN;
+            }
+            case.packed[seg] = PackedKv::new(&r.k, &r.v, r.len, r.rs, 1, 16).unwrap();
+            for all_packed in [false, true] {
+                let got = case.run(isa, 16, all_packed);
+                for (i, row) in got.chunks(16).enumerate() {
+                    let what = format!("{isa:?} seg {seg} v {in_v} packed {all_packed} row {i}");
+                    assert!(row.iter().any(|x| x.is_nan()), "{what}: {row:?}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_arguments_are_typed_errors_and_write_nothing() {
+    let q = vec![0.0f32; 8];
+    let k = vec![0.0f32; 8];
+    let kv = PackedKv::new(&k, &k, 2, 4, 1, 4).unwrap();
+    assert_eq!(
+        (kv.len(), kv.heads(), kv.head_dim(), kv.is_empty()),
+        (2, 1, 4, false)
+    );
+    let mut out = vec![5.0f32; 8];
+    let call = |segs: &[KvSegment<'_>], heads, d, scale, out: &mut [f32]| {
+        let mut jobs = [PackedAttentionJob {
+            q: &q,
+            q_len: 2,
+            q_row_stride: 4,
+            segments: segs,
+            out,
+            out_row_stride: 4,
+        }];
+        attention_packed(&mut jobs, heads, d, scale)
+    };
+    assert_eq!(
+        call(&[], 1, 4, 1.0, &mut out).unwrap_err(),
+        KernelError::NoKeys
+    );
+    let none = [KvSegment::Packed {
+        kv: &kv,
+        start: 1,
+        len: 0,
+    }];
+    assert_eq!(
+        call(&none, 1, 4, 1.0, &mut out).unwrap_err(),
+        KernelError::NoKeys
+    );
+    let e = call(&[(&kv).into()], 1, 2, 1.0, &mut out).unwrap_err();
+    assert!(
+        matches!(e, KernelError::Mismatch { ref name, expected: 2, actual: 4 } if name == "jobs[0].segments[0].head_dim"),
+        "{e}"
+    );
+    let kv2 = PackedKv::new(&k, &k, 2, 4, 2, 2).unwrap();
+    let e = call(&[(&kv2).into()], 1, 4, 1.0, &mut out).unwrap_err();
+    assert!(
+        matches!(e, KernelError::Mismatch { ref name, .. } if name == "jobs[0].segments[0].heads"),
+        "{e}"
+    );
+    let long = [KvSegment::Packed {
+        kv: &kv,
+        start: 1,
+        len: 2,
+    }];
+    let e = call(&long, 1, 4, 1.0, &mut out).unwrap_err();
+    assert!(
+        matches!(e, KernelError::TooShort { ref name, needed: 3, actual: 2 } if name == "jobs[0].segments[0]"),
+        "{e}"
+    );
+    let short = [KvSegment::Plain(KvBlock {
+        k: &k,
+        v: &k[..5],
+        len: 2,
+        row_stride: 4,
+    })];
+    let e = call(&short, 1, 4, 1.0, &mut out).unwrap_err();
+    assert!(
+        matches!(e, KernelError::TooShort { ref name, .. } if name == "jobs[0].segments[0].v"),
+        "{e}"
+    );
+    let e = call(&[(&kv).into()], 2, 4, 1.0, &mut out).unwrap_err();
+    assert!(matches!(e, KernelError::Stride { .. }), "{e}");
+    for scale in [f32::INFINITY, f32::NAN] {
+        let e = call(&[(&kv).into()], 1, 4, scale, &mut out).unwrap_err();
+        assert!(matches!(e, KernelError::Param { name: "scale", .. }), "{e}");
+    }
+    let segs = [KvSegment::from(&kv)];
+    let mut jobs = [PackedAttentionJob {
+        q: &q[..7],
+        q_len: 2,
+        q_row_stride: 4,
+        segments: &segs,
+        out: &mut out,
+        out_row_stride: 4,
+    }];
+    let e = attention_packed(&mut jobs, 1, 4, 1.0).unwrap_err();
+    assert!(
+        matches!(e, KernelError::TooShort { ref name, .. } if name == "jobs[0].q"),
+        "{e}"
+    );
+    let e = call(&[(&kv).into()], 0, 4, 1.0, &mut out).unwrap_err();
+    assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
+    assert_eq!(out, vec![5.0; 8]);
+    // Packing errors.
+    let e = PackedKv::new(&k, &k[..7], 2, 4, 1, 4).unwrap_err();
+    assert!(
+        matches!(e, KernelError::TooShort { ref name, .. } if name == "v"),
+        "{e}"
+    );
+    let e = PackedKv::new(&k, &k, 2, 3, 1, 4).unwrap_err();
+    assert!(
+        matches!(e, KernelError::Stride { ref name, .. } if name == "row_stride"),
+        "{e}"
+    );
+    let mut p = kv.clone();
+    let long = KvBlock {
+        k: &k,
+        v: &k,
+        len: 3,
+        row_stride: 4,
+    };
+    assert!(p.repack(&long, 1, 4).is_err());
+    assert_eq!(p.len(), 2, "a failed repack leaves the packing as it was");
+    // No queries: nothing to do, even without keys; equal keys give the mean of the values.
+    let mut jobs = [PackedAttentionJob {
+        q: &[],
+        q_len: 0,
+        q_row_stride: 4,
+        segments: &[],
+        out: &mut [],
+        out_row_stride: 4,
+    }];
+    attention_packed(&mut jobs, 1, 4, 1.0).unwrap();
+    let vals = [1.0f32, 2.0, 3.0, 4.0, 3.0, 2.0, 1.0, 0.0];
+    let kvm = PackedKv::new(&k, &vals, 2, 4, 1, 4).unwrap();
+    call(&[(&kvm).into()], 1, 4, 1.0, &mut out).unwrap();
+    assert_eq!(out, vec![2.0; 8]);
+}
