@@ -62,6 +62,12 @@ impl<T: Copy + Default> Aligned<T> {
         self.len = len;
     }
 
+    /// [`Self::ensure`] `len`, then the elements (whose every one the caller writes).
+    pub(crate) fn sized(&mut self, len: usize) -> &mut [T] {
+        self.ensure(len);
+        self.as_mut_slice()
+    }
+
     pub(crate) fn as_slice(&self) -> &[T] {
         &self.data[self.off..self.off + self.len]
     }

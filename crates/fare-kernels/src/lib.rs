@@ -13,7 +13,8 @@
 //! - [`packed_linear`] - [`PackedLinear`]: a linear layer packed once at model load, run by
 //!   our own AVX-512 / AVX2 / scalar micro-kernels (no per-call packing of the weight).
 //! - [`packed_attention`] - [`PackedKv`] (an immutable cache segment packed once when it is
-//!   written) and [`attention_packed`] over a mix of packed and plain [`KvSegment`]s.
+//!   written, its values in f32 or bf16: [`KvDtype`]) and [`attention_packed`] over a mix of
+//!   packed and plain [`KvSegment`]s.
 //! - [`isa`] - run-time instruction-set choice ([`Isa`]); `error`: [`KernelError`].
 //! - internal: `simd` (one vector trait for AVX-512, AVX2+FMA and scalar), `par` (fixed
 //!   work splitting), `aligned` (cache-line aligned buffers for packed operands).
@@ -65,7 +66,9 @@ pub use error::KernelError;
 pub use isa::Isa;
 pub use matmul::{linear, matmul, Tile};
 pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
-pub use packed_attention::{attention_packed, KvBlock, KvSegment, PackedAttentionJob, PackedKv};
+pub use packed_attention::{
+    attention_packed, KvBlock, KvDtype, KvSegment, PackedAttentionJob, PackedKv,
+};
 pub use packed_linear::PackedLinear;
 pub use residual::gated_residual_add;
 pub use rope::rope_interleaved_inplace;

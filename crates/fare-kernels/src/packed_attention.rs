@@ -5,9 +5,9 @@
 //! the segments in order (no mask); head `h` occupies columns `h*head_dim..(h+1)*head_dim` of
 //! every q, k, v and out row.
 //!
-//! This file is long (about 1000 lines of kernel, 500 of tests): the packing, the micro-kernels
-//! for each instruction set (AVX-512, AVX2, scalar) and the tests that hold them against an f64
-//! reference belong together, so a change to the layout is made and checked in one place.
+//! This file is long (about 1200 lines, its tests in `packed_attention/tests.rs`): the packing
+//! and the micro-kernels for each instruction set (AVX-512, AVX2, scalar) share one layout, so
+//! a change to it is made in one place.
 //!
 //! # Layout of a packed segment
 //! Per head, keys are grouped by [`KEY_GROUP`] (8): group `g` stores `k[8g..8g+8, c]` for
@@ -16,6 +16,16 @@
 //! `[c / 8][key in block][c % 8]` (zero-padded past the last column), so one key tile's keys
 //! and values are each one contiguous run. Both are read by broadcasts only: the layout does
 //! not depend on the vector width. Memory: about the size of the plain rows.
+//!
+//! # Storage: f32 or bf16
+//! A segment stores its values in f32 ([`PackedKv::new`]) or bf16 ([`PackedKv::new_as`] with
+//! [`KvDtype::Bf16`]: half the bytes, each value rounded to the nearest bf16, ties to even).
+//! The arithmetic is the same for both: before a bf16 tile's products, the task widens its
+//! keys and values into f32 scratch ([`F32x::load_bf16`], exact), once per tile for all its
+//! query blocks, and the micro-kernels below read f32 as they do for an f32 segment. So a bf16
+//! segment gives bit for bit what the f32 packing of its rounded values gives, on every
+//! instruction set; queries, scores, softmax and sums stay f32 (f64 for the running sums).
+//! Plain blocks are always packed in f32.
 //!
 //! # Kernel
 //! Vectors run along **queries**. A task (batch row, head, up to [`SUPER_QUERIES`] queries)
@@ -49,11 +59,12 @@
 //! Non-finite input: a NaN in a query row makes that output row NaN; a NaN in any key or value
 //! row makes every output row NaN; infinities give NaN or inf (unspecified). Never a panic.
 
-use crate::aligned::AlignedBuf;
+use crate::aligned::{Aligned, AlignedBuf};
 use crate::error::{mul, positive, strided, KernelError};
 use crate::par::SharedMut;
-use crate::simd::{exp, simd_entry, F32x};
+use crate::simd::{exp, simd_entry, Elem, F32x};
 use crate::Isa;
+use half::bf16;
 use rayon::prelude::*;
 use std::cell::RefCell;
 
@@ -119,9 +130,47 @@ pub struct KvBlock<'a> {
     pub row_stride: usize,
 }
 
+/// The element type a [`PackedKv`] stores its keys and values in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum KvDtype {
+    /// 32-bit floats, as given.
+    #[default]
+    F32,
+    /// bfloat16, each value rounded to the nearest (ties to even) when packed: half the bytes.
+    /// The kernel widens them back to f32 (exact) and computes in f32.
+    Bf16,
+}
+
+impl KvDtype {
+    /// Bytes per stored value.
+    pub fn size(self) -> usize {
+        match self {
+            KvDtype::F32 => 4,
+            KvDtype::Bf16 => 2,
+        }
+    }
+}
+
+/// The packed keys and values, in one element type.
+#[derive(Clone, Debug)]
+enum KvData {
+    F32 { k: AlignedBuf, v: AlignedBuf },
+    Bf16 { k: Aligned<bf16>, v: Aligned<bf16> },
+}
+
+impl Default for KvData {
+    fn default() -> Self {
+        KvData::F32 {
+            k: AlignedBuf::default(),
+            v: AlignedBuf::default(),
+        }
+    }
+}
+
 /// One immutable KV-cache segment packed for [`attention_packed`] (see the module docs for
-/// the layout): build it once when the segment is written, per layer and batch row, and pass
-/// it to every later call. Immutable and `Sync`.
+/// the layout), its values stored in f32 or bf16 ([`KvDtype`]): build it once when the
+/// segment is written, per layer and batch row, and pass it to every later call. Immutable
+/// and `Sync`.
 #[derive(Clone, Debug, Default)]
 pub struct PackedKv {
     len: usize,
@@ -131,13 +180,12 @@ pub struct PackedKv {
     groups: usize,
     /// Value column groups per head: `ceil(head_dim / KEY_GROUP)`.
     dgroups: usize,
-    k: AlignedBuf,
-    v: AlignedBuf,
+    data: KvData,
 }
 
 impl PackedKv {
     /// Packs `len` key and value rows (`row_stride` apart, the same stride for both, each
-    /// using `heads * head_dim` values; the layout of [`KvBlock`]).
+    /// using `heads * head_dim` values; the layout of [`KvBlock`]), stored in f32.
     pub fn new(
         k: &[f32],
         v: &[f32],
@@ -146,33 +194,68 @@ impl PackedKv {
         heads: usize,
         head_dim: usize,
     ) -> Result<Self, KernelError> {
+        Self::new_as(k, v, len, row_stride, heads, head_dim, KvDtype::F32)
+    }
+
+    /// [`PackedKv::new`] storing the values as `dtype` (bf16: each rounded to the nearest).
+    pub fn new_as(
+        k: &[f32],
+        v: &[f32],
+        len: usize,
+        row_stride: usize,
+        heads: usize,
+        head_dim: usize,
+        dtype: KvDtype,
+    ) -> Result<Self, KernelError> {
         let block = KvBlock {
             k,
             v,
             len,
             row_stride,
         };
-        Self::from_block(&block, heads, head_dim)
+        Self::from_block_as(&block, heads, head_dim, dtype)
     }
 
-    /// Packs a [`KvBlock`] (see [`PackedKv::new`]).
+    /// Packs a [`KvBlock`] in f32 (see [`PackedKv::new`]).
     pub fn from_block(
         block: &KvBlock<'_>,
         heads: usize,
         head_dim: usize,
     ) -> Result<Self, KernelError> {
+        Self::from_block_as(block, heads, head_dim, KvDtype::F32)
+    }
+
+    /// Packs a [`KvBlock`] storing the values as `dtype` (see [`PackedKv::new_as`]).
+    pub fn from_block_as(
+        block: &KvBlock<'_>,
+        heads: usize,
+        head_dim: usize,
+        dtype: KvDtype,
+    ) -> Result<Self, KernelError> {
         let mut p = PackedKv::default();
-        p.repack(block, heads, head_dim)?;
+        p.repack_as(block, heads, head_dim, dtype)?;
         Ok(p)
     }
 
-    /// Packs the rows of `block` into `self`, reusing its buffers (see [`PackedKv::new`]). On
-    /// error `self` is unchanged.
+    /// Packs the rows of `block` into `self` in f32, reusing its buffers (see
+    /// [`PackedKv::new`]). On error `self` is unchanged.
     pub fn repack(
         &mut self,
         block: &KvBlock<'_>,
         heads: usize,
         head_dim: usize,
+    ) -> Result<(), KernelError> {
+        self.repack_as(block, heads, head_dim, KvDtype::F32)
+    }
+
+    /// Packs the rows of `block` into `self` storing the values as `dtype`, reusing its
+    /// buffers when it already holds that type. On error `self` is unchanged.
+    pub fn repack_as(
+        &mut self,
+        block: &KvBlock<'_>,
+        heads: usize,
+        head_dim: usize,
+        dtype: KvDtype,
     ) -> Result<(), KernelError> {
         let KvBlock {
             k,
@@ -197,60 +280,30 @@ impl PackedKv {
         let dgroups = head_dim.div_ceil(KEY_GROUP);
         let k_len = mul(mul(heads * groups, head_dim, "k")?, KEY_GROUP, "k")?;
         let v_len = mul(mul(heads * dgroups, len, "v")?, KEY_GROUP, "v")?;
-        let dpad = dgroups * KEY_GROUP;
-        // Every element is written below (data or padding zeros), so no clearing first.
-        self.k.ensure(k_len);
-        self.v.ensure(v_len);
-        let (kd, vd) = (self.k.as_mut_slice(), self.v.as_mut_slice());
-        let (g, d) = (KEY_GROUP, head_dim);
-        for h in 0..heads {
-            // Keys: group gi is the transpose of its (up to) 8 rows, zero rows past `len`.
-            for (gi, dst) in kd[h * groups * d * g..(h + 1) * groups * d * g]
-                .chunks_exact_mut(d * g)
-                .enumerate()
-            {
-                let n = g.min(len - gi * g);
-                let mut rows = [k.as_ptr(); KEY_GROUP];
-                for (i, r) in rows.iter_mut().enumerate().take(n) {
-                    // SAFETY: row gi*g+i < len, head columns: inside the validated `k`.
-                    *r = unsafe { k.as_ptr().add((gi * g + i) * row_stride + h * d) };
-                }
-                for (c, chunk) in dst.chunks_exact_mut(g).enumerate() {
-                    if n == g {
-                        for (x, r) in chunk.iter_mut().zip(&rows) {
-                            // SAFETY: c < d elements of a validated row (see above).
-                            *x = unsafe { *r.add(c) };
-                        }
-                    } else {
-                        for (i, x) in chunk.iter_mut().enumerate() {
-                            // SAFETY: as above.
-                            *x = if i < n {
-                                unsafe { *rows[i].add(c) }
-                            } else {
-                                0.0
-                            };
-                        }
-                    }
-                }
+        // Validated: from here on nothing fails.
+        let shape = PackShape {
+            len,
+            row_stride,
+            heads,
+            head_dim,
+            groups,
+        };
+        match (dtype, &mut self.data) {
+            (KvDtype::F32, KvData::F32 { k: kd, v: vd }) => {
+                pack_rows(k, v, shape, kd.sized(k_len), vd.sized(v_len));
             }
-            // Values: key block kb holds `rows` keys as [column group][key in block][8],
-            // written in that (sequential) order.
-            let head_v = &mut vd[h * len * dpad..(h + 1) * len * dpad];
-            for (kb, block) in head_v.chunks_mut(KEY_TILE * dpad).enumerate() {
-                let rows = block.len() / dpad;
-                for (cg, dst) in block.chunks_exact_mut(rows * g).enumerate() {
-                    let c0 = cg * g;
-                    let w = g.min(d - c0);
-                    for (tb, out) in dst.chunks_exact_mut(g).enumerate() {
-                        let at = (kb * KEY_TILE + tb) * row_stride + h * d + c0;
-                        if w == g {
-                            out.copy_from_slice(&v[at..at + g]);
-                        } else {
-                            out[..w].copy_from_slice(&v[at..at + w]);
-                            out[w..].fill(0.0);
-                        }
-                    }
-                }
+            (KvDtype::Bf16, KvData::Bf16 { k: kd, v: vd }) => {
+                pack_rows(k, v, shape, kd.sized(k_len), vd.sized(v_len));
+            }
+            (KvDtype::F32, _) => {
+                let (mut kd, mut vd) = (AlignedBuf::default(), AlignedBuf::default());
+                pack_rows(k, v, shape, kd.sized(k_len), vd.sized(v_len));
+                self.data = KvData::F32 { k: kd, v: vd };
+            }
+            (KvDtype::Bf16, _) => {
+                let (mut kd, mut vd) = (Aligned::<bf16>::default(), Aligned::<bf16>::default());
+                pack_rows(k, v, shape, kd.sized(k_len), vd.sized(v_len));
+                self.data = KvData::Bf16 { k: kd, v: vd };
             }
         }
         self.len = len;
@@ -281,34 +334,130 @@ impl PackedKv {
         self.head_dim
     }
 
-    /// Heap bytes held.
-    pub fn bytes(&self) -> usize {
-        self.k.capacity_bytes() + self.v.capacity_bytes()
-    }
-
-    /// Start of key group `g` of head `h` (`head_dim * KEY_GROUP` floats).
-    fn k_group(&self, h: usize, g: usize) -> *const f32 {
-        debug_assert!(h < self.heads && g < self.groups);
-        // SAFETY: (h, g) inside the packed key buffer (asserted above for debug builds; the
-        // callers derive h, g from validated ranges).
-        unsafe {
-            self.k
-                .as_slice()
-                .as_ptr()
-                .add((h * self.groups + g) * self.head_dim * KEY_GROUP)
+    /// The element type the keys and values are stored in.
+    pub fn dtype(&self) -> KvDtype {
+        match self.data {
+            KvData::F32 { .. } => KvDtype::F32,
+            KvData::Bf16 { .. } => KvDtype::Bf16,
         }
     }
 
-    /// Values of column group `cg` of head `h` from key `t` on (`KEY_GROUP` floats per key,
-    /// contiguous up to the end of `t`'s block of [`KEY_TILE`] keys).
-    fn v_at(&self, h: usize, cg: usize, t: usize) -> *const f32 {
+    /// Heap bytes held (half as many values' worth in bf16).
+    pub fn bytes(&self) -> usize {
+        match &self.data {
+            KvData::F32 { k, v } => k.capacity_bytes() + v.capacity_bytes(),
+            KvData::Bf16 { k, v } => k.capacity_bytes() + v.capacity_bytes(),
+        }
+    }
+
+    /// Offset (in values) of key group `g` of head `h` (`head_dim * KEY_GROUP` values).
+    fn k_off(&self, h: usize, g: usize) -> usize {
+        debug_assert!(h < self.heads && g < self.groups);
+        (h * self.groups + g) * self.head_dim * KEY_GROUP
+    }
+
+    /// Offset (in values) of column group `cg` of head `h` from key `t` on (`KEY_GROUP`
+    /// values per key, contiguous up to the end of `t`'s block of [`KEY_TILE`] keys); column
+    /// group `cg + 1` of the same keys lies `v_rows(t) * KEY_GROUP` values further.
+    fn v_off(&self, h: usize, cg: usize, t: usize) -> usize {
         debug_assert!(h < self.heads && cg < self.dgroups && t < self.len);
         let (kb, tb) = (t / KEY_TILE, t % KEY_TILE);
-        let rows = KEY_TILE.min(self.len - kb * KEY_TILE);
         let dpad = self.dgroups * KEY_GROUP;
-        let off = h * self.len * dpad + kb * KEY_TILE * dpad + (cg * rows + tb) * KEY_GROUP;
-        // SAFETY: as in `k_group`.
-        unsafe { self.v.as_slice().as_ptr().add(off) }
+        h * self.len * dpad + kb * KEY_TILE * dpad + (cg * self.v_rows(t) + tb) * KEY_GROUP
+    }
+
+    /// Keys in the value block of key `t`.
+    fn v_rows(&self, t: usize) -> usize {
+        let kb = t / KEY_TILE;
+        KEY_TILE.min(self.len - kb * KEY_TILE)
+    }
+
+    /// Address of the value at offset `off` (for prefetching; never dereferenced there) and
+    /// the bytes per value.
+    fn addr(&self, keys: bool, off: usize) -> (*const u8, usize) {
+        let (p, size) = match &self.data {
+            KvData::F32 { k, v } => {
+                let b = if keys { k } else { v };
+                (b.as_slice().as_ptr().cast::<u8>(), 4)
+            }
+            KvData::Bf16 { k, v } => {
+                let b = if keys { k } else { v };
+                (b.as_slice().as_ptr().cast::<u8>(), 2)
+            }
+        };
+        (p.wrapping_add(off * size), size)
+    }
+}
+
+/// The sizes [`pack_rows`] packs with (validated by [`PackedKv::repack_as`]).
+#[derive(Clone, Copy)]
+struct PackShape {
+    len: usize,
+    row_stride: usize,
+    heads: usize,
+    head_dim: usize,
+    groups: usize,
+}
+
+/// Writes the packed keys `kd` and values `vd` of the validated rows `k`, `v` (every element:
+/// data or padding zeros), each value converted by [`Elem::from_f32`].
+fn pack_rows<E: Elem>(k: &[f32], v: &[f32], shape: PackShape, kd: &mut [E], vd: &mut [E]) {
+    let PackShape {
+        len,
+        row_stride,
+        heads,
+        head_dim: d,
+        groups,
+    } = shape;
+    let g = KEY_GROUP;
+    let dpad = d.div_ceil(g) * g;
+    for h in 0..heads {
+        // Keys: group gi is the transpose of its (up to) 8 rows, zero rows past `len`.
+        for (gi, dst) in kd[h * groups * d * g..(h + 1) * groups * d * g]
+            .chunks_exact_mut(d * g)
+            .enumerate()
+        {
+            let n = g.min(len - gi * g);
+            let mut rows = [k.as_ptr(); KEY_GROUP];
+            for (i, r) in rows.iter_mut().enumerate().take(n) {
+                // SAFETY: row gi*g+i < len, head columns: inside the validated `k`.
+                *r = unsafe { k.as_ptr().add((gi * g + i) * row_stride + h * d) };
+            }
+            for (c, chunk) in dst.chunks_exact_mut(g).enumerate() {
+                if n == g {
+                    for (x, r) in chunk.iter_mut().zip(&rows) {
+                        // SAFETY: c < d elements of a validated row (see above).
+                        *x = E::from_f32(unsafe { *r.add(c) });
+                    }
+                } else {
+                    for (i, x) in chunk.iter_mut().enumerate() {
+                        // SAFETY: as above.
+                        *x = if i < n {
+                            E::from_f32(unsafe { *rows[i].add(c) })
+                        } else {
+                            E::default()
+                        };
+                    }
+                }
+            }
+        }
+        // Values: key block kb holds `rows` keys as [column group][key in block][8], written
+        // in that (sequential) order.
+        let head_v = &mut vd[h * len * dpad..(h + 1) * len * dpad];
+        for (kb, block) in head_v.chunks_mut(KEY_TILE * dpad).enumerate() {
+            let rows = block.len() / dpad;
+            for (cg, dst) in block.chunks_exact_mut(rows * g).enumerate() {
+                let c0 = cg * g;
+                let w = g.min(d - c0);
+                for (tb, out) in dst.chunks_exact_mut(g).enumerate() {
+                    let at = (kb * KEY_TILE + tb) * row_stride + h * d + c0;
+                    for (o, &x) in out[..w].iter_mut().zip(&v[at..at + w]) {
+                        *o = E::from_f32(x);
+                    }
+                    out[w..].fill(E::default());
+                }
+            }
+        }
     }
 }
 
@@ -605,8 +754,10 @@ static EMPTY: PackedKv = PackedKv {
     head_dim: 0,
     groups: 0,
     dgroups: 0,
-    k: AlignedBuf::EMPTY,
-    v: AlignedBuf::EMPTY,
+    data: KvData::F32 {
+        k: AlignedBuf::EMPTY,
+        v: AlignedBuf::EMPTY,
+    },
 };
 
 simd_entry!(unsafe fn task_entry(job: &JobCtx<'_>, h: usize, q0: usize, mq: usize, d: usize,
@@ -655,10 +806,21 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
     // S^T and O^T are written before they are read (the first tile starts O^T from zero);
     // the transpose staging block needs no clearing either; the zero row must be zero.
     let stage_len = l * l;
-    buf.ensure(qt_len + st_len + ot_len + stage_len + d);
+    // Room for one tile's keys and values widened to f32 when a segment holds bf16 (written
+    // per tile before they are read).
+    let widen = job.segs.iter().any(|s| s.kv.dtype() == KvDtype::Bf16);
+    let (wk_len, wv_len) = if widen {
+        (KEY_TILE * d, KEY_TILE * dpad)
+    } else {
+        (0, 0)
+    };
+    buf.ensure(qt_len + st_len + ot_len + wk_len + wv_len + stage_len + d);
     let (qt, rest) = buf.as_mut_slice().split_at_mut(qt_len);
     let (st, rest) = rest.split_at_mut(st_len);
     let (ot, rest) = rest.split_at_mut(ot_len);
+    let (wk, rest) = rest.split_at_mut(wk_len);
+    let (wv, rest) = rest.split_at_mut(wv_len);
+    let (wk, wv) = (wk.as_mut_ptr(), wv.as_mut_ptr());
     let (stage, zero) = rest.split_at_mut(stage_len);
     zero.fill(0.0);
     let transposed = d.is_multiple_of(l);
@@ -718,35 +880,43 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
         let r0 = tile.t0 - g0 * g;
         let n = tile.t1 - tile.t0;
         let first = ti == 0;
-        // The next tile's keys and values, fetched into L2 by the first block's kernels.
+        // SAFETY: the tile's groups g0..g1 and keys t0..t1 lie inside the packed segment
+        // (key_tiles of a validated job) and head h is one of its heads; wk and wv hold
+        // KEY_TILE * d and KEY_TILE * dpad floats whenever a segment holds bf16.
+        let (k0, v0, v_step) = unsafe { tile_f32::<V>(kv, h, (g0, g1), (tile.t0, n), (wk, wv)) };
+        // The next tile's keys and values (their addresses and bytes per value), fetched
+        // into L2 by the first block's kernels.
         let (next_k, next_v) = match job.tiles.get(ti + 1) {
             Some(nt) => {
                 let nkv = job.segs[nt.seg].kv;
-                (nkv.k_group(h, nt.t0 / g), Some((nkv, nt.t0)))
+                (nkv.addr(true, nkv.k_off(h, nt.t0 / g)), Some((nkv, nt.t0)))
             }
-            None => (std::ptr::null(), None),
+            None => ((std::ptr::null(), 0), None),
         };
         for b in 0..nsub {
             let mb = (mq - b * ld).min(ld);
             let nq = mb.div_ceil(l);
             let pf = b == 0 && next_v.is_some();
             let lanes = b * ld..b * ld + nq * l;
-            // SAFETY (block): the tile's groups g0..g1 (at most KEY_TILE / g of them) lie inside
-            // the packed segment; S^T rows stay under KEY_TILE rows of ld floats; block b's Q^T
+            // SAFETY (block): the tile's f32 keys k0 (groups g0..g1, at most KEY_TILE / g of them)
+            // and values v0 (dpad / g column groups v_step apart) are readable; S^T rows stay
+            // under KEY_TILE rows of ld floats; block b's Q^T
             // (d rows) and O^T (dpad rows) lie inside their buffers; every vector access covers
             // nq <= NQ vectors of a row of ld floats; prefetch addresses are never dereferenced.
             unsafe {
                 let q = qt.add(b * d * ld);
                 // S^T = K Q^T, one key group (8 rows of S^T) at a time.
                 for gi in g0..g1 {
+                    let (nk, size) = next_k;
                     let op = Outer {
-                        b: kv.k_group(h, gi),
+                        b: k0.add((gi - g0) * d * g),
                         a: q,
                         steps: d,
                         ld,
                         out: st.add((gi - g0) * g * ld),
                         rescale: None,
-                        next: next_k.wrapping_add((gi - g0) * d * g),
+                        next: nk.wrapping_add((gi - g0) * d * g * size),
+                        next_step: g * size,
                     };
                     outer_tile::<V>(nq, pf, op);
                 }
@@ -769,17 +939,19 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
                 // the first tile starts from zero.
                 let rescale = (!first).then_some(a);
                 for cg in 0..dpad / g {
+                    let (next, size) = match next_v {
+                        Some((nkv, t)) => nkv.addr(false, nkv.v_off(h, cg, t)),
+                        None => (std::ptr::null(), 0),
+                    };
                     let op = Outer {
-                        b: kv.v_at(h, cg, tile.t0),
+                        b: v0.add(cg * v_step),
                         a: p,
                         steps: n,
                         ld,
                         out: o_blk.add(cg * g * ld),
                         rescale,
-                        next: match next_v {
-                            Some((nkv, t)) => nkv.v_at(h, cg, t),
-                            None => std::ptr::null(),
-                        },
+                        next,
+                        next_step: g * size,
                     };
                     outer_tile::<V>(nq, pf, op);
                 }
@@ -836,9 +1008,74 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
     SCRATCH.with(|c| c.replace(buf));
 }
 
+/// The f32 keys and values of the tile `t0..t0 + n` (key groups `g0..g1`) of head `h` of
+/// `kv`: `(k, v, v_step)` with `k` the keys from group `g0` on (`head_dim * KEY_GROUP` floats
+/// per group) and `v` the values of column group 0 from key `t0` on (`KEY_GROUP` floats per
+/// key), column group `cg` starting `cg * v_step` floats further. f32 data is read in place;
+/// bf16 data is widened (exactly) into `wk` and `wv` first, so the micro-kernels always read
+/// f32 and give the bits of f32 packing of the widened values.
+///
+/// # Safety
+/// `h < kv.heads`, the tile lies inside one [`KEY_TILE`] block of `kv`'s rows
+/// (`g0 = t0 / KEY_GROUP`, `g1 = ceil((t0 + n) / KEY_GROUP)`, `n >= 1`); for bf16 data `wk`
+/// and `wv` hold `KEY_TILE * head_dim` and `KEY_TILE * dpad` writable floats.
+#[inline(always)]
+unsafe fn tile_f32<V: F32x>(
+    kv: &PackedKv,
+    h: usize,
+    (g0, g1): (usize, usize),
+    (t0, n): (usize, usize),
+    (wk, wv): (*mut f32, *mut f32),
+) -> (*const f32, *const f32, usize) {
+    let g = KEY_GROUP;
+    let (k_off, v_off) = (kv.k_off(h, g0), kv.v_off(h, 0, t0));
+    // SAFETY: the offsets address the tile's packed values (contract); the widened copies
+    // fit wk and wv: (g1 - g0) <= KEY_TILE / g groups of head_dim * g keys' values and
+    // dgroups column groups of n <= KEY_TILE keys.
+    unsafe {
+        match &kv.data {
+            KvData::F32 { k, v } => (
+                k.as_slice().as_ptr().add(k_off),
+                v.as_slice().as_ptr().add(v_off),
+                kv.v_rows(t0) * g,
+            ),
+            KvData::Bf16 { k, v } => {
+                let (k, v) = (k.as_slice().as_ptr(), v.as_slice().as_ptr());
+                widen::<V>(k.add(k_off), wk, (g1 - g0) * kv.head_dim * g);
+                for cg in 0..kv.dgroups {
+                    widen::<V>(v.add(kv.v_off(h, cg, t0)), wv.add(cg * n * g), n * g);
+                }
+                (wk.cast_const(), wv.cast_const(), n * g)
+            }
+        }
+    }
+}
+
+/// Widens `len` bf16 values at `src` into f32 at `dst` ([`F32x::load_bf16`]; the same exact
+/// widening, one value at a time, for the tail).
+///
+/// # Safety
+/// `len` readable values at `src`, `len` writable floats at `dst`.
+#[inline(always)]
+unsafe fn widen<V: F32x>(src: *const bf16, dst: *mut f32, len: usize) {
+    let l = V::LANES;
+    let mut i = 0;
+    // SAFETY: every access is below len (contract).
+    unsafe {
+        while i + l <= len {
+            <bf16 as Elem>::load::<V>(src.add(i)).store(dst.add(i));
+            i += l;
+        }
+        while i < len {
+            *dst.add(i) = Elem::to_f32(*src.add(i));
+            i += 1;
+        }
+    }
+}
+
 /// The operands of one [`outer_block`]: `out[i][..] = r * out[i][..] + sum_t b[t][i] *
 /// a[t][..]` over `steps` steps, `a` and `out` rows `ld` apart, `r = rescale` per query lane
-/// (`None`: start from zero), prefetching from `next`.
+/// (`None`: start from zero), prefetching from `next` on, `next_step` bytes per step.
 #[derive(Clone, Copy)]
 struct Outer {
     b: *const f32,
@@ -847,7 +1084,8 @@ struct Outer {
     ld: usize,
     out: *mut f32,
     rescale: Option<*const f32>,
-    next: *const f32,
+    next: *const u8,
+    next_step: usize,
 }
 
 /// [`outer_block`] for `nq` (1 to 4) query vectors, prefetching when `pf`.
@@ -883,7 +1121,8 @@ unsafe fn outer_tile<V: F32x>(nq: usize, pf: bool, op: Outer) {
 /// - `O^T` for 8 value columns: `b` a packed value column group, `a = P^T`, `steps` = the
 ///   tile's keys, `rescale = alpha` (none on the first tile).
 ///
-/// With `PF`, also prefetches the `steps * KEY_GROUP` floats at `next` into L2.
+/// With `PF`, also prefetches `steps` runs of `next_step` bytes from `next` on into L2 (the
+/// next tile's `steps * KEY_GROUP` values, f32 or bf16).
 ///
 /// # Safety
 /// `b` holds `steps * KEY_GROUP` floats; `a` has `steps` rows `ld` apart and `out` `KEY_GROUP`
@@ -901,6 +1140,7 @@ unsafe fn outer_block<V: F32x, const NQ: usize, const PF: bool>(op: Outer) {
         out,
         rescale,
         next,
+        next_step,
     } = op;
     let l = V::LANES;
     // SAFETY: per the contract above; the instruction set is forwarded.
@@ -920,8 +1160,8 @@ unsafe fn outer_block<V: F32x, const NQ: usize, const PF: bool>(op: Outer) {
         let (mut bt, mut at, mut nc) = (b, a, next);
         for _ in 0..steps {
             if PF {
-                V::prefetch_l2(nc);
-                nc = nc.wrapping_add(KEY_GROUP);
+                V::prefetch_l2(nc.cast());
+                nc = nc.wrapping_add(next_step);
             }
             let mut av = [V::splat(0.0); NQ];
             for j in 0..NQ {

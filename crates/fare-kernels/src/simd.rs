@@ -81,6 +81,10 @@ pub(crate) trait Elem: Copy + Default + Send + Sync + 'static {
     /// As [`F32x::load`]: `V`'s instruction set is available and `V::LANES` elements are
     /// readable at `p`.
     unsafe fn load<V: F32x>(p: *const Self) -> V;
+    /// `x` in this type: itself, or rounded to the nearest bf16 (ties to even; NaN stays NaN).
+    fn from_f32(x: f32) -> Self;
+    /// `self` as f32 (exact).
+    fn to_f32(self) -> f32;
 }
 
 impl Elem for f32 {
@@ -90,6 +94,14 @@ impl Elem for f32 {
         // SAFETY: forwarded.
         unsafe { V::load(p) }
     }
+    #[inline(always)]
+    fn from_f32(x: f32) -> f32 {
+        x
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
 }
 
 impl Elem for half::bf16 {
@@ -98,6 +110,15 @@ impl Elem for half::bf16 {
     unsafe fn load<V: F32x>(p: *const half::bf16) -> V {
         // SAFETY: forwarded; `bf16` is a transparent `u16` (its bit pattern).
         unsafe { V::load_bf16(p.cast::<u16>()) }
+    }
+    #[inline(always)]
+    fn from_f32(x: f32) -> half::bf16 {
+        half::bf16::from_f32(x)
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        // The same widening as `load_bf16`: the bits in the high half.
+        f32::from_bits(u32::from(self.to_bits()) << 16)
     }
 }
 

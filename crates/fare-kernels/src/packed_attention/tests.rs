@@ -2,6 +2,7 @@
 //! values and bad arguments.
 
 use super::*;
+use crate::aligned::CACHE_LINE;
 use crate::testutil::{bits, check_attention, in_pool, Rng};
 
 /// A segment's rows as plain data: (k, v, rows, row_stride) and the visible range.
@@ -157,6 +158,26 @@ impl Case {
             .fold(0.0f32, |m, &x| m.max(x.abs()));
         let hd = self.heads * self.d;
         check_attention(got, &want, self.q_len, hd, out_rs, vmax, what);
+    }
+
+    /// Re-packs every segment from its rows, storing `dtype`.
+    fn repack(&mut self, dtype: KvDtype) {
+        let (heads, d) = (self.heads, self.d);
+        self.packed = self
+            .rows
+            .iter()
+            .map(|r| PackedKv::new_as(&r.k, &r.v, r.len, r.rs, heads, d, dtype).unwrap())
+            .collect();
+    }
+
+    /// Every key and value rounded to bf16 (as f32), packed in f32.
+    fn round_to_bf16(&mut self) {
+        for r in &mut self.rows {
+            for x in r.k.iter_mut().chain(r.v.iter_mut()) {
+                *x = bf16::from_f32(*x).to_f32();
+            }
+        }
+        self.repack(KvDtype::F32);
     }
 }
 
@@ -501,4 +522,220 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
     let kvm = PackedKv::new(&k, &vals, 2, 4, 1, 4).unwrap();
     call(&[(&kvm).into()], 1, 4, 1.0, &mut out).unwrap();
     assert_eq!(out, vec![2.0; 8]);
+}
+
+#[test]
+fn bf16_segments_give_the_bits_of_f32_over_the_rounded_values_on_every_isa() {
+    // Widening a bf16 is exact and the micro-kernels read the same f32 values in the same
+    // order, so a segment stored in bf16 must give bit for bit what the f32 packing of its
+    // rounded values gives, packed or plain, whatever the instruction set.
+    let mut rng = Rng::new(87);
+    let cases: Vec<Spec> = vec![
+        (1, vec![(1, 0, 1)], 1, 8),
+        (9, vec![(3, 0, 3), (17, 0, 17), (1, 0, 1)], 2, 5),
+        (17, vec![(5, 0, 5), (40, 0, 40), (9, 0, 9)], 2, 24),
+        (33, vec![(240, 37, 203), (32, 3, 20), (300, 0, 300)], 2, 32),
+        (50, vec![(130, 0, 130), (129, 1, 128), (7, 0, 7)], 3, 40),
+        (5, vec![(0, 0, 0), (13, 0, 13), (2, 0, 2)], 1, 3),
+        (49, vec![(64, 0, 64), (32, 0, 32)], 2, 128),
+    ];
+    let mut differs = 0;
+    for (q_len, segs, heads, d) in &cases {
+        let mut case = Case::new(&mut rng, *q_len, segs, *heads, *d, 3);
+        let out_rs = heads * d + 2;
+        let exact = case.run(Isa::active(), out_rs, true);
+        let originals: Vec<(Vec<f32>, Vec<f32>)> = case
+            .rows
+            .iter()
+            .map(|r| (r.k.clone(), r.v.clone()))
+            .collect();
+        case.round_to_bf16();
+        for isa in Isa::supported() {
+            let what = format!("{isa:?} q{q_len} {segs:?} h{heads} d{d}");
+            let want_packed = case.run(isa, out_rs, true);
+            let want_mixed = case.run(isa, out_rs, false);
+            case.check(&want_packed, out_rs, &what);
+            // bf16 packings of the unrounded values: the packing rounds.
+            let rounded = std::mem::take(&mut case.rows);
+            case.rows = rounded
+                .iter()
+                .zip(&originals)
+                .map(|(r, (k, v))| Rows {
+                    k: k.clone(),
+                    v: v.clone(),
+                    ..*r
+                })
+                .collect();
+            case.repack(KvDtype::Bf16);
+            case.rows = rounded;
+            assert!(case.packed.iter().all(|p| p.dtype() == KvDtype::Bf16));
+            // Plain segments (odd ones) are the rounded f32 rows, packed ones bf16.
+            let got_packed = case.run(isa, out_rs, true);
+            let got_mixed = case.run(isa, out_rs, false);
+            assert_eq!(bits(&got_packed), bits(&want_packed), "{what}: all packed");
+            assert_eq!(bits(&got_mixed), bits(&want_mixed), "{what}: mixed");
+            if isa == Isa::active() && bits(&got_packed) != bits(&exact) {
+                differs += 1;
+            }
+            case.repack(KvDtype::F32);
+        }
+    }
+    assert_eq!(
+        differs,
+        cases.len(),
+        "bf16 rounding seen in {differs} cases"
+    );
+}
+
+#[test]
+fn bf16_packing_rounds_to_nearest_even_and_halves_the_bytes() {
+    // One key: the softmax weight is 1, so the output is the stored value itself.
+    let e = |p: i32| 2f32.powi(p);
+    let v = [
+        1.0 + e(-8),
+        1.0 + 3.0 * e(-8),
+        1.0 + e(-7) + e(-9),
+        -3.0 - e(-9),
+    ];
+    let want = [1.0, 1.0 + e(-6), 1.0 + e(-7), -3.0];
+    let k = [0.5f32; 4];
+    let q = [1.0f32; 4];
+    for isa in Isa::supported() {
+        let kv = PackedKv::new_as(&k, &v, 1, 4, 1, 4, KvDtype::Bf16).unwrap();
+        let segs = [KvSegment::from(&kv)];
+        let mut out = [0.0f32; 4];
+        let mut jobs = [PackedAttentionJob {
+            q: &q,
+            q_len: 1,
+            q_row_stride: 4,
+            segments: &segs,
+            out: &mut out,
+            out_row_stride: 4,
+        }];
+        isa.pinned(|| attention_packed(&mut jobs, 1, 4, 1.0))
+            .unwrap();
+        assert_eq!(out, want, "{isa:?}");
+    }
+    // Bytes: half the values' worth; each buffer keeps one cache line of alignment slack.
+    let mut rng = Rng::new(88);
+    for (len, heads, d) in [(1, 1, 4), (240, 2, 128), (37, 3, 5)] {
+        let rows = rng.normals(len * heads * d, 1.0);
+        let full = PackedKv::new(&rows, &rows, len, heads * d, heads, d).unwrap();
+        let half = PackedKv::new_as(&rows, &rows, len, heads * d, heads, d, KvDtype::Bf16).unwrap();
+        assert_eq!((full.dtype(), half.dtype()), (KvDtype::F32, KvDtype::Bf16));
+        assert_eq!(
+            2 * half.bytes(),
+            full.bytes() + 2 * CACHE_LINE,
+            "len {len} h{heads} d{d}"
+        );
+        assert!(full.bytes() >= 2 * 4 * len * heads * d);
+    }
+    assert_eq!((KvDtype::F32.size(), KvDtype::Bf16.size()), (4, 2));
+    assert_eq!(KvDtype::default(), KvDtype::F32);
+}
+
+#[test]
+fn repack_switches_the_dtype_and_a_failed_one_changes_nothing() {
+    let mut rng = Rng::new(89);
+    let k = rng.normals(6 * 8, 1.0);
+    let v = rng.normals(6 * 8, 1.0);
+    let block = |len| KvBlock {
+        k: &k,
+        v: &v,
+        len,
+        row_stride: 8,
+    };
+    let mut p = PackedKv::from_block_as(&block(6), 2, 4, KvDtype::Bf16).unwrap();
+    let half = PackedKv::new_as(&k, &v, 6, 8, 2, 4, KvDtype::Bf16).unwrap();
+    let q = rng.normals(3 * 8, 1.0);
+    let run = |kv: &PackedKv| {
+        let segs = [KvSegment::from(kv)];
+        let mut out = vec![0.0f32; 3 * 8];
+        let mut jobs = [PackedAttentionJob {
+            q: &q,
+            q_len: 3,
+            q_row_stride: 8,
+            segments: &segs,
+            out: &mut out,
+            out_row_stride: 8,
+        }];
+        attention_packed(&mut jobs, 2, 4, 0.5).unwrap();
+        bits(&out)
+    };
+    let bf = run(&p);
+    assert_eq!(bf, run(&half));
+    // Bad input in either dtype: a typed error naming the argument, the packing unchanged.
+    for dtype in [KvDtype::F32, KvDtype::Bf16] {
+        let e = p.repack_as(&block(7), 2, 4, dtype).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, .. } if name == "k"),
+            "{e}"
+        );
+        let e = p.repack_as(&block(6), 0, 4, dtype).unwrap_err();
+        assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
+        let e = PackedKv::new_as(&k, &v[..40], 6, 8, 2, 4, dtype).unwrap_err();
+        assert!(
+            matches!(e, KernelError::TooShort { ref name, .. } if name == "v"),
+            "{e}"
+        );
+        let e = PackedKv::new_as(&k, &v, 6, 7, 2, 4, dtype).unwrap_err();
+        assert!(
+            matches!(e, KernelError::Stride { ref name, .. } if name == "row_stride"),
+            "{e}"
+        );
+        assert_eq!((p.dtype(), p.len()), (KvDtype::Bf16, 6));
+        assert_eq!(run(&p), bf);
+    }
+    // To f32 and back: each packing gives its own dtype's bits.
+    p.repack(&block(6), 2, 4).unwrap();
+    assert_eq!(p.dtype(), KvDtype::F32);
+    let full = run(&p);
+    assert_eq!(full, run(&PackedKv::new(&k, &v, 6, 8, 2, 4).unwrap()));
+    assert_ne!(full, bf);
+    p.repack_as(&block(3), 2, 4, KvDtype::Bf16).unwrap();
+    assert_eq!((p.dtype(), p.len()), (KvDtype::Bf16, 3));
+    p.repack_as(&block(6), 2, 4, KvDtype::Bf16).unwrap();
+    assert_eq!(run(&p), bf);
+    // A bf16 segment whose head_dim does not match the call: nothing is written.
+    let segs = [KvSegment::from(&half)];
+    let mut out = vec![7.0f32; 3 * 8];
+    let mut jobs = [PackedAttentionJob {
+        q: &q,
+        q_len: 3,
+        q_row_stride: 8,
+        segments: &segs,
+        out: &mut out,
+        out_row_stride: 8,
+    }];
+    let e = attention_packed(&mut jobs, 4, 2, 0.5).unwrap_err();
+    assert!(
+        matches!(e, KernelError::Mismatch { ref name, .. } if name == "jobs[0].segments[0].heads"),
+        "{e}"
+    );
+    assert_eq!(out, vec![7.0; 3 * 8]);
+}
+
+#[test]
+fn nan_in_a_bf16_key_or_value_reaches_every_row() {
+    let mut rng = Rng::new(90);
+    for isa in Isa::supported() {
+        for in_v in [false, true] {
+            let mut case = Case::new(&mut rng, 5, &[(20, 0, 20), (9, 0, 9)], 1, 16, 0);
+            let r = &mut case.rows[1];
+            let at = r.rs + 5;
+            if in_v {
+                r.v[at] = f32::NAN;
+            } else {
+                r.k[at] = f32::NAN;
+            }
+            case.repack(KvDtype::Bf16);
+            let got = case.run(isa, 16, true);
+            for (i, row) in got.chunks(16).enumerate() {
+                assert!(
+                    row.iter().any(|x| x.is_nan()),
+                    "{isa:?} v {in_v} row {i}: {row:?}"
+                );
+            }
+        }
+    }
 }
