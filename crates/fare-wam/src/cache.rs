@@ -2,7 +2,9 @@
 //!
 //! Every forward pass that writes to the cache adds one [`SegmentData`]: the K (after
 //! QK-RMSNorm and RoPE) and V of its tokens for every layer, `[rows, tokens, width]` per layer,
-//! tagged real or predicted. Segments are never modified; eviction drops whole segments or hides
+//! tagged real or predicted, in the model's dtype ([`SegmentData::dtype`]: bf16 for a bf16
+//! model, half the bytes; [`KvCache::bytes`] counts what is held). Nothing below depends on
+//! the dtype: eviction, snapshots and truncation move whole segments or a start offset. Segments are never modified; eviction drops whole segments or hides
 //! the earliest tokens of the oldest one behind a start offset. The list itself sits behind an
 //! `Arc`, so [`KvCache::clone`] is the snapshot: O(1), no tensor copy, and branches that write
 //! afterwards copy only the list of segment handles (copy-on-write), never each other's tensors.
@@ -24,10 +26,11 @@
 
 use std::sync::Arc;
 
-use candle_core::Tensor;
-use fare_kernels::PackedKv;
+use candle_core::{DType, Tensor};
+use fare_kernels::{KvDtype, PackedKv};
 
 use crate::actions::ActionChunk;
+use crate::config::Dtype;
 use crate::error::{Result, WamError};
 
 /// Whether an entry holds real (observed / executed) or predicted (imagined) tokens.
@@ -82,7 +85,23 @@ pub struct SegmentData {
 }
 
 impl SegmentData {
-    /// Bytes held by this segment's K/V.
+    /// The number format of the K/V (the model's dtype: bf16 for a bf16 model).
+    pub fn dtype(&self) -> Dtype {
+        let bf16 = match &self.kv {
+            KvStore::Tensors { k, .. } => k.first().is_some_and(|t| t.dtype() == DType::BF16),
+            KvStore::Packed(layers) => layers
+                .first()
+                .and_then(|rows| rows.first())
+                .is_some_and(|p| p.dtype() == KvDtype::Bf16),
+        };
+        if bf16 {
+            Dtype::Bf16
+        } else {
+            Dtype::F32
+        }
+    }
+
+    /// Bytes held by this segment's K/V (half as many per value in bf16).
     pub fn bytes(&self) -> usize {
         match &self.kv {
             KvStore::Tensors { k, v } => k
@@ -462,8 +481,14 @@ mod tests {
     use candle_core::{DType, Device};
 
     fn seg(chunk: usize, kind: EntryKind, len: usize, fill: f32) -> SegmentData {
-        let t =
-            (Tensor::ones((1, len, 4), DType::F32, &Device::Cpu).unwrap() * fill as f64).unwrap();
+        seg_as(chunk, kind, len, fill, DType::F32)
+    }
+
+    fn seg_as(chunk: usize, kind: EntryKind, len: usize, fill: f32, dt: DType) -> SegmentData {
+        let t = (Tensor::ones((1, len, 4), DType::F32, &Device::Cpu).unwrap() * fill as f64)
+            .unwrap()
+            .to_dtype(dt)
+            .unwrap();
         SegmentData {
             chunk,
             kind,
@@ -510,6 +535,52 @@ mod tests {
         assert_eq!(c.segments().len(), 1);
         assert_eq!(c.segments()[0].data.chunk, 1);
         assert!(c.make_room(11).is_err());
+    }
+
+    #[test]
+    fn bf16_segments_hold_half_the_bytes_and_evict_alike() {
+        let fill = |dt| {
+            let mut c = KvCache::new(10);
+            for chunk in 0..2 {
+                c.make_room(4).unwrap();
+                c.push(seg_as(chunk, EntryKind::Real, 4, 1.5, dt)).unwrap();
+            }
+            c
+        };
+        let (mut full, mut half) = (fill(DType::F32), fill(DType::BF16));
+        // 2 segments x (k, v) x 4 tokens x 4 values.
+        assert_eq!(
+            (full.bytes(), half.bytes()),
+            (2 * 2 * 16 * 4, 2 * 2 * 16 * 2)
+        );
+        assert!(half
+            .segments()
+            .iter()
+            .all(|s| s.data.dtype() == Dtype::Bf16));
+        assert!(full.segments().iter().all(|s| s.data.dtype() == Dtype::F32));
+        let snap = half.snapshot();
+        for c in [&mut full, &mut half] {
+            c.make_room(5).unwrap();
+            assert_eq!((c.len(), c.segments()[0].start), (5, 3));
+        }
+        // A segment stays whole until its last token goes: bytes follow whole segments.
+        assert_eq!(2 * half.bytes(), full.bytes());
+        let k = half.segments()[0].k(0, 0).unwrap();
+        assert_eq!((k.dims(), k.dtype()), (&[1usize, 4][..], DType::BF16));
+        assert_eq!(snap.len(), 8, "the snapshot kept its tokens");
+        assert_eq!(snap.bytes(), 2 * 2 * 16 * 2);
+        // Packed bf16 segments say so too.
+        let rows = vec![0.25f32; 3 * 4];
+        let p = PackedKv::new_as(&rows, &rows, 3, 4, 1, 4, KvDtype::Bf16).unwrap();
+        let packed = SegmentData {
+            chunk: 0,
+            kind: EntryKind::Real,
+            modality: Modality::Action,
+            rows: 1,
+            len: 3,
+            kv: KvStore::Packed(vec![vec![p.clone()]]),
+        };
+        assert_eq!((packed.dtype(), packed.bytes()), (Dtype::Bf16, p.bytes()));
     }
 
     #[test]

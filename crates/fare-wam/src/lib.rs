@@ -219,8 +219,10 @@ impl WorldActionModel {
         self.transformer.prepare_text(cond, uncond)
     }
 
-    /// Bytes of K/V one completed chunk adds to a cache ([`RunConfig::kv_bytes_per_chunk`]).
+    /// Bytes of K/V one completed chunk adds to a cache, in the model's dtype
+    /// ([`RunConfig::kv_bytes_per_chunk_as`]: half in bf16).
     pub fn kv_bytes_per_chunk(&self) -> usize {
-        self.run.kv_bytes_per_chunk(self.config())
+        self.run
+            .kv_bytes_per_chunk_as(self.config(), self.transformer.dtype())
     }
 }

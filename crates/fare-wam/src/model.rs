@@ -14,9 +14,15 @@
 //! kernels (the tensors are dropped after packing). The prologue (embeddings, time embedding)
 //! and the output head are written once ([`crate::prologue`]) over each backend's primitives.
 //!
-//! The dtype ([`Dtype`]) fixes the number format of the linear layers' weights: f32, or bf16
-//! (half the memory; a bf16 checkpoint's weights are kept as stored). Norm weights, modulation
-//! tables, biases, activations, the KV cache and the sampler stay f32. A layer packed for the
+//! The dtype ([`Dtype`]) fixes the number format of the linear layers' weights and of the KV
+//! cache: f32, or bf16 (half the memory; a bf16 checkpoint's weights are kept as stored). Norm
+//! weights, modulation tables, biases, activations, the text's cross-attention K/V and the
+//! sampler stay f32. In bf16 a pass rounds its self-attention K/V to bf16 (nearest, ties to
+//! even) as it computes them, and its own attention reads them as stored, as every later pass
+//! reads them from the cache; attention widens them to f32 (exact) and computes the scores,
+//! the softmax and the weighted sum in f32 with f32 queries, on both backends (the kernels per
+//! key tile, `PackedKv` in bf16; candle's ops convert the blocks it concatenates), so a
+//! cached token costs half the bytes and the arithmetic keeps f32. A layer packed for the
 //! kernels widens its bf16 weight as the kernel loads it (exact) and computes in f32; a layer
 //! run with candle's ops (every layer on candle's backend; on the kernels backend the text
 //! projection and the cross-attention's K/V, which run once per session) multiplies in bf16,
@@ -670,6 +676,7 @@ impl Transformer {
         let idx = Tensor::from_slice(&pass.token_timestep, seq, &self.device)?;
         let tproj = tproj.reshape((groups, 6, dim))?;
         let rope = RopeTable::new(cfg.rope_split(), &pass.positions, &self.device)?;
+        let kv_dtype = self.dtype.candle();
 
         let mut written_k = Vec::new();
         let mut written_v = Vec::new();
@@ -687,6 +694,9 @@ impl Transformer {
             let k = ops::rms_norm(&b.attn1.to_k.forward(&h)?, &b.attn1.norm_k, eps)?;
             let k = ops::rope(&k, &rope, heads)?;
             let v = b.attn1.to_v.forward(&h)?;
+            // K/V as the cache stores them (bf16 for a bf16 model), for this pass's own
+            // attention too: later passes read the same values.
+            let (k, v) = (k.to_dtype(kv_dtype)?, v.to_dtype(kv_dtype)?);
             if pass.write.is_some() {
                 written_k.push(k.clone());
                 written_v.push(v.clone());

@@ -88,6 +88,8 @@ pub fn rope(x: &Tensor, table: &RopeTable, heads: usize) -> Result<Tensor> {
 
 /// Softmax attention (no mask, scale 1/√d) of `q` `[rows, L, heads·d]` over, for each row, the
 /// concatenation of the key/value blocks `[len_i, heads·d]` in `keys[row]` / `values[row]`.
+/// Blocks held in another dtype than `q` (a bf16 KV cache) are converted to `q`'s first
+/// (bf16 to f32: exact), so the scores, the softmax and the weighted sum run in `q`'s dtype.
 pub fn attention(
     q: &Tensor,
     keys: &[Vec<Tensor>],
@@ -102,8 +104,8 @@ pub fn attention(
     let scale = 1.0 / (d as f64).sqrt();
     let mut outs = Vec::with_capacity(rows);
     for r in 0..rows {
-        let k = Tensor::cat(&keys[r], 0)?;
-        let v = Tensor::cat(&values[r], 0)?;
+        let k = cat_as(&keys[r], q.dtype())?;
+        let v = cat_as(&values[r], q.dtype())?;
         let lk = k.dim(0)?;
         let k = k.reshape((lk, heads, d))?.transpose(0, 1)?.contiguous()?;
         let v = v.reshape((lk, heads, d))?.transpose(0, 1)?.contiguous()?;
@@ -122,4 +124,14 @@ pub fn attention(
         outs.push(o);
     }
     Ok(Tensor::stack(&outs, 0)?)
+}
+
+/// The blocks concatenated along dimension 0, in `dtype` (blocks already in it are not
+/// copied before the concatenation).
+fn cat_as(blocks: &[Tensor], dtype: DType) -> Result<Tensor> {
+    let blocks = blocks
+        .iter()
+        .map(|b| b.to_dtype(dtype))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Ok(Tensor::cat(&blocks, 0)?)
 }

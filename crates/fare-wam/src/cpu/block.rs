@@ -2,7 +2,7 @@
 //! of single-row passes.
 
 use candle_core::Tensor;
-use fare_kernels::{KvSegment, PackedKv};
+use fare_kernels::{KvDtype, KvSegment, PackedKv};
 
 use super::attention::{attend, SegmentView};
 use super::linear::{linear, rms_norm_inplace};
@@ -20,6 +20,8 @@ pub(super) struct LayerCtx<'a> {
     pub(super) rope: &'a RopeTable,
     pub(super) geo: Geometry,
     pub(super) kv_only: bool,
+    /// The element type the pass's K/V are packed in (the cache's).
+    pub(super) kv_dtype: KvDtype,
     pub(super) segments: &'a [SegmentView<'a>],
     /// The layer's text K/V per row.
     pub(super) text: &'a [KvSegment<'a>],
@@ -85,7 +87,7 @@ pub(super) fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<P
     let m = ctx.m;
     let pack = |k: &[f32], v: &[f32]| -> Result<PackedKv> {
         profile::time(profile::Kind::KvPacking, || {
-            PackedKv::new(k, v, seq, c, heads, hd)
+            PackedKv::new_as(k, v, seq, c, heads, hd, ctx.kv_dtype)
         })
         .map_err(kernel)
     };
@@ -234,7 +236,7 @@ pub(super) fn layer_split(ctx: &LayerCtx<'_>, x: &mut [f32]) -> Result<PackedKv>
     v[..half * c].copy_from_slice(&va);
     v[half * c..].copy_from_slice(&vb);
     let own = profile::time(profile::Kind::KvPacking, || {
-        PackedKv::new(&k, &v, seq, c, heads, hd)
+        PackedKv::new_as(&k, &v, seq, c, heads, hd, ctx.kv_dtype)
     })
     .map_err(kernel)?;
     if ctx.kv_only {

@@ -6,10 +6,10 @@
 //! RoPE and GELU run in place, and attention reads the cache's segments where they are
 //! (no concatenation, no copy). The linear layers use weights packed once at load
 //! ([`fare_kernels::PackedLinear`]); each pass packs its own K/V once per layer and batch row
-//! ([`fare_kernels::PackedKv`]) and uses them both for its own attention and, on a write, as the
-//! new cache segment, so cached keys are never re-packed. Candle tensors are only touched at the
-//! edges (embedding input, outputs, segments written by the generic path, which are read in
-//! place).
+//! ([`fare_kernels::PackedKv`], in bf16 for a bf16 model) and uses them both for its own
+//! attention and, on a write, as the new cache segment, so cached keys are never re-packed.
+//! Candle tensors are only touched at the edges (embedding input, outputs, segments written by
+//! the generic path, which are read in place, or widened to f32 first when bf16).
 //!
 //! This is the [`Backend::Kernels`](crate::Backend::Kernels) backend: a model loaded for it
 //! holds its linear layers only in packed form (the text projections, which run once per

@@ -1,7 +1,7 @@
 //! The pass driver: the prologue, the blocks (rows or token halves in parallel), the cache
 //! write and the head.
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use fare_kernels::{KvBlock, KvSegment, PackedKv};
 use rayon::prelude::*;
 
@@ -69,6 +69,7 @@ impl Transformer {
         let rope = RopeTable::new(cfg.rope_split(), &pass.positions, &Device::Cpu)?;
 
         let row_group_row = &row_group[..seq];
+        let kv_dtype = self.dtype.kv();
         let rope_host = (&rope.cos_host[..], &rope.sin_host[..]);
         let mut written: Vec<Vec<PackedKv>> = Vec::new();
         let last = self.blocks.len() - 1;
@@ -91,19 +92,25 @@ impl Transformer {
                     geo,
                     !kv_only,
                 )?;
-                let kv = PackedKv::new(&k, &v, seq, c, heads, hd).map_err(kernel)?;
+                let kv = PackedKv::new_as(&k, &v, seq, c, heads, hd, kv_dtype).map_err(kernel)?;
                 Some((q, kv))
             } else {
                 None
             };
 
-            // Borrow the cache's segments and the text K/V of this layer.
+            // Borrow the cache's segments and the text K/V of this layer. Tensor segments (a
+            // cache the candle backend wrote) are read in place, bf16 ones widened to f32
+            // first (exact).
             let segs = cache.segments();
-            let mut hosts = Vec::new();
+            let mut widened = Vec::new();
             for s in segs.iter() {
                 if let KvStore::Tensors { k, v } = &s.data.kv {
-                    hosts.push((Host::new(&k[li])?, Host::new(&v[li])?));
+                    widened.push((k[li].to_dtype(DType::F32)?, v[li].to_dtype(DType::F32)?));
                 }
+            }
+            let mut hosts = Vec::with_capacity(widened.len());
+            for (k, v) in &widened {
+                hosts.push((Host::new(k)?, Host::new(v)?));
             }
             let mut plain = hosts.iter();
             let mut views = Vec::with_capacity(segs.len());
@@ -156,6 +163,7 @@ impl Transformer {
                 rope: &rope,
                 geo,
                 kv_only,
+                kv_dtype,
                 segments: &views,
                 text: &text_rows,
                 shared: shared.as_ref().map(|(q, kv)| (q.as_deref(), kv)),
