@@ -3,13 +3,14 @@
 
 use candle_core::{Device, Tensor};
 use fare_wam::{
-    ActionChunk, Backend, ChunkNoise, ChunkOutput, ChunkRequest, KvCache, NoiseRng, Preset,
+    ActionChunk, Backend, ChunkNoise, ChunkOutput, ChunkRequest, Dtype, KvCache, NoiseRng, Preset,
     TextCond, WorldActionModel,
 };
 
-struct Setup {
-    model: WorldActionModel,
-    text: TextCond,
+/// The `tiny` preset's model (seed 3), its text conditioning and a first frame.
+pub(crate) struct Setup {
+    pub(crate) model: WorldActionModel,
+    pub(crate) text: TextCond,
     first: Tensor,
 }
 
@@ -19,8 +20,14 @@ fn setup() -> Setup {
 
 /// The same model and inputs, loaded for `backend`.
 fn setup_with(backend: Backend) -> Setup {
+    setup_as(backend, Dtype::F32)
+}
+
+/// The same model and inputs, loaded for `backend` in `dtype`.
+pub(crate) fn setup_as(backend: Backend, dtype: Dtype) -> Setup {
     let dev = Device::Cpu;
-    let model = WorldActionModel::from_preset_with_backend(Preset::Tiny, 3, &dev, backend).unwrap();
+    let t = fare_wam::preset::preset_transformer_as(Preset::Tiny, 3, &dev, backend, dtype).unwrap();
+    let model = WorldActionModel::new(t, Preset::Tiny.run_config()).unwrap();
     let mut r = NoiseRng::new(11);
     let td = model.config().text_dim;
     let cond = r.tensor(&[1, 8, td], &dev).unwrap();
@@ -31,7 +38,7 @@ fn setup_with(backend: Backend) -> Setup {
     Setup { model, text, first }
 }
 
-fn values(t: &Tensor) -> Vec<f32> {
+pub(crate) fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1().unwrap()
 }
 
@@ -44,7 +51,12 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 impl Setup {
-    fn generate(&self, cache: &mut KvCache, noise: &ChunkNoise, pinned: bool) -> ChunkOutput {
+    pub(crate) fn generate(
+        &self,
+        cache: &mut KvCache,
+        noise: &ChunkNoise,
+        pinned: bool,
+    ) -> ChunkOutput {
         let first = (pinned || cache.frame_st_id() == 0).then_some(&self.first);
         self.model
             .generate_chunk(
@@ -59,7 +71,7 @@ impl Setup {
     }
 
     /// Runs `n` closed-loop chunks with synthetic observations from `data`.
-    fn episode(
+    pub(crate) fn episode(
         &self,
         n: usize,
         noise: &mut NoiseRng,

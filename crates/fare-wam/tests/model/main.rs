@@ -2,8 +2,10 @@
 //! the model's generic code again, at opt-level 3):
 //! - `parity`, `parity_eviction`: the reference fixtures under `tests/fixtures`;
 //! - `cache_semantics`: truncation against replay, snapshot isolation, determinism;
+//! - `cache_bf16`: a bf16 model's cache (half the bytes, snapshots and truncation as in f32);
 //! - `loader`: checkpoints, good and broken.
 
+mod cache_bf16;
 mod cache_semantics;
 mod loader;
 mod parity;
