@@ -35,7 +35,9 @@
 //!   attention `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
 //!   [`PackedLinear`] and [`attention_packed`] are moreover independent of the tiling: a row
 //!   (a query) gives the same bits alone or in a batch, and packed or plain keys give the
-//!   same bits. [`PackedLinear`] differs in the last bits from `linear`.
+//!   same bits. [`PackedLinear`] differs in the last bits from `linear`. Operands stored in
+//!   bf16 ([`PackedLinear::new_bf16`], [`PackedKv`] in [`KvDtype::Bf16`]) give the bits of
+//!   their f32 form holding the rounded values.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
 //!   one); small inputs stay on the calling thread (`PackedLinear` below 4 MFLOP,
 //!   `attention_packed` below 8 MFLOP). `gemm` is always called single-threaded inside our

@@ -8,15 +8,16 @@
 //! times [`attention_packed`] on plain blocks (packed by each call) against a naive explicit
 //! attention. `--only packed` compares [`PackedLinear`] with `linear` on the model's 4 blocks
 //! x 8 weights (called in model order, so weights come from L2/L3) and [`attention_packed`] over
-//! pre-packed segments with the same call on plain blocks, over 4 layers' caches, printing best
-//! and mean per sweep as single-thread CPU time and as 2-thread wall time.
+//! pre-packed segments with the same call on plain blocks, over 4 layers' caches (and over the
+//! same caches packed in bf16, with their bytes), printing best and mean per sweep as
+//! single-thread CPU time and as 2-thread wall time.
 //! Timings on a shared machine are noisy: compare medians of repeated runs.
 
 use fare_kernels::matmul::{tile_shape, Tile};
 use fare_kernels::{
     attention_packed, gated_residual_add, gelu_tanh_inplace, layer_norm_modulate, linear, rms_norm,
-    rope_interleaved_inplace, silu_inplace, Isa, KvBlock, KvSegment, PackedAttentionJob, PackedKv,
-    PackedLinear,
+    rope_interleaved_inplace, silu_inplace, Isa, KvBlock, KvDtype, KvSegment, PackedAttentionJob,
+    PackedKv, PackedLinear,
 };
 use std::hint::black_box;
 use std::time::{Duration, Instant};

@@ -1,6 +1,6 @@
 //! The `--only packed` group: [`PackedLinear`] against `linear` on the model's 4 blocks x 8
 //! weights, and [`attention_packed`] over pre-packed segments against the same call on plain
-//! blocks (packed by each call) over 4 layers' caches.
+//! blocks (packed by each call) over 4 layers' caches, and over the same caches packed in bf16.
 
 use super::*;
 
@@ -219,18 +219,25 @@ pub(super) fn packed_attention_section(quick: bool) {
                     .collect()
             })
             .collect();
-        let packed: Vec<Vec<Vec<PackedKv>>> = kv
-            .iter()
-            .map(|rows| {
-                rows.iter()
-                    .map(|bl| {
-                        bl.iter()
-                            .map(|(k, v, l)| PackedKv::new(k, v, *l, hd, heads, d).unwrap())
-                            .collect()
-                    })
-                    .collect()
-            })
-            .collect();
+        let pack = |dtype| -> Vec<Vec<Vec<PackedKv>>> {
+            kv.iter()
+                .map(|rows| {
+                    rows.iter()
+                        .map(|bl| {
+                            bl.iter()
+                                .map(|(k, v, l)| {
+                                    PackedKv::new_as(k, v, *l, hd, heads, d, dtype).unwrap()
+                                })
+                                .collect()
+                        })
+                        .collect()
+                })
+                .collect()
+        };
+        let (packed, packed16) = (pack(KvDtype::F32), pack(KvDtype::Bf16));
+        let bytes = |p: &[Vec<Vec<PackedKv>>]| -> usize {
+            p.iter().flatten().flatten().map(PackedKv::bytes).sum()
+        };
         let qs: Vec<Vec<f32>> = (0..batch).map(|_| rng.vec(q_len * hd)).collect();
         let mut outs: Vec<Vec<f32>> = (0..batch).map(|_| vec![0.0f32; q_len * hd]).collect();
         let flops = (BLOCKS * batch) as f64 * 4.0 * (q_len * keys * hd) as f64;
@@ -238,8 +245,12 @@ pub(super) fn packed_attention_section(quick: bool) {
         // Plain blocks only; the cache packed and the pass's own last block plain; all packed.
         let variants = [("plain", 0), ("packed+own plain", n - 1), ("all packed", n)];
         let mut results = Vec::new();
-        for (_, packed_below) in variants {
-            let segs = layer_segments(&kv, &packed, hd, packed_below);
+        let runs = variants
+            .iter()
+            .map(|&(_, below)| (&packed, below))
+            .chain([(&packed16, n)]);
+        for (packings, packed_below) in runs {
+            let segs = layer_segments(&kv, packings, hd, packed_below);
             let mut f = || {
                 for layer in &segs {
                     let mut jobs: Vec<PackedAttentionJob<'_>> = qs
@@ -261,10 +272,19 @@ pub(super) fn packed_attention_section(quick: bool) {
             results.push(sweep_stats(&mut f, quick));
         }
         let name = format!("b{batch} q{q_len} k{keys} ({n} segs)");
-        for ((what, _), s) in variants.iter().zip(&results) {
+        let names = variants.iter().map(|(w, _)| *w).chain(["all packed bf16"]);
+        for (what, s) in names.zip(&results) {
             print_sweep(&format!("{name}: {what}"), *s, flops);
         }
         print_speedup(" (packed+own plain)", results[0], results[1]);
+        print_speedup(" (bf16 over f32, all packed)", results[2], results[3]);
+        println!(
+            "{:<34} cache bytes: f32 {} bf16 {} ({:.3}x)",
+            "",
+            bytes(&packed),
+            bytes(&packed16),
+            bytes(&packed16) as f64 / bytes(&packed) as f64
+        );
     }
 }
 
