@@ -134,12 +134,14 @@ impl Segment {
         self.len() == 0
     }
 
-    /// Visible keys of `layer`, row `row`: `[len, width]` (tensor-stored segments).
+    /// Visible keys of `layer`, row `row`: `[len, width]` in the stored dtype (tensor-stored
+    /// segments).
     pub fn k(&self, layer: usize, row: usize) -> Result<Tensor> {
         self.view(true, layer, row)
     }
 
-    /// Visible values of `layer`, row `row`: `[len, width]` (tensor-stored segments).
+    /// Visible values of `layer`, row `row`: `[len, width]` in the stored dtype (tensor-stored
+    /// segments).
     pub fn v(&self, layer: usize, row: usize) -> Result<Tensor> {
         self.view(false, layer, row)
     }
