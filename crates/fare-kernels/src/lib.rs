@@ -13,7 +13,8 @@
 //! - [`packed_linear`] - [`PackedLinear`]: a linear layer packed once at model load, run by
 //!   our own AVX-512 / AVX2 / scalar micro-kernels (no per-call packing of the weight).
 //! - [`packed_attention`] - [`PackedKv`] (an immutable cache segment packed once when it is
-//!   written) and [`attention_packed`] over a mix of packed and plain [`KvSegment`]s.
+//!   written, its values in f32 or bf16: [`KvDtype`]) and [`attention_packed`] over a mix of
+//!   packed and plain [`KvSegment`]s.
 //! - [`isa`] - run-time instruction-set choice ([`Isa`]); `error`: [`KernelError`].
 //! - internal: `simd` (one vector trait for AVX-512, AVX2+FMA and scalar), `par` (fixed
 //!   work splitting), `aligned` (cache-line aligned buffers for packed operands).
@@ -34,7 +35,9 @@
 //!   attention `<= 1e-5 max|v|`. Module docs give details and special-value behaviour.
 //!   [`PackedLinear`] and [`attention_packed`] are moreover independent of the tiling: a row
 //!   (a query) gives the same bits alone or in a batch, and packed or plain keys give the
-//!   same bits. [`PackedLinear`] differs in the last bits from `linear`.
+//!   same bits. [`PackedLinear`] differs in the last bits from `linear`. Operands stored in
+//!   bf16 ([`PackedLinear::new_bf16`], [`PackedKv`] in [`KvDtype::Bf16`]) give the bits of
+//!   their f32 form holding the rounded values.
 //! - **Threads**: kernels run on the current rayon pool (use `ThreadPool::install` to pick
 //!   one); small inputs stay on the calling thread (`PackedLinear` below 4 MFLOP,
 //!   `attention_packed` below 8 MFLOP). `gemm` is always called single-threaded inside our
@@ -65,7 +68,9 @@ pub use error::KernelError;
 pub use isa::Isa;
 pub use matmul::{linear, matmul, Tile};
 pub use norm::{layer_norm_affine, layer_norm_modulate, rms_norm};
-pub use packed_attention::{attention_packed, KvBlock, KvSegment, PackedAttentionJob, PackedKv};
+pub use packed_attention::{
+    attention_packed, KvBlock, KvDtype, KvSegment, PackedAttentionJob, PackedKv,
+};
 pub use packed_linear::PackedLinear;
 pub use residual::gated_residual_add;
 pub use rope::rope_interleaved_inplace;
