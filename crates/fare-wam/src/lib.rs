@@ -222,9 +222,9 @@ impl WorldActionModel {
     }
 
     /// Bytes of K/V one completed chunk adds to a cache, in the model's dtype
-    /// ([`RunConfig::kv_bytes_per_chunk_as`]: half in bf16).
+    /// ([`RunConfig::kv_bytes_per_chunk`]: half in bf16).
     pub fn kv_bytes_per_chunk(&self) -> usize {
         self.run
-            .kv_bytes_per_chunk_as(self.config(), self.transformer.dtype())
+            .kv_bytes_per_chunk(self.config(), self.transformer.dtype())
     }
 }

@@ -158,7 +158,11 @@ impl WamEngine {
         info.model.layers = wan.num_layers as u32;
         info.model.width = wan.dim() as u32;
         info.model.heads = wan.num_attention_heads as u32;
-        info.model.kv_bytes_per_chunk = settings.model.run.kv_bytes_per_chunk(&wan) as u64;
+        info.model.kv_bytes_per_chunk = settings
+            .model
+            .run
+            .kv_bytes_per_chunk(&wan, settings.model.dtype)
+            as u64;
         Ok(Self {
             info,
             settings,

@@ -430,6 +430,14 @@ fn small_preset_engine_describes_the_model_before_loading() {
     assert_eq!(m.source, "preset:small");
     // 4 layers x K,V x (240 video + 32 action tokens) x 256 x 4 B x 2 rows (guidance 5).
     assert_eq!(m.kv_bytes_per_chunk, 4 * 2 * 272 * 256 * 4 * 2);
+    // In bf16 the cache stores K/V in bf16: 2 B a value.
+    let mut bf16 = Config::embedded().unwrap();
+    bf16.model.dtype = fare_wam::Dtype::Bf16;
+    let e16 = WamEngine::new(&bf16, None).unwrap();
+    assert_eq!(
+        e16.info().model.kv_bytes_per_chunk,
+        4 * 2 * 272 * 256 * 2 * 2
+    );
     assert!(matches!(
         e.open_session(&SessionSpec {
             id: "x".into(),
