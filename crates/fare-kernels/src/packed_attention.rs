@@ -18,8 +18,7 @@
 //! not depend on the vector width. Memory: about the size of the plain rows.
 //!
 //! # Storage: f32 or bf16
-//! A segment stores its values in f32 ([`PackedKv::new`]) or bf16 ([`PackedKv::new_as`] with
-//! [`KvDtype::Bf16`]: half the bytes, each value rounded to the nearest bf16, ties to even).
+//! A segment stores its values in f32 or bf16 ([`PackedKv::new`]'s [`KvDtype`]; bf16: half the bytes, each value rounded to the nearest bf16, ties to even).
 //! The arithmetic is the same for both: before a bf16 tile's products, the task widens its
 //! keys and values into f32 scratch ([`F32x::load_bf16`], exact), once per tile for all its
 //! query blocks, and the micro-kernels below read f32 as they do for an f32 segment. So a bf16
@@ -185,20 +184,9 @@ pub struct PackedKv {
 
 impl PackedKv {
     /// Packs `len` key and value rows (`row_stride` apart, the same stride for both, each
-    /// using `heads * head_dim` values; the layout of [`KvBlock`]), stored in f32.
+    /// using `heads * head_dim` values; the layout of [`KvBlock`]), stored as `dtype` (bf16:
+    /// each value rounded to the nearest, ties to even).
     pub fn new(
-        k: &[f32],
-        v: &[f32],
-        len: usize,
-        row_stride: usize,
-        heads: usize,
-        head_dim: usize,
-    ) -> Result<Self, KernelError> {
-        Self::new_as(k, v, len, row_stride, heads, head_dim, KvDtype::F32)
-    }
-
-    /// [`PackedKv::new`] storing the values as `dtype` (bf16: each rounded to the nearest).
-    pub fn new_as(
         k: &[f32],
         v: &[f32],
         len: usize,
@@ -213,44 +201,24 @@ impl PackedKv {
             len,
             row_stride,
         };
-        Self::from_block_as(&block, heads, head_dim, dtype)
+        Self::from_block(&block, heads, head_dim, dtype)
     }
 
-    /// Packs a [`KvBlock`] in f32 (see [`PackedKv::new`]).
+    /// Packs a [`KvBlock`] storing the values as `dtype` (see [`PackedKv::new`]).
     pub fn from_block(
-        block: &KvBlock<'_>,
-        heads: usize,
-        head_dim: usize,
-    ) -> Result<Self, KernelError> {
-        Self::from_block_as(block, heads, head_dim, KvDtype::F32)
-    }
-
-    /// Packs a [`KvBlock`] storing the values as `dtype` (see [`PackedKv::new_as`]).
-    pub fn from_block_as(
         block: &KvBlock<'_>,
         heads: usize,
         head_dim: usize,
         dtype: KvDtype,
     ) -> Result<Self, KernelError> {
         let mut p = PackedKv::default();
-        p.repack_as(block, heads, head_dim, dtype)?;
+        p.repack(block, heads, head_dim, dtype)?;
         Ok(p)
-    }
-
-    /// Packs the rows of `block` into `self` in f32, reusing its buffers (see
-    /// [`PackedKv::new`]). On error `self` is unchanged.
-    pub fn repack(
-        &mut self,
-        block: &KvBlock<'_>,
-        heads: usize,
-        head_dim: usize,
-    ) -> Result<(), KernelError> {
-        self.repack_as(block, heads, head_dim, KvDtype::F32)
     }
 
     /// Packs the rows of `block` into `self` storing the values as `dtype`, reusing its
     /// buffers when it already holds that type. On error `self` is unchanged.
-    pub fn repack_as(
+    pub fn repack(
         &mut self,
         block: &KvBlock<'_>,
         heads: usize,
@@ -389,7 +357,7 @@ impl PackedKv {
     }
 }
 
-/// The sizes [`pack_rows`] packs with (validated by [`PackedKv::repack_as`]).
+/// The sizes [`pack_rows`] packs with (validated by [`PackedKv::repack`]).
 #[derive(Clone, Copy)]
 struct PackShape {
     len: usize,
@@ -543,7 +511,7 @@ pub fn attention_packed(
                 if pool.len() <= n_plain {
                     pool.push(PackedKv::default());
                 }
-                if let Err(e) = pool[n_plain].repack(b, heads, head_dim) {
+                if let Err(e) = pool[n_plain].repack(b, heads, head_dim, KvDtype::F32) {
                     PLAIN.with(|c| c.replace(pool));
                     return Err(e);
                 }

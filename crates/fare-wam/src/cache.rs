@@ -573,7 +573,7 @@ mod tests {
         assert_eq!(snap.bytes(), 2 * 2 * 16 * 2);
         // Packed bf16 segments say so too.
         let rows = vec![0.25f32; 3 * 4];
-        let p = PackedKv::new_as(&rows, &rows, 3, 4, 1, 4, KvDtype::Bf16).unwrap();
+        let p = PackedKv::new(&rows, &rows, 3, 4, 1, 4, KvDtype::Bf16).unwrap();
         let packed = SegmentData {
             chunk: 0,
             kind: EntryKind::Real,

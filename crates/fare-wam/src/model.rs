@@ -31,7 +31,7 @@
 use std::sync::Arc;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use fare_kernels::{PackedKv, PackedLinear};
+use fare_kernels::{KvDtype, PackedKv, PackedLinear};
 
 use crate::cache::{EntryKind, KvCache, KvStore, Modality, SegmentData};
 use crate::config::{Dtype, WanConfig};
@@ -549,7 +549,7 @@ impl Transformer {
                 let per_row = (0..rows)
                     .map(|r| {
                         let span = r * tl * c..(r + 1) * tl * c;
-                        PackedKv::new(&kh[span.clone()], &vh[span], tl, c, heads, hd)
+                        PackedKv::new(&kh[span.clone()], &vh[span], tl, c, heads, hd, KvDtype::F32)
                             .map_err(|e| WamError::invalid("text", e.to_string()))
                     })
                     .collect::<Result<Vec<_>>>()?;

@@ -226,7 +226,7 @@ pub(super) fn packed_attention_section(quick: bool) {
                         .map(|bl| {
                             bl.iter()
                                 .map(|(k, v, l)| {
-                                    PackedKv::new_as(k, v, *l, hd, heads, d, dtype).unwrap()
+                                    PackedKv::new(k, v, *l, hd, heads, d, dtype).unwrap()
                                 })
                                 .collect()
                         })

@@ -58,7 +58,7 @@ impl Case {
             .collect();
         let packed = rows
             .iter()
-            .map(|r| PackedKv::new(&r.k, &r.v, r.len, r.rs, heads, d).unwrap())
+            .map(|r| PackedKv::new(&r.k, &r.v, r.len, r.rs, heads, d, KvDtype::F32).unwrap())
             .collect();
         Case {
             q,
@@ -166,7 +166,7 @@ impl Case {
         self.packed = self
             .rows
             .iter()
-            .map(|r| PackedKv::new_as(&r.k, &r.v, r.len, r.rs, heads, d, dtype).unwrap())
+            .map(|r| PackedKv::new(&r.k, &r.v, r.len, r.rs, heads, d, dtype).unwrap())
             .collect();
     }
 
@@ -179,6 +179,27 @@ impl Case {
         }
         self.repack(KvDtype::F32);
     }
+}
+
+/// One job of `q_len` queries, rows `stride` apart in `q` and `out`, over `segments`, with
+/// `(heads, head_dim, scale)`.
+fn attend_one(
+    q: &[f32],
+    q_len: usize,
+    stride: usize,
+    segments: &[KvSegment<'_>],
+    out: &mut [f32],
+    (heads, d, scale): (usize, usize, f32),
+) -> Result<(), KernelError> {
+    let mut jobs = [PackedAttentionJob {
+        q,
+        q_len,
+        q_row_stride: stride,
+        segments,
+        out,
+        out_row_stride: stride,
+    }];
+    attention_packed(&mut jobs, heads, d, scale)
 }
 
 #[test]
@@ -387,7 +408,7 @@ fn nan_in_a_key_or_value_reaches_every_row() {
             } else {
                 r.k[at] = f32::NAN;
             }
-            case.packed[seg] = PackedKv::new(&r.k, &r.v, r.len, r.rs, 1, 16).unwrap();
+            case.packed[seg] = PackedKv::new(&r.k, &r.v, r.len, r.rs, 1, 16, KvDtype::F32).unwrap();
             for all_packed in [false, true] {
                 let got = case.run(isa, 16, all_packed);
                 for (i, row) in got.chunks(16).enumerate() {
@@ -403,22 +424,14 @@ fn nan_in_a_key_or_value_reaches_every_row() {
 fn bad_arguments_are_typed_errors_and_write_nothing() {
     let q = vec![0.0f32; 8];
     let k = vec![0.0f32; 8];
-    let kv = PackedKv::new(&k, &k, 2, 4, 1, 4).unwrap();
+    let kv = PackedKv::new(&k, &k, 2, 4, 1, 4, KvDtype::F32).unwrap();
     assert_eq!(
         (kv.len(), kv.heads(), kv.head_dim(), kv.is_empty()),
         (2, 1, 4, false)
     );
     let mut out = vec![5.0f32; 8];
     let call = |segs: &[KvSegment<'_>], heads, d, scale, out: &mut [f32]| {
-        let mut jobs = [PackedAttentionJob {
-            q: &q,
-            q_len: 2,
-            q_row_stride: 4,
-            segments: segs,
-            out,
-            out_row_stride: 4,
-        }];
-        attention_packed(&mut jobs, heads, d, scale)
+        attend_one(&q, 2, 4, segs, out, (heads, d, scale))
     };
     assert_eq!(
         call(&[], 1, 4, 1.0, &mut out).unwrap_err(),
@@ -438,7 +451,7 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
         matches!(e, KernelError::Mismatch { ref name, expected: 2, actual: 4 } if name == "jobs[0].segments[0].head_dim"),
         "{e}"
     );
-    let kv2 = PackedKv::new(&k, &k, 2, 4, 2, 2).unwrap();
+    let kv2 = PackedKv::new(&k, &k, 2, 4, 2, 2, KvDtype::F32).unwrap();
     let e = call(&[(&kv2).into()], 1, 4, 1.0, &mut out).unwrap_err();
     assert!(
         matches!(e, KernelError::Mismatch { ref name, .. } if name == "jobs[0].segments[0].heads"),
@@ -472,15 +485,7 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
         assert!(matches!(e, KernelError::Param { name: "scale", .. }), "{e}");
     }
     let segs = [KvSegment::from(&kv)];
-    let mut jobs = [PackedAttentionJob {
-        q: &q[..7],
-        q_len: 2,
-        q_row_stride: 4,
-        segments: &segs,
-        out: &mut out,
-        out_row_stride: 4,
-    }];
-    let e = attention_packed(&mut jobs, 1, 4, 1.0).unwrap_err();
+    let e = attend_one(&q[..7], 2, 4, &segs, &mut out, (1, 4, 1.0)).unwrap_err();
     assert!(
         matches!(e, KernelError::TooShort { ref name, .. } if name == "jobs[0].q"),
         "{e}"
@@ -489,12 +494,12 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
     assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
     assert_eq!(out, vec![5.0; 8]);
     // Packing errors.
-    let e = PackedKv::new(&k, &k[..7], 2, 4, 1, 4).unwrap_err();
+    let e = PackedKv::new(&k, &k[..7], 2, 4, 1, 4, KvDtype::F32).unwrap_err();
     assert!(
         matches!(e, KernelError::TooShort { ref name, .. } if name == "v"),
         "{e}"
     );
-    let e = PackedKv::new(&k, &k, 2, 3, 1, 4).unwrap_err();
+    let e = PackedKv::new(&k, &k, 2, 3, 1, 4, KvDtype::F32).unwrap_err();
     assert!(
         matches!(e, KernelError::Stride { ref name, .. } if name == "row_stride"),
         "{e}"
@@ -506,7 +511,7 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
         len: 3,
         row_stride: 4,
     };
-    assert!(p.repack(&long, 1, 4).is_err());
+    assert!(p.repack(&long, 1, 4, KvDtype::F32).is_err());
     assert_eq!(p.len(), 2, "a failed repack leaves the packing as it was");
     // No queries: nothing to do, even without keys; equal keys give the mean of the values.
     let mut jobs = [PackedAttentionJob {
@@ -519,7 +524,7 @@ fn bad_arguments_are_typed_errors_and_write_nothing() {
     }];
     attention_packed(&mut jobs, 1, 4, 1.0).unwrap();
     let vals = [1.0f32, 2.0, 3.0, 4.0, 3.0, 2.0, 1.0, 0.0];
-    let kvm = PackedKv::new(&k, &vals, 2, 4, 1, 4).unwrap();
+    let kvm = PackedKv::new(&k, &vals, 2, 4, 1, 4, KvDtype::F32).unwrap();
     call(&[(&kvm).into()], 1, 4, 1.0, &mut out).unwrap();
     assert_eq!(out, vec![2.0; 8]);
 }
@@ -601,7 +606,7 @@ fn bf16_packing_rounds_to_nearest_even_and_halves_the_bytes() {
     let k = [0.5f32; 4];
     let q = [1.0f32; 4];
     for isa in Isa::supported() {
-        let kv = PackedKv::new_as(&k, &v, 1, 4, 1, 4, KvDtype::Bf16).unwrap();
+        let kv = PackedKv::new(&k, &v, 1, 4, 1, 4, KvDtype::Bf16).unwrap();
         let segs = [KvSegment::from(&kv)];
         let mut out = [0.0f32; 4];
         let mut jobs = [PackedAttentionJob {
@@ -620,8 +625,8 @@ fn bf16_packing_rounds_to_nearest_even_and_halves_the_bytes() {
     let mut rng = Rng::new(88);
     for (len, heads, d) in [(1, 1, 4), (240, 2, 128), (37, 3, 5)] {
         let rows = rng.normals(len * heads * d, 1.0);
-        let full = PackedKv::new(&rows, &rows, len, heads * d, heads, d).unwrap();
-        let half = PackedKv::new_as(&rows, &rows, len, heads * d, heads, d, KvDtype::Bf16).unwrap();
+        let full = PackedKv::new(&rows, &rows, len, heads * d, heads, d, KvDtype::F32).unwrap();
+        let half = PackedKv::new(&rows, &rows, len, heads * d, heads, d, KvDtype::Bf16).unwrap();
         assert_eq!((full.dtype(), half.dtype()), (KvDtype::F32, KvDtype::Bf16));
         assert_eq!(
             2 * half.bytes(),
@@ -645,8 +650,8 @@ fn repack_switches_the_dtype_and_a_failed_one_changes_nothing() {
         len,
         row_stride: 8,
     };
-    let mut p = PackedKv::from_block_as(&block(6), 2, 4, KvDtype::Bf16).unwrap();
-    let half = PackedKv::new_as(&k, &v, 6, 8, 2, 4, KvDtype::Bf16).unwrap();
+    let mut p = PackedKv::from_block(&block(6), 2, 4, KvDtype::Bf16).unwrap();
+    let half = PackedKv::new(&k, &v, 6, 8, 2, 4, KvDtype::Bf16).unwrap();
     let q = rng.normals(3 * 8, 1.0);
     let run = |kv: &PackedKv| {
         let segs = [KvSegment::from(kv)];
@@ -666,19 +671,19 @@ fn repack_switches_the_dtype_and_a_failed_one_changes_nothing() {
     assert_eq!(bf, run(&half));
     // Bad input in either dtype: a typed error naming the argument, the packing unchanged.
     for dtype in [KvDtype::F32, KvDtype::Bf16] {
-        let e = p.repack_as(&block(7), 2, 4, dtype).unwrap_err();
+        let e = p.repack(&block(7), 2, 4, dtype).unwrap_err();
         assert!(
             matches!(e, KernelError::TooShort { ref name, .. } if name == "k"),
             "{e}"
         );
-        let e = p.repack_as(&block(6), 0, 4, dtype).unwrap_err();
+        let e = p.repack(&block(6), 0, 4, dtype).unwrap_err();
         assert!(matches!(e, KernelError::Dim { name: "heads", .. }), "{e}");
-        let e = PackedKv::new_as(&k, &v[..40], 6, 8, 2, 4, dtype).unwrap_err();
+        let e = PackedKv::new(&k, &v[..40], 6, 8, 2, 4, dtype).unwrap_err();
         assert!(
             matches!(e, KernelError::TooShort { ref name, .. } if name == "v"),
             "{e}"
         );
-        let e = PackedKv::new_as(&k, &v, 6, 7, 2, 4, dtype).unwrap_err();
+        let e = PackedKv::new(&k, &v, 6, 7, 2, 4, dtype).unwrap_err();
         assert!(
             matches!(e, KernelError::Stride { ref name, .. } if name == "row_stride"),
             "{e}"
@@ -687,27 +692,22 @@ fn repack_switches_the_dtype_and_a_failed_one_changes_nothing() {
         assert_eq!(run(&p), bf);
     }
     // To f32 and back: each packing gives its own dtype's bits.
-    p.repack(&block(6), 2, 4).unwrap();
+    p.repack(&block(6), 2, 4, KvDtype::F32).unwrap();
     assert_eq!(p.dtype(), KvDtype::F32);
     let full = run(&p);
-    assert_eq!(full, run(&PackedKv::new(&k, &v, 6, 8, 2, 4).unwrap()));
+    assert_eq!(
+        full,
+        run(&PackedKv::new(&k, &v, 6, 8, 2, 4, KvDtype::F32).unwrap())
+    );
     assert_ne!(full, bf);
-    p.repack_as(&block(3), 2, 4, KvDtype::Bf16).unwrap();
+    p.repack(&block(3), 2, 4, KvDtype::Bf16).unwrap();
     assert_eq!((p.dtype(), p.len()), (KvDtype::Bf16, 3));
-    p.repack_as(&block(6), 2, 4, KvDtype::Bf16).unwrap();
+    p.repack(&block(6), 2, 4, KvDtype::Bf16).unwrap();
     assert_eq!(run(&p), bf);
     // A bf16 segment whose head_dim does not match the call: nothing is written.
     let segs = [KvSegment::from(&half)];
     let mut out = vec![7.0f32; 3 * 8];
-    let mut jobs = [PackedAttentionJob {
-        q: &q,
-        q_len: 3,
-        q_row_stride: 8,
-        segments: &segs,
-        out: &mut out,
-        out_row_stride: 8,
-    }];
-    let e = attention_packed(&mut jobs, 4, 2, 0.5).unwrap_err();
+    let e = attend_one(&q, 3, 8, &segs, &mut out, (4, 2, 0.5)).unwrap_err();
     assert!(
         matches!(e, KernelError::Mismatch { ref name, .. } if name == "jobs[0].segments[0].heads"),
         "{e}"

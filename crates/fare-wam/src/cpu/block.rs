@@ -87,7 +87,7 @@ pub(super) fn layer_row(ctx: &LayerCtx<'_>, r: usize, x: &mut [f32]) -> Result<P
     let m = ctx.m;
     let pack = |k: &[f32], v: &[f32]| -> Result<PackedKv> {
         profile::time(profile::Kind::KvPacking, || {
-            PackedKv::new_as(k, v, seq, c, heads, hd, ctx.kv_dtype)
+            PackedKv::new(k, v, seq, c, heads, hd, ctx.kv_dtype)
         })
         .map_err(kernel)
     };
@@ -236,7 +236,7 @@ pub(super) fn layer_split(ctx: &LayerCtx<'_>, x: &mut [f32]) -> Result<PackedKv>
     v[..half * c].copy_from_slice(&va);
     v[half * c..].copy_from_slice(&vb);
     let own = profile::time(profile::Kind::KvPacking, || {
-        PackedKv::new_as(&k, &v, seq, c, heads, hd, ctx.kv_dtype)
+        PackedKv::new(&k, &v, seq, c, heads, hd, ctx.kv_dtype)
     })
     .map_err(kernel)?;
     if ctx.kv_only {

@@ -92,7 +92,7 @@ impl Transformer {
                     geo,
                     !kv_only,
                 )?;
-                let kv = PackedKv::new_as(&k, &v, seq, c, heads, hd, kv_dtype).map_err(kernel)?;
+                let kv = PackedKv::new(&k, &v, seq, c, heads, hd, kv_dtype).map_err(kernel)?;
                 Some((q, kv))
             } else {
                 None
