@@ -4,10 +4,11 @@
 //! QK-RMSNorm and RoPE) and V of its tokens for every layer, `[rows, tokens, width]` per layer,
 //! tagged real or predicted, in the model's dtype ([`SegmentData::dtype`]: bf16 for a bf16
 //! model, half the bytes; [`KvCache::bytes`] counts what is held). Nothing below depends on
-//! the dtype: eviction, snapshots and truncation move whole segments or a start offset. Segments are never modified; eviction drops whole segments or hides
-//! the earliest tokens of the oldest one behind a start offset. The list itself sits behind an
-//! `Arc`, so [`KvCache::clone`] is the snapshot: O(1), no tensor copy, and branches that write
-//! afterwards copy only the list of segment handles (copy-on-write), never each other's tensors.
+//! the dtype: eviction, snapshots and truncation move whole segments or a start offset.
+//! Segments are never modified; eviction drops whole segments or hides the earliest tokens
+//! of the oldest one behind a start offset. The list itself sits behind an `Arc`, so
+//! [`KvCache::clone`] is the snapshot: O(1), no tensor copy, and branches that write afterwards
+//! copy only the list of segment handles (copy-on-write), never each other's tensors.
 //!
 //! Eviction follows the reference's slot pool of `capacity` tokens: before every forward pass of
 //! `n` tokens (temporary or not) the oldest tokens are evicted until `n` fit, and what a

@@ -589,6 +589,11 @@ impl RunConfig {
         self.frame_chunk_size * self.action_per_frame
     }
 
+    /// Bytes of K/V one completed chunk adds to the cache of a model in `dtype` (the cache
+    /// stores its K/V in the model's dtype): layers × 2 (K and V) × tokens × width × bytes
+    /// per value (4 in f32, 2 in bf16) × batch rows. Packed for the CPU kernels, each layer's
+    /// segment of a row holds a little more (key groups padded to 8, one cache line of
+    /// alignment per buffer).
     pub fn kv_bytes_per_chunk(&self, model: &WanConfig, dtype: Dtype) -> usize {
         let tokens = self.video_tokens_per_chunk(model) + self.action_tokens_per_chunk();
         model.num_layers * 2 * tokens * model.dim() * dtype.size_in_bytes() * self.cache_rows()
