@@ -18,7 +18,8 @@
 //! not depend on the vector width. Memory: about the size of the plain rows.
 //!
 //! # Storage: f32 or bf16
-//! A segment stores its values in f32 or bf16 ([`PackedKv::new`]'s [`KvDtype`]; bf16: half the bytes, each value rounded to the nearest bf16, ties to even).
+//! A segment stores its values in f32 or bf16 (the [`KvDtype`] of [`PackedKv::new`]; bf16:
+//! half the bytes, each value rounded to the nearest bf16, ties to even).
 //! The arithmetic is the same for both: before a bf16 tile's products, the task widens its
 //! keys and values into f32 scratch ([`F32x::load_bf16`], exact), once per tile for all its
 //! query blocks, and the micro-kernels below read f32 as they do for an f32 segment. So a bf16
