@@ -30,9 +30,9 @@ pub struct BenchArgs {
     /// also full (the released LingBot-VA's sizes; chunk latency only).
     #[arg(long, default_value = "small")]
     pub preset: String,
-    /// The transformer's weight format (model.dtype): f32 or bf16. On the CPU bf16 halves
-    /// the weight memory and stream; the arithmetic stays f32 (no bf16 dot-product kernels
-    /// yet, see BENCHMARKS.md).
+    /// The transformer's number format (model.dtype): f32 or bf16. On the CPU bf16 halves
+    /// the weights' and the KV cache's memory and stream; the arithmetic stays f32 (no bf16
+    /// dot-product kernels yet, see BENCHMARKS.md).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
     /// `cpu` or `cuda:N` (a binary built with `--features cuda`). On a GPU the model half

@@ -30,7 +30,7 @@ pub struct ServeArgs {
     /// Compute device (model.device): cpu or cuda:N.
     #[arg(long, env = "FARE_DEVICE")]
     pub device: Option<String>,
-    /// Weight format (model.dtype): f32 or bf16.
+    /// Weight and KV-cache format (model.dtype): f32 or bf16.
     #[arg(long, env = "FARE_DTYPE")]
     pub dtype: Option<fare_wam::Dtype>,
     /// Most sessions at once (server.max_sessions).

@@ -249,7 +249,8 @@ pub struct ModelSection {
     pub dir: PathBuf,
     /// `cpu` or `cuda:N`.
     pub device: String,
-    /// The number format of the transformer's linear-layer weights (`f32` or `bf16`).
+    /// The number format of the transformer's linear-layer weights and KV cache (`f32` or
+    /// `bf16`).
     pub dtype: fare_wam::Dtype,
     /// Precomputed instruction embeddings (safetensors keyed by instruction, `""` the
     /// negative prompt) used instead of the checkpoint's umT5; empty: umT5.
