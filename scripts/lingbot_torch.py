@@ -1,7 +1,7 @@
 """The LingBot-VA transformer and its chunk procedure in plain PyTorch: fare's independent
 reference implementation, written from the design notes (not from the reference code).
 
-Four uses, one implementation:
+Four uses, one implementation (and a matmul probe):
   check --fixture DIR      run a parity fixture's cases (crates/fare-wam/tests/fixtures/lingbot-va-tiny)
                            and compare every output with the recorded reference outputs; this is
                            what shows that this file computes the reference function (~1e-6).
@@ -18,6 +18,10 @@ Four uses, one implementation:
                            f32 reference. `fare check-parity --dtype bf16` holds fare's bf16
                            error to 1.5x of it (--weights DIR: a fixture that borrows another's
                            transformer/, e.g. lingbot-va-tiny-evict).
+  matmul                   PyTorch's own matmul speed in f32 and bf16 on this machine (best of 5,
+                           GFLOP/s), for the shapes of issue 16's table: what the CPU's bf16
+                           units (AMX, AVX512-BF16, or none) give before any fare kernel is
+                           judged against them.
 
 Conventions (DESIGN.md §2): keys are cached after QK-RMSNorm and RoPE (RoPE in float64), a
 pass attends to every valid cache entry plus its own tokens with no mask, partial eviction of
@@ -412,6 +416,30 @@ def cmd_time(a):
     return 0
 
 
+def cmd_matmul(a):
+    torch.set_grad_enabled(False)
+    torch.set_num_threads(a.threads)
+    shapes = [tuple(int(x) for x in s.split('x')) for s in a.shapes]
+    rows = []
+    for (m, k, n) in shapes:
+        for dt in (torch.float32, torch.bfloat16):
+            x, w = torch.randn(m, k).to(dt), torch.randn(k, n).to(dt)
+            # One warm-up, then up to --reps timed runs, fewer once 3 s are spent (a CPU without
+            # bf16 units takes about a minute per 2048^3 bf16 product).
+            x @ w
+            best, spent, reps = float('inf'), 0.0, 0
+            while reps < a.reps and (reps == 0 or spent < 3.0):
+                t0 = time.perf_counter()
+                x @ w
+                dt_s = time.perf_counter() - t0
+                best, spent, reps = min(best, dt_s), spent + dt_s, reps + 1
+            rows.append({'shape': f'{m}x{k}x{n}', 'dtype': str(dt).split('.')[-1], 'best_ms': best * 1e3, 'reps': reps,
+                         'gflops': 2 * m * k * n / best / 1e9})
+            print(f"{rows[-1]['shape']:>16} {rows[-1]['dtype']:>9} {rows[-1]['gflops']:8.1f} GFLOP/s", flush=True)
+    print(json.dumps({'threads': a.threads, 'torch': torch.__version__, 'rows': rows}))
+    return 0
+
+
 def cmd_make_fixture(a):
     torch.set_grad_enabled(False)
     cfg, W = load_weights(a.weights)
@@ -468,6 +496,10 @@ def main():
     y = sub.add_parser('yardstick', help="record PyTorch's bf16 error on a fixture (bf16_yardstick.json)")
     y.add_argument('--fixture', required=True)
     y.add_argument('--weights', help="a folder whose transformer/ to use (default: the fixture's)")
+    mm = sub.add_parser('matmul', help="PyTorch's matmul speed in f32 and bf16 (GFLOP/s, best of up to --reps)")
+    mm.add_argument('--threads', type=int, default=2)
+    mm.add_argument('--reps', type=int, default=5)
+    mm.add_argument('--shapes', nargs='+', default=['480x256x1024', '2048x2048x2048'], help='MxKxN')
     m = sub.add_parser('make-fixture', help='write a fixture for another run configuration')
     m.add_argument('--weights', required=True, help='a fixture folder whose transformer/ and case_config.json are reused')
     m.add_argument('--out', required=True)
@@ -484,7 +516,8 @@ def main():
     m.add_argument('--first-real-frames', type=int, default=2,
                    help='latent frames observed during chunk 0 (the reference: 1); 2 misaligns the cache so evictions cut entries')
     a = ap.parse_args()
-    return {'check': cmd_check, 'time': cmd_time, 'make-fixture': cmd_make_fixture, 'yardstick': cmd_yardstick}[a.cmd](a)
+    return {'check': cmd_check, 'time': cmd_time, 'make-fixture': cmd_make_fixture, 'yardstick': cmd_yardstick,
+            'matmul': cmd_matmul}[a.cmd](a)
 
 
 if __name__ == '__main__':
