@@ -67,6 +67,9 @@ pub struct Machine {
     /// The SIMD and matrix extensions found (of avx2, fma, avx512f, avx512_bf16, amx_tile,
     /// amx_bf16), from /proc/cpuinfo's flags.
     pub isa: Vec<String>,
+    /// The instruction set fare-kernels' CPU kernels run on (`scalar`, `avx2` or `avx512`): the
+    /// best of `isa` they are built for, capped by `FARE_KERNELS_ISA` where that is set.
+    pub kernels_isa: String,
     /// Threads of candle's and fare-kernels' pools.
     pub threads: usize,
 }
@@ -99,6 +102,7 @@ impl Machine {
             .filter(|f| flags.contains(f))
             .map(str::to_owned)
             .collect(),
+            kernels_isa: fare_kernels::Isa::active().name().to_owned(),
             threads: candle_core::utils::get_num_threads(),
         }
     }
@@ -189,14 +193,15 @@ pub async fn run(a: &BenchArgs) -> Result<Report> {
 /// The report as a two-column table.
 pub fn table(r: &Report) -> String {
     let mut out = format!(
-        "fare bench: preset {}, {} on {}, {} cores ({}), {} threads, ISA [{}]\n",
+        "fare bench: preset {}, {} on {}, {} cores ({}), {} threads, ISA [{}], kernels {}\n",
         r.preset,
         r.dtype,
         r.device,
         r.machine.cores,
         r.machine.cpu,
         r.machine.threads,
-        r.machine.isa.join(" ")
+        r.machine.isa.join(" "),
+        r.machine.kernels_isa
     );
     let value = serde_json::to_value(r).unwrap_or_default();
     let Some(map) = value.as_object() else {
@@ -264,6 +269,12 @@ mod tests {
             assert!(x.is_finite() && x > 0.0, "{key} = {x}");
         }
         assert!(v["machine"]["cores"].as_u64().unwrap() >= 1);
+        let kernels = v["machine"]["kernels_isa"].as_str().unwrap();
+        assert_eq!(
+            fare_kernels::Isa::parse(kernels),
+            Some(fare_kernels::Isa::active()),
+            "{kernels}"
+        );
         let s = r.session.as_ref().unwrap();
         assert!(s.recovery_steps > 0, "the stalling session never triggered");
         assert!(!s.recovery_hypotheses.is_empty());
