@@ -30,6 +30,10 @@ struct Args {
     /// First episode seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seeds stay below this bound: recording stops with an error rather than use it (keeps
+    /// training seeds apart from evaluation seeds, e.g. `--seed-end 1000`).
+    #[arg(long)]
+    seed_end: Option<u64>,
     /// Top camera size, HEIGHTxWIDTH.
     #[arg(long, default_value = "256x320")]
     top: String,
@@ -50,6 +54,11 @@ struct Args {
     /// (gripper open or closed) instead of at home, drawn per seed.
     #[arg(long, default_value_t = 0.0)]
     displaced_start: f32,
+    /// Fraction of episodes in which the working arm is pushed off course (DART-style) a
+    /// few times while approaching, descending or carrying; the expert corrects, and the
+    /// pushed steps are listed in the episode's metadata (`pushes`).
+    #[arg(long, default_value_t = 0.0)]
+    perturb: f32,
 }
 
 fn main() -> Result<()> {
@@ -76,6 +85,10 @@ fn main() -> Result<()> {
         max_steps: args.max_steps,
         failures,
         displaced_start: args.displaced_start,
+        perturb: fare_sim::PerturbConfig {
+            fraction: args.perturb,
+            ..Default::default()
+        },
         ..Default::default()
     };
     cfg.validate().map_err(anyhow::Error::msg)?;
@@ -90,7 +103,8 @@ fn main() -> Result<()> {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let start = Instant::now();
-    let (mut seed, mut skipped, mut steps, mut displaced) = (args.seed, 0u64, 0u64, 0u64);
+    let (mut seed, mut skipped, mut steps, mut displaced, mut pushed) =
+        (args.seed, 0u64, 0u64, 0u64, 0u64);
     // (a generous cap, so a broken configuration cannot loop for ever)
     let max_attempts = args.episodes * 4 + 20;
     while (writer.meta().episodes.len() as u64) < args.episodes {
@@ -101,10 +115,20 @@ fn main() -> Result<()> {
                 args.episodes
             );
         }
+        if args.seed_end.is_some_and(|end| seed >= end) {
+            bail!(
+                "only {} of {} episodes succeeded on seeds {}..{} (--seed-end)",
+                writer.meta().episodes.len(),
+                args.episodes,
+                args.seed,
+                seed
+            );
+        }
         let ep = run_expert(seed, &cfg).map_err(anyhow::Error::msg)?;
         if ep.success() {
             steps += ep.steps() as u64;
             displaced += u64::from(ep.displaced_start);
+            pushed += u64::from(!ep.pushes.is_empty());
             writer.add(&ep)?;
             bar.inc(1);
         } else {
@@ -122,7 +146,7 @@ fn main() -> Result<()> {
         .sum();
     println!(
         "recorded {n} episodes into {} in {:.1} s: seeds {}..{}, {skipped} unsuccessful skipped, \
-         {displaced} from a displaced start, mean {:.1} steps ({:.1} keyframes), {:.1} MB on disk",
+         {displaced} from a displaced start, {pushed} pushed, mean {:.1} steps ({:.1} keyframes), {:.1} MB on disk",
         args.out.display(),
         start.elapsed().as_secs_f64(),
         args.seed,

@@ -36,6 +36,10 @@ pub struct EpisodeInfo {
     /// before the field existed: false).
     #[serde(default)]
     pub displaced_start: bool,
+    /// The DART-style pushes of a perturbed episode (absent in files written before the
+    /// field existed, and when there were none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pushes: Vec<crate::episode::Push>,
 }
 
 /// A camera in `meta.json`.
@@ -311,6 +315,7 @@ impl DatasetWriter {
             success_step: ep.success_step,
             events: ep.log.clone(),
             displaced_start: ep.displaced_start,
+            pushes: ep.pushes.clone(),
         };
         let info = serde_json::to_string(&info)
             .map_err(|e| DatasetError::Invalid(format!("episode {seed}: metadata: {e}")))?;

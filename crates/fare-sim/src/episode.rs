@@ -15,10 +15,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::expert::{Expert, ExpertConfig};
+use crate::expert::{Expert, ExpertConfig, Stage};
 use crate::failure::{Event, FailureConfig};
 use crate::render::Cameras;
-use crate::world::{yaw_quat, Phase, Sim};
+use crate::world::{yaw_quat, Phase, Sim, MAX_STEP_M};
 
 /// The task's instruction.
 pub const INSTRUCTION: &str = "pick up the red block and place it on the green pad";
@@ -46,6 +46,89 @@ pub struct EpisodeConfig {
     /// history leaves the arm, without showing the failure itself. 0 (the default) starts
     /// every episode at home.
     pub displaced_start: f32,
+    /// DART-style pushes of the working arm that the closed-loop expert corrects.
+    pub perturb: PerturbConfig,
+}
+
+/// DART-style perturbations: in a fraction of the episodes (drawn per seed) the working
+/// arm is pushed off the expert's course a few times while it approaches, descends to or
+/// carries the block; the expert, closed-loop on the true state, corrects. The demos then
+/// cover states near a missed grasp with successful behaviour. A push adds a fixed
+/// horizontal velocity to the commanded position for a number of steps; the executed
+/// actions (what the dataset records) include it, and the pushed steps are listed in the
+/// episode's [`Push`] records so that a trainer can keep them out of the imitation loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerturbConfig {
+    /// Fraction of the episodes that are pushed (0: none, the default).
+    pub fraction: f32,
+    /// Pushes per pushed episode, drawn from this range.
+    pub pushes: [u32; 2],
+    /// Steps one push lasts.
+    pub steps: [u32; 2],
+    /// Push speed (metres per step, horizontal, in a random direction).
+    pub speed_m: [f32; 2],
+    /// Chance per eligible step that a push starts (while pushes are left).
+    pub start_chance: f32,
+}
+
+impl Default for PerturbConfig {
+    fn default() -> Self {
+        Self {
+            fraction: 0.0,
+            pushes: [1, 2],
+            steps: [6, 14],
+            speed_m: [0.002, 0.005],
+            start_chance: 0.04,
+        }
+    }
+}
+
+impl PerturbConfig {
+    fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.fraction) {
+            return Err(format!(
+                "perturb.fraction: must be a fraction in [0, 1], got {}",
+                self.fraction
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.start_chance) {
+            return Err(format!(
+                "perturb.start_chance: must be a probability in [0, 1], got {}",
+                self.start_chance
+            ));
+        }
+        for (name, [lo, hi]) in [
+            ("perturb.pushes", self.pushes),
+            ("perturb.steps", self.steps),
+        ] {
+            if lo > hi || hi == 0 {
+                return Err(format!(
+                    "{name}: expected a range [lo, hi] with lo <= hi, hi >= 1, got [{lo}, {hi}]"
+                ));
+            }
+        }
+        let [lo, hi] = self.speed_m;
+        if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi && hi <= MAX_STEP_M / 2.0) {
+            return Err(format!(
+                "perturb.speed_m: expected 0 <= lo <= hi <= {} (half the largest step), got [{lo}, {hi}]",
+                MAX_STEP_M / 2.0
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One push of a perturbed episode: steps `step..step + steps` had `velocity_m` (x, y,
+/// metres per step) added to the commanded position.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Push {
+    /// First pushed step (0-based).
+    pub step: u64,
+    /// Pushed steps.
+    pub steps: u64,
+    /// Added horizontal velocity (metres per step).
+    pub velocity_m: [f32; 2],
 }
 
 impl Default for EpisodeConfig {
@@ -58,6 +141,7 @@ impl Default for EpisodeConfig {
             failures: FailureConfig::none(),
             expert: ExpertConfig::default(),
             displaced_start: 0.0,
+            perturb: PerturbConfig::default(),
         }
     }
 }
@@ -98,6 +182,7 @@ impl EpisodeConfig {
                 self.action_per_frame, self.max_steps
             ));
         }
+        self.perturb.validate()?;
         self.failures.validate().map_err(|e| e.0)
     }
 
@@ -132,6 +217,8 @@ pub struct Episode {
     /// Whether the working arm started from a displaced pose
     /// ([`EpisodeConfig::displaced_start`]).
     pub displaced_start: bool,
+    /// The pushes of a perturbed episode ([`EpisodeConfig::perturb`]); empty otherwise.
+    pub pushes: Vec<Push>,
 }
 
 impl Episode {
@@ -157,6 +244,7 @@ pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
     let mut sim = Sim::robotwin(seed).with_failures(cfg.failures.clone());
     let mut expert = Expert::new(&sim, seed, &cfg.expert);
     let displaced_start = displace(&mut sim, expert.arm(), seed, cfg.displaced_start);
+    let mut pusher = Pusher::new(seed, &cfg.perturb);
     let sizes = cfg.cameras.map(|c| c.sizes());
     let mut views: Vec<Vec<RgbImage>> = vec![Vec::new(); sizes.as_ref().map_or(0, Vec::len)];
     let capture = |sim: &Sim, views: &mut Vec<Vec<RgbImage>>| {
@@ -171,7 +259,8 @@ pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
     let mut actions = Vec::new();
     let mut phase = Vec::new();
     loop {
-        let a = expert.act(&sim);
+        let mut a = expert.act(&sim);
+        pusher.apply(&sim, &expert, &mut a);
         actions.extend(sim.step(&a));
         phase.push(sim.phase());
         let t = sim.steps_done();
@@ -193,7 +282,87 @@ pub fn run_expert(seed: u64, cfg: &EpisodeConfig) -> Result<Episode, String> {
         success_step: sim.success_step(),
         log: sim.log().to_vec(),
         displaced_start,
+        pushes: pusher.finish(),
     })
+}
+
+/// Draws and applies the pushes of one episode (its own random stream, so the scene, the
+/// failures and the expert's noise are those of the same seed unpushed).
+struct Pusher {
+    rng: ChaCha8Rng,
+    cfg: PerturbConfig,
+    left: u32,
+    active: Option<Push>,
+    done: Vec<Push>,
+}
+
+impl Pusher {
+    fn new(seed: u64, cfg: &PerturbConfig) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7075_7368_6573_2121); // "pushes!!"
+        let left = if cfg.fraction > 0.0 && rng.random::<f32>() < cfg.fraction {
+            rng.random_range(cfg.pushes[0]..=cfg.pushes[1])
+        } else {
+            0
+        };
+        Self {
+            rng,
+            cfg: cfg.clone(),
+            left,
+            active: None,
+            done: Vec::new(),
+        }
+    }
+
+    /// Every push of the episode, the one still going at its end included.
+    fn finish(mut self) -> Vec<Push> {
+        self.done.extend(self.active.take());
+        self.done
+    }
+
+    /// Adds the current push (starting one if the dice say so) to the command `a`.
+    fn apply(&mut self, sim: &Sim, expert: &Expert, a: &mut [f32]) {
+        let t = sim.steps_done();
+        if self.active.is_some_and(|p| t >= p.step + p.steps) {
+            self.done.extend(self.active.take());
+        }
+        let eligible = matches!(
+            expert.stage(),
+            Stage::Approach | Stage::Descend | Stage::Carry
+        );
+        if self.active.is_none() && self.left > 0 && eligible {
+            if self.rng.random::<f32>() < self.cfg.start_chance {
+                let steps = self.rng.random_range(self.cfg.steps[0]..=self.cfg.steps[1]);
+                let [lo, hi] = self.cfg.speed_m;
+                let speed = if hi > lo {
+                    self.rng.random_range(lo..=hi)
+                } else {
+                    lo
+                };
+                let dir = self
+                    .rng
+                    .random_range(-std::f32::consts::PI..std::f32::consts::PI);
+                self.active = Some(Push {
+                    step: t,
+                    steps: u64::from(steps),
+                    velocity_m: [speed * dir.cos(), speed * dir.sin()],
+                });
+                self.left -= 1;
+            }
+        }
+        let Some(p) = self.active else { return };
+        let arm = &sim.arms[expert.arm()];
+        let ch = &sim.layout()[expert.arm()];
+        // The pushed command, still a reachable step (executed = commanded).
+        let mut step: [f32; 3] = std::array::from_fn(|k| a[ch.position[k]] - arm.pos[k]);
+        step[0] += p.velocity_m[0];
+        step[1] += p.velocity_m[1];
+        let n = step.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let max = MAX_STEP_M * 0.99;
+        let scale = if n > max { max / n } else { 1.0 };
+        for k in 0..3 {
+            a[ch.position[k]] = arm.pos[k] + step[k] * scale;
+        }
+    }
 }
 
 /// With probability `fraction` (drawn from `seed`), moves arm `arm` of `sim` to a random

@@ -272,6 +272,10 @@ pub enum EventKind {
     Grasp {
         /// The arm.
         arm: usize,
+        /// Horizontal distance from the end effector to the block's centre when it closed
+        /// (metres; absent, 0, in logs written before it was recorded).
+        #[serde(default)]
+        distance: f32,
     },
     /// An arm let go of the block.
     Release {

@@ -21,7 +21,9 @@ pub mod failure;
 pub mod render;
 pub mod world;
 
-pub use episode::{run_expert, Episode, EpisodeConfig, DISPLACED_START, INSTRUCTION};
+pub use episode::{
+    run_expert, Episode, EpisodeConfig, PerturbConfig, Push, DISPLACED_START, INSTRUCTION,
+};
 pub use expert::{Expert, ExpertConfig};
 pub use failure::{Event, EventKind, FailureConfig, FailureKind};
 pub use render::Cameras;

@@ -7,8 +7,8 @@ use std::hash::{Hash, Hasher};
 use fare_sim::dataset::{read_episode, read_meta, DatasetWriter, VIEW_TENSORS};
 use fare_sim::failure::SlipMode;
 use fare_sim::{
-    run_expert, Cameras, Episode, EpisodeConfig, EventKind, FailureConfig, FailureKind, Phase,
-    INSTRUCTION,
+    run_expert, Cameras, Episode, EpisodeConfig, EventKind, FailureConfig, FailureKind,
+    PerturbConfig, Phase, INSTRUCTION,
 };
 
 fn state_only(failures: FailureConfig) -> EpisodeConfig {
@@ -403,4 +403,118 @@ fn displaced_starts_happen_at_the_configured_fraction_and_the_expert_still_succe
     };
     let err = run_expert(0, &bad).unwrap_err();
     assert!(err.contains("displaced_start"), "{err}");
+}
+
+#[test]
+fn pushes_move_the_arm_off_course_and_the_expert_corrects() {
+    let home = state_only(FailureConfig::none());
+    let pushed = |fraction| EpisodeConfig {
+        perturb: PerturbConfig {
+            fraction,
+            ..Default::default()
+        },
+        ..state_only(FailureConfig::none())
+    };
+    let (half, all) = (pushed(0.5), pushed(1.0));
+    let mut n_half = 0;
+    for seed in 0..30 {
+        let h = run_expert(seed, &home).unwrap();
+        assert!(h.pushes.is_empty(), "seed {seed}: pushed with fraction 0");
+        let a = run_expert(seed, &all).unwrap();
+        assert!(a.success(), "seed {seed}: the expert fails after a push");
+        let (lo, hi) = (
+            PerturbConfig::default().pushes[0],
+            PerturbConfig::default().pushes[1],
+        );
+        assert!(
+            a.pushes.len() <= hi as usize,
+            "seed {seed}: {} pushes",
+            a.pushes.len()
+        );
+        if a.pushes.len() >= lo as usize {
+            // Until the first push the episode is the unpushed one, step for step; the
+            // pushed step moves the arm by the push's velocity on top of the expert.
+            let p = a.pushes[0];
+            let t0 = p.step as usize * 16;
+            assert_eq!(a.actions[..t0], h.actions[..t0], "seed {seed}");
+            assert_ne!(
+                a.actions[t0..t0 + 16],
+                h.actions[t0..t0 + 16],
+                "seed {seed}"
+            );
+            let speed = p.velocity_m[0].hypot(p.velocity_m[1]);
+            let cfg = PerturbConfig::default();
+            assert!(
+                (cfg.speed_m[0] - 1e-6..=cfg.speed_m[1] + 1e-6).contains(&speed),
+                "seed {seed}: speed {speed}"
+            );
+            assert!((cfg.steps[0]..=cfg.steps[1]).contains(&(p.steps as u32)));
+            for w in a.pushes.windows(2) {
+                assert!(w[1].step >= w[0].step + w[0].steps, "overlapping pushes");
+            }
+        }
+        let b = run_expert(seed, &half).unwrap();
+        if b.pushes.is_empty() {
+            assert_eq!(
+                b.actions, h.actions,
+                "seed {seed}: an unpushed episode changed"
+            );
+        } else {
+            n_half += 1;
+            assert_eq!(b.actions, a.actions, "seed {seed}: same draw, same episode");
+        }
+    }
+    assert!((6..=24).contains(&n_half), "{n_half} of 30 pushed at 0.5");
+    for (bad, field) in [
+        (
+            PerturbConfig {
+                fraction: 2.0,
+                ..Default::default()
+            },
+            "perturb.fraction",
+        ),
+        (
+            PerturbConfig {
+                steps: [5, 2],
+                ..Default::default()
+            },
+            "perturb.steps",
+        ),
+        (
+            PerturbConfig {
+                speed_m: [0.0, 0.02],
+                ..Default::default()
+            },
+            "perturb.speed_m",
+        ),
+    ] {
+        let cfg = EpisodeConfig {
+            perturb: bad,
+            ..state_only(FailureConfig::none())
+        };
+        let err = run_expert(0, &cfg).unwrap_err();
+        assert!(err.starts_with(field), "{err}");
+    }
+}
+
+#[test]
+fn pushes_are_recorded_in_the_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ds");
+    let cfg = EpisodeConfig {
+        perturb: PerturbConfig {
+            fraction: 1.0,
+            ..Default::default()
+        },
+        ..bench()
+    };
+    let mut w = DatasetWriter::create(&out, INSTRUCTION, &cfg, 3).unwrap();
+    let ep = (3..40)
+        .map(|s| run_expert(s, &cfg).unwrap())
+        .find(|e| e.success() && !e.pushes.is_empty())
+        .expect("a pushed, successful episode");
+    w.add(&ep).unwrap();
+    let meta = read_meta(&out).unwrap();
+    let d = read_episode(&out, &meta.episodes[0]).unwrap();
+    assert_eq!(d.info.pushes, ep.pushes);
 }

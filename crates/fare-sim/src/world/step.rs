@@ -152,7 +152,8 @@ impl Sim {
                                 self.block.yaw - arm.yaw(),
                             );
                             self.injector.on_hold();
-                            self.log_event(EventKind::Grasp { arm: i });
+                            let distance = dist2(xy(arm.pos), xy(self.block.pos));
+                            self.log_event(EventKind::Grasp { arm: i, distance });
                         }
                     }
                     break;

@@ -119,13 +119,14 @@ fn grasp_carry_place_and_progress() {
     p_acc = integrate(p_acc, hop(before, s.phi()));
     assert!((p_acc - 1.0).abs() < 1e-5);
     let kinds: Vec<_> = s.log().iter().map(|e| &e.kind).collect();
+    assert_eq!(kinds.len(), 3, "{kinds:?}");
+    assert!(
+        matches!(kinds[0], &EventKind::Grasp { arm: 0, distance } if distance < GRASP_RADIUS_M),
+        "{kinds:?}"
+    );
     assert_eq!(
-        kinds,
-        [
-            &EventKind::Grasp { arm: 0 },
-            &EventKind::Release { arm: 0 },
-            &EventKind::Success
-        ]
+        kinds[1..],
+        [&EventKind::Release { arm: 0 }, &EventKind::Success]
     );
     // Success is latched: picking the block up again does not undo it.
     goto(&mut s, t[0], t[1], BLOCK_REST_Z, 0.0);
