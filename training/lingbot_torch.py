@@ -30,12 +30,13 @@ ROBOTWIN_USED = [0, 1, 2, 3, 4, 5, 6, 28, 7, 8, 9, 10, 11, 12, 13, 29]
 NORM_EPS = 1e-6  # of the quantile normalisation
 
 
-def wan_config(heads, head_dim, layers, ffn, text_dim, freq_dim, in_channels=48, action_dim=30):
-    """A diffusers-style config dict with every key fare-wam's WanConfig reads."""
+def wan_config(heads, head_dim, layers, ffn, text_dim, freq_dim, in_channels=48, action_dim=30, patch=(2, 2)):
+    """A diffusers-style config dict with every key fare-wam's WanConfig reads; `patch` is the
+    spatial patch (h, w) of a video token (the frame patch is always 1)."""
     d = head_dim
     if (d // 3) % 2 or (d - 2 * (d // 3)) % 2:
         raise ValueError(f'attention_head_dim {d}: the 3D RoPE split needs d/3 and d-2(d/3) even')
-    return {'_class_name': CLASS_NAME, 'patch_size': [1, 2, 2], 'num_attention_heads': heads,
+    return {'_class_name': CLASS_NAME, 'patch_size': [1, int(patch[0]), int(patch[1])], 'num_attention_heads': heads,
             'attention_head_dim': head_dim, 'in_channels': in_channels, 'out_channels': in_channels,
             'action_dim': action_dim, 'text_dim': text_dim, 'freq_dim': freq_dim, 'ffn_dim': ffn,
             'num_layers': layers, 'cross_attn_norm': True, 'eps': 1e-6, 'rope_max_seq_len': 1024,
@@ -147,16 +148,21 @@ def action_positions(frames, per_frame, fs):
                          for k in range(1, per_frame + 1)], dtype=torch.float64)
 
 
-def patchify(x):
-    """[B, C, F, h, w] latents -> [B, F*(h/2)*(w/2), C*4] tokens (b c (f 1)(h 2)(w 2) -> b (f h w)(c 1 2 2))."""
+def patchify(x, p=(2, 2)):
+    """[B, C, F, h, w] latents -> [B, F*(h/ph)*(w/pw), C*ph*pw] tokens
+    (b c (f 1)(h ph)(w pw) -> b (f h w)(c 1 ph pw)); p = (ph, pw), the config's patch_size[1:]."""
     b, c, f, h, w = x.shape
-    return x.reshape(b, c, f, h // 2, 2, w // 2, 2).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, f * (h // 2) * (w // 2), c * 4)
+    ph, pw = p
+    return x.reshape(b, c, f, h // ph, ph, w // pw, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(
+        b, f * (h // ph) * (w // pw), c * ph * pw)
 
 
-def unpatchify(y, frames, h, w, c):
-    """[B, F*(h/2)*(w/2), c*4] (proj_out's `b l (n c)` order) -> [B, c, F, h, w]."""
+def unpatchify(y, frames, h, w, c, p=(2, 2)):
+    """[B, F*(h/ph)*(w/pw), c*ph*pw] (proj_out's `b l (n c)` order) -> [B, c, F, h, w]."""
     b = y.shape[0]
-    return y.reshape(b, frames, h // 2, w // 2, 1, 2, 2, c).permute(0, 7, 1, 4, 2, 5, 3, 6).reshape(b, c, frames, h, w)
+    ph, pw = p
+    return y.reshape(b, frames, h // ph, w // pw, 1, ph, pw, c).permute(0, 7, 1, 4, 2, 5, 3, 6).reshape(
+        b, c, frames, h, w)
 
 
 def action_tokens(a):
@@ -181,6 +187,9 @@ class LingBot(nn.Module):
         self.H, self.hd, self.dim, self.eps = H, hd, dim, eps
         self.C = cfg['in_channels']
         p = cfg['patch_size']
+        if p[0] != 1:
+            raise ValueError(f'patch_size {p}: the frame patch must be 1')
+        self.patch = (p[1], p[2])
         self.patch_embedding_mlp = nn.Linear(self.C * p[0] * p[1] * p[2], dim)
         self.action_embedder = nn.Linear(cfg['action_dim'], dim)
         self.condition_embedder = ConditionEmbedder(dim, cfg['freq_dim'], cfg['text_dim'])
@@ -362,7 +371,8 @@ class ChunkSampler:
         self.m, self.run = model, run
         self.A = run['action_per_frame']; self.F = run['frame_chunk_size']
         self.lh, self.lw = run['lat_h'], run['lat_w']
-        self.gh, self.gw = self.lh // 2, self.lw // 2
+        self.p = model.patch
+        self.gh, self.gw = self.lh // self.p[0], self.lw // self.p[1]
         self.use_cfg = run['guidance'] > 1 or run['action_guidance'] > 1
         self.B = 2 if self.use_cfg else 1
         text = text_emb if not self.use_cfg else torch.cat([text_emb, negative_emb], 0)
@@ -396,7 +406,7 @@ class ChunkSampler:
         return None if x is None else self.m.head(mode, x, temb)
 
     def vid_tokens(self, lat, B):
-        return patchify(lat).expand(B, -1, -1)
+        return patchify(lat, self.p).expand(B, -1, -1)
 
     def generate(self, noise_video, noise_action, first_frame=None):
         """Returns (pred_latents [1,C,F,lh,lw], actions normalised [1,30,F,A,1], robot actions [16,F,A])."""
@@ -422,7 +432,7 @@ class ChunkSampler:
                            video_positions(F, self.gh, self.gw, fs), 1 if last else 0, f'pred video {fs}',
                            need_output=not last)
             if not last:
-                v = unpatchify(guide(y, run['guidance']), F, self.lh, self.lw, self.m.C)
+                v = unpatchify(guide(y, run['guidance']), F, self.lh, self.lw, self.m.C, self.p)
                 lat = lat + v * ((sig[i + 1] if i + 1 < len(sig) else 0.0) - sig[i])
             if pinned is not None: lat[:, :, 0:1] = pinned
         mask = self.codec.mask
@@ -522,9 +532,9 @@ def check_fixture(fixture_dir, tol, weights_dir=None):
     if 'fwd.video_in' in C:
         s = ChunkSampler(m, run, C['text_emb'], C['negative_text_emb'], double_rope=True)
         x = C['fwd.video_in']; F = x.shape[2]
-        y = s._pass('video', patchify(x).expand(2, -1, -1),
-                    torch.full((2, F * (lh // 2) * (lw // 2)), C['fwd.video_t'].item()),
-                    video_positions(F, lh // 2, lw // 2, 0), 0, '')
+        y = s._pass('video', patchify(x, s.p).expand(2, -1, -1),
+                    torch.full((2, F * s.gh * s.gw), C['fwd.video_t'].item()),
+                    video_positions(F, s.gh, s.gw, 0), 0, '')
         cmp('fwd.video_out', y.reshape(2, -1, m.C), C['fwd.video_out'])
         a = C['fwd.action_in'].clone(); a[:, ~s.codec.mask] = 0
         y = s._pass('action', action_tokens(a).expand(2, -1, -1),
@@ -546,45 +556,79 @@ def check_fixture(fixture_dir, tol, weights_dir=None):
     return ok
 
 
-def teacher_forced_outputs_cached(m, run, text, lat, act_norm, noisy_v, noisy_a, tv, ta):
+def truncate_cache(sampler, keep):
+    """A Prefix's truncation on the Python cache: keeps the real entries of chunks `0..keep`
+    (fare-wam's `KvCache::keep_chunks`; no eviction in these checks) and the next chunk starts
+    at frame `keep * F`, right after them."""
+    F = sampler.F
+    for l in sampler.cache.layers:
+        l[:] = [e for e in l if e[2] == 2 and int(e[3].split()[-1]) < keep * F]
+    sampler.fs = keep * F
+    sampler.pending_first = None
+
+
+def teacher_forced_outputs_cached(m, run, text, lat, act_norm, noisy_v, noisy_a, tv, ta, pinned=None,
+                                  discarded=None):
     """Per chunk, the video and action predictions fare's cache would give for the noisy inputs
     (one video step and one action step), with the clean chunks as history. lat [1,C,N,lh,lw],
-    act_norm [1,30,N,A,1] (frame 0 zeros), noisy_v/noisy_a same shapes, tv/ta [n_chunks] timesteps."""
+    act_norm [1,30,N,A,1] (a pinned chunk's frame 0 zeros), noisy_v/noisy_a same shapes,
+    tv/ta [n_chunks] timesteps; pinned [n_chunks] bool (default: chunk 0 only): the chunk's
+    latent frame 0 is pinned (o_t as a first frame, timestep 0, zero actions). `discarded`
+    {chunk c: (lat, act)}: before chunk c runs, those chunks are written and truncated away
+    again (what a Prefix whose anchor is c - 1 does to the chunks executed after it)."""
     F, A = run['frame_chunk_size'], run['action_per_frame']
+    n = lat.shape[2] // F
+    pinned = pinned if pinned is not None else [c == 0 for c in range(n)]
     s = ChunkSampler(m, run, text, double_rope=True)
-    gh, gw = s.gh, s.gw
+    gh, gw, p = s.gh, s.gw, s.p
+
+    def write_real(real, acts, fs):
+        s._pass('video', patchify(real, p), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 2,
+                f'rv {fs}', need_output=False)
+        s._pass('action', action_tokens(acts), torch.zeros(1, F * A), action_positions(F, A, fs), 2,
+                f'ra {fs}', need_output=False)
     outs_v, outs_a = [], []
-    for c in range(lat.shape[2] // F):
+    for c in range(n):
+        if discarded and c in discarded:
+            dl, da = discarded[c]
+            for k in range(dl.shape[2] // F):
+                write_real(dl[:, :, k * F:(k + 1) * F], da[:, :, k * F:(k + 1) * F], (c + k) * F)
+            truncate_cache(s, c)
         fs = c * F
         real = lat[:, :, fs:fs + F]
         nvid = noisy_v[:, :, fs:fs + F].clone()
         tt = torch.full((F,), float(tv[c]))
-        if c == 0: nvid[:, :, 0:1] = real[:, :, 0:1]; tt[0] = 0
-        y = s._pass('video', patchify(nvid), tt.repeat_interleave(gh * gw)[None], video_positions(F, gh, gw, fs), 0, '')
+        if pinned[c]: nvid[:, :, 0:1] = real[:, :, 0:1]; tt[0] = 0
+        y = s._pass('video', patchify(nvid, p), tt.repeat_interleave(gh * gw)[None], video_positions(F, gh, gw, fs),
+                    0, '')
         outs_v.append(y)
         # the predicted-video write, teacher-forced with the real latents
-        s._pass('video', patchify(real), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 1, 'pv',
+        s._pass('video', patchify(real, p), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 1, 'pv',
                 need_output=False)
         na = noisy_a[:, :, fs:fs + F].clone()
         tt = torch.full((F,), float(ta[c]))
-        if c == 0: na[:, :, 0:1] = 0; tt[0] = 0
+        if pinned[c]: na[:, :, 0:1] = 0; tt[0] = 0
         y = s._pass('action', action_tokens(na), tt.repeat_interleave(A)[None], action_positions(F, A, fs), 0, '')
         outs_a.append(y)
         s.cache.drop_predicted()
-        s._pass('video', patchify(real), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 2, 'rv',
-                need_output=False)
-        s._pass('action', action_tokens(act_norm[:, :, fs:fs + F]), torch.zeros(1, F * A),
-                action_positions(F, A, fs), 2, 'ra', need_output=False)
+        write_real(real, act_norm[:, :, fs:fs + F], fs)
     return outs_v, outs_a
 
 
-def build_groups(lat, act_norm, noisy_v, noisy_a, tv, ta, F, A):
+def build_groups(lat, act_norm, noisy_v, noisy_a, tv, ta, F, A, pinned=None, patch=(2, 2)):
     """The training sequence's groups for a batch: lat [B,C,N,lh,lw], act_norm [B,30,N,A,1];
-    noisy_* same shapes (chunk 0 frame 0 is replaced by the pinned values here); tv/ta [B, n_chunks]."""
+    noisy_* same shapes; tv/ta [B, n_chunks]; pinned [B, n_chunks] bool (default: chunk 0 of
+    every row). A pinned chunk's latent frame 0 is o_t as a first frame: its noisy copy is the
+    clean latent at timestep 0 and its noisy actions are zeros at timestep 0, as fare's
+    generate_chunk pins them (chunk 0, and the chunk a Prefix or a Reset generates)."""
     B, _, N, lh, lw = lat.shape
-    gh, gw = lh // 2, lw // 2
+    ph, pw = patch
+    gh, gw = lh // ph, lw // pw
+    n = N // F
+    if pinned is None:
+        pinned = torch.zeros(B, n, dtype=torch.bool); pinned[:, 0] = True
     groups = []
-    for c in range(N // F):
+    for c in range(n):
         fs = c * F
         vp, ap = video_positions(F, gh, gw, fs), action_positions(F, A, fs)
         real = lat[:, :, fs:fs + F]
@@ -592,47 +636,65 @@ def build_groups(lat, act_norm, noisy_v, noisy_a, tv, ta, F, A):
         na = noisy_a[:, :, fs:fs + F]
         tvf = tv[:, c:c + 1].expand(B, F).clone()
         taf = ta[:, c:c + 1].expand(B, F).clone()
-        if c == 0:
-            nv = torch.cat([real[:, :, :1], nv[:, :, 1:]], 2)
-            na = torch.cat([torch.zeros_like(na[:, :, :1]), na[:, :, 1:]], 2)
-            tvf[:, 0] = 0; taf[:, 0] = 0
-        groups += [('video', patchify(real), torch.zeros(B, F * gh * gw), vp),
-                   ('action', action_tokens(act_norm[:, :, fs:fs + F]), torch.zeros(B, F * A), ap),
-                   ('video', patchify(nv), tvf.repeat_interleave(gh * gw, 1), vp),
+        pc = pinned[:, c]
+        if bool(pc.any()):
+            pv = pc.view(B, 1, 1, 1, 1).to(nv.device)
+            nv = torch.cat([torch.where(pv, real[:, :, :1], nv[:, :, :1]), nv[:, :, 1:]], 2)
+            na = torch.cat([torch.where(pv, torch.zeros_like(na[:, :, :1]), na[:, :, :1]), na[:, :, 1:]], 2)
+            tvf[:, 0] = torch.where(pc.to(tvf.device), torch.zeros_like(tvf[:, 0]), tvf[:, 0])
+            taf[:, 0] = torch.where(pc.to(taf.device), torch.zeros_like(taf[:, 0]), taf[:, 0])
+        groups += [('video', patchify(real, patch), torch.zeros(B, F * gh * gw, device=lat.device), vp),
+                   ('action', action_tokens(act_norm[:, :, fs:fs + F]), torch.zeros(B, F * A, device=lat.device), ap),
+                   ('video', patchify(nv, patch), tvf.repeat_interleave(gh * gw, 1), vp),
                    ('action', action_tokens(na), taf.repeat_interleave(A, 1), ap)]
     return groups
 
 
-def check_equivalence(seed=0, n_chunks=3, tol=1e-5):
-    """Random weights at a tiny size: the masked training pass gives exactly the cached chunk
-    procedure's outputs for every chunk (video step and action step)."""
+def check_equivalence(seed=0, n_chunks=4, tol=1e-5):
+    """Random weights at a tiny size, for each history form fare builds (Continue: one episode;
+    Reset: a sequence whose chunk 0 is o_t pinned; Prefix: chunks 0..=1 kept, two more chunks
+    written and truncated away, then o_t pinned at chunk 2) and for both patch sizes: the masked
+    training pass gives exactly the cached chunk procedure's outputs for every chunk (video step
+    and action step)."""
     torch.manual_seed(seed); torch.set_grad_enabled(False)
-    cfg = wan_config(2, 24, 2, 96, 32, 32)
-    m = LingBot(cfg).eval()
-    for p in m.parameters():
-        p.add_(0.05 * torch.randn_like(p))
-    F, A, lh, lw = 2, 4, 6, 4
-    run = {'lat_h': lh, 'lat_w': lw, 'frame_chunk_size': F, 'action_per_frame': A, 'guidance': 1.0,
-           'action_guidance': 1.0, 'attn_window': 2 * (n_chunks + 2), 'used_action_channel_ids': ROBOTWIN_USED,
-           'norm_q01': [-1.0] * 30, 'norm_q99': [1.0] * 30}
-    N = n_chunks * F
-    text = torch.randn(1, 8, 32)
-    lat = torch.randn(1, 48, N, lh, lw)
-    mask30 = torch.zeros(30, dtype=torch.bool); mask30[ROBOTWIN_USED] = True
-    act = torch.randn(1, 30, N, A, 1) * mask30.view(1, 30, 1, 1, 1); act[:, :, 0] = 0
-    nv, na = torch.randn_like(lat), torch.randn_like(act) * mask30.view(1, 30, 1, 1, 1)
-    tv, ta = torch.rand(n_chunks) * 1000, torch.rand(n_chunks) * 1000
-    ref_v, ref_a = teacher_forced_outputs_cached(m, run, text, lat, act, nv, na, tv, ta)
-    groups = build_groups(lat, act, nv, na, tv[None], ta[None], F, A)
-    mask = sequence_mask(n_chunks, F * (lh // 2) * (lw // 2), F * A)
-    outs = m.forward_sequence(groups, text, mask, double_rope=True)
     worst = 0.0
-    for c in range(n_chunks):
-        for ours, ref in ((outs[4 * c + 2], ref_v[c]), (outs[4 * c + 3], ref_a[c])):
-            worst = max(worst, ((ours - ref).abs().max() / ref.abs().max()).item())
+    for patch in ((2, 2), (1, 1)):
+        cfg = wan_config(2, 24, 2, 96, 32, 32, patch=patch)
+        m = LingBot(cfg).eval()
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        F, A, lh, lw = 2, 4, 6, 4
+        run = {'lat_h': lh, 'lat_w': lw, 'frame_chunk_size': F, 'action_per_frame': A, 'guidance': 1.0,
+               'action_guidance': 1.0, 'attn_window': 2 * (n_chunks + 4), 'used_action_channel_ids': ROBOTWIN_USED,
+               'norm_q01': [-1.0] * 30, 'norm_q99': [1.0] * 30}
+        N = n_chunks * F
+        text = torch.randn(1, 8, 32)
+        mask30 = torch.zeros(30, dtype=torch.bool); mask30[ROBOTWIN_USED] = True
+        for form, pinned in (('continue', [True] + [False] * (n_chunks - 1)),
+                             ('prefix', [True, False, True] + [False] * (n_chunks - 3)),
+                             ('reset', [True] + [False] * (n_chunks - 1))):
+            lat = torch.randn(1, 48, N, lh, lw)
+            act = torch.randn(1, 30, N, A, 1) * mask30.view(1, 30, 1, 1, 1)
+            for c, pc in enumerate(pinned):
+                if pc: act[:, :, c * F] = 0
+            nv, na = torch.randn_like(lat), torch.randn_like(act) * mask30.view(1, 30, 1, 1, 1)
+            tv, ta = torch.rand(n_chunks) * 1000, torch.rand(n_chunks) * 1000
+            discarded = None
+            if form == 'prefix':
+                discarded = {2: (torch.randn(1, 48, 2 * F, lh, lw), torch.randn(1, 30, 2 * F, A, 1) * mask30.view(1, 30, 1, 1, 1))}
+            ref_v, ref_a = teacher_forced_outputs_cached(m, run, text, lat, act, nv, na, tv, ta, pinned, discarded)
+            groups = build_groups(lat, act, nv, na, tv[None], ta[None], F, A, torch.tensor([pinned]), patch)
+            mask = sequence_mask(n_chunks, F * (lh // patch[0]) * (lw // patch[1]), F * A)
+            outs = m.forward_sequence(groups, text, mask, double_rope=True)
+            w = 0.0
+            for c in range(n_chunks):
+                for ours, ref in ((outs[4 * c + 2], ref_v[c]), (outs[4 * c + 3], ref_a[c])):
+                    w = max(w, ((ours - ref).abs().max() / ref.abs().max()).item())
+            print(f'  patch {patch[0]}x{patch[1]}, {form:<8} history: worst relative error {w:.3e}')
+            worst = max(worst, w)
     ok = worst <= tol
-    print(f'training sequence vs cached chunk procedure over {n_chunks} chunks: worst relative error '
-          f'{worst:.3e} (tolerance {tol:.0e}): {"ok" if ok else "FAIL"}')
+    print(f'training sequence vs cached chunk procedure over {n_chunks} chunks, three history forms: worst '
+          f'relative error {worst:.3e} (tolerance {tol:.0e}): {"ok" if ok else "FAIL"}')
     return ok
 
 

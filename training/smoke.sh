@@ -2,7 +2,8 @@
 # Training smoke test (`.ci/run` runs it): a few steps on a handful of episodes that fare-sim's
 # expert records; fails unless the VAE, video and action losses go down, fare serves the written
 # checkpoint (warm-up runs one whole chunk: encode, generate, decode) and `fare demo` runs a
-# short closed-loop episode on fare-sim over gRPC with it.
+# short closed-loop episode on fare-sim over gRPC with it. Also: a tiny run interrupted
+# half-way and resumed (--resume) must give the uninterrupted run's weights bit for bit.
 #
 #   training/smoke.sh                         # makes the ignored .venv-train/ on first use
 #   PYTHON=path/to/python training/smoke.sh   # any python with training/requirements.txt
@@ -29,11 +30,30 @@ echo "== check: the masked training sequence computes what the cached chunk proc
 "$PY" training/lingbot_torch.py check-equivalence
 
 echo "== five expert episodes from fare-sim at the bench sizes, and a short training run"
-"$RECORD" --episodes 5 --out "$TMP/data" --seed 1 --top 64x64 --wrist 32x32 --action-per-frame 16
+"$RECORD" --episodes 5 --out "$TMP/data" --seed 1 --top 64x64 --wrist 32x32 --action-per-frame 16 \
+  --displaced-start 0.4 --perturb 0.5
 "$PY" training/train.py --data "$TMP/data" --out "$TMP/ckpt" --seed 0 --holdout 1 \
   --vae-base 4 --vae-dec-base 4 --vae-steps 6 --vae-batch 2 --vae-lr 3e-3 \
   --layers 2 --heads 2 --head-dim 48 --ffn 192 --steps 25 --batch 2 --lr 2e-3 --warmup 1 \
   --video-steps 2 --action-steps 3
+
+echo "== resuming: a tiny run stopped half-way and resumed gives the uninterrupted run's weights"
+TINY=(--data "$TMP/data" --seed 0 --holdout 1 --vae-from "$TMP/ckpt" --layers 1 --heads 2 --head-dim 24
+      --ffn 48 --steps 6 --batch 2 --lr 2e-3 --warmup 1 --video-steps 1 --action-steps 1)
+"$PY" training/train.py "${TINY[@]}" --out "$TMP/whole" > "$TMP/whole.log" 2>&1
+"$PY" training/train.py "${TINY[@]}" --out "$TMP/split" --resume "$TMP/state" --stop-at-step 3 > "$TMP/split1.log" 2>&1
+grep -q "stopped at step 3 of 6" "$TMP/split/train_log.txt" || { cat "$TMP/split1.log"; echo "smoke: the first half did not stop at step 3" >&2; exit 1; }
+"$PY" training/train.py "${TINY[@]}" --out "$TMP/split" --resume "$TMP/state" > "$TMP/split2.log" 2>&1
+grep -q "resumed from .* at step 3" "$TMP/split/train_log.txt" || { cat "$TMP/split2.log"; echo "smoke: the second half did not resume" >&2; exit 1; }
+"$PY" - "$TMP/whole" "$TMP/split" <<'EOF'
+import json, sys
+from safetensors.torch import load_file
+w, s = (load_file(f'{d}/transformer/diffusion_pytorch_model.safetensors') for d in sys.argv[1:])
+diff = max((w[k] - s[k]).abs().max().item() for k in w)
+hw, hs = (json.load(open(f'{d}/loss_history.json'))['transformer'] for d in sys.argv[1:])
+print(f'resumed vs uninterrupted: {len(w)} tensors, largest difference {diff:.3e}; losses equal: {hw == hs}')
+sys.exit(0 if diff == 0 and hw == hs and set(w) == set(s) else 'smoke: the resumed run differs')
+EOF
 
 echo "== the losses went down"
 "$PY" - "$TMP/ckpt/loss_history.json" <<'EOF'
