@@ -5,8 +5,9 @@
 //! stream the initial frame, then per chunk execute the actions the server sent (capturing
 //! the keyframes it asks for, evenly over the steps), and send the keyframes, the executed
 //! actions and the oracle progress hop of the chunk with the next observation. The episode
-//! ends when the block rests on the pad ([`EpisodeSpec::end_on_success`]) or after
-//! [`EpisodeSpec::max_chunks`] chunks; the session is then closed.
+//! ends when the block rests on the pad ([`EpisodeSpec::end_on_success`]), after
+//! [`EpisodeSpec::max_chunks`] chunks or after [`EpisodeSpec::max_steps`] executed action
+//! steps; the session is then closed.
 
 use std::io::Cursor;
 use std::time::{Duration, Instant};
@@ -217,6 +218,10 @@ pub struct EpisodeSpec {
     pub failures: FailureConfig,
     /// Chunks at most (the initial frame's response is chunk 0).
     pub max_chunks: u32,
+    /// Executed action steps at most: the episode ends when the robot has executed this
+    /// many, in the middle of a chunk if need be (a horizon in time, the same for every
+    /// variant whatever its chunks' lengths). `None`: chunks alone bound the episode.
+    pub max_steps: Option<u64>,
     /// End the episode at the step the block comes to rest on the pad.
     pub end_on_success: bool,
     /// Per-session FaRe overrides sent at CreateSession.
@@ -427,6 +432,9 @@ async fn stream_episode(
         let mut keyframes = Vec::new();
         let mut done = 0;
         for t in 0..steps {
+            if spec.max_steps.is_some_and(|m| sim.steps_done() >= m) {
+                break;
+            }
             executed.extend(sim.step(&actions.data[t * channels..(t + 1) * channels]));
             if spec.robot_state {
                 measured.extend(sim.measured_state());
@@ -452,7 +460,11 @@ async fn stream_episode(
         };
         on_chunk(&outcome, sim)?;
         chunks.push(outcome);
-        if k + 1 == u64::from(spec.max_chunks) || (spec.end_on_success && sim.succeeded()) {
+        let out_of_steps = spec.max_steps.is_some_and(|m| sim.steps_done() >= m);
+        if k + 1 == u64::from(spec.max_chunks)
+            || (spec.end_on_success && sim.succeeded())
+            || out_of_steps
+        {
             break;
         }
         let next = v1::StreamSessionRequest {

@@ -183,6 +183,7 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
         instruction: opts.instruction.clone(),
         failures: opts.failures.clone(),
         max_chunks: opts.chunks,
+        max_steps: None,
         end_on_success: true,
         fare: opts.fare.clone(),
         fare_enabled: opts.fare_enabled,

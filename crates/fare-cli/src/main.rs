@@ -115,9 +115,10 @@ struct DemoArgs {
     /// Instruction (the one the bench model was trained on by default).
     #[arg(long, default_value = fare_sim::INSTRUCTION)]
     instruction: String,
-    /// Serve this checkpoint folder (with its fare.toml, e.g. models/bench-v2) inside the
-    /// demo instead of connecting to --server.
-    #[arg(long)]
+    /// Serve this checkpoint folder (with its fare.toml) inside the demo instead of
+    /// connecting to --server; `--model-dir` alone serves the committed bench model
+    /// (models/bench-v3).
+    #[arg(long, num_args = 0..=1, default_missing_value = fare_cli::bench_effect::DEFAULT_MODEL_DIR)]
     model_dir: Option<PathBuf>,
     /// Wire encoding of camera views.
     #[arg(long, value_enum, default_value_t = WireEncoding::Rgb8)]

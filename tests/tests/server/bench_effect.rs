@@ -14,8 +14,9 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         json: true,
         out,
         model_dir: None,
-        seed: 3,
-        max_chunks: 4,
+        seed: 1003,
+        max_steps: bench_effect::DEFAULT_MAX_STEPS,
+        max_chunks: Some(4),
         trace_dir: None,
         fare: Vec::new(),
         without_robot_state: false,
@@ -43,7 +44,7 @@ async fn a_short_run_is_deterministic_and_base_never_recovers() {
         "same seeds, same outcomes"
     );
     for e in &first.episodes {
-        assert!(e.seed >= 3 && e.seed < 5, "seeds from --seed");
+        assert!(e.seed >= 1003 && e.seed < 1005, "seeds from --seed");
         assert!(e.chunks >= 1 && e.chunks <= 4, "{e:?}");
         if e.variant == "base" {
             assert_eq!(e.recoveries, 0, "FaRe off recovered: {e:?}");
@@ -105,7 +106,7 @@ async fn forcing_the_chosen_hypothesis_reproduces_the_episode() {
     // right after it, so the forced run of the hypothesis the variant chose is that episode.
     let a = BenchEffectArgs {
         variants: vec![Variant::Base, Variant::NoTrigger],
-        max_chunks: 2,
+        max_chunks: Some(2),
         label_hypotheses: true,
         ..args(None)
     };
@@ -139,4 +140,46 @@ async fn forcing_the_chosen_hypothesis_reproduces_the_episode() {
     assert_eq!((labels.episodes, labels.inconsistent), (2, 0));
     assert!(rep.variants["base"].labels.is_none());
     assert!(report::markdown(&rep).contains("Counterfactual labels"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_horizon_is_a_step_budget_and_training_seeds_are_refused() {
+    // A budget that ends the episode in the middle of a chunk: every variant stops at
+    // exactly that many executed steps (or at success before it).
+    let a = BenchEffectArgs {
+        episodes: 1,
+        max_steps: 40,
+        max_chunks: None,
+        ..args(None)
+    };
+    let run = bench_effect::run_episodes(&a).await.unwrap();
+    assert_eq!(run.episodes.len(), 2);
+    for e in &run.episodes {
+        assert!(e.steps <= 40, "{e:?}");
+        if !e.success {
+            assert_eq!(e.steps, 40, "the budget ends the episode: {e:?}");
+        }
+    }
+    let rep = report::Report::new(&a, &run);
+    assert_eq!((rep.max_steps, rep.seed_role.as_str()), (40, "evaluation"));
+    // The committed model records its training seeds: a run on them is refused before any
+    // episode runs, and so is one that mixes evaluation and calibration seeds.
+    let trained = bench_effect::training_seeds(&bench_effect::default_model_dir())
+        .unwrap()
+        .expect("the committed bench model records its training seeds");
+    assert!(trained
+        .iter()
+        .all(|[_, b]| *b < bench_effect::EVALUATION_SEEDS.start));
+    for (seed, episodes, want) in [
+        (trained[0][0], 2, "were training seeds"),
+        (1990, 20, "span the evaluation and calibration"),
+    ] {
+        let bad = BenchEffectArgs {
+            seed,
+            episodes,
+            ..args(None)
+        };
+        let e = format!("{:#}", bench_effect::run_episodes(&bad).await.unwrap_err());
+        assert!(e.contains(want), "{e}");
+    }
 }

@@ -4,9 +4,12 @@
 //!   doubles of `fare_server::testing`;
 //! - `hardening_front`: the front end against hostile or unlucky clients (test doubles);
 //! - `model`: `fare serve`'s real pipeline, nothing doubled (the `tiny` preset);
-//! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint.
+//! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint;
+//! - `history_forms`: the cache fare builds for each history form (Continue, Prefix, Reset)
+//!   holds what the trainer trains the committed bench checkpoint on.
 
 mod bench_effect;
 mod e2e;
 mod hardening_front;
+mod history_forms;
 mod model;

@@ -15,6 +15,14 @@
 //! executed chunk (the `client` backend) and scores imagined frames with the goal-image
 //! backend; `goal` uses the goal-image backend for both. The GRM cannot run here.
 //!
+//! Protocol: episodes end on success or after a budget of executed action steps
+//! (`--max-steps`, [`DEFAULT_MAX_STEPS`]), the same for every variant, so a recovery's
+//! shorter pinned chunk costs no episode time. Seeds have roles ([`seed_role`]): training
+//! data uses seeds below [`EVALUATION_SEEDS`]`.start`, evaluation runs on
+//! [`EVALUATION_SEEDS`] (the default `--seed` is its start) and thresholds calibrated for this
+//! bench on seeds from [`CALIBRATION_SEEDS_START`]; a run whose seeds overlap the model's
+//! training seeds (its `stats.json`'s `training_seeds`) is refused.
+//!
 //! Outputs: [`report`] (results.json, results.md, success.png, episodes.jsonl).
 
 pub mod label;
@@ -38,12 +46,79 @@ use crate::closed_loop::{
 };
 use crate::local::LocalServer;
 
+/// The seeds evaluation runs on (training data stays below their start).
+pub const EVALUATION_SEEDS: std::ops::Range<u64> = 1000..2000;
+/// Thresholds calibrated for this bench (e.g. `tau_g`) are chosen on seeds from here on,
+/// never on the evaluation seeds.
+pub const CALIBRATION_SEEDS_START: u64 = 2000;
+/// The default step budget of an episode: twice the longest nominal episode of fare-sim's
+/// expert (176 steps on seeds 0..900 from home, as recorded for the bench model).
+pub const DEFAULT_MAX_STEPS: u64 = 352;
+
+/// What a run's seeds are for: `evaluation` (inside [`EVALUATION_SEEDS`]), `calibration`
+/// (from [`CALIBRATION_SEEDS_START`]) or `training range` (below the evaluation seeds: only
+/// for a model whose training seeds are known not to overlap). A run that straddles two
+/// ranges is refused, so that one results file never mixes them.
+pub fn seed_role(first: u64, episodes: u32) -> Result<&'static str> {
+    let last = first + u64::from(episodes.max(1)) - 1;
+    let role = |s: u64| {
+        if s >= CALIBRATION_SEEDS_START {
+            "calibration"
+        } else if EVALUATION_SEEDS.contains(&s) {
+            "evaluation"
+        } else {
+            "training range"
+        }
+    };
+    let (a, b) = (role(first), role(last));
+    if a != b {
+        bail!(
+            "--seed {first} --episodes {episodes}: seeds {first}..={last} span the {a} and {b}              seeds (evaluation {}..{}, calibration from {CALIBRATION_SEEDS_START}); run them              separately",
+            EVALUATION_SEEDS.start,
+            EVALUATION_SEEDS.end
+        );
+    }
+    Ok(a)
+}
+
+/// The seeds a checkpoint was trained on, as inclusive ranges, from its `stats.json`
+/// (`training_seeds`, written by training/train.py); `None` when it records none.
+pub fn training_seeds(model_dir: &Path) -> Result<Option<Vec<[u64; 2]>>> {
+    let path = model_dir.join("stats.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    let Some(ranges) = v.get("training_seeds") else {
+        return Ok(None);
+    };
+    serde_json::from_value(ranges.clone())
+        .map(Some)
+        .with_context(|| format!("{}: training_seeds", path.display()))
+}
+
+/// Refuses seeds `first..first+episodes` when they overlap `trained` (the model's training
+/// seeds): an evaluation on training scenes flatters the model.
+pub fn check_seed_overlap(first: u64, episodes: u32, trained: &[[u64; 2]]) -> Result<()> {
+    let last = first + u64::from(episodes.max(1)) - 1;
+    if let Some([a, b]) = trained.iter().find(|[a, b]| *a <= last && first <= *b) {
+        bail!(
+            "--seed {first} --episodes {episodes}: seeds {}..={} were training seeds of this              model (stats.json training_seeds include {a}..={b}); evaluate on seeds from {}              (the default) and calibrate on seeds from {CALIBRATION_SEEDS_START}",
+            first.max(*a),
+            last.min(*b),
+            EVALUATION_SEEDS.start
+        );
+    }
+    Ok(())
+}
+
+/// The committed bench checkpoint in the source tree (fixed at build time).
+pub const DEFAULT_MODEL_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/bench-v3");
+
 /// The committed bench checkpoint, found in the source tree (fixed at build time).
 pub fn default_model_dir() -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../models/bench-v2"
-    ))
+    PathBuf::from(DEFAULT_MODEL_DIR)
 }
 
 /// One arm of the experiment.
@@ -249,12 +324,17 @@ pub struct BenchEffectArgs {
     /// The checkpoint folder (with its fare.toml); default: the committed bench model.
     #[arg(long)]
     pub model_dir: Option<PathBuf>,
-    /// First episode seed.
-    #[arg(long, default_value_t = 0)]
+    /// First episode seed: evaluation seeds by default (1000..2000); calibration runs use
+    /// 2000 and up. Seeds the model was trained on are refused.
+    #[arg(long, default_value_t = EVALUATION_SEEDS.start)]
     pub seed: u64,
-    /// Chunks per episode at most (an episode also ends when the task succeeds).
-    #[arg(long, default_value_t = 12)]
-    pub max_chunks: u32,
+    /// Executed action steps per episode at most, the same budget for every variant (an
+    /// episode also ends when the task succeeds).
+    #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+    pub max_steps: u64,
+    /// Chunks per episode at most, on top of the step budget (default: none).
+    #[arg(long)]
+    pub max_chunks: Option<u32>,
     /// Record server traces of every session here (for `fare plot`).
     #[arg(long)]
     pub trace_dir: Option<PathBuf>,
@@ -308,6 +388,9 @@ pub struct EpisodeRecord {
     /// The policy's own misses: (action step, horizontal distance to the block, height) of
     /// each gripper closing with the block out of reach.
     pub closed_away: Vec<(u64, f32, f32)>,
+    /// Every time the policy closed a gripper on its own (grasps and misses; not the
+    /// injected misses): (action step, horizontal distance from the gripper to the block).
+    pub closes: Vec<(u64, f32)>,
     /// Server time per chunk (ms).
     pub chunk_ms: Vec<f64>,
     /// Engine time of the episode (encode + model, ms).
@@ -363,6 +446,15 @@ impl EpisodeRecord {
                     fare_sim::EventKind::ClosedAway {
                         distance, height, ..
                     } => Some((e.step, distance, height)),
+                    _ => None,
+                })
+                .collect(),
+            closes: ep
+                .events
+                .iter()
+                .filter_map(|e| match e.kind {
+                    fare_sim::EventKind::ClosedAway { distance, .. }
+                    | fare_sim::EventKind::Grasp { distance, .. } => Some((e.step, distance)),
                     _ => None,
                 })
                 .collect(),
@@ -434,8 +526,23 @@ pub async fn run_episodes(args: &BenchEffectArgs) -> Result<Run> {
     if args.episodes == 0 {
         bail!("--episodes: at least 1");
     }
-    if args.max_chunks == 0 {
+    if args.max_chunks == Some(0) {
         bail!("--max-chunks: at least 1");
+    }
+    if args.max_steps == 0 {
+        bail!("--max-steps: at least 1");
+    }
+    seed_role(args.seed, args.episodes)?;
+    let dir = args.model_dir.clone().unwrap_or_else(default_model_dir);
+    match training_seeds(&dir)? {
+        Some(trained) => check_seed_overlap(args.seed, args.episodes, &trained)?,
+        None => eprintln!(
+            "warning: {} records no training seeds (stats.json training_seeds): seeds {}..{} \
+             cannot be checked against them",
+            dir.display(),
+            args.seed,
+            args.seed + u64::from(args.episodes)
+        ),
     }
     if args.variants.is_empty() {
         bail!("--variants: at least one");
@@ -538,7 +645,10 @@ async fn episode(
         seed,
         instruction: fare_sim::INSTRUCTION.to_owned(),
         failures: args.failures.clone(),
-        max_chunks: args.max_chunks,
+        max_chunks: args
+            .max_chunks
+            .unwrap_or_else(|| max_chunks_for(args.max_steps)),
+        max_steps: Some(args.max_steps),
         end_on_success: true,
         fare,
         fare_enabled,
@@ -546,6 +656,13 @@ async fn episode(
         robot_state: !args.without_robot_state,
     };
     run_episode(conn, &spec, |_, _| Ok(())).await
+}
+
+/// A chunk cap that the step budget always reaches first: every chunk executes at least
+/// one latent frame's steps (16 for the bench model; a pinned chunk) and chunk 0 may
+/// execute none.
+fn max_chunks_for(max_steps: u64) -> u32 {
+    u32::try_from(max_steps / 16 + 2).unwrap_or(u32::MAX)
 }
 
 /// `fare bench-effect`: runs, writes `--out`, prints the table (or the JSON).
@@ -619,6 +736,55 @@ mod tests {
         for v in Variant::ALL {
             assert_eq!(v.to_possible_value().unwrap().get_name(), v.name());
         }
+    }
+
+    #[test]
+    fn seeds_have_roles_and_training_seeds_are_refused() {
+        assert_eq!(seed_role(1000, 100).unwrap(), "evaluation");
+        assert_eq!(seed_role(1900, 100).unwrap(), "evaluation");
+        assert_eq!(seed_role(2000, 50).unwrap(), "calibration");
+        assert_eq!(seed_role(3, 2).unwrap(), "training range");
+        let e = seed_role(1950, 100).unwrap_err().to_string();
+        assert!(e.contains("evaluation and calibration"), "{e}");
+        assert!(seed_role(990, 20).is_err());
+        let trained = [[0, 899], [950, 960]];
+        check_seed_overlap(1000, 100, &trained).unwrap();
+        check_seed_overlap(900, 50, &trained).unwrap();
+        let e = check_seed_overlap(890, 20, &trained)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("seeds 890..=899 were training seeds"), "{e}");
+        assert!(e.contains("--seed 890"), "{e}");
+        let e = check_seed_overlap(955, 1, &trained)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("955..=955"), "{e}");
+        // The step budget is reached before the chunk cap, whatever the chunks' lengths.
+        assert!(u64::from(max_chunks_for(DEFAULT_MAX_STEPS)) * 16 > DEFAULT_MAX_STEPS + 16);
+    }
+
+    #[test]
+    fn training_seeds_are_read_from_the_model_statistics() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(training_seeds(dir.path()).unwrap(), None);
+        std::fs::write(dir.path().join("stats.json"), r#"{"seed": 0}"#).unwrap();
+        assert_eq!(training_seeds(dir.path()).unwrap(), None);
+        std::fs::write(
+            dir.path().join("stats.json"),
+            r#"{"training_seeds": [[0, 899], [901, 999]]}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            training_seeds(dir.path()).unwrap(),
+            Some(vec![[0, 899], [901, 999]])
+        );
+        std::fs::write(
+            dir.path().join("stats.json"),
+            r#"{"training_seeds": "all"}"#,
+        )
+        .unwrap();
+        let e = format!("{:#}", training_seeds(dir.path()).unwrap_err());
+        assert!(e.contains("training_seeds"), "{e}");
     }
 
     #[test]

@@ -93,6 +93,11 @@ pub struct VariantSummary {
     pub closed_away_distance_p50_m: f64,
     /// Median end-effector height at those misses (metres).
     pub closed_away_height_p50_m: f64,
+    /// Median horizontal gripper-block distance at the first time the policy closed a
+    /// gripper in an episode (grasp or miss; metres; 0 without any).
+    pub first_close_distance_p50_m: f64,
+    /// The same over every close.
+    pub close_distance_p50_m: f64,
     /// Mean oracle progress Φ at the end of an episode.
     pub final_phi_mean: f64,
     /// With `--label-hypotheses`: the counterfactual labels of the first recoveries.
@@ -169,6 +174,18 @@ impl VariantSummary {
                     .collect::<Vec<_>>(),
                 0.5,
             ),
+            first_close_distance_p50_m: stats::quantile(
+                &eps.iter()
+                    .filter_map(|e| e.closes.first().map(|c| f64::from(c.1)))
+                    .collect::<Vec<_>>(),
+                0.5,
+            ),
+            close_distance_p50_m: stats::quantile(
+                &eps.iter()
+                    .flat_map(|e| e.closes.iter().map(|c| f64::from(c.1)))
+                    .collect::<Vec<_>>(),
+                0.5,
+            ),
             final_phi_mean: eps.iter().map(|e| f64::from(e.final_phi)).sum::<f64>() / nf,
             labels: eps.iter().any(|e| e.label.is_some()).then(|| {
                 LabelSummary::of(
@@ -191,8 +208,12 @@ pub struct Report {
     pub failures: String,
     /// First episode seed.
     pub seed: u64,
-    /// Chunks per episode at most.
-    pub max_chunks: u32,
+    /// What the seeds are for (`evaluation`, `calibration`, `training range`).
+    pub seed_role: String,
+    /// Executed action steps per episode at most (every variant's budget).
+    pub max_steps: u64,
+    /// Chunks per episode at most, when capped on top of the steps.
+    pub max_chunks: Option<u32>,
     /// The model served.
     pub model: String,
     /// Variants in the order they ran.
@@ -239,6 +260,10 @@ impl Report {
             progress: args.progress.name().to_owned(),
             failures: failures_label(&args.failures),
             seed: args.seed,
+            seed_role: super::seed_role(args.seed, args.episodes)
+                .unwrap_or("mixed")
+                .to_owned(),
+            max_steps: args.max_steps,
             max_chunks: args.max_chunks,
             model: run.model.clone(),
             order: args.variants.iter().map(|v| v.name().to_owned()).collect(),
@@ -264,13 +289,16 @@ fn counts(m: &BTreeMap<String, usize>) -> String {
 /// The markdown table of a report.
 pub fn markdown(r: &Report) -> String {
     let mut s = format!(
-        "fare bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{}, at most {} chunks, robot state {}, model {}, {:.0} s\n\n",
+        "fare bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{} ({}), at most {} action steps{}, robot state {}, model {}, {:.0} s\n\n",
         r.episodes,
         r.progress,
         r.failures,
         r.seed,
         r.seed + u64::from(r.episodes),
-        r.max_chunks,
+        r.seed_role,
+        r.max_steps,
+        r.max_chunks
+            .map_or_else(String::new, |c| format!(" and {c} chunks")),
         if r.robot_state { "sent" } else { "not sent" },
         r.model,
         r.wall_s
@@ -314,12 +342,13 @@ pub fn markdown(r: &Report) -> String {
             v.model_ms_per_episode / 1e3,
         ));
     }
-    s.push_str("\nWhat the policy did (ground truth from the simulator):\n\n| variant | grasped | own misses/ep | miss distance p50 (cm) | miss height p50 (cm) | final Φ mean | chunks/ep |\n|---|---|---|---|---|---|---|\n");
+    s.push_str("\nWhat the policy did (ground truth from the simulator):\n\n| variant | grasped | first close: distance p50 (cm) | own misses/ep | miss distance p50 (cm) | miss height p50 (cm) | final Φ mean | chunks/ep |\n|---|---|---|---|---|---|---|---|\n");
     for name in &r.order {
         let v = &r.variants[name];
         s.push_str(&format!(
-            "| {name} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} | {:.1} |\n",
+            "| {name} | {:.2} | {:.1} | {:.2} | {:.1} | {:.1} | {:.3} | {:.1} |\n",
             v.grasped_rate,
+            v.first_close_distance_p50_m * 100.0,
             v.closed_away_per_episode,
             v.closed_away_distance_p50_m * 100.0,
             v.closed_away_height_p50_m * 100.0,
