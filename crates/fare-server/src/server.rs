@@ -422,10 +422,19 @@ pub async fn start_on<E: Engine>(
             let at = l
                 .local_addr()
                 .map_err(|e| ServerError::Internal(format!("listener has no address: {e}")))?;
+            for w in exposure_warnings(at, parts.auth.enabled(), false) {
+                tracing::warn!("websocket.bind: {w}; the websocket is plain ws:// (no TLS)");
+            }
+            let w = &cfg.websocket;
             let settings = ws::WsSettings {
-                max_message_bytes: cfg.websocket.max_message_bytes,
+                max_message_bytes: w.max_message_bytes,
                 progress_note: ws_progress_note(&cfg),
                 keyframe_interval_s: KEYFRAME_INTERVAL_S,
+                max_connections: w.max_connections,
+                handshake_timeout: Duration::from_secs(w.handshake_timeout_s),
+                idle_timeout: Duration::from_secs(w.idle_timeout_s),
+                write_timeout: Duration::from_secs(w.write_timeout_s),
+                allowed_origins: w.allowed_origins.clone(),
             };
             let metadata = ws::codec::from_json(&ws_metadata(&cfg, engine.info(), &settings));
             tokio::spawn(ws::serve(

@@ -6,10 +6,13 @@
 //! - `model`: `fare serve`'s real pipeline, nothing doubled (the `tiny` preset);
 //! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint;
 //! - `history_forms`: the cache fare builds for each history form (Continue, Prefix, Reset)
-//!   holds what the trainer trains the committed bench checkpoint on.
+//!   holds what the trainer trains the committed bench checkpoint on;
+//! - `ws_edge`: the websocket front end's limits (connection cap, timeouts, origins, the
+//!   decoder's byte budget).
 
 mod bench_effect;
 mod e2e;
 mod hardening_front;
 mod history_forms;
 mod model;
+mod ws_edge;

@@ -165,6 +165,19 @@ pub struct WebsocketSection {
     pub bind: String,
     /// Largest message (and frame) accepted, bytes.
     pub max_message_bytes: usize,
+    /// Connections open at once; one more is refused at once (HTTP 503).
+    pub max_connections: usize,
+    /// Seconds a new connection may take to send its request and finish the handshake.
+    pub handshake_timeout_s: u64,
+    /// Seconds a connection may stay silent between messages before it is closed.
+    pub idle_timeout_s: u64,
+    /// Seconds a message to the client may take to be written (a client that does not read
+    /// is closed).
+    pub write_timeout_s: u64,
+    /// Browser origins allowed to connect (the handshake's `Origin` header, e.g.
+    /// `"https://lab.example"`; `"*"` allows any). Empty: a handshake that carries an
+    /// `Origin` is refused (robot clients send none; a web page always does).
+    pub allowed_origins: Vec<String>,
 }
 
 impl WebsocketSection {

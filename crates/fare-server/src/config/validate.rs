@@ -12,6 +12,23 @@ impl Config {
                 format!("must be >= 1024, got {}", self.websocket.max_message_bytes),
             ));
         }
+        let w = &self.websocket;
+        for (key, v) in [
+            ("websocket.max_connections", w.max_connections as u64),
+            ("websocket.handshake_timeout_s", w.handshake_timeout_s),
+            ("websocket.idle_timeout_s", w.idle_timeout_s),
+            ("websocket.write_timeout_s", w.write_timeout_s),
+        ] {
+            if v == 0 {
+                return Err(invalid(key, "must be >= 1"));
+            }
+        }
+        if let Some(o) = w.allowed_origins.iter().find(|o| o.trim().is_empty()) {
+            return Err(invalid(
+                "websocket.allowed_origins",
+                format!("{o:?}: an origin must not be empty (\"*\" allows any)"),
+            ));
+        }
         let s = &self.server;
         if s.max_sessions == 0 {
             return Err(invalid("server.max_sessions", "must be >= 1"));

@@ -6,9 +6,13 @@
 //! treats them alike when reading and writes the numpy keys as bin (a client that got str
 //! keys would see a dict instead of an array).
 //!
-//! Decoding is bounded by the message: every container is pre-allocated at most to the bytes
-//! that remain (each element takes at least one), nesting is limited to [`MAX_DEPTH`], and an
-//! array's `data` must hold exactly `shape`'s product times the item size. Object, void,
+//! Decoding is bounded by the message, in bytes: what a decoded message holds (every value
+//! slot of every container, the bytes of every string and bin) is charged against a budget of
+//! [`budget_for`] (twice the message plus [`DECODE_OVERHEAD_BYTES`]) before it is allocated,
+//! and a message that would need more is refused; a container is pre-allocated at most to the
+//! bytes that remain (each element takes at least one), an array's data is moved out of its
+//! map, not copied, nesting is limited to [`MAX_DEPTH`], and an array's `data` must hold
+//! exactly `shape`'s product times the item size. Object, void,
 //! complex and string dtypes, big-endian data and extension types are refused: nothing is ever
 //! evaluated or unpickled.
 
@@ -18,6 +22,14 @@ use std::fmt;
 pub const MAX_DEPTH: usize = 16;
 /// Most dimensions of an array.
 pub const MAX_DIMS: usize = 8;
+/// The fixed part of the decoding budget: small messages (a reset, a few scalars, a list of
+/// floats) decode whatever their shape.
+pub const DECODE_OVERHEAD_BYTES: usize = 64 * 1024;
+
+/// The memory a message of `len` bytes may decode into: `2 * len + DECODE_OVERHEAD_BYTES`.
+pub fn budget_for(len: usize) -> usize {
+    len.saturating_mul(2).saturating_add(DECODE_OVERHEAD_BYTES)
+}
 
 /// A codec error (the message says what and where).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -268,9 +280,20 @@ impl Value {
     }
 }
 
-/// Decodes one message (the whole input must be one value).
+/// Decodes one message (the whole input must be one value) within [`budget_for`] its size.
 pub fn decode(bytes: &[u8]) -> Result<Value, CodecError> {
-    let mut r = Reader { buf: bytes, pos: 0 };
+    decode_within(bytes, budget_for(bytes.len()))
+}
+
+/// Decodes one message, refusing it when what it decodes into would take more than `budget`
+/// bytes (value slots, strings, bins; see the module docs).
+pub fn decode_within(bytes: &[u8], budget: usize) -> Result<Value, CodecError> {
+    let mut r = Reader {
+        buf: bytes,
+        pos: 0,
+        budget,
+        limit: budget,
+    };
     let v = r.value(0)?;
     if r.pos != bytes.len() {
         return err(format!(
@@ -284,9 +307,36 @@ pub fn decode(bytes: &[u8]) -> Result<Value, CodecError> {
 struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
+    /// Bytes the decoded values may still take.
+    budget: usize,
+    /// The whole budget (for the error message).
+    limit: usize,
 }
 
 impl<'a> Reader<'a> {
+    /// Charges `n` items of `size` bytes against the budget before they are allocated.
+    fn charge(&mut self, n: usize, size: usize) -> Result<(), CodecError> {
+        let bytes = n.saturating_mul(size);
+        if bytes > self.budget {
+            return err(format!(
+                "the message decodes to more than {} bytes (twice its {} bytes plus {} \
+                 fixed): refused at offset {}",
+                self.limit,
+                self.buf.len(),
+                DECODE_OVERHEAD_BYTES,
+                self.pos
+            ));
+        }
+        self.budget -= bytes;
+        Ok(())
+    }
+
+    fn bin(&mut self, n: usize) -> Result<Value, CodecError> {
+        let b = self.take(n)?;
+        self.charge(b.len(), 1)?;
+        Ok(Value::Bin(b.to_vec()))
+    }
+
     fn remaining(&self) -> usize {
         self.buf.len() - self.pos
     }
@@ -351,15 +401,15 @@ impl<'a> Reader<'a> {
             }
             0xc4 => {
                 let n = self.len(1)?;
-                Value::Bin(self.take(n)?.to_vec())
+                self.bin(n)?
             }
             0xc5 => {
                 let n = self.len(2)?;
-                Value::Bin(self.take(n)?.to_vec())
+                self.bin(n)?
             }
             0xc6 => {
                 let n = self.len(4)?;
-                Value::Bin(self.take(n)?.to_vec())
+                self.bin(n)?
             }
             0x90..=0x9f => self.list(usize::from(m & 0x0f), depth)?,
             0xdc => {
@@ -390,6 +440,7 @@ impl<'a> Reader<'a> {
 
     fn str(&mut self, n: usize) -> Result<Value, CodecError> {
         let b = self.take(n)?;
+        self.charge(b.len(), 1)?;
         Ok(Value::Str(
             std::str::from_utf8(b)
                 .map_err(|_| CodecError("a string is not UTF-8".into()))?
@@ -398,7 +449,9 @@ impl<'a> Reader<'a> {
     }
 
     fn list(&mut self, n: usize, depth: usize) -> Result<Value, CodecError> {
-        let mut v = Vec::with_capacity(n.min(self.remaining()));
+        let cap = n.min(self.remaining());
+        self.charge(cap, std::mem::size_of::<Value>())?;
+        let mut v = Vec::with_capacity(cap);
         for _ in 0..n {
             v.push(self.value(depth + 1)?);
         }
@@ -406,7 +459,9 @@ impl<'a> Reader<'a> {
     }
 
     fn map(&mut self, n: usize, depth: usize) -> Result<Value, CodecError> {
-        let mut m = Vec::with_capacity(n.min(self.remaining() / 2));
+        let cap = n.min(self.remaining() / 2);
+        self.charge(cap, std::mem::size_of::<(String, Value)>())?;
+        let mut m = Vec::with_capacity(cap);
         for _ in 0..n {
             let key = match self.value(depth + 1)? {
                 Value::Str(s) => s,
@@ -419,7 +474,7 @@ impl<'a> Reader<'a> {
         }
         let map = Value::Map(m);
         if map.get("__ndarray__").is_some() {
-            return Ok(Value::Array(ndarray(&map)?));
+            return Ok(Value::Array(ndarray(map)?));
         }
         if map.get("__npgeneric__").is_some() {
             return npgeneric(&map);
@@ -439,7 +494,7 @@ fn text_of(v: Option<&Value>, what: &str) -> Result<String, CodecError> {
     }
 }
 
-fn ndarray(m: &Value) -> Result<NdArray, CodecError> {
+fn ndarray(mut m: Value) -> Result<NdArray, CodecError> {
     let dtype = Dtype::parse(&text_of(m.get("dtype"), "ndarray dtype")?)?;
     let shape = match m.get("shape") {
         Some(Value::List(l)) => {
@@ -463,10 +518,14 @@ fn ndarray(m: &Value) -> Result<NdArray, CodecError> {
             shape.len()
         ));
     }
-    let data = match m.get("data") {
-        Some(Value::Bin(b)) => b.clone(),
-        Some(o) => return err(format!("ndarray data must be bytes, got {}", o.kind())),
-        None => return err("ndarray data is missing"),
+    // (moved out of the map: a large array is never held twice)
+    let data = match &mut m {
+        Value::Map(entries) => match entries.iter_mut().find(|(k, _)| k == "data") {
+            Some((_, Value::Bin(b))) => std::mem::take(b),
+            Some((_, o)) => return err(format!("ndarray data must be bytes, got {}", o.kind())),
+            None => return err("ndarray data is missing"),
+        },
+        _ => return err("ndarray data is missing"),
     };
     let want = shape
         .iter()
@@ -570,6 +629,134 @@ pub fn from_json(j: &serde_json::Value) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    /// Counts the bytes each thread has allocated and not freed, and their peak, so a test
+    /// can measure what decoding one message costs (a unit-test binary's allocator: the
+    /// library's own builds use the system one untouched).
+    struct Counting;
+
+    thread_local! {
+        static LIVE: Cell<isize> = const { Cell::new(0) };
+        static PEAK: Cell<isize> = const { Cell::new(0) };
+    }
+
+    fn bump(delta: isize) {
+        let _ = LIVE.try_with(|l| {
+            let now = l.get() + delta;
+            l.set(now);
+            let _ = PEAK.try_with(|p| p.set(p.get().max(now)));
+        });
+    }
+
+    // SAFETY: every call forwards to the system allocator with the caller's arguments
+    // unchanged; the counters are thread-local `Cell`s that never allocate.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+            // SAFETY: the caller's contract for `alloc` is `System.alloc`'s.
+            let p = unsafe { System.alloc(l) };
+            if !p.is_null() {
+                bump(l.size() as isize);
+            }
+            p
+        }
+
+        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+            // SAFETY: `p` was allocated by `System` with layout `l` (see `alloc`).
+            unsafe { System.dealloc(p, l) };
+            bump(-(l.size() as isize));
+        }
+
+        unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
+            // SAFETY: as for `dealloc`; `new` is the caller's valid size.
+            let q = unsafe { System.realloc(p, l, new) };
+            if !q.is_null() {
+                bump(new as isize - l.size() as isize);
+            }
+            q
+        }
+    }
+
+    #[global_allocator]
+    static ALLOC: Counting = Counting;
+
+    /// What `f` allocates at its peak on this thread, beyond what was live before it.
+    fn peak_bytes<T>(f: impl FnOnce() -> T) -> (T, usize) {
+        let before = LIVE.with(Cell::get);
+        PEAK.with(|p| p.set(before));
+        let out = f();
+        let peak = PEAK.with(Cell::get) - before;
+        (out, peak.max(0) as usize)
+    }
+
+    #[test]
+    fn decoding_costs_at_most_twice_the_message_plus_a_fixed_overhead() {
+        let mb = 4 << 20;
+        // A list of nils: one byte each on the wire, a 64-byte value each decoded.
+        let mut nils = vec![0xdd];
+        nils.extend_from_slice(&(mb as u32).to_be_bytes());
+        nils.resize(5 + mb, 0xc0);
+        // Deep nesting: lists of one list, as deep as allowed, then a long list of nils.
+        let mut deep = Vec::new();
+        for _ in 0..MAX_DEPTH - 1 {
+            deep.push(0x91);
+        }
+        deep.push(0xdd);
+        deep.extend_from_slice(&(mb as u32).to_be_bytes());
+        deep.resize(deep.len() + mb, 0xc0);
+        // Many small maps: {"": nil} repeated.
+        let mut maps = vec![0xdd];
+        maps.extend_from_slice(&((mb / 3) as u32).to_be_bytes());
+        for _ in 0..mb / 3 {
+            maps.extend_from_slice(&[0x81, 0xa0, 0xc0]);
+        }
+        // Strings and bins: their bytes once.
+        let mut strs = vec![0xdd];
+        strs.extend_from_slice(&1024u32.to_be_bytes());
+        for _ in 0..1024 {
+            strs.extend_from_slice(&[0xc6, 0, 0, 0x10, 0]); // bin of 4096 bytes
+            strs.resize(strs.len() + 4096, 7);
+        }
+        for (name, msg, refused) in [
+            ("nils", &nils, true),
+            ("deep", &deep, true),
+            ("maps", &maps, true),
+            ("bins", &strs, false),
+        ] {
+            let (r, peak) = peak_bytes(|| decode(msg));
+            assert!(
+                peak <= budget_for(msg.len()),
+                "{name}: decoding {} bytes peaked at {peak} bytes",
+                msg.len()
+            );
+            match r {
+                Ok(_) => assert!(!refused, "{name}: decoded"),
+                Err(e) => {
+                    assert!(refused, "{name}: {e}");
+                    assert!(e.0.contains("decodes to more than"), "{name}: {e}");
+                }
+            }
+        }
+        // A real observation's array: its data is held once (moved out of its map).
+        let data = vec![9u8; 3 * 256 * 320 * 8];
+        let msg = array_map(true, "|u1", &[8, 256, 320, 3], &data);
+        let (v, peak) = peak_bytes(|| decode(&msg).unwrap());
+        let Value::Array(a) = &v else { panic!("{v:?}") };
+        assert_eq!(a.data.len(), data.len());
+        assert!(
+            peak < data.len() + DECODE_OVERHEAD_BYTES,
+            "an array of {} bytes peaked at {peak}",
+            data.len()
+        );
+        // A small message of many small values stays within the fixed part.
+        let mut floats = vec![0xdc, 0x01, 0x00];
+        for i in 0..256u32 {
+            floats.push(0xca);
+            floats.extend_from_slice(&(i as f32).to_bits().to_be_bytes());
+        }
+        assert!(matches!(decode(&floats).unwrap(), Value::List(l) if l.len() == 256));
+    }
 
     fn array_map(keys_as_bin: bool, dtype: &str, shape: &[u64], data: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();

@@ -12,6 +12,12 @@
 //! - Plain `ws://`, any path, one binary msgpack frame per message ([`codec`]: numpy arrays
 //!   as bin-keyed maps), no compression, no pings required. `GET /healthz` on the same port
 //!   answers `200 OK` once the model is warm, `503` before.
+//! - Limits ([`WsSettings`], `[websocket]`): at most `max_connections` connections (one more
+//!   gets `503` at once); a connection must send its request and finish the handshake within
+//!   `handshake_timeout_s`, may stay silent between messages for `idle_timeout_s`, and must
+//!   take each reply within `write_timeout_s`; a message decodes within twice its size plus
+//!   a fixed overhead ([`codec::budget_for`]); a handshake with an `Origin` header (a web
+//!   page) is refused unless the origin is in `allowed_origins`.
 //! - On accept the server sends one map: its metadata (fare's server info).
 //! - `{reset: true, prompt, [fare: {key: value}], [goal: OBS], [fare_enabled]}`: closes the
 //!   connection's session, opens a new one (seed derived from the prompt and the episode's
@@ -70,10 +76,28 @@ pub struct WsSettings {
     /// Seconds between keyframes, for the capture times fare's validation wants (the
     /// clients send none).
     pub keyframe_interval_s: f64,
+    /// Connections open at once.
+    pub max_connections: usize,
+    /// Time for the request line and the whole handshake.
+    pub handshake_timeout: Duration,
+    /// Silence allowed between messages.
+    pub idle_timeout: Duration,
+    /// Time allowed to write one reply.
+    pub write_timeout: Duration,
+    /// Browser origins allowed (`"*"`: any); empty refuses every handshake with an `Origin`.
+    pub allowed_origins: Vec<String>,
 }
 
-/// Seconds a connection may take to send its HTTP request line.
-const REQUEST_LINE_TIMEOUT: Duration = Duration::from_secs(10);
+impl WsSettings {
+    /// Whether a handshake with this `Origin` header may proceed (none: a robot client).
+    pub fn origin_allowed(&self, origin: Option<&str>) -> bool {
+        let Some(o) = origin else { return true };
+        let o = o.trim().trim_end_matches('/');
+        self.allowed_origins
+            .iter()
+            .any(|a| a == "*" || a.trim().trim_end_matches('/').eq_ignore_ascii_case(o))
+    }
+}
 
 /// The seed of episode `index` on a connection: the first 8 bytes of
 /// SHA-256(`prompt` NUL `index`), so the same client run twice gets the same actions.
@@ -100,6 +124,7 @@ pub async fn serve<E: Engine>(
     metadata: Value,
     mut stopping: watch::Receiver<bool>,
 ) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(settings.max_connections));
     let shared = Arc::new((manager, auth, settings, metadata));
     loop {
         let accepted = tokio::select! {
@@ -107,11 +132,30 @@ pub async fn serve<E: Engine>(
             () = stopped(&mut stopping) => break,
         };
         match accepted {
-            Ok((stream, peer)) => {
+            Ok((mut stream, peer)) => {
                 let _ = stream.set_nodelay(true);
+                let Ok(slot) = slots.clone().try_acquire_owned() else {
+                    // Refused at once, without reading: a flood of idle connections costs
+                    // one short write each, and the open ones keep their descriptors.
+                    tracing::debug!(%peer, "websocket connection refused: websocket.max_connections reached");
+                    tokio::spawn(async move {
+                        let body = "too many connections (websocket.max_connections)\n";
+                        let resp = format!(
+                            "HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+                            body.len()
+                        );
+                        let _ = tokio::time::timeout(REFUSAL_WRITE_TIMEOUT, async {
+                            let _ = stream.write_all(resp.as_bytes()).await;
+                            let _ = stream.shutdown().await;
+                        })
+                        .await;
+                    });
+                    continue;
+                };
                 let shared = shared.clone();
                 let stopping = stopping.clone();
                 tokio::spawn(async move {
+                    let _slot = slot;
                     let (manager, auth, settings, metadata) = &*shared;
                     connection(stream, peer, manager, auth, settings, metadata, stopping).await;
                 });
@@ -124,22 +168,42 @@ pub async fn serve<E: Engine>(
     }
 }
 
-/// Answers `GET /healthz` if that is what the connection asks for; true when it did.
-async fn health_check<E: Engine>(stream: &mut TcpStream, manager: &SessionManager<E>) -> bool {
+/// How long the refusal of a connection over the cap may take to write.
+const REFUSAL_WRITE_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// What the first bytes of a connection ask for.
+enum Request0 {
+    /// `GET /healthz`: answered here.
+    Health,
+    /// Anything else: the websocket handshake.
+    Other,
+    /// Nothing arrived in time, or the peer went away: close.
+    Silent,
+}
+
+/// Answers `GET /healthz` if that is what the connection asks for; waits at most until
+/// `deadline` for the request line's first bytes.
+async fn health_check<E: Engine>(
+    stream: &mut TcpStream,
+    manager: &SessionManager<E>,
+    deadline: tokio::time::Instant,
+) -> Request0 {
     let mut buf = [0u8; 32];
-    let started = Instant::now();
     let n = loop {
-        match stream.peek(&mut buf).await {
-            Ok(n) if n >= 13 || n == 0 => break n,
-            Ok(_) if started.elapsed() < REQUEST_LINE_TIMEOUT => {
+        match tokio::time::timeout_at(deadline, stream.peek(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) | Err(_) => return Request0::Silent,
+            Ok(Ok(n)) if n >= 13 => break n,
+            Ok(Ok(_)) => {
+                if tokio::time::Instant::now() >= deadline {
+                    return Request0::Silent;
+                }
                 tokio::time::sleep(Duration::from_millis(5)).await;
             }
-            _ => return false,
         }
     };
     let line = &buf[..n];
     if !(line.starts_with(b"GET /healthz ") || line.starts_with(b"GET /healthz?")) {
-        return false;
+        return Request0::Other;
     }
     let (status, body) = match manager.readiness() {
         Readiness::Ready => ("200 OK", "OK\n"),
@@ -150,9 +214,12 @@ async fn health_check<E: Engine>(stream: &mut TcpStream, manager: &SessionManage
         "HTTP/1.1 {status}\r\ncontent-type: text/plain\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
         body.len()
     );
-    let _ = stream.write_all(resp.as_bytes()).await;
-    let _ = stream.shutdown().await;
-    true
+    let _ = tokio::time::timeout_at(deadline, async {
+        let _ = stream.write_all(resp.as_bytes()).await;
+        let _ = stream.shutdown().await;
+    })
+    .await;
+    Request0::Health
 }
 
 async fn connection<E: Engine>(
@@ -164,14 +231,32 @@ async fn connection<E: Engine>(
     metadata: &Value,
     mut stopping: watch::Receiver<bool>,
 ) {
-    if health_check(&mut stream, manager).await {
-        return;
+    let deadline = tokio::time::Instant::now() + settings.handshake_timeout;
+    match health_check(&mut stream, manager, deadline).await {
+        Request0::Health => return,
+        Request0::Silent => {
+            tracing::debug!(%peer, "websocket connection closed: no request in time");
+            return;
+        }
+        Request0::Other => {}
     }
     let config = WebSocketConfig::default()
         .max_message_size(Some(settings.max_message_bytes))
         .max_frame_size(Some(settings.max_message_bytes));
     #[allow(clippy::result_large_err)] // the callback's type is tungstenite's
     let check = |req: &Request, resp: Response| -> Result<Response, ErrorResponse> {
+        let origin = req
+            .headers()
+            .get("origin")
+            .map(|o| o.to_str().unwrap_or("?"));
+        if !settings.origin_allowed(origin) {
+            let mut r = ErrorResponse::new(Some(format!(
+                "origin {:?} is not allowed (websocket.allowed_origins)\n",
+                origin.unwrap_or_default()
+            )));
+            *r.status_mut() = tokio_tungstenite::tungstenite::http::StatusCode::FORBIDDEN;
+            return Err(r);
+        }
         let md = tonic::metadata::MetadataMap::from_headers(req.headers().clone());
         match auth.check(&md) {
             Ok(()) => Ok(resp),
@@ -182,14 +267,18 @@ async fn connection<E: Engine>(
             }
         }
     };
-    let ws =
-        match tokio_tungstenite::accept_hdr_async_with_config(stream, check, Some(config)).await {
-            Ok(ws) => ws,
-            Err(e) => {
-                tracing::debug!(%peer, error = %e, "websocket handshake failed");
-                return;
-            }
-        };
+    let handshake = tokio_tungstenite::accept_hdr_async_with_config(stream, check, Some(config));
+    let ws = match tokio::time::timeout_at(deadline, handshake).await {
+        Ok(Ok(ws)) => ws,
+        Ok(Err(e)) => {
+            tracing::debug!(%peer, error = %e, "websocket handshake failed");
+            return;
+        }
+        Err(_) => {
+            tracing::debug!(%peer, "websocket handshake timed out (websocket.handshake_timeout_s)");
+            return;
+        }
+    };
     tracing::info!(%peer, "websocket connection opened");
     let mut conn = Conn {
         manager: manager.clone(),
@@ -214,15 +303,19 @@ async fn connection<E: Engine>(
         Err(e) => {
             tracing::warn!(%peer, error = %e, "websocket connection ended with an error");
             let msg = e.client_message();
-            let _ = conn.ws.send(Message::text(msg)).await;
-            let _ = conn
-                .ws
-                .send(Message::Close(Some(CloseFrame {
-                    code: CloseCode::Error,
-                    reason: "fare: error (message in the previous frame)".into(),
-                })))
-                .await;
-            let _ = conn.ws.flush().await;
+            // (bounded: a client that does not read cannot hold the connection open)
+            let _ = tokio::time::timeout(settings.write_timeout, async {
+                let _ = conn.ws.send(Message::text(msg)).await;
+                let _ = conn
+                    .ws
+                    .send(Message::Close(Some(CloseFrame {
+                        code: CloseCode::Error,
+                        reason: "fare: error (message in the previous frame)".into(),
+                    })))
+                    .await;
+                let _ = conn.ws.flush().await;
+            })
+            .await;
             if conn.oversized {
                 // The client is still sending the rest of its message: read and drop it
                 // (bounded), so its send completes and it can read why it was refused.
@@ -342,10 +435,14 @@ fn bad(field: &str, msg: impl Into<String>) -> ServerError {
 
 impl<E: Engine> Conn<E> {
     async fn send(&mut self, v: &Value) -> Result<(), ServerError> {
-        self.ws
-            .send(Message::binary(codec::encode(v)))
-            .await
-            .map_err(|e| ServerError::Unavailable(format!("websocket send failed: {e}")))
+        let send = self.ws.send(Message::binary(codec::encode(v)));
+        match tokio::time::timeout(self.settings.write_timeout, send).await {
+            Ok(r) => r.map_err(|e| ServerError::Unavailable(format!("websocket send failed: {e}"))),
+            Err(_) => Err(ServerError::Unavailable(format!(
+                "the client did not take the reply within {} s (websocket.write_timeout_s)",
+                self.settings.write_timeout.as_secs()
+            ))),
+        }
     }
 
     async fn run(
@@ -355,13 +452,29 @@ impl<E: Engine> Conn<E> {
     ) -> Result<(), ServerError> {
         self.send(metadata).await?;
         loop {
+            let idle = self.settings.idle_timeout;
             let msg = tokio::select! {
-                m = self.ws.next() => m,
+                m = tokio::time::timeout(idle, self.ws.next()) => match m {
+                    Ok(m) => m,
+                    Err(_) => {
+                        tracing::info!(
+                            "websocket connection idle for {} s (websocket.idle_timeout_s): closing",
+                            idle.as_secs()
+                        );
+                        let close = self.ws.close(Some(CloseFrame {
+                            code: CloseCode::Away,
+                            reason: "idle (websocket.idle_timeout_s)".into(),
+                        }));
+                        let _ = tokio::time::timeout(self.settings.write_timeout, close).await;
+                        return Ok(());
+                    }
+                },
                 () = stopped(stopping) => {
-                    let _ = self.ws.close(Some(CloseFrame {
+                    let close = self.ws.close(Some(CloseFrame {
                         code: CloseCode::Away,
                         reason: "fare is shutting down".into(),
-                    })).await;
+                    }));
+                    let _ = tokio::time::timeout(self.settings.write_timeout, close).await;
                     return Ok(());
                 }
             };
