@@ -19,6 +19,7 @@
 //! - [`service`]: the `fare.v1.WorldActionService` handlers.
 //! - [`auth`]: optional API key (UNAUTHENTICATED).
 //! - [`server`]: assembly with health and reflection, warm-up, graceful shutdown.
+//! - [`transport`]: the gRPC listener's connections, bounded (cap, first-byte timeout).
 //! - [`trace`]: append-only JSONL traces with content-addressed PNG views.
 //! - [`metrics`]: the `fare_*` Prometheus metrics and their exporter.
 //! - [`error`]: `ServerError`, `EngineError` and the one `From<ServerError> for Status`.
@@ -47,6 +48,7 @@ pub mod session;
 #[cfg(any(test, feature = "test-double"))]
 pub mod testing;
 pub mod trace;
+pub mod transport;
 pub mod wam;
 pub mod ws;
 

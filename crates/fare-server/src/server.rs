@@ -461,8 +461,14 @@ pub async fn start_on<E: Engine>(
         let _ = stopping_tx.send(true);
         tracing::info!("shutting down: finishing in-flight calls");
     };
-    let mut builder =
-        tonic::transport::Server::builder().http2_max_header_list_size(MAX_HEADER_LIST_BYTES);
+    let s = &cfg.server;
+    let keepalive = (s.http2_keepalive_interval_s > 0)
+        .then(|| Duration::from_secs(s.http2_keepalive_interval_s));
+    let mut builder = tonic::transport::Server::builder()
+        .http2_max_header_list_size(MAX_HEADER_LIST_BYTES)
+        .max_concurrent_streams(s.max_concurrent_streams)
+        .http2_keepalive_interval(keepalive)
+        .http2_keepalive_timeout(Some(Duration::from_secs(s.http2_keepalive_timeout_s)));
     if let Some(tls) = tls {
         // rustls takes its crypto provider from its crate features: ring, the only one
         // this workspace links.
@@ -483,8 +489,11 @@ pub async fn start_on<E: Engine>(
         .add_service(reflection_v1alpha)
         .add_service(service)
         .serve_with_incoming_shutdown(
-            // TCP_NODELAY: without it a response waits on the peer's delayed ACK (~40 ms).
-            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            crate::transport::incoming(
+                listener,
+                cfg.server.max_connections,
+                Duration::from_secs(cfg.server.handshake_timeout_s),
+            ),
             signal,
         );
     let manager_on_stop = manager.clone();

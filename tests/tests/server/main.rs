@@ -7,12 +7,12 @@
 //! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint;
 //! - `history_forms`: the cache fare builds for each history form (Continue, Prefix, Reset)
 //!   holds what the trainer trains the committed bench checkpoint on;
-//! - `ws_edge`: the websocket front end's limits (connection cap, timeouts, origins, the
-//!   decoder's byte budget).
+//! - `edge`: the limits of both ports (gRPC and websocket: connection caps, timeouts; the
+//!   websocket's origins and decoder budget).
 
 mod bench_effect;
 mod e2e;
+mod edge;
 mod hardening_front;
 mod history_forms;
 mod model;
-mod ws_edge;

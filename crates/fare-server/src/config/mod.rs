@@ -96,6 +96,16 @@ pub struct ServerSection {
     pub engine_queue_depth: usize,
     /// Largest request in bytes.
     pub max_message_bytes: usize,
+    /// gRPC connections open at once; one more is closed at once.
+    pub max_connections: usize,
+    /// Seconds a new gRPC connection may stay silent before it is closed.
+    pub handshake_timeout_s: u64,
+    /// Concurrent HTTP/2 streams (calls) per connection.
+    pub max_concurrent_streams: u32,
+    /// Seconds between HTTP/2 keepalive pings on a connection (0: none).
+    pub http2_keepalive_interval_s: u64,
+    /// Seconds a keepalive ping may go unanswered before the connection is closed.
+    pub http2_keepalive_timeout_s: u64,
     /// Grace period on shutdown, seconds.
     pub shutdown_grace_s: u64,
     /// Generate Continue while the progress estimate is in flight.

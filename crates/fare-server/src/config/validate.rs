@@ -42,6 +42,22 @@ impl Config {
         if s.max_message_bytes < 1024 {
             return Err(invalid("server.max_message_bytes", "must be >= 1024"));
         }
+        for (key, v) in [
+            ("server.max_connections", s.max_connections as u64),
+            ("server.handshake_timeout_s", s.handshake_timeout_s),
+            (
+                "server.max_concurrent_streams",
+                u64::from(s.max_concurrent_streams),
+            ),
+            (
+                "server.http2_keepalive_timeout_s",
+                s.http2_keepalive_timeout_s,
+            ),
+        ] {
+            if v == 0 {
+                return Err(invalid(key, "must be >= 1"));
+            }
+        }
         if s.progress_timeout_ms == 0 {
             return Err(invalid("server.progress_timeout_ms", "must be >= 1"));
         }

@@ -1,8 +1,10 @@
-//! The websocket front end's limits, against a real `fare serve` front end (scripted engine):
-//! the connection cap refuses at once, a connection that sends nothing (or half a request)
-//! is closed after the handshake timeout, an idle connection after the idle timeout, a
-//! handshake from a web page (an `Origin` header) is refused unless allowed, and a frame of
-//! nils is refused by the decoder's byte budget with the connection's error frame.
+//! The limits of the network edge, against a real `fare serve` (scripted engine).
+//! Websocket: the connection cap refuses at once, a connection that sends nothing (or half a
+//! request) is closed after the handshake timeout, an idle connection after the idle timeout,
+//! a handshake from a web page (an `Origin` header) is refused unless allowed, and a frame of
+//! nils is refused by the decoder's byte budget with the connection's error frame. gRPC: a
+//! silent connection is closed after the handshake timeout, and one over the connection cap
+//! at once while the open ones keep working.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -175,4 +177,39 @@ async fn a_frame_of_nils_is_refused_by_the_byte_budget() {
         Message::Text(t) => assert!(t.contains("decodes to more than"), "{t}"),
         other => panic!("expected the error frame, got {other:?}"),
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_connections_are_capped_and_silent_ones_closed() {
+    let s = server(|c| {
+        c.server.max_connections = 2;
+        c.server.handshake_timeout_s = 1;
+    })
+    .await;
+    let addr = s.addr;
+    // Silent: closed after the timeout, and its slot comes back.
+    let mut silent = TcpStream::connect(addr).await.unwrap();
+    let t0 = Instant::now();
+    let (_, closed) = read_until_closed(&mut silent, Duration::from_secs(5)).await;
+    assert!(closed, "a silent gRPC connection stayed open");
+    assert!(
+        t0.elapsed() >= Duration::from_millis(800),
+        "{:?}",
+        t0.elapsed()
+    );
+    // Two working channels fill the cap.
+    let mut a = fare_tests::connect(addr).await.unwrap();
+    let mut b = fare_tests::connect(addr).await.unwrap();
+    a.server_info().await;
+    b.server_info().await;
+    // A third connection is closed at once, before it is read.
+    let mut third = TcpStream::connect(addr).await.unwrap();
+    let _ = third.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n").await;
+    let t0 = Instant::now();
+    let (got, closed) = read_until_closed(&mut third, Duration::from_secs(5)).await;
+    assert!(closed && got.is_empty(), "{got:?}");
+    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+    // The open ones keep working.
+    a.server_info().await;
+    b.server_info().await;
 }
