@@ -76,10 +76,14 @@ pub fn exposure_warnings(bind: SocketAddr, auth: bool, tls: bool) -> Vec<String>
 }
 
 impl ApiKeyAuth {
-    /// Auth with `key`; `None` or an empty key turns auth off.
+    /// Auth with `key`; `None` or an empty key turns auth off. The key is trimmed, as a
+    /// presented key is (a key read from a file with its trailing newline still works).
     pub fn new(key: Option<String>) -> Self {
         Self {
-            key: key.filter(|k| !k.is_empty()).map(|k| digest(k.as_bytes())),
+            key: key
+                .map(|k| k.trim().to_owned())
+                .filter(|k| !k.is_empty())
+                .map(|k| digest(k.as_bytes())),
         }
     }
 
@@ -135,6 +139,17 @@ impl ApiKeyAuth {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_server_key_is_trimmed_like_the_presented_one() {
+        // A key read from a file keeps its trailing newline.
+        let a = ApiKeyAuth::new(Some("k3y\n".into()));
+        assert!(a.enabled());
+        a.check(&md(&[("x-api-key", "k3y")])).unwrap();
+        a.check(&md(&[("authorization", "Bearer k3y")])).unwrap();
+        assert!(a.check(&md(&[("x-api-key", "k3y2")])).is_err());
+        assert!(!ApiKeyAuth::new(Some(" \n".into())).enabled());
+    }
 
     fn md(pairs: &[(&'static str, &str)]) -> MetadataMap {
         let mut m = MetadataMap::new();

@@ -97,7 +97,7 @@ fn bump(c: &AtomicU64) {
 
 /// The `openai` backend. Build once and share (`Arc`) across sessions: the HTTP connection
 /// pool, the encoded-image cache, the concurrency limit and the breaker are per backend.
-#[derive(Debug)]
+/// Its `Debug` shows whether an API key is set, never the key.
 pub struct OpenAiBackend {
     cfg: OpenAiConfig,
     chat_url: Url,
@@ -200,6 +200,17 @@ fn truncate(s: &str, chars: usize) -> String {
     }
 }
 
+impl std::fmt::Debug for OpenAiBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OpenAiBackend")
+            .field("chat_url", &self.chat_url.as_str())
+            .field("model", &self.cfg.model)
+            .field("api_key", &self.api_key.as_ref().map(|_| "<set>"))
+            .field("breaker", &self.breaker)
+            .finish_non_exhaustive()
+    }
+}
+
 impl OpenAiBackend {
     /// Validate `cfg`, load the template and build the HTTP client.
     pub fn new(cfg: OpenAiConfig) -> Result<Self, ConfigError> {
@@ -234,7 +245,8 @@ impl OpenAiBackend {
             .api_key_env
             .as_deref()
             .and_then(|var| std::env::var(var).ok())
-            .filter(|k| !k.trim().is_empty());
+            .map(|k| k.trim().to_owned())
+            .filter(|k| !k.is_empty());
         Ok(OpenAiBackend {
             chat_url: api_url(&base, "chat/completions"),
             models_url: api_url(&base, "models"),
@@ -666,6 +678,22 @@ mod tests {
         );
         assert_eq!(content_text(None), "");
         assert_eq!(content_text(Some(serde_json::Value::Null)), "");
+    }
+
+    #[test]
+    fn the_api_key_is_trimmed_and_never_shown() {
+        let var = "FARE_PROGRESS_TEST_KEY_DEBUG";
+        // (the variable is this test's own: no other test reads it)
+        std::env::set_var(var, "s3cret-key\n");
+        let b = OpenAiBackend::new(OpenAiConfig {
+            api_key_env: Some(var.to_owned()),
+            ..OpenAiConfig::default()
+        })
+        .unwrap();
+        assert_eq!(b.api_key.as_deref(), Some("s3cret-key"));
+        let shown = format!("{b:?}");
+        assert!(!shown.contains("s3cret"), "{shown}");
+        assert!(shown.contains("<set>"), "{shown}");
     }
 
     #[test]
