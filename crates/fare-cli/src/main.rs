@@ -185,10 +185,11 @@ async fn serve(args: ServeArgs) -> Result<bool> {
     if let Some(ws) = running.ws_addr {
         println!("fare serve: websocket (LingBot-VA protocol) on {ws}");
     }
+    let grace = Duration::from_secs(cfg.server.shutdown_grace_s);
     let ready = tokio::select! {
         r = running.manager.wait_ready() => r,
         () = server::shutdown_signal() => {
-            running.shutdown().await?;
+            stop(running, grace).await?;
             println!("fare serve: stopped during warm-up");
             return Ok(true);
         }
@@ -201,15 +202,41 @@ async fn serve(args: ServeArgs) -> Result<bool> {
         ),
         Readiness::Failed(why) => {
             eprintln!("fare serve: the model did not warm up: {why}");
-            running.shutdown().await?;
+            stop(running, grace).await?;
             return Ok(false);
         }
         Readiness::WarmingUp => {}
     }
     server::shutdown_signal().await;
-    running.shutdown().await?;
+    stop(running, grace).await?;
     println!("fare serve: stopped");
     Ok(true)
+}
+
+/// How long past the grace period a shutdown may run before the process exits anyway.
+const SHUTDOWN_MARGIN: Duration = Duration::from_secs(2);
+
+/// Shuts the server down gracefully, within bounds: a second SIGINT/SIGTERM exits the
+/// process at once, and so does a shutdown that outlasts the grace period (a blocking model
+/// job cannot be interrupted; the process does not wait for it).
+async fn stop<E: fare_server::engine::Engine>(
+    running: server::RunningServer<E>,
+    grace: Duration,
+) -> Result<()> {
+    tokio::select! {
+        r = running.shutdown() => Ok(r?),
+        () = server::shutdown_signal() => {
+            eprintln!("fare serve: second signal: exiting now");
+            std::process::exit(130);
+        }
+        () = tokio::time::sleep(grace + SHUTDOWN_MARGIN) => {
+            eprintln!(
+                "fare serve: shutdown outlasted the grace period ({} s, server.shutdown_grace_s): exiting now",
+                grace.as_secs()
+            );
+            std::process::exit(1);
+        }
+    }
 }
 
 /// Seconds a health probe may take.
@@ -302,7 +329,14 @@ fn main() -> ExitCode {
         }
         Command::Serve(args) => {
             init_tracing(&cli.log);
-            match runtime().and_then(|rt| rt.block_on(serve(args))) {
+            // (the runtime is shut down without waiting for blocking model jobs still
+            // running: they hold no state the process needs)
+            let r = runtime().and_then(|rt| {
+                let r = rt.block_on(serve(args));
+                rt.shutdown_timeout(SHUTDOWN_MARGIN);
+                r
+            });
+            match r {
                 Ok(true) => Ok(()),
                 Ok(false) => return ExitCode::FAILURE,
                 Err(e) => Err(e),

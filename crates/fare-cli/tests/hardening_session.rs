@@ -1,5 +1,6 @@
 //! The real `fare` binary under session-side faults: SIGTERM with sessions still open must
-//! leave complete traces (every chunk the client received, then a `closed` line).
+//! leave complete traces (every chunk the client received, then a `closed` line), and a
+//! second SIGTERM during the graceful shutdown exits at once.
 //!
 //! The test lives in fare-cli, the package of the `fare` binary, so that cargo builds the binary
 //! with the tests, in the same build (`CARGO_BIN_EXE_fare`), and nothing is built twice.
@@ -144,4 +145,37 @@ async fn sigterm_flushes_the_traces_of_every_open_session() {
         assert_eq!(written, sent);
         assert_eq!(lines.last().unwrap()["reason"], "shutdown");
     }
+}
+
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_sigterm_exits_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace_dir = dir.path().join("traces");
+    let (mut child, addr, _stdout) = serve(dir.path(), &trace_dir);
+    let mut c = connect(addr.parse().unwrap()).await.unwrap();
+    // A stream the client keeps open (and silent): the graceful shutdown waits for it, up to
+    // the 10 s grace period of the tiny config.
+    let (tx, rx) = tokio::sync::mpsc::channel::<v1::StreamSessionRequest>(1);
+    let _responses = c
+        .fare
+        .stream_session(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap();
+    sigterm(&child);
+    std::thread::sleep(Duration::from_millis(700));
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "fare serve stopped before its open stream ended"
+    );
+    let t0 = std::time::Instant::now();
+    sigterm(&child);
+    let status = wait_exit(&mut child);
+    assert!(
+        t0.elapsed() < Duration::from_secs(3),
+        "{:?} after the second SIGTERM",
+        t0.elapsed()
+    );
+    assert_eq!(status.code(), Some(130), "{status}");
+    drop(tx);
 }
