@@ -437,6 +437,18 @@ impl RunConfig {
                 return err(name, "must be at least 1".into());
             }
         }
+        if self.frame_chunk_size < 2 {
+            // Chunk 0, and the chunk a Prefix or Reset generates, spend latent frame 0 on the
+            // pinned observation: a chunk needs another frame to generate anything.
+            return err(
+                "frame_chunk_size",
+                format!(
+                    "must be at least 2 (a pinned chunk spends its first latent frame on the \
+                     observation), got {}",
+                    self.frame_chunk_size
+                ),
+            );
+        }
         for (name, v) in [
             ("video_shift", self.video_shift),
             ("action_shift", self.action_shift),
@@ -710,6 +722,15 @@ mod tests {
         run.used_action_channel_ids[3] = 0;
         let e = run.validate(&cfg).unwrap_err().to_string();
         assert!(e.contains("used_action_channel_ids[3]"), "{e}");
+        let run = RunConfig {
+            frame_chunk_size: 1,
+            ..RunConfig::default()
+        };
+        let e = run.validate(&cfg).unwrap_err().to_string();
+        assert!(
+            e.contains("frame_chunk_size") && e.contains("at least 2"),
+            "{e}"
+        );
         let mut run = RunConfig::default();
         run.norm_q99.pop();
         assert!(run
