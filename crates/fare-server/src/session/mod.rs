@@ -375,6 +375,7 @@ impl<E: Engine> SessionActor<E> {
         };
         let status = self.shared.status();
         let chunk_index = status.next_chunk_index;
+        let guarded = raw.expected_chunk_index.is_some();
         if let Some(expected) = raw.expected_chunk_index {
             if expected != chunk_index {
                 // Owned copies: the actor is not Sync, so no `&self` may cross an await.
@@ -385,6 +386,24 @@ impl<E: Engine> SessionActor<E> {
         }
         // 1-2. Validate and decode; encode and cache construction on a branch.
         let (obs, digest) = self.decode(raw, &status).await?;
+        // A retry without `expected_chunk_index`: the observation that produced the chunk
+        // just committed, byte for byte (a real next observation always differs: its
+        // keyframes are later and its executed actions are that chunk's). Its response
+        // again, nothing committed twice.
+        if let Some(l) = self
+            .last
+            .as_ref()
+            .filter(|l| !guarded && l.digest == digest)
+        {
+            tracing::info!(
+                session = %self.shared.id(),
+                chunk = l.out.chunk_index,
+                "observation sent again without expected_chunk_index: the last response replayed"
+            );
+            let mut out = l.out.clone();
+            out.replayed = true;
+            return Ok((out, None));
+        }
         let _admission = self.pool.admit()?;
         let queued = t.queue;
         let branch = self.ingest(chunk_index, &obs, &mut t).await?;

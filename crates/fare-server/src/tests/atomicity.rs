@@ -55,6 +55,27 @@ async fn a_bad_request_changes_nothing() {
 }
 
 #[tokio::test]
+async fn a_retry_without_expected_chunk_index_never_commits_twice() {
+    let want = clean_episode(6, 3).await;
+    let r = rig();
+    let id = r.open(6).await;
+    let info = r.engine.info_clone();
+    let mut got = run_episode(&r, &id, 2).await;
+    // The unary Step of chunk 1's observation, sent again (its response was lost): the
+    // same chunk back, marked replayed, and the session still expects chunk 2.
+    let again = r.step(&id, chunk(&info, 1)).await.unwrap();
+    assert!(again.replayed, "{again:?}");
+    assert_eq!(again.chunk_index, got[1].chunk_index);
+    assert_eq!(again.actions, got[1].actions);
+    assert_eq!(r.manager.get(&id).unwrap().status().next_chunk_index, 2);
+    got.push(r.step(&id, chunk(&info, 2)).await.unwrap());
+    for (a, b) in want.iter().zip(&got) {
+        assert_eq!(a.actions, b.actions);
+        assert!(!b.replayed);
+    }
+}
+
+#[tokio::test]
 async fn an_engine_failure_mid_step_leaves_the_session_as_it_was() {
     let want = clean_episode(9, 3).await;
 
