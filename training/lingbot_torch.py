@@ -698,6 +698,47 @@ def check_equivalence(seed=0, n_chunks=4, tol=1e-5):
     return ok
 
 
+def write_patch1_fixture(reference_dir, out):
+    """A parity fixture for patch 1x1x1: the reference fixture's configuration and inputs with
+    random patch-1 weights (seed 0), and the outputs this implementation computes from them
+    (`crates/fare-wam/tests/fixtures/lingbot-va-tiny-patch1`)."""
+    from safetensors.torch import load_file, save_file
+    os.makedirs(out, exist_ok=True)
+    torch.manual_seed(0); torch.set_grad_enabled(False)
+    case = json.load(open(os.path.join(reference_dir, 'case_config.json')))
+    cfg = wan_config(case['heads'], case['head_dim'], case['layers'], case['ffn'], case['text_dim'],
+                     case['freq_dim'], patch=(1, 1))
+    m = LingBot(cfg).eval()
+    for p in m.parameters():
+        p.add_(0.05 * torch.randn_like(p))
+    m.save(os.path.join(out, 'transformer'))
+    C = {k: v.float() for k, v in load_file(os.path.join(reference_dir, 'cases.safetensors')).items()}
+    F = case['frame_chunk_size']
+    vt = F * case['lat_h'] * case['lat_w']
+    case['latent_tokens_per_chunk'] = vt
+    case['cache_capacity_tokens'] = case['attn_window'] // 2 * (vt + F * case['action_per_frame'])
+    json.dump(case, open(os.path.join(out, 'case_config.json'), 'w'), indent=2)
+    R = dict(C)
+    s = ChunkSampler(m, case, C['text_emb'], C['negative_text_emb'], double_rope=True)
+    x = C['fwd.video_in']
+    R['fwd.video_out'] = s._pass('video', patchify(x, s.p).expand(2, -1, -1),
+                                 torch.full((2, x.shape[2] * s.gh * s.gw), C['fwd.video_t'].item()),
+                                 video_positions(x.shape[2], s.gh, s.gw, 0), 0, '').reshape(2, -1, m.C)
+    a = C['fwd.action_in'].clone(); a[:, ~s.codec.mask] = 0
+    R['fwd.action_out'] = s._pass('action', action_tokens(a).expand(2, -1, -1),
+                                  torch.full((2, a.shape[2] * a.shape[3]), C['fwd.action_t'].item()),
+                                  action_positions(a.shape[2], a.shape[3], 0), 0, '')
+    s = ChunkSampler(m, case, C['text_emb'], C['negative_text_emb'], double_rope=True)
+    for c in range(case['chunks']):
+        p = f'chunk{c}.'
+        lat, _, acts = s.generate(C[p + 'noise_video'], C[p + 'noise_action'], C['chunk0.init_latent'] if c == 0 else None)
+        R[p + 'pred_latents'], R[p + 'pred_actions'] = lat, acts
+        s.construct(C[p + 'real_latents'], C[p + 'executed_actions'])
+    save_file({k: v.contiguous() for k, v in R.items()}, os.path.join(out, 'cases.safetensors'))
+    print(f'wrote {out}')
+    return True
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest='cmd', required=True)
@@ -706,9 +747,18 @@ def main():
     f.add_argument('--weights', help='folder holding transformer/ (default: the fixture folder)')
     e = sub.add_parser('check-equivalence', help='masked training pass == cached chunk procedure')
     e.add_argument('--tol', type=float, default=1e-5)
+    p1 = sub.add_parser('patch1-fixture', help='write the patch-1x1x1 parity fixture')
+    p1.add_argument('out')
+    p1.add_argument('--reference', default=os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'crates',
+                                                        'fare-wam', 'tests', 'fixtures', 'lingbot-va-tiny'))
     a = ap.parse_args()
     torch.set_num_threads(2)
-    ok = check_fixture(a.fixture, a.tol, a.weights) if a.cmd == 'check-fixture' else check_equivalence(tol=a.tol)
+    if a.cmd == 'check-fixture':
+        ok = check_fixture(a.fixture, a.tol, a.weights)
+    elif a.cmd == 'patch1-fixture':
+        ok = write_patch1_fixture(a.reference, a.out)
+    else:
+        ok = check_equivalence(tol=a.tol)
     sys.exit(0 if ok else 1)
 
 

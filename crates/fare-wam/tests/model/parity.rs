@@ -26,6 +26,23 @@ fn lingbot_va_tiny_matches_reference_with_generic_ops() {
     check(Backend::Candle);
 }
 
+/// One video token per latent pixel (patch 1x1x1, the bench model's), on both backends,
+/// against the trainer's PyTorch implementation (tests/fixtures/lingbot-va-tiny-patch1).
+#[test]
+fn patch1_fixture_matches_the_trainer() {
+    for backend in [Backend::Kernels, Backend::Candle] {
+        let report =
+            fare_wam::parity::check_parity_with(&fixture("lingbot-va-tiny-patch1"), backend)
+                .unwrap();
+        assert_eq!(report.tensors.len(), 8, "2 passes + 3 chunks x 2");
+        assert!(
+            report.passed(),
+            "{backend:?}: worst relative error {:.3e}",
+            report.worst_rel()
+        );
+    }
+}
+
 fn check(backend: Backend) {
     let report = fare_wam::parity::check_parity_with(&fixture("lingbot-va-tiny"), backend).unwrap();
     for t in &report.tensors {
