@@ -7,11 +7,16 @@
 //! request is let through as the single *trial* (`HalfOpen`): success closes the breaker,
 //! failure re-opens it for another cool-down. Any success closes it.
 //!
-//! A request that its caller abandons while it is at the endpoint (the server's deadline
-//! drops the future of a request to an endpoint that accepted and never answered) counts
-//! as a failure: the permit is a drop guard. Otherwise a hung endpoint would never open the
-//! breaker, since every attempt is cancelled before it can report, and each step would pay
-//! the caller's whole deadline for ever.
+//! Only the endpoint's own failures count. A request that its caller abandons while it is
+//! at the endpoint (the server's deadline drops the future of a request to an endpoint that
+//! accepted and never answered) counts as a failure: the permit is a drop guard. Otherwise a
+//! hung endpoint would never open the breaker, since every attempt is cancelled before it
+//! can report, and each step would pay the caller's whole deadline for ever. So does one
+//! abandoned while it waits to be resent after a failed attempt (the endpoint did fail).
+//! One abandoned before it was ever sent — while its images were encoded, or while it
+//! queued for a concurrency slot behind other requests — records nothing: the endpoint
+//! never saw it, and counting it would let a single hung request open the breaker through
+//! the estimates queued behind it.
 
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -120,15 +125,18 @@ pub struct CircuitBreaker {
     clock: Arc<dyn Clock>,
     state: Mutex<BreakerState>,
     cancelled: AtomicU64,
+    cancelled_unsent: AtomicU64,
 }
 
 /// Permission to send one request, from [`CircuitBreaker::try_acquire`]. Call
-/// [`BreakerPermit::in_flight`] when the request is handed to the endpoint, then report the
-/// outcome with [`BreakerPermit::success`] or [`BreakerPermit::failure`].
+/// [`BreakerPermit::in_flight`] when the request is really handed to the endpoint (after
+/// any wait for a concurrency slot), then report the outcome with
+/// [`BreakerPermit::success`], [`BreakerPermit::failure`] or [`BreakerPermit::release`].
 ///
 /// Dropped unreported — the caller's deadline cancelled the request — the permit records a
-/// failure if the request was in flight (a hung endpoint must open the breaker), and nothing
-/// if it was not sent yet (the fault, e.g. encoding, was ours); a trial dropped before it
+/// failure if the request was in flight (a hung endpoint must open the breaker) or waiting
+/// to be resent after a failed attempt, and nothing if it was never sent (still encoding,
+/// or queued for a concurrency slot: the endpoint never saw it); a trial dropped before it
 /// was sent lets the next request be the trial instead.
 #[derive(Debug)]
 pub struct BreakerPermit<'a> {
@@ -151,12 +159,20 @@ impl CircuitBreaker {
                 consecutive_failures: 0,
             }),
             cancelled: AtomicU64::new(0),
+            cancelled_unsent: AtomicU64::new(0),
         }
     }
 
-    /// Requests cancelled by their caller while in flight (each counted as a failure).
+    /// Requests cancelled by their caller after the endpoint had them: while in flight, or
+    /// while waiting to be resent after a failed attempt (each counted as a failure).
     pub fn cancelled(&self) -> u64 {
         self.cancelled.load(Ordering::Relaxed)
+    }
+
+    /// Requests cancelled by their caller before they were ever sent (while encoding, or
+    /// queued for a concurrency slot); not failures, the endpoint never saw them.
+    pub fn cancelled_unsent(&self) -> u64 {
+        self.cancelled_unsent.load(Ordering::Relaxed)
     }
 
     fn lock(&self) -> MutexGuard<'_, BreakerState> {
@@ -280,18 +296,22 @@ impl BreakerPermit<'_> {
         self.trial
     }
 
-    /// The request is being handed to the endpoint: from now on, dropping the permit
-    /// unreported (a cancelled request) counts as an endpoint failure.
+    /// The request is being handed to the endpoint (its concurrency slot is held and it is
+    /// sent now): from here on, dropping the permit unreported (a cancelled request) counts
+    /// as an endpoint failure. That includes the waits before a retry (a backoff, a
+    /// Retry-After, the next concurrency slot): the attempt before it failed at the
+    /// endpoint.
     pub fn in_flight(&mut self) {
         self.in_flight = true;
     }
 
     /// The request was not sent, or failed for a reason that is not the endpoint's: record
     /// nothing (a trial's slot goes to the next request).
-    pub fn release(self) {
-        // Drop does it: not in flight, not reported.
-        let mut this = self;
-        this.in_flight = false;
+    pub fn release(mut self) {
+        self.reported = true;
+        if self.trial {
+            self.breaker.on_abandoned_trial();
+        }
     }
 
     /// The request reached the endpoint and got a usable answer.
@@ -313,11 +333,17 @@ impl Drop for BreakerPermit<'_> {
             return;
         }
         if self.in_flight {
-            // Cancelled at the endpoint: a timeout by another name.
+            // Cancelled at the endpoint (a timeout by another name), or after it failed.
             self.breaker.cancelled.fetch_add(1, Ordering::Relaxed);
             self.breaker.on_failure(self.trial);
-        } else if self.trial {
-            self.breaker.on_abandoned_trial();
+        } else {
+            // Never sent: the endpoint is not to blame.
+            self.breaker
+                .cancelled_unsent
+                .fetch_add(1, Ordering::Relaxed);
+            if self.trial {
+                self.breaker.on_abandoned_trial();
+            }
         }
     }
 }
@@ -446,6 +472,7 @@ mod tests {
             ProgressError::CircuitOpen { retry_in_ms: 5_000 }
         );
         assert_eq!(b.cancelled(), 3);
+        assert_eq!(b.cancelled_unsent(), 0);
     }
 
     #[test]
@@ -462,6 +489,26 @@ mod tests {
             }
         );
         assert_eq!(b.cancelled(), 0);
+    }
+
+    #[test]
+    fn a_request_cancelled_before_it_was_sent_records_nothing() {
+        let (_clock, b) = breaker(1, 5);
+        for n in 1..=3u64 {
+            // Queued for a concurrency slot when the caller's deadline dropped it.
+            drop(b.try_acquire().unwrap());
+            assert_eq!(b.cancelled_unsent(), n);
+        }
+        assert_eq!(
+            b.state(),
+            BreakerState::Closed {
+                consecutive_failures: 0
+            }
+        );
+        assert_eq!(b.cancelled(), 0);
+        // Released permits are reported: not counted as cancelled at all.
+        b.try_acquire().unwrap().release();
+        assert_eq!(b.cancelled_unsent(), 3);
     }
 
     #[test]

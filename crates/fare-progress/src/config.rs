@@ -37,6 +37,13 @@ pub const MAX_IMAGE_WIDTH: u32 = 320;
 /// …and this height, keeping their aspect ratio.
 pub const MAX_IMAGE_HEIGHT: u32 = 240;
 
+/// Default cap on an `openai` response body (1 MiB): a chat completion of a few dozen
+/// tokens is well under 1 KiB, so only a misbehaving endpoint or proxy comes near it.
+pub const DEFAULT_MAX_RESPONSE_BYTES: usize = 1 << 20;
+/// Smallest accepted `max_response_bytes`: below it even a normal chat completion (ids,
+/// usage, a short answer) may not fit.
+pub const MIN_RESPONSE_BYTES: usize = 1024;
+
 /// The `[progress]` section: one backend per role.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -255,7 +262,12 @@ pub struct OpenAiConfig {
     /// Requests in flight at once to the endpoint (all sessions sharing this backend).
     /// Default 4: three hypotheses plus one executed estimate.
     pub max_concurrency: usize,
-    /// Consecutive endpoint failures that open the circuit breaker. Default 5.
+    /// Consecutive endpoint failures that open the circuit breaker. Default 5. An endpoint
+    /// failure is an error status, a timeout or a broken connection of a request that was
+    /// sent, an answer that is not a chat completion or exceeds `max_response_bytes`, or a
+    /// request cancelled by the caller's deadline while it was at the endpoint (or waiting
+    /// to be resent after a failed attempt). An estimate cancelled before its request was
+    /// sent — still encoding, or queued behind `max_concurrency` others — is not one.
     pub breaker_failure_threshold: u32,
     /// Cool-down in ms before the open breaker lets one probe through. Default 30000.
     pub breaker_cooldown_ms: u64,
@@ -277,6 +289,13 @@ pub struct OpenAiConfig {
     pub reference_end: ReferenceEnd,
     /// Colour of the placeholder image. Default white.
     pub placeholder_rgb: [u8; 3],
+    /// Largest response body read from the endpoint, in bytes (at least
+    /// [`MIN_RESPONSE_BYTES`]). A response whose Content-Length exceeds it is refused
+    /// before its body is read, and a body streamed without one is cut off as soon as it
+    /// passes it; either fails the estimate with `ResponseTooLarge`, an endpoint failure.
+    /// The body is buffered up to this size (plus one transport chunk), never more.
+    /// Default [`DEFAULT_MAX_RESPONSE_BYTES`] (1 MiB).
+    pub max_response_bytes: usize,
 }
 
 /// Smallest accepted image bound; below it views become unreadable for any VLM.
@@ -311,6 +330,7 @@ impl Default for OpenAiConfig {
             image_cache_entries: 256,
             reference_end: ReferenceEnd::Placeholder,
             placeholder_rgb: [255, 255, 255],
+            max_response_bytes: DEFAULT_MAX_RESPONSE_BYTES,
         }
     }
 }
@@ -450,6 +470,15 @@ impl OpenAiConfig {
                 format!("must be in 1..=100, got {}", self.jpeg_quality),
             ));
         }
+        if self.max_response_bytes < MIN_RESPONSE_BYTES {
+            return Err(ConfigError::invalid(
+                f("max_response_bytes"),
+                format!(
+                    "must be at least {MIN_RESPONSE_BYTES}, got {}",
+                    self.max_response_bytes
+                ),
+            ));
+        }
         if self.image_cache_entries < MIN_IMAGE_CACHE {
             return Err(ConfigError::invalid(
                 f("image_cache_entries"),
@@ -494,6 +523,7 @@ mod tests {
             kind = "openai"
             base_url = "http://10.0.0.1:9000/v1"
             timeout_ms = 500
+            max_response_bytes = 65536
             [progress.imagined]
             kind = "goal"
             width = 80
@@ -506,6 +536,12 @@ mod tests {
         assert_eq!(o.base_url, "http://10.0.0.1:9000/v1");
         assert_eq!(o.timeout_ms, 500);
         assert_eq!(o.model, DEFAULT_MODEL);
+        assert_eq!(o.max_response_bytes, 65_536);
+        assert_eq!(o.max_image_width, MAX_IMAGE_WIDTH);
+        assert_eq!(
+            OpenAiConfig::default().max_response_bytes,
+            DEFAULT_MAX_RESPONSE_BYTES
+        );
         assert_eq!(
             c.imagined,
             BackendConfig::Goal(GoalConfig {
@@ -628,6 +664,10 @@ mod tests {
             (
                 Box::new(|c| c.image_cache_entries = 2),
                 "image_cache_entries",
+            ),
+            (
+                Box::new(|c| c.max_response_bytes = 1023),
+                "max_response_bytes",
             ),
         ];
         for (mutate, field) in cases {

@@ -78,6 +78,18 @@ pub enum ProgressError {
         /// What failed to parse.
         detail: String,
     },
+    /// The response body is larger than the configured cap (`max_response_bytes`): refused
+    /// on its Content-Length before any of it is read, or cut off as soon as the streamed
+    /// body passes the cap.
+    #[error("the progress endpoint's response body exceeds `{field}` = {limit_bytes} bytes ({})", oversize_detail(*.content_length, *.limit_bytes))]
+    ResponseTooLarge {
+        /// The config path of the cap, e.g. `progress.executed.max_response_bytes`.
+        field: String,
+        /// The cap in bytes.
+        limit_bytes: u64,
+        /// The Content-Length the endpoint declared, when it declared one.
+        content_length: Option<u64>,
+    },
     /// The response parsed but had an empty `choices` array.
     #[error("chat-completion response has no choices")]
     EmptyChoices,
@@ -113,6 +125,13 @@ pub enum ProgressError {
     },
 }
 
+fn oversize_detail(content_length: Option<u64>, limit_bytes: u64) -> String {
+    match content_length {
+        Some(n) => format!("Content-Length {n}"),
+        None => format!("more than {limit_bytes} bytes arrived"),
+    }
+}
+
 /// A stable, machine-readable name for each [`ProgressError`] variant, for metrics labels
 /// (`fare_progress_errors_total{kind=...}`) and decision records.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -140,6 +159,8 @@ pub enum ErrorKind {
     RateLimited,
     /// [`ProgressError::MalformedResponse`]
     MalformedResponse,
+    /// [`ProgressError::ResponseTooLarge`]
+    ResponseTooLarge,
     /// [`ProgressError::EmptyChoices`]
     EmptyChoices,
     /// [`ProgressError::Unparsable`]
@@ -169,6 +190,7 @@ impl ErrorKind {
             ErrorKind::Http => "http",
             ErrorKind::RateLimited => "rate_limited",
             ErrorKind::MalformedResponse => "malformed_response",
+            ErrorKind::ResponseTooLarge => "response_too_large",
             ErrorKind::EmptyChoices => "empty_choices",
             ErrorKind::Unparsable => "unparsable",
             ErrorKind::CircuitOpen => "circuit_open",
@@ -200,6 +222,7 @@ impl ProgressError {
             ProgressError::Http { .. } => ErrorKind::Http,
             ProgressError::RateLimited { .. } => ErrorKind::RateLimited,
             ProgressError::MalformedResponse { .. } => ErrorKind::MalformedResponse,
+            ProgressError::ResponseTooLarge { .. } => ErrorKind::ResponseTooLarge,
             ProgressError::EmptyChoices => ErrorKind::EmptyChoices,
             ProgressError::Unparsable { .. } => ErrorKind::Unparsable,
             ProgressError::CircuitOpen { .. } => ErrorKind::CircuitOpen,
@@ -218,9 +241,10 @@ impl ProgressError {
         )
     }
 
-    /// True for failures of the endpoint itself (transport, HTTP, protocol), which count
-    /// towards the circuit breaker and may be retried. An unparsable answer is not one: the
-    /// endpoint worked, the model's text did not hold a score.
+    /// True for failures of the endpoint itself (transport, HTTP, protocol: a response that
+    /// is not a chat completion or is larger than the cap), which count towards the circuit
+    /// breaker and may be retried. An unparsable answer is not one: the endpoint worked, the
+    /// model's text did not hold a score.
     pub fn is_endpoint_failure(&self) -> bool {
         matches!(
             self,
@@ -230,6 +254,7 @@ impl ProgressError {
                 | ProgressError::Http { .. }
                 | ProgressError::RateLimited { .. }
                 | ProgressError::MalformedResponse { .. }
+                | ProgressError::ResponseTooLarge { .. }
                 | ProgressError::EmptyChoices
         )
     }
@@ -298,6 +323,14 @@ mod tests {
             (ProgressError::EmptyChoices, "empty_choices"),
             (ProgressError::Timeout { timeout_ms: 5 }, "timeout"),
             (ProgressError::Unparsable { raw: "x".into() }, "unparsable"),
+            (
+                ProgressError::ResponseTooLarge {
+                    field: "f".into(),
+                    limit_bytes: 1,
+                    content_length: None,
+                },
+                "response_too_large",
+            ),
         ] {
             assert_eq!(err.kind().as_str(), name);
             assert_eq!(
@@ -315,5 +348,30 @@ mod tests {
         assert!(ProgressError::Timeout { timeout_ms: 1 }.is_endpoint_failure());
         assert!(!ProgressError::Unparsable { raw: String::new() }.is_endpoint_failure());
         assert!(!ProgressError::CircuitOpen { retry_in_ms: 1 }.is_endpoint_failure());
+    }
+
+    #[test]
+    fn an_oversized_response_names_the_cap() {
+        let declared = ProgressError::ResponseTooLarge {
+            field: "progress.executed.max_response_bytes".into(),
+            limit_bytes: 1_048_576,
+            content_length: Some(2_000_000),
+        };
+        assert!(declared.is_endpoint_failure());
+        assert_eq!(
+            declared.to_string(),
+            "the progress endpoint's response body exceeds \
+             `progress.executed.max_response_bytes` = 1048576 bytes (Content-Length 2000000)"
+        );
+        let streamed = ProgressError::ResponseTooLarge {
+            field: "p.max_response_bytes".into(),
+            limit_bytes: 4096,
+            content_length: None,
+        };
+        assert_eq!(
+            streamed.to_string(),
+            "the progress endpoint's response body exceeds `p.max_response_bytes` = 4096 \
+             bytes (more than 4096 bytes arrived)"
+        );
     }
 }

@@ -1,4 +1,4 @@
-//! Progress-model backends for FaRe (issue 5; DESIGN.md §5).
+//! Progress-model backends for FaRe.
 //!
 //! FaRe needs p_t = R(o_t, o_{t+1}, ℓ) ∈ [−1, 1] for every executed chunk (paper Eq. 2) and
 //! p̂_q = R(o_t, ô^q_{t,H}, ℓ) for each recovery hypothesis (Eq. 7). This crate provides

@@ -5,7 +5,17 @@
 //! label line (reference start, reference end / placeholder, BEFORE × 3, AFTER × 3), sent
 //! with temperature 0 and a small `max_tokens`; the answer's `<score>±NN%</score>` is the
 //! hop p = NN/100. Retries with exponential backoff and jitter (honouring Retry-After on
-//! 429), a concurrency limit, and a circuit breaker are built in.
+//! 429), a concurrency limit, a cap on the response size, and a circuit breaker are built
+//! in.
+//!
+//! What the breaker counts: the endpoint's own failures (an error status, a timeout or a
+//! broken connection of a request that was sent, a response that is not a chat completion
+//! or is larger than `max_response_bytes`), and an estimate cancelled by its caller while
+//! its request is at the endpoint or waiting to be resent after a failed attempt. An
+//! estimate cancelled before its request was sent — while encoding the images, or queued
+//! for a slot of the concurrency limit behind requests to a slow endpoint — counts nothing
+//! ([`OpenAiStats::cancelled_unsent`]): the request is marked in flight only once its slot
+//! is held and it is handed to the HTTP client.
 
 pub mod encode;
 pub mod parse;
@@ -22,7 +32,9 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::Semaphore;
 
 use crate::backend::{BackendKind, HealthReport, ProgressBackend, ProgressEstimate};
-use crate::breaker::{BreakerConfig, BreakerSnapshot, CircuitBreaker, Clock, SystemClock};
+use crate::breaker::{
+    BreakerConfig, BreakerPermit, BreakerSnapshot, CircuitBreaker, Clock, SystemClock,
+};
 use crate::config::{OpenAiConfig, ReferenceEnd};
 use crate::error::{ConfigError, ProgressError};
 use crate::observation::{EpisodeContext, Hop, Observation, FRONT_VIEW};
@@ -33,6 +45,9 @@ use prompt::{ContentPart, PromptTemplate};
 
 /// Characters of an error body kept in [`ProgressError::Http`].
 const ERROR_BODY_CHARS: usize = 512;
+/// Bytes of an error status's body read for [`ProgressError::Http`] (the rest is not
+/// read): enough for [`ERROR_BODY_CHARS`] characters of up to four bytes each.
+const ERROR_BODY_BYTES: usize = ERROR_BODY_CHARS * 4;
 /// Path appended to a base URL given without one.
 const DEFAULT_API_PATH: &str = "/v1";
 
@@ -73,8 +88,12 @@ pub struct OpenAiStats {
     /// Estimates refused by the open circuit breaker.
     pub circuit_rejections: u64,
     /// Estimates cancelled by their caller (a deadline) while the request was at the
-    /// endpoint; each counts as a breaker failure (not in `endpoint_failures`).
+    /// endpoint, or waiting to be resent after a failed attempt; each counts as a breaker
+    /// failure (not in `endpoint_failures`).
     pub cancelled: u64,
+    /// Estimates cancelled by their caller before their request was sent (while encoding,
+    /// or queued for a concurrency slot); not breaker failures.
+    pub cancelled_unsent: u64,
     /// Images served from the encoded-image cache.
     pub image_cache_hits: u64,
     /// Images JPEG-encoded.
@@ -111,6 +130,69 @@ pub struct OpenAiBackend {
     backoff: Backoff,
     sleeper: Arc<dyn Sleeper>,
     counters: Counters,
+    /// The config path of `max_response_bytes`, for [`ProgressError::ResponseTooLarge`].
+    max_response_field: String,
+}
+
+/// Why a bounded read of a response body stopped short.
+enum BodyError {
+    /// The transport failed (or timed out) while reading.
+    Transport(reqwest::Error),
+    /// The body is larger than the cap; `content_length` when it was declared.
+    TooLarge { content_length: Option<u64> },
+}
+
+/// Grow `buf` to hold `extra` more bytes without its capacity passing `limit`
+/// (`buf.len() + extra <= limit`): doubling, as `Vec` does, but clamped to the cap.
+fn reserve_within(buf: &mut Vec<u8>, extra: usize, limit: usize) {
+    let needed = buf.len() + extra;
+    if needed > buf.capacity() {
+        let target = needed.max(buf.capacity().saturating_mul(2)).min(limit);
+        buf.reserve_exact(target - buf.len());
+    }
+}
+
+/// The body of `resp`, at most `limit` bytes. A declared Content-Length over `limit` is
+/// refused before any of the body is read; a body without one (chunked transfer) is read
+/// chunk by chunk and refused as soon as it passes `limit`. The buffer's capacity never
+/// exceeds `limit`; beyond it, only the transport chunk being looked at is in memory.
+async fn read_bounded(resp: &mut reqwest::Response, limit: usize) -> Result<Vec<u8>, BodyError> {
+    let declared = resp.content_length();
+    if let Some(n) = declared {
+        if n > limit as u64 {
+            return Err(BodyError::TooLarge {
+                content_length: Some(n),
+            });
+        }
+    }
+    let initial = declared.map_or(0, |n| n as usize).min(limit);
+    let mut buf = Vec::with_capacity(initial);
+    while let Some(chunk) = resp.chunk().await.map_err(BodyError::Transport)? {
+        if chunk.len() > limit - buf.len() {
+            return Err(BodyError::TooLarge {
+                content_length: declared,
+            });
+        }
+        reserve_within(&mut buf, chunk.len(), limit);
+        buf.extend_from_slice(&chunk);
+    }
+    Ok(buf)
+}
+
+/// The first `max` bytes of `resp`'s body, for an error message: the rest is not read, and
+/// a transport failure ends the prefix where it happened (the status is the error).
+async fn read_prefix(resp: &mut reqwest::Response, max: usize) -> Vec<u8> {
+    let mut buf = Vec::new();
+    while buf.len() < max {
+        match resp.chunk().await {
+            Ok(Some(chunk)) => {
+                let take = chunk.len().min(max - buf.len());
+                buf.extend_from_slice(&chunk[..take]);
+            }
+            Ok(None) | Err(_) => break,
+        }
+    }
+    buf
 }
 
 /// One failed attempt: the error and, for a 429, the Retry-After it carried.
@@ -274,6 +356,7 @@ impl OpenAiBackend {
             },
             sleeper: opts.sleeper,
             counters: Counters::default(),
+            max_response_field: format!("{path}.max_response_bytes"),
             cfg,
         })
     }
@@ -310,6 +393,7 @@ impl OpenAiBackend {
             unparsable: c.unparsable.load(Ordering::Relaxed),
             circuit_rejections: c.circuit_rejections.load(Ordering::Relaxed),
             cancelled: self.breaker.cancelled(),
+            cancelled_unsent: self.breaker.cancelled_unsent(),
             image_cache_hits: hits,
             image_cache_misses: misses,
         }
@@ -391,6 +475,23 @@ impl OpenAiBackend {
         }
     }
 
+    /// The body of a response, bounded by `max_response_bytes`.
+    async fn body_within_cap(
+        &self,
+        resp: &mut reqwest::Response,
+    ) -> Result<Vec<u8>, ProgressError> {
+        read_bounded(resp, self.cfg.max_response_bytes)
+            .await
+            .map_err(|e| match e {
+                BodyError::Transport(e) => self.classify(&e),
+                BodyError::TooLarge { content_length } => ProgressError::ResponseTooLarge {
+                    field: self.max_response_field.clone(),
+                    limit_bytes: self.cfg.max_response_bytes as u64,
+                    content_length,
+                },
+            })
+    }
+
     /// One HTTP attempt; on success, the answer text.
     async fn attempt(&self, body: &[u8]) -> Result<String, AttemptError> {
         bump(&self.counters.requests);
@@ -399,19 +500,18 @@ impl OpenAiBackend {
             .post(self.chat_url.clone())
             .header(CONTENT_TYPE, HeaderValue::from_static("application/json"))
             .body(body.to_vec());
-        let resp = self
+        let mut resp = self
             .authorized(req)
             .send()
             .await
             .map_err(|e| self.classify(&e))?;
         let status = resp.status();
-        let retry_after = resp
-            .headers()
-            .get(RETRY_AFTER)
-            .and_then(|v| v.to_str().ok())
-            .and_then(parse_retry_after);
-        let bytes = resp.bytes().await.map_err(|e| self.classify(&e))?;
         if status == StatusCode::TOO_MANY_REQUESTS {
+            let retry_after = resp
+                .headers()
+                .get(RETRY_AFTER)
+                .and_then(|v| v.to_str().ok())
+                .and_then(parse_retry_after);
             return Err(AttemptError {
                 error: ProgressError::RateLimited {
                     retry_after_ms: retry_after.map(|d| d.as_millis() as u64),
@@ -420,12 +520,15 @@ impl OpenAiBackend {
             });
         }
         if !status.is_success() {
+            let limit = ERROR_BODY_BYTES.min(self.cfg.max_response_bytes);
+            let prefix = read_prefix(&mut resp, limit).await;
             return Err(ProgressError::Http {
                 status: status.as_u16(),
-                body: truncate(&String::from_utf8_lossy(&bytes), ERROR_BODY_CHARS),
+                body: truncate(&String::from_utf8_lossy(&prefix), ERROR_BODY_CHARS),
             }
             .into());
         }
+        let bytes = self.body_within_cap(&mut resp).await?;
         let completion: ChatCompletion =
             serde_json::from_slice(&bytes).map_err(|e| ProgressError::MalformedResponse {
                 detail: format!(
@@ -453,12 +556,25 @@ impl OpenAiBackend {
     }
 
     /// Attempts with retries; returns the answer text and the attempts used.
-    async fn send(&self, body: &[u8]) -> (Result<String, ProgressError>, u32) {
+    ///
+    /// `permit` is marked in flight only once a concurrency slot is held, right before the
+    /// request is handed to the HTTP client, so an estimate cancelled while it queues for
+    /// its first slot is not counted against the endpoint. It stays in flight through the
+    /// waits before a retry (the backoff, the next slot): the attempt before failed at the
+    /// endpoint, and a cancellation then still counts that failure.
+    async fn send(
+        &self,
+        body: &[u8],
+        permit: &mut BreakerPermit<'_>,
+    ) -> (Result<String, ProgressError>, u32) {
         let mut attempts = 0;
         loop {
             attempts += 1;
             let outcome = match self.limiter.acquire().await {
-                Ok(_slot) => self.attempt(body).await,
+                Ok(_slot) => {
+                    permit.in_flight();
+                    self.attempt(body).await
+                }
                 // The semaphore is never closed; report rather than panic if it were.
                 Err(_) => Err(ProgressError::Internal {
                     detail: "concurrency limiter closed".into(),
@@ -541,10 +657,11 @@ impl ProgressBackend for OpenAiBackend {
                 return Err(e);
             }
         };
-        // From here a cancellation (the caller's deadline dropping this future while the
-        // endpoint hangs) counts as an endpoint failure: the permit's drop guard records it.
-        permit.in_flight();
-        let (answer, attempts) = self.send(&body).await;
+        // `send` marks the permit in flight once the request holds a concurrency slot and is
+        // sent: from then on a cancellation (the caller's deadline dropping this future while
+        // the endpoint hangs) counts as an endpoint failure, recorded by the permit's drop
+        // guard. Cancelled while still queued for a slot, it counts nothing.
+        let (answer, attempts) = self.send(&body, &mut permit).await;
         let answer = match answer {
             Ok(a) => {
                 permit.success();
@@ -585,7 +702,7 @@ impl ProgressBackend for OpenAiBackend {
             breaker: breaker.clone(),
         };
         let req = self.authorized(self.http.get(self.models_url.clone()));
-        let resp = match req.send().await {
+        let mut resp = match req.send().await {
             Ok(r) => r,
             Err(e) => {
                 return report(
@@ -596,10 +713,6 @@ impl ProgressBackend for OpenAiBackend {
             }
         };
         let status = resp.status();
-        let bytes = match resp.bytes().await {
-            Ok(b) => b,
-            Err(e) => return report(false, self.classify(&e).to_string(), Vec::new()),
-        };
         if !status.is_success() {
             return report(
                 false,
@@ -607,6 +720,10 @@ impl ProgressBackend for OpenAiBackend {
                 Vec::new(),
             );
         }
+        let bytes = match self.body_within_cap(&mut resp).await {
+            Ok(b) => b,
+            Err(e) => return report(false, format!("GET {}: {e}", self.models_url), Vec::new()),
+        };
         let models: Vec<String> = match serde_json::from_slice::<ModelList>(&bytes) {
             Ok(list) => list.data.into_iter().map(|m| m.id).collect(),
             Err(e) => {

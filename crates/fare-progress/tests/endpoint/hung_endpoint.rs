@@ -1,16 +1,20 @@
-//! An endpoint that accepts TCP connections and never answers (issue 10): every way the
+//! An endpoint that accepts TCP connections and never answers: every way the
 //! request can end — the caller's deadline cancelling it, the client's own timeout, a batch
 //! deadline — counts as a failure, so the circuit breaker opens and later estimates fail
 //! fast instead of each paying the whole deadline.
+//!
+//! What does not count: estimates cancelled while they queue for a concurrency slot behind
+//! the hung request (they never reached the endpoint). What still does: an estimate
+//! cancelled while it waits to resend after a failed attempt.
 
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use crate::support::fake_openai::SilentEndpoint;
+use crate::support::fake_openai::{FakeOpenAi, FakeOptions, Reply, SilentEndpoint};
 use crate::support::{self, episode, obs};
 use fare_progress::{
-    BreakerState, ManualClock, Observation, OpenAiBackend, OpenAiConfig, ProgressBackend,
-    ProgressError,
+    BreakerState, ManualClock, Observation, OpenAiBackend, OpenAiConfig, OpenAiOptions,
+    ProgressBackend, ProgressError, Sleeper,
 };
 
 /// The caller's deadline in the cancellation tests. Generous, so that encoding the images
@@ -18,6 +22,9 @@ use fare_progress::{
 const CALLER_DEADLINE: Duration = Duration::from_secs(2);
 /// Bound on a call that must fail fast; far below the client's own 60 s timeout.
 const FAST: Duration = Duration::from_secs(10);
+/// The deadline of estimates queued for a concurrency slot. Their images are all in the
+/// cache, so they reach the slot's queue at once.
+const QUEUED_DEADLINE: Duration = Duration::from_millis(500);
 
 fn backend(
     endpoint: &SilentEndpoint,
@@ -134,4 +141,116 @@ async fn a_missed_batch_deadline_counts_for_each_estimate() {
     assert!(out
         .iter()
         .all(|r| matches!(r, Err(ProgressError::CircuitOpen { .. }))));
+}
+
+#[tokio::test]
+async fn estimates_cancelled_while_queued_for_a_slot_do_not_count() {
+    let endpoint = SilentEndpoint::start().await;
+    let (b, _clock) = backend(&endpoint, |c| {
+        c.max_concurrency = 1;
+        c.breaker_failure_threshold = 2;
+    });
+    // The first estimate takes the only slot and hangs at the endpoint; it is polled until
+    // the endpoint has its connection, then kept alive (unpolled) like a request in flight.
+    let mut hung = Box::pin(estimate(&b));
+    let started = Instant::now();
+    while endpoint.accepted() == 0 {
+        assert!(
+            started.elapsed() < FAST,
+            "the request never reached the endpoint"
+        );
+        let r = tokio::time::timeout(Duration::from_millis(10), &mut hung).await;
+        assert!(r.is_err(), "the silent endpoint answered: {r:?}");
+    }
+    let misses = b.stats().image_cache_misses;
+    // More estimates than the threshold queue behind it, and their deadline cancels them.
+    for n in 1..=3u64 {
+        let r = tokio::time::timeout(QUEUED_DEADLINE, estimate(&b)).await;
+        assert!(r.is_err(), "queued call {n} answered: {r:?}");
+        assert_eq!(b.stats().cancelled_unsent, n);
+    }
+    let stats = b.stats();
+    // Same images as the hung one: all from the cache, so nothing held them up before the
+    // slot; none was sent.
+    assert_eq!(stats.image_cache_misses, misses);
+    assert_eq!(stats.requests, 1);
+    assert_eq!(endpoint.accepted(), 1);
+    assert_eq!(stats.cancelled, 0);
+    assert_eq!(stats.endpoint_failures, 0);
+    assert_eq!(
+        b.circuit_breaker().state(),
+        BreakerState::Closed {
+            consecutive_failures: 0
+        }
+    );
+    assert_eq!(b.circuit_breaker().snapshot().state, "closed");
+
+    // The hung one, cancelled as the caller's deadline would (dropped at the endpoint),
+    // counts.
+    drop(hung);
+    assert_eq!(b.stats().cancelled, 1);
+    assert_eq!(
+        b.circuit_breaker().state(),
+        BreakerState::Closed {
+            consecutive_failures: 1
+        }
+    );
+    // A second request that hangs (the slot is free now) opens the breaker: hung requests
+    // still do, the queued ones never did.
+    let r = tokio::time::timeout(CALLER_DEADLINE, estimate(&b)).await;
+    assert!(r.is_err(), "{r:?}");
+    let stats = b.stats();
+    assert_eq!((stats.cancelled, stats.cancelled_unsent), (2, 3));
+    assert_eq!(stats.requests, 2);
+    assert!(
+        matches!(b.circuit_breaker().state(), BreakerState::Open { .. }),
+        "{:?}",
+        b.circuit_breaker().state()
+    );
+}
+
+/// A sleeper whose waits never end: every backoff outlasts the caller's deadline.
+#[derive(Debug)]
+struct EndlessBackoff;
+
+#[async_trait::async_trait]
+impl Sleeper for EndlessBackoff {
+    async fn sleep(&self, _d: Duration) {
+        std::future::pending::<()>().await;
+    }
+}
+
+#[tokio::test]
+async fn an_estimate_cancelled_in_its_backoff_counts_the_failed_attempt() {
+    let mut fo = FakeOptions::new("grm-test");
+    fo.default_reply = Reply::Status(503, "overloaded".into());
+    let fake = FakeOpenAi::start(fo).await;
+    let b = OpenAiBackend::with_options(
+        OpenAiConfig {
+            api_key_env: None,
+            timeout_ms: 30_000,
+            max_retries: 2,
+            breaker_failure_threshold: 3,
+            ..OpenAiConfig::new(fake.base_url(), "grm-test")
+        },
+        OpenAiOptions {
+            field_path: "progress.executed".into(),
+            clock: Arc::new(ManualClock::new()),
+            sleeper: Arc::new(EndlessBackoff),
+        },
+    )
+    .unwrap();
+    // The 503 came back; the estimate waits to retry when its deadline cancels it.
+    let r = tokio::time::timeout(CALLER_DEADLINE, estimate(&b)).await;
+    assert!(r.is_err(), "{r:?}");
+    let stats = b.stats();
+    assert_eq!((stats.requests, stats.retries), (1, 1));
+    assert_eq!((stats.cancelled, stats.cancelled_unsent), (1, 0));
+    assert_eq!(
+        b.circuit_breaker().state(),
+        BreakerState::Closed {
+            consecutive_failures: 1
+        }
+    );
+    assert!(fake.violations().is_empty(), "{:?}", fake.violations());
 }

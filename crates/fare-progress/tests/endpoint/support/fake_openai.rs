@@ -5,7 +5,8 @@
 //! order each after its expected label line, data URLs that decode as JPEG within the size
 //! bound, the instruction inside `<Task>`) and records violations; a request with
 //! violations gets HTTP 400. Answers come from a FIFO script, a selector closure, or a
-//! default reply. GET /v1/models lists the configured model.
+//! default reply; bodies go with a Content-Length, or chunked without one. GET /v1/models
+//! lists the configured model.
 
 #![allow(dead_code)] // each test binary uses a different subset
 
@@ -16,11 +17,13 @@ use std::net::SocketAddr;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
 use std::time::Duration;
 
 use base64::Engine as _;
+use http_body_util::combinators::BoxBody;
 use http_body_util::{BodyExt, Full};
-use hyper::body::{Bytes, Incoming};
+use hyper::body::{Body, Bytes, Frame, Incoming, SizeHint};
 use hyper::server::conn::http1;
 use hyper::service::service_fn;
 use hyper::{Method, Request, Response, StatusCode};
@@ -58,6 +61,14 @@ pub enum Reply {
     RateLimited(Option<String>),
     /// HTTP 200 with this raw body (malformed JSON, empty choices…).
     Body(String),
+    /// HTTP 200 with this raw body sent in chunks of at most this many bytes, without a
+    /// Content-Length (chunked transfer encoding).
+    Chunked(String, usize),
+    /// HTTP 200 with a chunked body that never ends: chunks of this many spaces (JSON
+    /// whitespace), for as long as the client reads.
+    Endless(usize),
+    /// HTTP 200 declaring this Content-Length, then never sending the body.
+    DeclaredLength(u64),
     /// Never answer.
     Hang,
     /// Close the connection without answering.
@@ -156,6 +167,48 @@ impl Drop for FakeOpenAi {
 }
 
 type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send>>;
+type ResponseBody = BoxBody<Bytes, Infallible>;
+
+/// A body without a known length (so hyper sends it chunked): `chunks`, then `endless`
+/// repeated for ever when set.
+struct Chunks {
+    chunks: VecDeque<Bytes>,
+    endless: Option<Bytes>,
+}
+
+impl Body for Chunks {
+    type Data = Bytes;
+    type Error = Infallible;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        _cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Infallible>>> {
+        let this = self.get_mut();
+        let next = this.chunks.pop_front().or_else(|| this.endless.clone());
+        Poll::Ready(next.map(|b| Ok(Frame::data(b))))
+    }
+}
+
+/// A body that declares its length (the `u64`, sent as Content-Length) and never sends any
+/// of it.
+struct Stalled(u64);
+
+impl Body for Stalled {
+    type Data = Bytes;
+    type Error = Infallible;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        _cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Infallible>>> {
+        Poll::Pending
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        SizeHint::with_exact(self.0)
+    }
+}
 
 impl FakeOpenAi {
     /// Bind 127.0.0.1:0 and serve.
@@ -240,15 +293,20 @@ impl FakeOpenAi {
     }
 }
 
-fn full(status: StatusCode, body: impl Into<Bytes>) -> Response<Full<Bytes>> {
-    let mut r = Response::new(Full::new(body.into()));
+fn with_body(status: StatusCode, body: ResponseBody) -> Response<ResponseBody> {
+    let mut r = Response::new(body);
     *r.status_mut() = status;
     r.headers_mut()
         .insert("content-type", "application/json".parse().unwrap());
     r
 }
 
-fn completion(content: &str) -> String {
+fn full(status: StatusCode, body: impl Into<Bytes>) -> Response<ResponseBody> {
+    with_body(status, Full::new(body.into()).boxed())
+}
+
+/// The JSON of a chat completion whose `choices[0].message.content` is `content`.
+pub fn completion(content: &str) -> String {
     serde_json::json!({
         "id": "chatcmpl-fake",
         "object": "chat.completion",
@@ -283,7 +341,7 @@ impl Drop for InFlight {
 async fn handle(
     st: Arc<State>,
     req: Request<Incoming>,
-) -> Result<Response<Full<Bytes>>, std::io::Error> {
+) -> Result<Response<ResponseBody>, std::io::Error> {
     let path = req.uri().path().to_owned();
     match (req.method().clone(), path.as_str()) {
         (Method::GET, "/v1/models") => {
@@ -302,7 +360,7 @@ async fn handle(
 async fn chat(
     st: Arc<State>,
     req: Request<Incoming>,
-) -> Result<Response<Full<Bytes>>, std::io::Error> {
+) -> Result<Response<ResponseBody>, std::io::Error> {
     st.chat_requests.fetch_add(1, Ordering::SeqCst);
     let _guard = InFlight::enter(&st);
     let authorization = req
@@ -347,7 +405,7 @@ async fn chat(
 fn respond(
     st: Arc<State>,
     reply: Reply,
-) -> BoxFuture<Result<Response<Full<Bytes>>, std::io::Error>> {
+) -> BoxFuture<Result<Response<ResponseBody>, std::io::Error>> {
     Box::pin(async move {
         match reply {
             Reply::Answer(text) => Ok(full(StatusCode::OK, completion(&text))),
@@ -366,6 +424,26 @@ fn respond(
                 Ok(r)
             }
             Reply::Body(b) => Ok(full(StatusCode::OK, b)),
+            Reply::Chunked(b, size) => {
+                let chunks = b
+                    .as_bytes()
+                    .chunks(size.max(1))
+                    .map(Bytes::copy_from_slice)
+                    .collect();
+                let body = Chunks {
+                    chunks,
+                    endless: None,
+                };
+                Ok(with_body(StatusCode::OK, body.boxed()))
+            }
+            Reply::Endless(size) => {
+                let body = Chunks {
+                    chunks: VecDeque::new(),
+                    endless: Some(Bytes::from(vec![b' '; size.max(1)])),
+                };
+                Ok(with_body(StatusCode::OK, body.boxed()))
+            }
+            Reply::DeclaredLength(n) => Ok(with_body(StatusCode::OK, Stalled(n).boxed())),
             Reply::Hang => {
                 std::future::pending::<Infallible>().await;
                 unreachable!()
