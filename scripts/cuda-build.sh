@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds `fare` with candle's CUDA backend on a machine without CUDA or a GPU (issue 16):
+# Builds `fare` with candle's CUDA backend on a machine without CUDA or a GPU:
 #
 #   scripts/cuda-build.sh [cargo build arguments]   # default: --release -p fare-cli
 #

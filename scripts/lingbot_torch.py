@@ -19,7 +19,7 @@ Four uses, one implementation (and a matmul probe):
                            error to 1.5x of it (--weights DIR: a fixture that borrows another's
                            transformer/, e.g. lingbot-va-tiny-evict).
   matmul                   PyTorch's own matmul speed in f32 and bf16 on this machine (best of up to 5,
-                           GFLOP/s), for the shapes of issue 16's table: what the CPU's bf16
+                           GFLOP/s), for the shapes of BENCHMARKS.md's bf16 table: what the CPU's bf16
                            units (AMX, AVX512-BF16, or none) give before any fare kernel is
                            judged against them.
 

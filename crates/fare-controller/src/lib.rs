@@ -1,4 +1,4 @@
-//! FaRe recovery controller as pure, synchronous logic (issue 2): the progress-aware
+//! FaRe recovery controller as pure, synchronous logic: the progress-aware
 //! trigger, history-prefix anchor retrieval and hypothesis verification of the FaRe paper
 //! (§III; defaults from §IV-B), with every ablation of Tables III-V as a config switch.
 //!

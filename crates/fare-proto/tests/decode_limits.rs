@@ -1,4 +1,4 @@
-//! Hostile compressed views (issue 10): decompression bombs, huge headers and truncated
+//! Hostile compressed views: decompression bombs, huge headers and truncated
 //! streams are refused with a FieldError naming the view's `data`, and well-formed images
 //! with ordinary metadata still decode.
 

@@ -6,7 +6,7 @@
 //!   chunk of 2 latent frames × 16 actions, 25 video / 50 action steps, guidance 5, width 256 =
 //!   2 heads × head dim 128 (the real head dim, so the real RoPE split 44/42/42 is exercised),
 //!   4 layers, FFN 1024, text_dim 256.
-//! - `bench`: the size `training/train.py` trains on this machine (issue 13): T-shape canvas
+//! - `bench`: the size `training/train.py` trains on this machine: T-shape canvas
 //!   96x64 pixels (latent 6x4), chunk of 2 latent frames x 16 actions, width 144 = 3 heads x 48
 //!   (RoPE split 16/16/16), 4 layers, FFN 576, text_dim 64 (8 tokens), 8 video / 10 action steps,
 //!   no guidance (one instruction), a cache of 24 chunks. Its random weights are for tests; the

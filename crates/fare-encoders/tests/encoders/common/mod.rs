@@ -43,5 +43,5 @@ pub fn rel_err(ours: &Tensor, reference: &Tensor) -> f32 {
     diff / max_abs(reference).max(f32::MIN_POSITIVE)
 }
 
-/// Parity threshold of issue 3.
+/// Parity threshold of the encoders against the reference outputs.
 pub const REL_TOL: f32 = 1e-4;
