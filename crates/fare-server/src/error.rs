@@ -115,10 +115,7 @@ impl ServerError {
 /// The single mapping from server errors to gRPC statuses.
 impl From<ServerError> for Status {
     fn from(e: ServerError) -> Self {
-        Status::new(
-            e.code(),
-            bounded_message(e.to_string(), MAX_STATUS_MESSAGE_BYTES),
-        )
+        Status::new(e.code(), e.shown())
     }
 }
 
@@ -127,9 +124,22 @@ impl ServerError {
     /// name, then the message, bounded as a Status message is.
     pub fn client_message(&self) -> String {
         bounded_message(
-            format!("{:?}: {self}", self.code()),
+            format!("{:?}: {}", self.code(), self.shown()),
             MAX_STATUS_MESSAGE_BYTES,
         )
+    }
+
+    /// What a client is shown. An internal error (a bug, a panic, an engine failure) may
+    /// carry panic text, file paths or upstream addresses: the client gets a short message
+    /// and a fresh error id, and the log gets the detail under that id. Every other error
+    /// is about the request and is shown as is, bounded.
+    fn shown(&self) -> String {
+        if self.code() != Code::Internal {
+            return bounded_message(self.to_string(), MAX_STATUS_MESSAGE_BYTES);
+        }
+        let id = format!("{:016x}", rand::random::<u64>());
+        tracing::error!(error_id = %id, detail = %self, "internal error; the client was sent its error id only");
+        format!("internal error (error id {id}); the server's log has the detail")
     }
 }
 
@@ -177,6 +187,39 @@ mod tests {
             Code::ResourceExhausted
         );
         assert_eq!(ServerError::Internal("x".into()).label(), "internal");
+    }
+
+    #[test]
+    fn internal_errors_show_an_error_id_and_never_their_detail() {
+        let detail =
+            "an engine job panicked at /home/ci/fare/src/wam.rs:12 (http://10.0.0.5:8000/v1)";
+        for e in [
+            ServerError::Internal(detail.into()),
+            ServerError::Engine(EngineError::Internal(detail.into())),
+        ] {
+            let ws = e.client_message();
+            let s: Status = e.into();
+            assert_eq!(s.code(), Code::Internal);
+            for shown in [s.message(), ws.as_str()] {
+                assert!(
+                    !shown.contains("wam.rs") && !shown.contains("10.0.0.5"),
+                    "{shown}"
+                );
+                let id = shown
+                    .split("error id ")
+                    .nth(1)
+                    .and_then(|t| t.get(..16))
+                    .unwrap_or_else(|| panic!("no error id in {shown:?}"));
+                assert!(id.chars().all(|c| c.is_ascii_hexdigit()), "{shown}");
+            }
+        }
+        // Two errors, two ids.
+        let a: Status = ServerError::Internal("x".into()).into();
+        let b: Status = ServerError::Internal("x".into()).into();
+        assert_ne!(a.message(), b.message());
+        // Request errors keep their message.
+        let s: Status = ServerError::FailedPrecondition("expected chunk 3".into()).into();
+        assert_eq!(s.message(), "expected chunk 3");
     }
 
     #[test]

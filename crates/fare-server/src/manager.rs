@@ -93,6 +93,27 @@ impl std::fmt::Debug for SlotReservation<'_> {
     }
 }
 
+impl Table {
+    /// Drops the sessions whose actor has ended without a Close (it panicked): their slots
+    /// are free again and their ids are not found.
+    fn prune_dead(&mut self) {
+        let before = self.sessions.len();
+        self.sessions.retain(|id, h| {
+            let alive = !h.tx.is_closed();
+            if !alive {
+                tracing::warn!(session = %short_id(id), "session actor ended: the session is gone and its slot is free");
+            }
+            alive
+        });
+        let gone = before - self.sessions.len();
+        if gone > 0 {
+            metrics::counter!("fare_sessions_closed_total", "reason" => "failed")
+                .increment(gone as u64);
+            metrics::gauge!("fare_sessions_active").set(self.sessions.len() as f64);
+        }
+    }
+}
+
 fn lock_table(table: &Mutex<Table>) -> std::sync::MutexGuard<'_, Table> {
     table
         .lock()
@@ -174,8 +195,11 @@ impl<E: Engine> SessionManager<E> {
         }
     }
 
+    /// The table, without the sessions whose actor has ended (see [`Table::prune_dead`]).
     fn table(&self) -> std::sync::MutexGuard<'_, Table> {
-        lock_table(&self.table)
+        let mut t = lock_table(&self.table);
+        t.prune_dead();
+        t
     }
 
     /// Reports step stages to `sink` (progress displays).
@@ -386,6 +410,8 @@ impl<E: Engine> SessionManager<E> {
             activity: self.activity.clone(),
             prev_current: None,
             last: None,
+            tasks: tokio_util::task::TaskTracker::new(),
+            admission: None,
         };
         tokio::spawn(actor.run(rx));
         Ok((

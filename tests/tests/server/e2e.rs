@@ -406,6 +406,7 @@ async fn the_recovery_path_reaches_the_client() {
             (HypothesisKind::Reset, 0.3),
         ]),
         gate: None,
+        panic_on: None,
     });
     let engine = Arc::new(ScriptedEngine::new(small_info()));
     let info = engine.info().clone();

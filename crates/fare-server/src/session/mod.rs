@@ -17,8 +17,10 @@ use fare_proto::domain::{
     StepOutput, Timing,
 };
 use fare_proto::v1;
+use futures_util::FutureExt;
 use tokio::sync::{mpsc, oneshot};
 use tokio::time::Instant;
+use tokio_util::task::TaskTracker;
 use tracing::Instrument;
 
 use crate::activity::{Activity, ActivitySink, StepStage};
@@ -29,7 +31,7 @@ use crate::engine::{
     ProgressSource, Revision, SessionSpec, StepInput,
 };
 use crate::error::{EngineError, ServerError};
-use crate::pool::{panic_message, EnginePool};
+use crate::pool::{panic_message, Admission, EnginePool};
 use crate::trace::{ChunkTrace, TraceHandle, TraceMsg};
 
 mod retry;
@@ -155,6 +157,14 @@ pub(crate) struct SessionActor<E: Engine> {
     /// The response of the chunk last committed, with the digest of the observation that
     /// produced it: a retry of that observation gets it again (see [`Self::replay`]).
     pub last: Option<LastResponse>,
+    /// The generations the running step spawned. A step that does not use one (a
+    /// speculative Continue the plan did not need, the other hypotheses after one failed)
+    /// still waits for it, after its reply, before its admission is released: no engine
+    /// work outlives the step that started it.
+    pub tasks: TaskTracker,
+    /// The running step's admission (`server.engine_queue_depth`), held until its
+    /// generations are done.
+    pub admission: Option<Admission>,
 }
 
 type GenResult<C> = Result<(C, Option<ImaginedViews>), ServerError>;
@@ -251,7 +261,25 @@ impl<E: Engine> SessionActor<E> {
                 } => {
                     let chunk = self.shared.status().next_chunk_index;
                     let span = tracing::info_span!("step", session = %self.shared.id(), chunk);
-                    let result = self.step(observation, arrived).instrument(span).await;
+                    // A panic in the actor's own code (not in an engine job, which the pool
+                    // catches) leaves the session's state in doubt: the step fails, the
+                    // session closes and its slot is freed; the server goes on serving.
+                    let step = AssertUnwindSafe(self.step(observation, arrived).instrument(span));
+                    let (result, panicked) = match step.catch_unwind().await {
+                        Ok(r) => (r, false),
+                        Err(p) => {
+                            // Closed before the reply goes out: whoever gets it finds the
+                            // session gone, and its slot free.
+                            rx.close();
+                            let why = panic_message(p);
+                            tracing::error!(session = %self.shared.id(), chunk, panic = %why, "a step panicked in the session's actor: the session is closed");
+                            metrics::counter!("fare_session_panics_total").increment(1);
+                            let e = ServerError::Internal(format!(
+                                "the step panicked ({why}); the session is closed"
+                            ));
+                            (Err(e), true)
+                        }
+                    };
                     if result.is_err() {
                         // Whatever the failed step decided never happened.
                         self.controller.abort();
@@ -284,8 +312,13 @@ impl<E: Engine> SessionActor<E> {
                             None
                         }
                     };
+                    self.settle().await;
                     if let (Some(t), Some(rec)) = (&self.trace, trace) {
                         t.send(TraceMsg::Chunk(Box::new(rec))).await;
+                    }
+                    if panicked {
+                        close_reason = "panic".to_owned();
+                        break;
                     }
                 }
                 Command::Close { reason } => {
@@ -297,6 +330,15 @@ impl<E: Engine> SessionActor<E> {
         if let Some(t) = &self.trace {
             t.send(TraceMsg::Close(close_reason)).await;
         }
+    }
+
+    /// After a step's reply: waits for every generation it spawned, then releases its
+    /// admission.
+    async fn settle(&mut self) {
+        self.tasks.close();
+        self.tasks.wait().await;
+        self.tasks.reopen();
+        self.admission = None;
     }
 
     fn report(&self, make: impl FnOnce(String) -> Activity) {
@@ -321,7 +363,7 @@ impl<E: Engine> SessionActor<E> {
         decode: bool,
     ) -> tokio::task::JoinHandle<GenResult<E::Candidate>> {
         let (engine, pool, branch) = (self.engine.clone(), self.pool.clone(), branch.clone());
-        tokio::spawn(async move {
+        self.tasks.spawn(async move {
             let (_, out) = pool
                 .run(move || -> Result<_, EngineError> {
                     let c = engine.generate(&branch, plan, noise)?;
@@ -404,7 +446,7 @@ impl<E: Engine> SessionActor<E> {
             out.replayed = true;
             return Ok((out, None));
         }
-        let _admission = self.pool.admit()?;
+        self.admission = Some(self.pool.admit()?);
         let queued = t.queue;
         let branch = self.ingest(chunk_index, &obs, &mut t).await?;
         // Decode plus the ingest job, without the wait for a worker.

@@ -136,6 +136,7 @@ pub struct ScriptedEngine {
     fail_generate: Mutex<Option<(u64, HypothesisKind)>>,
     poison_generate: Mutex<Option<(u64, HypothesisKind)>>,
     panic_at: Mutex<Option<(PanicAt, u64)>>,
+    hold_generate: Mutex<Option<(u64, HypothesisKind, std::sync::mpsc::Receiver<()>)>>,
     generated: Notify,
     generations: AtomicU64,
 }
@@ -147,6 +148,9 @@ pub enum PanicAt {
     Ingest,
     /// In `Engine::commit`, after it began changing the session.
     Commit,
+    /// In `Engine::summary`, which the session's actor calls on its own task (not in an
+    /// engine job): a panic of the actor itself.
+    Summary,
 }
 
 impl std::fmt::Debug for ScriptedEngine {
@@ -187,6 +191,7 @@ impl ScriptedEngine {
             fail_generate: Mutex::new(None),
             poison_generate: Mutex::new(None),
             panic_at: Mutex::new(None),
+            hold_generate: Mutex::new(None),
             generated: Notify::new(),
             generations: AtomicU64::new(0),
         }
@@ -203,6 +208,18 @@ impl ScriptedEngine {
     /// Makes the generation of `hypothesis` for `chunk_index` fail (once).
     pub fn fail_generate_once(&self, chunk_index: u64, hypothesis: HypothesisKind) {
         *self.fail_generate.lock().unwrap() = Some((chunk_index, hypothesis));
+    }
+
+    /// Makes the generation of `hypothesis` for `chunk_index` block (once) until the
+    /// returned sender sends or is dropped; its end is logged (`generated 4 reset`).
+    pub fn hold_generate_once(
+        &self,
+        chunk_index: u64,
+        hypothesis: HypothesisKind,
+    ) -> std::sync::mpsc::Sender<()> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        *self.hold_generate.lock().unwrap() = Some((chunk_index, hypothesis, rx));
+        tx
     }
 
     /// Makes the engine panic (once) in `stage` of the step that produces `chunk_index`, as
@@ -312,6 +329,26 @@ impl Engine for ScriptedEngine {
         ));
         self.generations.fetch_add(1, Ordering::SeqCst);
         self.generated.notify_waiters();
+        let held = {
+            let mut h = self.hold_generate.lock().unwrap();
+            match h.take() {
+                Some((c, k, rx)) if (c, k) == (noise.chunk_index, HypothesisKind::from(plan)) => {
+                    Some(rx)
+                }
+                other => {
+                    *h = other;
+                    None
+                }
+            }
+        };
+        if let Some(rx) = held {
+            let _ = rx.recv();
+            self.push(format!(
+                "generated {} {}",
+                noise.chunk_index,
+                HypothesisKind::from(plan)
+            ));
+        }
         {
             let mut f = self.fail_generate.lock().unwrap();
             if *f == Some((noise.chunk_index, HypothesisKind::from(plan))) {
@@ -389,6 +426,7 @@ impl Engine for ScriptedEngine {
     }
 
     fn summary<'c>(&self, c: &'c FakeCandidate) -> &'c CandidateSummary {
+        self.maybe_panic(PanicAt::Summary, c.predicted.chunk_index);
         &c.summary
     }
 
@@ -430,6 +468,7 @@ impl Engine for ScriptedEngine {
 pub struct ScriptedProgress {
     imagined: HashMap<HypothesisKind, f32>,
     gate: Option<Arc<tokio::sync::Semaphore>>,
+    panic_on: Option<f32>,
 }
 
 /// Name the double reports for both roles.
@@ -448,6 +487,9 @@ impl ProgressSource for ScriptedProgress {
                 if let Ok(p) = g.acquire().await {
                     p.forget();
                 }
+            }
+            if q.client_progress.is_some() && q.client_progress == self.panic_on {
+                panic!("scripted panic in the executed progress estimate");
             }
             match q.client_progress {
                 Some(v) => ProgressEstimate::Valid {
@@ -480,6 +522,9 @@ pub struct ScriptedProgressFactory {
     pub imagined: HashMap<HypothesisKind, f32>,
     /// When set, each executed estimate waits for one permit.
     pub gate: Option<Arc<tokio::sync::Semaphore>>,
+    /// When set, an executed estimate of an observation whose client progress is this value
+    /// panics: a panic on the session actor's own task (the actor polls the estimate).
+    pub panic_on: Option<f32>,
 }
 
 impl ProgressFactory for ScriptedProgressFactory {
@@ -490,6 +535,7 @@ impl ProgressFactory for ScriptedProgressFactory {
         Ok(Arc::new(ScriptedProgress {
             imagined: self.imagined.clone(),
             gate: self.gate.clone(),
+            panic_on: self.panic_on,
         }))
     }
 }

@@ -379,3 +379,44 @@ async fn a_panic_in_commit_loses_the_state_and_every_later_step_says_so() {
     r.manager.close(&id, "test").unwrap();
     assert!(r.manager.get(&id).is_err());
 }
+
+/// A panic in the session's actor itself (here in its progress source, which the actor
+/// polls on its own task, where the engine pool's guard does not reach): the step fails as
+/// INTERNAL, the session is closed at once and its slot freed, and the server goes on
+/// serving the other sessions.
+#[tokio::test]
+async fn a_panic_in_the_actor_closes_the_session_and_frees_its_slot() {
+    let mut s = super::settings();
+    s.max_sessions = 2;
+    let progress = crate::testing::ScriptedProgressFactory {
+        panic_on: Some(0.75),
+        ..Default::default()
+    };
+    let r = super::rig_with(s, progress, None);
+    let other = r.open(31).await;
+    let id = r.open(32).await;
+    let info = r.engine.info_clone();
+    run_episode(&r, &id, 2).await;
+    run_episode(&r, &other, 2).await;
+    let full = r.manager.create(super::request(33)).await.unwrap_err();
+    assert_eq!(full.code(), tonic::Code::ResourceExhausted);
+
+    let e = r
+        .step(&id, observation(&info, 2, 14, Some(0.75)))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    assert!(e.to_string().contains("the step panicked"), "{e}");
+    assert!(e.to_string().contains("the session is closed"), "{e}");
+    assert_eq!(
+        r.manager.get(&id).unwrap_err().code(),
+        tonic::Code::NotFound
+    );
+    let again = r.step(&id, chunk(&info, 2)).await.unwrap_err();
+    assert_eq!(again.code(), tonic::Code::NotFound);
+    // Its slot is free, and the other session steps on.
+    assert_eq!(r.manager.len(), 1);
+    let third = r.open(33).await;
+    r.step(&other, chunk(&info, 2)).await.unwrap();
+    r.step(&third, chunk(&info, 0)).await.unwrap();
+}

@@ -41,6 +41,7 @@ fn settings() -> ManagerSettings {
 struct Rig {
     engine: Arc<ScriptedEngine>,
     manager: Arc<SessionManager<ScriptedEngine>>,
+    pool: Arc<EnginePool>,
 }
 
 impl Rig {
@@ -75,16 +76,21 @@ fn rig_with_factory(
     trace: Option<Arc<dyn TraceSink>>,
 ) -> Rig {
     let engine = Arc::new(ScriptedEngine::new(info));
+    let pool = Arc::new(EnginePool::new(2, 8));
     let manager = Arc::new(SessionManager::new(
         engine.clone(),
-        Arc::new(EnginePool::new(2, 8)),
+        pool.clone(),
         progress,
         Arc::new(ScriptedControllerFactory),
         trace,
         settings,
     ));
     manager.set_readiness(Readiness::Ready);
-    Rig { engine, manager }
+    Rig {
+        engine,
+        manager,
+        pool,
+    }
 }
 
 fn rig() -> Rig {
@@ -165,6 +171,7 @@ async fn gated_session(
         ScriptedProgressFactory {
             imagined: HashMap::new(),
             gate: Some(gate),
+            panic_on: None,
         },
         None,
     );

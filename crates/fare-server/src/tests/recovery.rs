@@ -53,6 +53,7 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
         ScriptedProgressFactory {
             imagined,
             gate: None,
+            panic_on: None,
         },
         None,
     );
@@ -95,4 +96,55 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
         .await
         .unwrap();
     assert_eq!(next.cache_chunks, 4);
+}
+
+/// A step that fails while a generation it started still runs (at the recovery of chunk 4
+/// the Prefix fails and the Reset is held): the failure is answered at once, but the step
+/// stays admitted until the held Reset is done, and the session then steps on.
+#[tokio::test]
+async fn no_generation_outlives_its_step() {
+    let imagined = HashMap::from([
+        (HypothesisKind::Continue, 0.0),
+        (HypothesisKind::Prefix, 0.6),
+        (HypothesisKind::Reset, 0.3),
+    ]);
+    let r = rig_with(
+        settings(),
+        ScriptedProgressFactory {
+            imagined,
+            ..Default::default()
+        },
+        None,
+    );
+    let id = r.open(6).await;
+    let info = r.engine.info_clone();
+    let progress = [None, Some(0.3), Some(0.2), Some(0.0)];
+    for (k, p) in progress.iter().enumerate() {
+        r.step(&id, observation(&info, k as u64, 10 + k as u8, *p))
+            .await
+            .unwrap();
+    }
+    assert_eq!(r.pool.admitted(), 0);
+    let release = r.engine.hold_generate_once(4, HypothesisKind::Reset);
+    r.engine.fail_generate_once(4, HypothesisKind::Prefix);
+    let e = r
+        .step(&id, observation(&info, 4, 14, Some(0.01)))
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("injected failure"), "{e}");
+    // Answered, and still admitted: the held Reset belongs to the failed step.
+    assert_eq!(r.pool.admitted(), 1);
+    assert!(!r.engine.log().contains(&"generated 4 reset".to_owned()));
+    release.send(()).unwrap();
+    // The step after it starts only once the held generation is done.
+    let out = r
+        .step(&id, observation(&info, 4, 14, Some(0.01)))
+        .await
+        .unwrap();
+    assert_eq!(out.chunk_index, 4);
+    let log = r.engine.log();
+    let held = log.iter().position(|l| l == "generated 4 reset").unwrap();
+    let ingests: Vec<usize> = (0..log.len()).filter(|&i| log[i] == "ingest 4").collect();
+    assert_eq!(ingests.len(), 2, "{log:?}");
+    assert!(held < ingests[1], "{log:?}");
 }

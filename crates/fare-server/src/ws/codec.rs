@@ -698,10 +698,7 @@ mod tests {
         nils.extend_from_slice(&(mb as u32).to_be_bytes());
         nils.resize(5 + mb, 0xc0);
         // Deep nesting: lists of one list, as deep as allowed, then a long list of nils.
-        let mut deep = Vec::new();
-        for _ in 0..MAX_DEPTH - 1 {
-            deep.push(0x91);
-        }
+        let mut deep = vec![0x91; MAX_DEPTH - 1];
         deep.push(0xdd);
         deep.extend_from_slice(&(mb as u32).to_be_bytes());
         deep.resize(deep.len() + mb, 0xc0);
