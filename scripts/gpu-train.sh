@@ -28,4 +28,4 @@ STATE=$OUT/state
 if [ -d gpu-state ] && [ ! -d "$STATE" ]; then mkdir -p "$OUT" && cp -r gpu-state "$STATE"; fi
 # shellcheck disable=SC2086
 "$PY" training/train.py --data $DATA --out "$OUT/ckpt" --resume "$STATE" --device cuda \
-  --vae-from models/bench-v2 "$@" 2>&1 | tee "$OUT/train.log"
+  --vae-from models/bench-v3 "$@" 2>&1 | tee "$OUT/train.log"

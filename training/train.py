@@ -1,8 +1,8 @@
 """Trains the `bench` LingBot-VA (the real architecture at small sizes) on successful demos and
 writes a checkpoint folder fare serves through the same loader as the released one:
 
-    python training/train.py --data /work/data/bench-v2 --out /work/ckpt/bench-v2 --seed 0
-    fare serve --config /work/ckpt/bench-v2/fare.toml
+    python training/train.py --data DATA... --out CKPT --resume STATE --seed 0   # training/bench-v3.sh
+    fare serve --config CKPT/fare.toml
 
 Stages (each logged, with a tqdm bar):
 1. action statistics: per canonical channel q01/q99 of the executed actions (fare's quantile
@@ -515,6 +515,12 @@ def train_transformer(a, run, cfg, text, train_eps, fh, tqdm, eval_fn, dev, amp)
     with torch.no_grad():  # zero-init the output heads (diffusion transformer practice)
         for lin in (model.proj_out, model.action_proj_out):
             lin.weight.mul_(0.1); lin.bias.zero_()
+    if a.init_transformer:
+        init = lb.LingBot.load(os.path.join(a.init_transformer, 'transformer'))
+        if init.cfg != model.cfg:
+            raise ValueError(f'--init-transformer {a.init_transformer}: its config {init.cfg} is not this run\'s {model.cfg}')
+        model.load_state_dict(init.state_dict())
+        log(f'[transformer] initialised from {a.init_transformer}/transformer', fh)
     model.to(dev)
     n = sum(p.numel() for p in model.parameters())
     log(f'[transformer] {cfg["num_layers"]} layers x width {cfg["num_attention_heads"]*cfg["attention_head_dim"]} '
@@ -645,18 +651,23 @@ width = 16
 
 
 def plot(out, vae_hist, tf_hist):
+    """loss_curves.png: the VAE's reconstruction (when this run trained one) and the
+    transformer's flow losses, smoothed over 20 steps."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    panels = (['vae'] if vae_hist else []) + (['transformer'] if tf_hist else [])
+    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(5 * max(len(panels), 1), 3.6), squeeze=False)
     sm = lambda y, k=20: np.convolve(y, np.ones(k) / k, mode='valid') if len(y) > k else np.array(y)
-    if vae_hist:
-        ax[0].semilogy(sm([h[1] for h in vae_hist]), label='reconstruction mse')
-        ax[0].set_title('VAE'); ax[0].set_xlabel('step'); ax[0].legend()
-    if tf_hist:
-        ax[1].semilogy(sm([h[1] for h in tf_hist]), label='video flow loss')
-        ax[1].semilogy(sm([h[2] for h in tf_hist]), label='action flow loss')
-        ax[1].set_title('transformer (flow matching)'); ax[1].set_xlabel('step'); ax[1].legend()
+    for ax, what in zip(axes[0], panels):
+        if what == 'vae':
+            ax.semilogy(sm([h[1] for h in vae_hist]), label='reconstruction mse')
+            ax.set_title('VAE')
+        else:
+            ax.semilogy(sm([h[1] for h in tf_hist]), label='video flow loss')
+            ax.semilogy(sm([h[2] for h in tf_hist]), label='action flow loss')
+            ax.set_title('transformer (flow matching)')
+        ax.set_xlabel('step'); ax.legend()
     fig.tight_layout(); fig.savefig(os.path.join(out, 'loss_curves.png'), dpi=80); plt.close(fig)
 
 
@@ -734,6 +745,9 @@ def main():
     ap.add_argument('--patch', type=int, default=1, choices=[1, 2],
                     help='spatial patch of a video token (1: one token per latent pixel, so the 64x64 top view '
                          'has 4x4 tokens; 2: LingBot-VA\'s 2x2)')
+    ap.add_argument('--init-transformer', help='start the transformer from this checkpoint folder\'s transformer/ '
+                                               '(same architecture) instead of random weights, e.g. to train '
+                                               'models/bench-v3 further; a --resume state takes precedence')
     ap.add_argument('--mix', type=parse_mix, default=parse_mix('continue=0.4,prefix=0.3,reset=0.3'),
                     help='fractions of the history forms among the training sequences')
     ap.add_argument('--steps', type=int, default=20000)

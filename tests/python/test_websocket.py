@@ -55,7 +55,7 @@ def unpackb(b):
 
 def start_ws_server():
     return start_server(
-        extra_args=["--ws-bind", "127.0.0.1:0", "--model-dir", str(REPO / "models/bench-v2")],
+        extra_args=["--ws-bind", "127.0.0.1:0", "--model-dir", str(REPO / "models/bench-v3")],
         pattern=r"websocket \(LingBot-VA protocol\) on ([0-9.]+:[0-9]+)")
 
 

@@ -2,7 +2,7 @@
 //!
 //! ```sh
 //! cargo run --release -p fare-sim --example record -- \
-//!     --episodes 200 --out data/bench-v2 --seed 0 --top 64x64 --wrist 32x32 \
+//!     --episodes 200 --out data/bench --seed 0 --top 64x64 --wrist 32x32 \
 //!     --action-per-frame 16
 //! ```
 //!

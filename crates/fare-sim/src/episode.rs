@@ -329,25 +329,27 @@ impl Pusher {
             expert.stage(),
             Stage::Approach | Stage::Descend | Stage::Carry
         );
-        if self.active.is_none() && self.left > 0 && eligible {
-            if self.rng.random::<f32>() < self.cfg.start_chance {
-                let steps = self.rng.random_range(self.cfg.steps[0]..=self.cfg.steps[1]);
-                let [lo, hi] = self.cfg.speed_m;
-                let speed = if hi > lo {
-                    self.rng.random_range(lo..=hi)
-                } else {
-                    lo
-                };
-                let dir = self
-                    .rng
-                    .random_range(-std::f32::consts::PI..std::f32::consts::PI);
-                self.active = Some(Push {
-                    step: t,
-                    steps: u64::from(steps),
-                    velocity_m: [speed * dir.cos(), speed * dir.sin()],
-                });
-                self.left -= 1;
-            }
+        if self.active.is_none()
+            && self.left > 0
+            && eligible
+            && self.rng.random::<f32>() < self.cfg.start_chance
+        {
+            let steps = self.rng.random_range(self.cfg.steps[0]..=self.cfg.steps[1]);
+            let [lo, hi] = self.cfg.speed_m;
+            let speed = if hi > lo {
+                self.rng.random_range(lo..=hi)
+            } else {
+                lo
+            };
+            let dir = self
+                .rng
+                .random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            self.active = Some(Push {
+                step: t,
+                steps: u64::from(steps),
+                velocity_m: [speed * dir.cos(), speed * dir.sin()],
+            });
+            self.left -= 1;
         }
         let Some(p) = self.active else { return };
         let arm = &sim.arms[expert.arm()];

@@ -104,7 +104,9 @@ pub fn check_seed_overlap(first: u64, episodes: u32, trained: &[[u64; 2]]) -> Re
     let last = first + u64::from(episodes.max(1)) - 1;
     if let Some([a, b]) = trained.iter().find(|[a, b]| *a <= last && first <= *b) {
         bail!(
-            "--seed {first} --episodes {episodes}: seeds {}..={} were training seeds of this              model (stats.json training_seeds include {a}..={b}); evaluate on seeds from {}              (the default) and calibrate on seeds from {CALIBRATION_SEEDS_START}",
+            "--seed {first} --episodes {episodes}: seeds {}..={} were training seeds of this \
+             model (stats.json training_seeds include {a}..={b}); evaluate on seeds from {} \
+             (the default) and calibrate on seeds from {CALIBRATION_SEEDS_START}",
             first.max(*a),
             last.min(*b),
             EVALUATION_SEEDS.start

@@ -103,6 +103,54 @@ pub struct VariantSummary {
     /// With `--label-hypotheses`: the counterfactual labels of the first recoveries.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub labels: Option<LabelSummary>,
+    /// With `--label-hypotheses` and `base` in the run: the perfect-chooser ceiling, the
+    /// success rate if every labelled episode took a hypothesis that succeeds when forced
+    /// (where one does) and every other seed kept base's outcome (up to its first recovery a
+    /// variant's episode is base's: the same scene and failures).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub perfect_chooser: Option<Ceiling>,
+}
+
+/// The perfect-chooser ceiling of a labelled variant, against base on the same seeds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Ceiling {
+    /// The ceiling's success rate and interval, over the seeds both ran.
+    pub rate: Rate,
+    /// Base's successes on those seeds.
+    pub base_successes: usize,
+    /// (ceiling - base) / seeds.
+    pub over_base: f64,
+}
+
+impl Ceiling {
+    /// `eps`: the variant's episodes; `base`: base's, matched by seed.
+    fn of(eps: &[&EpisodeRecord], base: &[&EpisodeRecord]) -> Self {
+        let base: BTreeMap<u64, bool> = base.iter().map(|e| (e.seed, e.success)).collect();
+        let (mut n, mut k, mut kb) = (0, 0, 0);
+        for e in eps {
+            let Some(&b) = base.get(&e.seed) else {
+                continue;
+            };
+            let some = e
+                .label
+                .as_ref()
+                .is_some_and(|l| l.consistent() && l.forced.keys().any(|name| l.succeeds(name)));
+            n += 1;
+            kb += usize::from(b);
+            k += usize::from(b || some);
+        }
+        let frac = |k: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
+        Ceiling {
+            rate: Rate {
+                episodes: n,
+                successes: k,
+                success_rate: frac(k),
+                ci95: stats::wilson(k, n),
+            },
+            base_successes: kb,
+            over_base: frac(k) - frac(kb),
+        }
+    }
 }
 
 impl VariantSummary {
@@ -193,6 +241,7 @@ impl VariantSummary {
                         .filter_map(|e| e.label.as_ref().map(|l| (l, e.success))),
                 )
             }),
+            perfect_chooser: None,
         }
     }
 }
@@ -243,10 +292,15 @@ impl Report {
         };
         let mut variants = BTreeMap::new();
         let mut paired = BTreeMap::new();
-        let base: Vec<bool> = of(Variant::Base).iter().map(|e| e.success).collect();
+        let base_eps = of(Variant::Base);
+        let base: Vec<bool> = base_eps.iter().map(|e| e.success).collect();
         for &v in &args.variants {
             let eps = of(v);
-            variants.insert(v.name().to_owned(), VariantSummary::of(&eps));
+            let mut summary = VariantSummary::of(&eps);
+            if summary.labels.is_some() && !base_eps.is_empty() {
+                summary.perfect_chooser = Some(Ceiling::of(&eps, &base_eps));
+            }
+            variants.insert(v.name().to_owned(), summary);
             if v != Variant::Base && !base.is_empty() {
                 let mine: Vec<bool> = eps.iter().map(|e| e.success).collect();
                 paired.insert(
@@ -357,15 +411,29 @@ pub fn markdown(r: &Report) -> String {
         ));
     }
     if r.variants.values().any(|v| v.labels.is_some()) {
-        s.push_str("\nCounterfactual labels of each recovered episode's first recovery (`--label-hypotheses`: the episode run again with that hypothesis forced there and no recovery after it; Prefix counts only where an anchor qualified):\n\n| variant | labelled | success if continue | if prefix (no anchor) | if reset | some succeeds | chosen succeeds | chosen is a best | variant succeeded | inconsistent |\n|---|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str("\nCounterfactual labels of each recovered episode's first recovery (`--label-hypotheses`: the episode run again with that hypothesis forced there and no recovery after it; Prefix counts only where an anchor qualified):\n\n| variant | labelled | success if continue | if prefix (no anchor) | if reset | some succeeds | chosen succeeds | chosen is a best | variant succeeded | inconsistent | perfect chooser (95% CI), vs base |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
         for name in &r.order {
             let Some(l) = &r.variants[name].labels else {
                 continue;
             };
             let n = l.episodes - l.inconsistent;
             let of = |k: &str| format!("{}/{n}", l.success_if.get(k).copied().unwrap_or(0));
+            let ceiling = r.variants[name].perfect_chooser.as_ref().map_or_else(
+                || "-".to_owned(),
+                |c| {
+                    format!(
+                        "{}/{} = {:.3} ({:.3}-{:.3}), {:+.3}",
+                        c.rate.successes,
+                        c.rate.episodes,
+                        c.rate.success_rate,
+                        c.rate.ci95[0],
+                        c.rate.ci95[1],
+                        c.over_base
+                    )
+                },
+            );
             s.push_str(&format!(
-                "| {name} | {} | {} | {} ({}) | {} | {}/{n} | {}/{n} | {}/{n} | {}/{n} | {} |\n",
+                "| {name} | {} | {} | {} ({}) | {} | {}/{n} | {}/{n} | {}/{n} | {}/{n} | {} | {ceiling} |\n",
                 l.episodes,
                 of("continue"),
                 of("prefix"),
@@ -505,4 +573,87 @@ pub fn write_all(dir: &Path, r: &Report, episodes: &[EpisodeRecord]) -> Result<(
     }
     f.flush()?;
     plot_success(r, &dir.join("success.png"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::label::{Forced, HypothesisLabel};
+    use super::*;
+
+    fn episode(seed: u64, success: bool, label: Option<HypothesisLabel>) -> EpisodeRecord {
+        EpisodeRecord {
+            variant: if label.is_some() { "fare" } else { "base" }.into(),
+            seed,
+            success,
+            success_step: None,
+            steps: 0,
+            chunks: 0,
+            recoveries: u32::from(label.is_some()),
+            failures: Vec::new(),
+            recovery_steps: Vec::new(),
+            deferrals: BTreeMap::new(),
+            final_phi: 0.0,
+            grasped: false,
+            closed_away: Vec::new(),
+            closes: Vec::new(),
+            chunk_ms: Vec::new(),
+            model_ms: 0.0,
+            label,
+        }
+    }
+
+    fn label(chunk_of_reset: u64, reset_succeeds: bool) -> HypothesisLabel {
+        let forced = |chunk, committed: &str, success| Forced {
+            chunk: Some(chunk),
+            committed: committed.into(),
+            success,
+            final_phi: 0.0,
+        };
+        HypothesisLabel {
+            chunk: 2,
+            chosen: "continue".into(),
+            forced: [
+                ("continue".to_owned(), forced(2, "continue", false)),
+                ("prefix".to_owned(), forced(2, "continue", true)),
+                (
+                    "reset".to_owned(),
+                    forced(chunk_of_reset, "reset", reset_succeeds),
+                ),
+            ]
+            .into(),
+        }
+    }
+
+    #[test]
+    fn the_perfect_chooser_takes_the_best_forced_run_or_base() {
+        let base = [
+            episode(10, true, None),
+            episode(11, false, None),
+            episode(12, false, None),
+            episode(13, false, None),
+            episode(14, false, None),
+        ];
+        let fare = [
+            // Unlabelled: base's outcome stands (a success here).
+            episode(10, false, None),
+            // A forced Reset succeeds: the ceiling gains it.
+            episode(11, false, Some(label(2, true))),
+            // Only the anchorless Prefix (a Continue in truth) "succeeded": no gain.
+            episode(12, false, Some(label(2, false))),
+            // Inconsistent label (the forced Reset recovered elsewhere): no gain.
+            episode(13, false, Some(label(3, true))),
+            // A seed base did not run is left out.
+            episode(99, true, Some(label(2, true))),
+        ];
+        let c = Ceiling::of(
+            &fare.iter().collect::<Vec<_>>(),
+            &base.iter().collect::<Vec<_>>(),
+        );
+        assert_eq!(
+            (c.rate.episodes, c.rate.successes, c.base_successes),
+            (4, 2, 1)
+        );
+        assert!((c.over_base - 0.25).abs() < 1e-12);
+        assert_eq!(c.rate.ci95, stats::wilson(2, 4));
+    }
 }
