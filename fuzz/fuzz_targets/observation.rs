@@ -10,7 +10,8 @@ use fare_proto::v1;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 
-fn spec() -> ObservationSpec {
+/// The spec; `any_view_size` as the websocket front end's sessions have it.
+fn spec(any_view_size: bool) -> ObservationSpec {
     ObservationSpec {
         cameras: vec![
             CameraSpec {
@@ -27,6 +28,7 @@ fn spec() -> ObservationSpec {
         keyframes_per_chunk: 2,
         actions_per_chunk: 4,
         action_channels: 2,
+        any_view_size,
     }
 }
 
@@ -34,7 +36,8 @@ fuzz_target!(|data: &[u8]| {
     let Some((&selector, payload)) = data.split_first() else {
         return;
     };
-    let spec = spec();
+    // The selector's top bit: views at any size (resized) or at their camera's only.
+    let spec = spec(selector & 0x80 != 0);
     match selector % 3 {
         0 | 1 => {
             let Ok(obs) = v1::Observation::decode(payload) else {
@@ -53,8 +56,11 @@ fuzz_target!(|data: &[u8]| {
                     };
                     assert_eq!(o.keyframes.len(), want);
                     for k in o.keyframes.iter() {
+                        assert_eq!(k.views.len(), spec.cameras.len());
                         for (view, cam) in k.views.iter().zip(&spec.cameras) {
-                            assert_eq!(view.dimensions(), (cam.width, cam.height));
+                            if !spec.any_view_size {
+                                assert_eq!(view.dimensions(), (cam.width, cam.height));
+                            }
                         }
                     }
                     if let Some(a) = &o.executed_actions {
