@@ -108,6 +108,11 @@ impl HypothesisLabel {
             .get(name)
             .is_some_and(|f| f.success && f.committed == name)
     }
+
+    /// Whether some forced hypothesis succeeded (on a consistent label).
+    pub fn some_succeeds(&self) -> bool {
+        self.consistent() && self.forced.keys().any(|name| self.succeeds(name))
+    }
 }
 
 /// The labels of a variant, summed.
@@ -145,13 +150,10 @@ impl LabelSummary {
                 s.inconsistent += 1;
                 continue;
             }
-            let mut some = false;
             for (name, n) in s.success_if.iter_mut() {
-                if l.succeeds(name) {
-                    *n += 1;
-                    some = true;
-                }
+                *n += usize::from(l.succeeds(name));
             }
+            let some = l.some_succeeds();
             if l.forced
                 .get("prefix")
                 .is_some_and(|f| f.committed != "prefix")

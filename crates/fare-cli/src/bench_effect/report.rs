@@ -131,10 +131,7 @@ impl Ceiling {
             let Some(&b) = base.get(&e.seed) else {
                 continue;
             };
-            let some = e
-                .label
-                .as_ref()
-                .is_some_and(|l| l.consistent() && l.forced.keys().any(|name| l.succeeds(name)));
+            let some = e.label.as_ref().is_some_and(|l| l.some_succeeds());
             n += 1;
             kb += usize::from(b);
             k += usize::from(b || some);

@@ -5,10 +5,11 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use fare_controller::Revision;
-use fare_proto::domain::HypothesisKind;
+use fare_proto::domain::{HypothesisKind, StepOutput};
 use tokio::time::Instant;
 
-use super::{gated_session, observation, rig_with, settings};
+use super::{gated_session, observation, rig_with, settings, Rig};
+use crate::engine::EngineInfo;
 use crate::testing::ScriptedProgressFactory;
 
 #[tokio::test]
@@ -41,8 +42,12 @@ async fn continue_is_generated_before_progress_returns() {
     );
 }
 
-#[tokio::test]
-async fn the_recovery_path_commits_the_chosen_hypothesis() {
+/// A rig whose scripted p^ makes Prefix win a recovery, with session `seed` stepped
+/// through `progress` (chunk k's observation has pixel value 10 + k): the outputs.
+async fn recovering_session(
+    seed: u64,
+    progress: &[Option<f32>],
+) -> (Rig, String, EngineInfo, Vec<StepOutput>) {
     let imagined = HashMap::from([
         (HypothesisKind::Continue, 0.0),
         (HypothesisKind::Prefix, 0.6),
@@ -52,20 +57,25 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
         settings(),
         ScriptedProgressFactory {
             imagined,
-            gate: None,
-            panic_on: None,
+            ..Default::default()
         },
         None,
     );
-    let id = r.open(4).await;
+    let id = r.open(seed).await;
     let info = r.engine.info_clone();
-    // Progress: good, good, then stagnating (<= epsilon_p = 0.03) twice (N_s = 2).
-    let progress = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
     let mut outs = Vec::new();
     for (k, p) in progress.iter().enumerate() {
         let obs = observation(&info, k as u64, 10 + k as u8, *p);
         outs.push(r.step(&id, obs).await.unwrap());
     }
+    (r, id, info, outs)
+}
+
+#[tokio::test]
+async fn the_recovery_path_commits_the_chosen_hypothesis() {
+    // Progress: good, good, then stagnating (<= epsilon_p = 0.03) twice (N_s = 2).
+    let progress = [None, Some(0.3), Some(0.2), Some(0.0), Some(0.01)];
+    let (r, id, info, outs) = recovering_session(4, &progress).await;
     for o in &outs[..4] {
         assert!(!o.decision.triggered());
         assert_eq!(o.decision.choice(), Revision::Continue);
@@ -103,27 +113,8 @@ async fn the_recovery_path_commits_the_chosen_hypothesis() {
 /// stays admitted until the held Reset is done, and the session then steps on.
 #[tokio::test]
 async fn no_generation_outlives_its_step() {
-    let imagined = HashMap::from([
-        (HypothesisKind::Continue, 0.0),
-        (HypothesisKind::Prefix, 0.6),
-        (HypothesisKind::Reset, 0.3),
-    ]);
-    let r = rig_with(
-        settings(),
-        ScriptedProgressFactory {
-            imagined,
-            ..Default::default()
-        },
-        None,
-    );
-    let id = r.open(6).await;
-    let info = r.engine.info_clone();
-    let progress = [None, Some(0.3), Some(0.2), Some(0.0)];
-    for (k, p) in progress.iter().enumerate() {
-        r.step(&id, observation(&info, k as u64, 10 + k as u8, *p))
-            .await
-            .unwrap();
-    }
+    // Stagnating at chunk 3, so chunk 4 recovers (as above).
+    let (r, id, info, _) = recovering_session(6, &[None, Some(0.3), Some(0.2), Some(0.0)]).await;
     assert_eq!(r.pool.admitted(), 0);
     let release = r.engine.hold_generate_once(4, HypothesisKind::Reset);
     r.engine.fail_generate_once(4, HypothesisKind::Prefix);
