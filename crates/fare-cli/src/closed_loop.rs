@@ -124,7 +124,9 @@ fn endpoint(server: &str) -> String {
     }
 }
 
-/// A connected client with what the server said about itself.
+/// A connected client with what the server said about itself. A clone shares the
+/// connection (tonic multiplexes the calls of its clones over it).
+#[derive(Clone)]
 pub struct Connection {
     client: WorldActionServiceClient<Channel>,
     api_key: Option<String>,

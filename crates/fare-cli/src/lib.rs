@@ -12,14 +12,18 @@
 //! - [`tools`]: `fare init-tiny`, `fare check-parity`, `fare progress-probe`.
 //! - [`replay`](mod@replay): `fare replay`, a trace re-run under another FaRe config.
 //! - [`plot`]: `fare plot`, the paper's Fig. 4 for a traced episode.
+//! - [`grm`]: `fare progress-serve` and `fare progress-eval`, the learned progress model.
+//! - [`progress_data`]: `fare progress-data`, frames of fare-sim labelled with their true progress.
 
 pub mod bench;
 pub mod bench_effect;
 pub mod closed_loop;
 pub mod demo;
 pub mod display;
+pub mod grm;
 pub mod local;
 pub mod plot;
+pub mod progress_data;
 pub mod replay;
 pub mod tools;
 

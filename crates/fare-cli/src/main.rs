@@ -96,6 +96,15 @@ enum Command {
     /// Draw a traced episode as the paper's Fig. 4 (p_t, P_t, P*, recoveries, J terms,
     /// camera views) to a PNG or SVG.
     Plot(PlotArgs),
+    /// Write frames of fare-sim (expert and bench-model episodes, real and imagined)
+    /// labelled with their true progress, for training the learned progress model.
+    ProgressData(fare_cli::progress_data::ProgressDataArgs),
+    /// Serve the learned hop-progress model (models/grm-sim) over the OpenAI-compatible
+    /// API that fare's `openai` progress backend calls, as vLLM serves GRM.
+    ProgressServe(fare_cli::grm::ProgressServeArgs),
+    /// Measure the learned progress model on a `fare progress-data` folder of held-out
+    /// seeds: Pearson r and sign accuracy of its hops, real and imagined.
+    ProgressEval(fare_cli::grm::ProgressEvalArgs),
 }
 
 #[derive(clap::Args)]
@@ -341,6 +350,22 @@ fn main() -> ExitCode {
                 Ok(false) => return ExitCode::FAILURE,
                 Err(e) => Err(e),
             }
+        }
+        Command::ProgressServe(args) => {
+            init_tracing(&cli.log);
+            runtime().and_then(|rt| rt.block_on(fare_cli::grm::serve(&args)))
+        }
+        Command::ProgressEval(args) => fare_cli::grm::eval(&args).and_then(|r| {
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", fare_cli::grm::table(&r));
+            }
+            Ok(())
+        }),
+        Command::ProgressData(args) => {
+            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
+            fare_cli::progress_data::run(&args)
         }
         Command::BenchEffect(args) => {
             // The in-process server logs at warn unless asked otherwise: the bars are the

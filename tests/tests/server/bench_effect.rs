@@ -11,6 +11,8 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         variants: vec![Variant::Base, Variant::NoTrigger],
         failures: bench_effect::parse_failures("mix").unwrap(),
         progress: ProgressSource::Oracle,
+        grm_model: None,
+        progress_url: None,
         json: true,
         out,
         model_dir: None,
@@ -21,6 +23,7 @@ fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
         fare: Vec::new(),
         without_robot_state: false,
         label_hypotheses: false,
+        jobs: 2,
         progress_bars: false,
     }
 }
@@ -108,6 +111,8 @@ async fn forcing_the_chosen_hypothesis_reproduces_the_episode() {
         variants: vec![Variant::Base, Variant::NoTrigger],
         max_chunks: Some(2),
         label_hypotheses: true,
+        // p_t and p̂ from the learned progress model, served in-process over HTTP
+        progress: ProgressSource::Grm,
         ..args(None)
     };
     let run = bench_effect::run_episodes(&a).await.unwrap();
@@ -182,4 +187,105 @@ async fn the_horizon_is_a_step_budget_and_training_seeds_are_refused() {
         let e = format!("{:#}", bench_effect::run_episodes(&bad).await.unwrap_err());
         assert!(e.contains(want), "{e}");
     }
+}
+
+#[test]
+fn progress_data_labels_every_frame_and_progress_eval_reads_it() {
+    use fare_cli::grm::{self, ProgressEvalArgs};
+    use fare_cli::progress_data::{self, ProgressDataArgs};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("data");
+    let a = ProgressDataArgs {
+        out: out.clone(),
+        model_dir: None,
+        seed: 1010,
+        expert_episodes: 1,
+        policy_episodes: 1,
+        failure_share: 1.0,
+        revise_chance: 1.0,
+        max_steps: 96,
+    };
+    progress_data::run(&a).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta.json")).unwrap()).unwrap();
+    let frames: Vec<serde_json::Value> = std::fs::read_to_string(out.join("frames.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let bytes = std::fs::metadata(out.join("frames.bin")).unwrap().len();
+    assert_eq!(meta["frame_bytes"], 64 * 64 * 3 + 2 * 32 * 32 * 3);
+    assert_eq!(bytes, frames.len() as u64 * 18432, "one record per frame");
+    assert_eq!(meta["frames"], frames.len());
+    // Both sources, and imagined frames of forced revisions (revise_chance 1: every chunk
+    // after the first commits a Prefix or a Reset), each labelled with a Φ in [0, 1].
+    for f in &frames {
+        let phi = f["phi"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&phi), "{f}");
+        let r = f["reference"].as_u64().unwrap() as usize;
+        assert_eq!(
+            frames[r]["step"], 0,
+            "the reference is the episode's first frame"
+        );
+        assert_eq!(frames[r]["episode"], f["episode"]);
+    }
+    assert!(frames.iter().any(|f| f["source"] == "expert"));
+    let imagined: Vec<_> = frames.iter().filter(|f| f["kind"] == "imagined").collect();
+    assert!(imagined.len() >= 2, "{}", imagined.len());
+    assert!(imagined
+        .iter()
+        .skip(1)
+        .all(|f| f["revision"] == "prefix" || f["revision"] == "reset"));
+    let hops: Vec<serde_json::Value> = std::fs::read_to_string(out.join("hops.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for h in &hops {
+        let (b, af) = (
+            h["before"].as_u64().unwrap() as usize,
+            h["after"].as_u64().unwrap() as usize,
+        );
+        assert!(b < af && af < frames.len(), "{h}");
+        let want = fare_sim::hop(
+            frames[b]["phi"].as_f64().unwrap() as f32,
+            frames[af]["phi"].as_f64().unwrap() as f32,
+        );
+        assert!(
+            (h["true_hop"].as_f64().unwrap() as f32 - want).abs() < 1e-6,
+            "{h}"
+        );
+        assert_eq!(frames[af]["kind"], h["kind"]);
+    }
+    // The committed progress model scores it: both kinds, finite numbers.
+    let rep = grm::eval(&ProgressEvalArgs {
+        data: out.clone(),
+        model: None,
+        json: false,
+    })
+    .unwrap();
+    for k in ["real", "imagined"] {
+        let g = &rep.groups[k];
+        assert!(
+            g.hops > 0 && g.pearson_r.is_finite() && g.mae.is_finite(),
+            "{k}: {g:?}"
+        );
+    }
+    assert!(grm::table(&rep).contains("| imagined |"));
+    // Training seeds are refused.
+    let train = dir.path().join("train");
+    progress_data::run(&ProgressDataArgs {
+        out: train.clone(),
+        seed: 0,
+        policy_episodes: 0,
+        ..a
+    })
+    .unwrap();
+    let e = grm::eval(&ProgressEvalArgs {
+        data: train,
+        model: None,
+        json: false,
+    })
+    .unwrap_err();
+    assert!(format!("{e:#}").contains("training seeds"), "{e:#}");
 }

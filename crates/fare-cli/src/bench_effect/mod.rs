@@ -38,6 +38,7 @@ use fare_controller::{Ablation, FareConfig};
 use fare_proto::v1::{self, Hypothesis};
 use fare_server::config::{Config, ProgressBackend, ServeArgs, CHECKPOINT_CONFIG};
 use fare_sim::{FailureConfig, FailureKind};
+use futures_util::StreamExt;
 use serde::Serialize;
 
 use crate::closed_loop::{
@@ -256,12 +257,18 @@ impl Variant {
     }
 }
 
-/// Where p_t of executed chunks comes from.
+/// Where p_t of executed chunks and p̂ of imagined frames come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ProgressSource {
-    /// The simulator's true progress hop (the `client` backend); goal images for imagined
-    /// frames.
+    /// p_t: the simulator's true progress hop (the `client` backend); p̂: the learned
+    /// progress model (`fare-grm`) over the `openai` backend.
     Oracle,
+    /// p_t and p̂ both from the learned progress model over the `openai` backend, the way a
+    /// deployment with GRM runs.
+    Grm,
+    /// p_t: the simulator's true hop; p̂: the goal-image backend (the setting of the runs
+    /// published before the learned model existed).
+    OracleGoal,
     /// The goal-image backend for executed and imagined frames alike.
     Goal,
 }
@@ -271,8 +278,26 @@ impl ProgressSource {
     pub fn name(self) -> &'static str {
         match self {
             ProgressSource::Oracle => "oracle",
+            ProgressSource::Grm => "grm",
+            ProgressSource::OracleGoal => "oracle-goal",
             ProgressSource::Goal => "goal",
         }
+    }
+
+    /// The backends of (executed, imagined).
+    pub fn backends(self) -> (ProgressBackend, ProgressBackend) {
+        match self {
+            ProgressSource::Oracle => (ProgressBackend::Client, ProgressBackend::Openai),
+            ProgressSource::Grm => (ProgressBackend::Openai, ProgressBackend::Openai),
+            ProgressSource::OracleGoal => (ProgressBackend::Client, ProgressBackend::Goal),
+            ProgressSource::Goal => (ProgressBackend::Goal, ProgressBackend::Goal),
+        }
+    }
+
+    /// Whether a role uses the learned model.
+    pub fn uses_model(self) -> bool {
+        let (e, i) = self.backends();
+        e == ProgressBackend::Openai || i == ProgressBackend::Openai
     }
 }
 
@@ -314,9 +339,17 @@ pub struct BenchEffectArgs {
     /// Injected failures: none, mix, one kind, or a comma list of kinds.
     #[arg(long, default_value = "mix", value_parser = parse_failures)]
     pub failures: FailureConfig,
-    /// Source of p_t for executed chunks.
+    /// Source of p_t for executed chunks and of p̂ for imagined frames.
     #[arg(long, value_enum, default_value_t = ProgressSource::Oracle)]
     pub progress: ProgressSource,
+    /// The learned progress model's folder, served in this process on a loopback port
+    /// (default: the committed `models/grm-sim`).
+    #[arg(long)]
+    pub grm_model: Option<PathBuf>,
+    /// Use a progress endpoint already running here (its `/v1` base URL, e.g. one started
+    /// with `fare progress-serve`) instead of serving `--grm-model` in this process.
+    #[arg(long)]
+    pub progress_url: Option<String>,
     /// Print the results object on stdout as JSON (the table is not printed).
     #[arg(long)]
     pub json: bool,
@@ -354,6 +387,10 @@ pub struct BenchEffectArgs {
     /// (three more episodes per recovered episode; see `bench_effect::label`).
     #[arg(long)]
     pub label_hypotheses: bool,
+    /// Episodes run at once, each its own session on the one server (results do not
+    /// depend on it: every episode is seeded by its own seed).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
     /// Show a progress bar per variant on stderr.
     #[arg(skip = true)]
     pub progress_bars: bool,
@@ -480,7 +517,43 @@ impl EpisodeRecord {
     }
 }
 
-fn resolve_model(dir: &Path) -> Result<Config> {
+/// The learned progress model served in this process on a loopback port.
+struct LocalGrm {
+    addr: std::net::SocketAddr,
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl LocalGrm {
+    async fn start(dir: Option<&Path>) -> Result<Self> {
+        let dir = dir.map_or_else(crate::grm::default_grm_dir, Path::to_owned);
+        let model = fare_grm::GrmModel::load(&dir)
+            .with_context(|| format!("--grm-model {}", dir.display()))?;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(fare_grm::serve(
+            std::sync::Arc::new(model),
+            fare_grm::ServeOptions::default(),
+            listener,
+            async {
+                let _ = stopped.await;
+            },
+        ));
+        Ok(Self { addr, stop, task })
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}/v1", self.addr)
+    }
+
+    async fn shutdown(self) {
+        let _ = self.stop.send(());
+        let _ = self.task.await;
+    }
+}
+
+pub(crate) fn resolve_model(dir: &Path) -> Result<Config> {
     if !dir.join(CHECKPOINT_CONFIG).is_file() {
         bail!(
             "--model-dir {}: no {CHECKPOINT_CONFIG} there (a bench checkpoint written by training/train.py has one)",
@@ -497,14 +570,16 @@ fn resolve_model(dir: &Path) -> Result<Config> {
 
 /// The server configuration of a run: the checkpoint's, on a free local port, with the
 /// progress source's backends and no metrics exporter.
-pub fn server_config(args: &BenchEffectArgs) -> Result<Config> {
+/// `progress_url` is the learned model's endpoint for the sources that use it.
+pub fn server_config(args: &BenchEffectArgs, progress_url: Option<&str>) -> Result<Config> {
     let dir = args.model_dir.clone().unwrap_or_else(default_model_dir);
     let mut cfg = resolve_model(&dir)?;
-    cfg.progress.executed = match args.progress {
-        ProgressSource::Oracle => ProgressBackend::Client,
-        ProgressSource::Goal => ProgressBackend::Goal,
-    };
-    cfg.progress.imagined = ProgressBackend::Goal;
+    (cfg.progress.executed, cfg.progress.imagined) = args.progress.backends();
+    if args.progress.uses_model() {
+        let url = progress_url.context("the learned progress model's URL")?;
+        cfg.progress.openai.base_url = url.to_owned();
+        cfg.progress.openai.model = fare_grm::server::DEFAULT_MODEL_ID.to_owned();
+    }
     if let Some(t) = &args.trace_dir {
         cfg.trace.dir = t.clone();
     }
@@ -550,11 +625,22 @@ pub async fn run_episodes(args: &BenchEffectArgs) -> Result<Run> {
         bail!("--variants: at least one");
     }
     let t0 = Instant::now();
-    let cfg = server_config(args)?;
+    let grm = match (&args.progress_url, args.progress.uses_model()) {
+        (None, true) => Some(LocalGrm::start(args.grm_model.as_deref()).await?),
+        _ => None,
+    };
+    let url = args
+        .progress_url
+        .clone()
+        .or_else(|| grm.as_ref().map(LocalGrm::url));
+    let cfg = server_config(args, url.as_deref())?;
     let model = cfg.model.source_label();
     let server = LocalServer::start(cfg).await?;
     let result = drive(args, &server.addr().to_string()).await;
     server.shutdown().await?;
+    if let Some(g) = grm {
+        g.shutdown().await;
+    }
     Ok(Run {
         episodes: result?,
         wall: t0.elapsed(),
@@ -586,22 +672,37 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
             crate::demo::apply_fare_overrides(f, &args.fare)?;
         }
         let progress = bar(args.episodes as usize, variant.name().to_owned());
+        let mut plain = PlainProgress::new(args, variant.name(), args.episodes as usize);
         let mut successes = 0;
         let mut recovered = Vec::new();
-        for i in 0..u64::from(args.episodes) {
-            let seed = args.seed + i;
-            let ep = episode(&mut conn, args, seed, fare.clone(), fare_enabled)
-                .await
-                .with_context(|| format!("variant {}, seed {seed}", variant.name()))?;
+        let mut outcomes = futures_util::stream::iter(0..u64::from(args.episodes))
+            .map(|i| {
+                let mut conn = conn.clone();
+                let fare = fare.clone();
+                async move {
+                    let seed = args.seed + i;
+                    episode(&mut conn, args, seed, fare, fare_enabled)
+                        .await
+                        .with_context(|| format!("variant {}, seed {seed}", variant.name()))
+                        .map(|ep| (seed, ep))
+                }
+            })
+            .buffered(args.jobs.max(1));
+        let mut done = 0;
+        while let Some(outcome) = outcomes.next().await {
+            let (seed, ep) = outcome?;
             let rec = EpisodeRecord::new(variant, seed, &ep);
             successes += usize::from(rec.success);
             if let Some(first) = label::first_recovery(&ep) {
                 recovered.push((records.len(), first));
             }
             records.push(rec);
+            done += 1;
             progress.inc(1);
-            progress.set_message(format!("success {successes}/{}", i + 1));
+            progress.set_message(format!("success {successes}/{done}"));
+            plain.tick(done, &format!("success {successes}/{done}"));
         }
+        drop(outcomes);
         progress.finish();
         let Some(settings) = fare.as_ref().filter(|_| args.label_hypotheses) else {
             continue;
@@ -633,6 +734,48 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
         progress.finish();
     }
     Ok(records)
+}
+
+/// Progress as plain lines on stderr, for logs (stderr not a terminal, where the bars do not
+/// draw): episodes done, rate and ETA, at most every 30 s and at the end.
+struct PlainProgress {
+    on: bool,
+    name: String,
+    len: usize,
+    started: Instant,
+    last: Instant,
+}
+
+impl PlainProgress {
+    fn new(args: &BenchEffectArgs, name: &str, len: usize) -> Self {
+        use std::io::IsTerminal;
+        let now = Instant::now();
+        Self {
+            on: args.progress_bars && !std::io::stderr().is_terminal(),
+            name: name.to_owned(),
+            len,
+            started: now,
+            last: now,
+        }
+    }
+
+    fn tick(&mut self, done: usize, msg: &str) {
+        if !self.on || (done < self.len && self.last.elapsed() < Duration::from_secs(30)) {
+            return;
+        }
+        self.last = Instant::now();
+        let secs = self.started.elapsed().as_secs_f64();
+        let rate = done as f64 / secs.max(1e-9);
+        let eta = (self.len - done) as f64 / rate.max(1e-9);
+        eprintln!(
+            "{}: {done}/{} episodes, {msg}, {:.1} episodes/min, ETA {:.0} s ({:.0} s so far)",
+            self.name,
+            self.len,
+            rate * 60.0,
+            eta,
+            secs
+        );
+    }
 }
 
 /// Runs the episode `seed` of the experiment with these session settings.

@@ -45,6 +45,15 @@ pub struct ServeArgs {
     /// Base URL of the OpenAI-compatible progress endpoint (progress.openai.base_url).
     #[arg(long, env = "FARE_PROGRESS_URL")]
     pub progress_url: Option<String>,
+    /// Model name sent to that endpoint (progress.openai.model).
+    #[arg(long, env = "FARE_PROGRESS_MODEL")]
+    pub progress_model: Option<String>,
+    /// Backend of p_t for executed chunks (progress.executed).
+    #[arg(long, env = "FARE_PROGRESS_EXECUTED", value_enum)]
+    pub progress_executed: Option<ProgressBackend>,
+    /// Backend of p̂ for imagined frames (progress.imagined).
+    #[arg(long, env = "FARE_PROGRESS_IMAGINED", value_enum)]
+    pub progress_imagined: Option<ProgressBackend>,
     /// Server certificate chain, PEM (server.tls.cert); with --tls-key turns TLS on.
     #[arg(long, env = "FARE_TLS_CERT")]
     pub tls_cert: Option<PathBuf>,
@@ -94,6 +103,15 @@ impl ServeArgs {
         }
         if let Some(u) = &self.progress_url {
             cfg.progress.openai.base_url = u.clone();
+        }
+        if let Some(m) = &self.progress_model {
+            cfg.progress.openai.model = m.clone();
+        }
+        if let Some(b) = self.progress_executed {
+            cfg.progress.executed = b;
+        }
+        if let Some(b) = self.progress_imagined {
+            cfg.progress.imagined = b;
         }
         if let Some(c) = &self.tls_cert {
             cfg.server.tls.cert = c.clone();

@@ -353,7 +353,7 @@ pub struct ActionsSection {
 }
 
 /// A progress backend.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum ProgressBackend {
     /// OpenAI-compatible endpoint (GRM on vLLM).

@@ -75,6 +75,33 @@ fn flags_beat_file_beat_default() {
 }
 
 #[test]
+fn progress_flags_point_both_roles_at_an_endpoint() {
+    // What serving with a learned progress model needs, without a config file.
+    let args = Cli::try_parse_from([
+        "x",
+        "--progress-executed",
+        "openai",
+        "--progress-imagined",
+        "openai",
+        "--progress-url",
+        "http://127.0.0.1:8000/v1",
+        "--progress-model",
+        "fare-grm-sim",
+    ])
+    .unwrap()
+    .serve;
+    let c = Config::from_layers(None, &args).unwrap();
+    assert_eq!(c.progress.executed, ProgressBackend::Openai);
+    assert_eq!(c.progress.imagined, ProgressBackend::Openai);
+    assert_eq!(c.progress.openai.base_url, "http://127.0.0.1:8000/v1");
+    assert_eq!(c.progress.openai.model, "fare-grm-sim");
+    // Without the flags, the embedded default's backends.
+    let c = Config::from_layers(None, &ServeArgs::default()).unwrap();
+    assert_eq!(c.progress.executed, ProgressBackend::Client);
+    assert!(Cli::try_parse_from(["x", "--progress-imagined", "client2"]).is_err());
+}
+
+#[test]
 fn bad_values_name_their_key() {
     let cases = [
         ("[server]\nmax_sessions = 0\n", "config key server.max_sessions: must be >= 1"),
