@@ -44,7 +44,10 @@ pub fn build_backend(
         BackendConfig::Openai(c) => Arc::new(OpenAiBackend::with_options(
             c.clone(),
             OpenAiOptions {
-                field_path: path.to_owned(),
+                field_path: opts
+                    .openai_section
+                    .clone()
+                    .unwrap_or_else(|| path.to_owned()),
                 ..opts.clone()
             },
         )?),

@@ -43,11 +43,17 @@ impl ModelProgressFactory {
     /// From `[progress]` and the server's progress deadline.
     pub fn from_config(cfg: &Config) -> Result<Self, ConfigError> {
         let pc = progress_config(&cfg.progress)?;
-        let models =
-            ProgressModels::from_config(&pc, "progress").map_err(|e| ConfigError::Invalid {
+        // The server's file keeps one `[progress.openai]` for both roles: errors name it.
+        let opts = fare_progress::OpenAiOptions {
+            openai_section: Some("progress.openai".into()),
+            ..fare_progress::OpenAiOptions::default()
+        };
+        let models = ProgressModels::from_config_with(&pc, "progress", &opts).map_err(|e| {
+            ConfigError::Invalid {
                 key: "progress".into(),
                 message: format!("cannot build the progress backends: {e}"),
-            })?;
+            }
+        })?;
         Ok(Self {
             models,
             executed: cfg.progress.executed,

@@ -56,6 +56,10 @@ const DEFAULT_API_PATH: &str = "/v1";
 pub struct OpenAiOptions {
     /// Config path used in error messages (e.g. `progress.executed`).
     pub field_path: String,
+    /// Where the caller's own file keeps the OpenAI settings, when that is a section shared
+    /// by both roles (a `fare serve` file's `progress.openai`): [`crate::roles::build_backend`]
+    /// then names its keys there instead of under the role's path. `None`: the role's path.
+    pub openai_section: Option<String>,
     /// The breaker's clock.
     pub clock: Arc<dyn Clock>,
     /// What waits between retries.
@@ -66,6 +70,7 @@ impl Default for OpenAiOptions {
     fn default() -> Self {
         OpenAiOptions {
             field_path: "openai".to_owned(),
+            openai_section: None,
             clock: Arc::new(SystemClock),
             sleeper: Arc::new(TokioSleeper),
         }

@@ -235,6 +235,7 @@ async fn an_estimate_cancelled_in_its_backoff_counts_the_failed_attempt() {
         },
         OpenAiOptions {
             field_path: "progress.executed".into(),
+            openai_section: None,
             clock: Arc::new(ManualClock::new()),
             sleeper: Arc::new(EndlessBackoff),
         },

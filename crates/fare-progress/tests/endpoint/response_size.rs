@@ -140,3 +140,37 @@ async fn an_error_status_keeps_its_status_whatever_its_body_size() {
     }
     assert_eq!(b.stats().endpoint_failures, 1);
 }
+
+#[tokio::test]
+async fn a_shared_openai_section_is_named_in_the_error() {
+    // A `fare serve` file keeps both roles' OpenAI settings in one `[progress.openai]`.
+    let fake = FakeOpenAi::start(FakeOptions::new(MODEL)).await;
+    let cfg = OpenAiConfig {
+        api_key_env: None,
+        max_retries: 0,
+        max_response_bytes: CAP,
+        ..OpenAiConfig::new(fake.base_url(), MODEL)
+    };
+    let opts = fare_progress::OpenAiOptions {
+        openai_section: Some("progress.openai".into()),
+        ..fare_progress::OpenAiOptions::default()
+    };
+    let b = fare_progress::roles::build_backend(
+        &fare_progress::BackendConfig::Openai(cfg),
+        "progress.executed",
+        &opts,
+    )
+    .unwrap();
+    fake.push([Reply::DeclaredLength(CAP as u64 + 1)]);
+    let e = tokio::time::timeout(
+        FAST,
+        b.estimate(episode().hop(&obs(0.2), &obs(0.4)).unwrap()),
+    )
+    .await
+    .unwrap()
+    .unwrap_err();
+    assert!(
+        matches!(&e, ProgressError::ResponseTooLarge { field, .. } if field == "progress.openai.max_response_bytes"),
+        "{e:?}"
+    );
+}

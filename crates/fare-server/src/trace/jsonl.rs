@@ -228,8 +228,11 @@ impl SessionTrace for JsonlSessionTrace {
             unix_ms: unix_ms(),
             reason,
         });
+        // The session's record is complete: put it on disk before saying so (this runs
+        // on the session's own writer thread, never on the runtime).
+        let synced = self.out.get_ref().sync_all();
         self.closed = true;
         self.retention.close(&self.session_id);
-        r
+        r.and(synced)
     }
 }

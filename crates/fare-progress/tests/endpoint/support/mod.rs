@@ -32,6 +32,7 @@ pub fn backend(cfg: OpenAiConfig) -> (OpenAiBackend, Arc<ManualClock>, Arc<Recor
         cfg,
         OpenAiOptions {
             field_path: "progress.executed".into(),
+            openai_section: None,
             clock: clock.clone(),
             sleeper: sleeper.clone(),
         },
