@@ -206,7 +206,7 @@ async fn serve(args: ServeArgs) -> Result<bool> {
     match ready {
         Readiness::Ready => println!(
             "fare serve: model ready ({}, {}), health SERVING",
-            cfg.model.source_label(),
+            cfg.model.source_detail(),
             cfg.model.device
         ),
         Readiness::Failed(why) => {

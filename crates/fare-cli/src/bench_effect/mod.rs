@@ -634,7 +634,7 @@ pub async fn run_episodes(args: &BenchEffectArgs) -> Result<Run> {
         .clone()
         .or_else(|| grm.as_ref().map(LocalGrm::url));
     let cfg = server_config(args, url.as_deref())?;
-    let model = cfg.model.source_label();
+    let model = cfg.model.source_detail();
     let server = LocalServer::start(cfg).await?;
     let result = drive(args, &server.addr().to_string()).await;
     server.shutdown().await?;

@@ -287,8 +287,25 @@ pub struct ModelSection {
 }
 
 impl ModelSection {
-    /// "preset:small", "dir:/models/x": how GetServerInfo names the model source.
+    /// "preset:small", "dir:bench-v3": how GetServerInfo and the websocket metadata name
+    /// the model source to clients. A folder is named by its last component only: where
+    /// the server keeps its checkpoints is none of a client's business (the log and
+    /// [`Self::source_detail`] have the whole path).
     pub fn source_label(&self) -> String {
+        match self.source {
+            ModelSource::Preset => format!("preset:{}", self.preset),
+            ModelSource::Dir => {
+                let name = self
+                    .dir
+                    .file_name()
+                    .map_or_else(|| "checkpoint".into(), |n| n.to_string_lossy());
+                format!("dir:{name}")
+            }
+        }
+    }
+
+    /// The source with the folder's whole path, for the operator (logs, reports).
+    pub fn source_detail(&self) -> String {
         match self.source {
             ModelSource::Preset => format!("preset:{}", self.preset),
             ModelSource::Dir => format!("dir:{}", self.dir.display()),

@@ -276,3 +276,20 @@ fn progress_tables_are_fare_progress_types_and_name_their_keys() {
         "{e}"
     );
 }
+
+#[test]
+fn clients_see_the_checkpoint_folder_by_name_only() {
+    let args = ServeArgs {
+        model_dir: Some("/srv/private/checkpoints/bench-v3".into()),
+        ..ServeArgs::default()
+    };
+    let mut c = Config::embedded().unwrap();
+    args.apply(&mut c);
+    assert_eq!(c.model.source_label(), "dir:bench-v3");
+    assert_eq!(
+        c.model.source_detail(),
+        "dir:/srv/private/checkpoints/bench-v3"
+    );
+    c.model.source = ModelSource::Preset;
+    assert_eq!(c.model.source_label(), format!("preset:{}", c.model.preset));
+}
