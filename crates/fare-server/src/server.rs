@@ -211,11 +211,8 @@ fn progress_info(cfg: &Config) -> fare_proto::v1::ProgressInfo {
     fare_proto::v1::ProgressInfo {
         executed: p.executed.as_str().to_owned(),
         imagined: p.imagined.as_str().to_owned(),
-        openai_base_url: if uses_openai {
-            p.openai.base_url.clone()
-        } else {
-            String::new()
-        },
+        // Withheld from clients (an upstream URL); the log at start-up names it.
+        openai_base_url: String::new(),
         openai_model: if uses_openai {
             p.openai.model.clone()
         } else {
@@ -233,8 +230,8 @@ pub const KEYFRAME_INTERVAL_S: f64 = 0.16;
 fn ws_progress_note(cfg: &Config) -> String {
     match cfg.progress.executed {
         ProgressBackend::Openai => format!(
-            "p_t from the openai endpoint {} ({}): FaRe can trigger",
-            cfg.progress.openai.base_url, cfg.progress.openai.model
+            "p_t from an OpenAI-compatible progress endpoint (model {}): FaRe can trigger",
+            cfg.progress.openai.model
         ),
         ProgressBackend::Goal => "p_t from the goal backend, which needs a goal image on reset \
             (LingBot-VA's clients send none): without one FaRe never triggers and fare serves \
@@ -520,6 +517,16 @@ pub async fn start_on<E: Engine>(
         result
     });
     tracing::info!(%addr, tls = cfg.server.tls.enabled(), "fare listening");
+    let p = &cfg.progress;
+    if p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai {
+        tracing::info!(
+            url = %p.openai.base_url,
+            model = %p.openai.model,
+            executed = p.executed.as_str(),
+            imagined = p.imagined.as_str(),
+            "progress endpoint"
+        );
+    }
     Ok(RunningServer {
         addr,
         manager,
@@ -560,4 +567,25 @@ pub async fn run_until<E: Engine>(
     let server = start(engine, parts).await?;
     until.await;
     server.shutdown().await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn clients_are_not_told_where_the_progress_endpoint_is() {
+        let mut cfg = Config::embedded().unwrap();
+        cfg.progress.executed = ProgressBackend::Openai;
+        cfg.progress.openai.base_url = "http://10.1.2.3:8000/v1".into();
+        cfg.progress.openai.model = "grm".into();
+        let p = progress_info(&cfg);
+        assert_eq!(
+            (p.executed.as_str(), p.openai_model.as_str()),
+            ("openai", "grm")
+        );
+        assert!(p.openai_base_url.is_empty());
+        let note = ws_progress_note(&cfg);
+        assert!(note.contains("grm") && !note.contains("10.1.2.3"), "{note}");
+    }
 }
