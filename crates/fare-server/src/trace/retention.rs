@@ -68,17 +68,26 @@ pub(super) struct Retention {
 
 impl Retention {
     /// Deletes the oldest closed sessions until the folder fits the cap (or none is left).
+    /// The victims are chosen under the lock and deleted after it is released, so a slow
+    /// file system never holds up the other sessions' writers.
     pub(super) fn enforce(&self) {
         if self.max_bytes == 0 {
             return;
         }
-        let mut u = lock(&self.usage);
-        let mut total = u.total();
-        while total > self.max_bytes {
-            let Some(((started, id), bytes)) = u.closed.pop_first() else {
-                break;
-            };
-            let _ = started;
+        let victims = {
+            let mut u = lock(&self.usage);
+            let mut total = u.total();
+            let mut victims = Vec::new();
+            while total > self.max_bytes {
+                let Some(((_started, id), bytes)) = u.closed.pop_first() else {
+                    break;
+                };
+                total = total.saturating_sub(bytes);
+                victims.push((id, bytes));
+            }
+            victims
+        };
+        for (id, bytes) in victims {
             match fs::remove_dir_all(self.dir.join(&id)) {
                 Ok(()) => {
                     tracing::info!(session = %id, bytes, "trace deleted (trace.max_bytes)");
@@ -89,7 +98,6 @@ impl Retention {
                     tracing::warn!(session = %id, error = %e, "cannot delete an old trace");
                 }
             }
-            total = total.saturating_sub(bytes);
         }
     }
 
@@ -101,10 +109,11 @@ impl Retention {
     }
 
     pub(super) fn close(&self, session: &str) {
+        // The folder's real size (PNGs shared between chunks are counted once), measured
+        // before taking the lock: walking a folder is a file-system call that can block.
+        let bytes = dir_bytes(&self.dir.join(session));
         let mut u = lock(&self.usage);
         if let Some((started, _)) = u.open.remove(session) {
-            // The folder's real size (PNGs shared between chunks are counted once).
-            let bytes = dir_bytes(&self.dir.join(session));
             u.closed.insert((started, session.to_owned()), bytes);
         }
         drop(u);
