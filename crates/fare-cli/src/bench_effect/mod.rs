@@ -649,7 +649,7 @@ pub async fn run_episodes(args: &BenchEffectArgs) -> Result<Run> {
 }
 
 async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>> {
-    let mut conn = Connection::connect(addr, None).await?;
+    let conn = Connection::connect(addr, None).await?;
     let mut records = Vec::new();
     let style = indicatif::ProgressStyle::with_template(
         "{prefix:>16} [{bar:30}] {pos}/{len} {msg} ETA {eta} [{elapsed}]",
@@ -708,28 +708,51 @@ async fn drive(args: &BenchEffectArgs, addr: &str) -> Result<Vec<EpisodeRecord>>
             continue;
         };
         let progress = bar(recovered.len(), format!("label {}", variant.name()));
-        for (at, (chunk, chosen)) in recovered {
-            let seed = records[at].seed;
-            let mut forced = BTreeMap::new();
-            for h in label::FORCED {
+        let mut plain =
+            PlainProgress::new(args, &format!("label {}", variant.name()), recovered.len());
+        // Every forced run of every recovered episode, `--jobs` at a time, in order.
+        let runs: Vec<(usize, Hypothesis)> = recovered
+            .iter()
+            .flat_map(|&(at, _)| label::FORCED.map(|h| (at, h)))
+            .collect();
+        let mut forced_runs = futures_util::stream::iter(runs)
+            .map(|(at, h)| {
+                let mut conn = conn.clone();
+                let seed = records[at].seed;
                 let s = label::forced_settings(settings, h);
-                let ep = episode(&mut conn, args, seed, Some(s), fare_enabled)
-                    .await
-                    .with_context(|| {
-                        format!(
-                            "variant {}, seed {seed}, {} forced",
-                            variant.name(),
-                            hypothesis_name(h as i32)
-                        )
-                    })?;
-                forced.insert(hypothesis_name(h as i32).to_owned(), label::Forced::of(&ep));
+                async move {
+                    episode(&mut conn, args, seed, Some(s), fare_enabled)
+                        .await
+                        .with_context(|| {
+                            format!(
+                                "variant {}, seed {seed}, {} forced",
+                                variant.name(),
+                                hypothesis_name(h as i32)
+                            )
+                        })
+                        .map(|ep| (at, h, label::Forced::of(&ep)))
+                }
+            })
+            .buffered(args.jobs.max(1));
+        let mut forced: BTreeMap<usize, BTreeMap<String, label::Forced>> = BTreeMap::new();
+        let mut labelled = 0;
+        while let Some(run) = forced_runs.next().await {
+            let (at, h, f) = run?;
+            let entry = forced.entry(at).or_default();
+            entry.insert(hypothesis_name(h as i32).to_owned(), f);
+            if entry.len() == label::FORCED.len() {
+                labelled += 1;
+                progress.inc(1);
+                plain.tick(labelled, &format!("{labelled} labelled"));
             }
+        }
+        drop(forced_runs);
+        for (at, (chunk, chosen)) in recovered {
             records[at].label = Some(label::HypothesisLabel {
                 chunk,
                 chosen: chosen.to_owned(),
-                forced,
+                forced: forced.remove(&at).unwrap_or_default(),
             });
-            progress.inc(1);
         }
         progress.finish();
     }
