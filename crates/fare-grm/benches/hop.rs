@@ -2,36 +2,14 @@
 //! the model's sizes and on larger ones that are resized first. `cargo bench -p fare-grm`;
 //! `RAYON_NUM_THREADS=1` pins candle to one core.
 
-use std::collections::HashMap;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
 use fare_grm::{GrmConfig, GrmModel};
 use image::{Rgb, RgbImage};
 
 fn random_model() -> GrmModel {
     let cfg = GrmConfig::default();
-    let mut s: u64 = 0x9e37_79b9_7f4a_7c15;
-    let mut next = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
-    };
-    let tensors: HashMap<String, Tensor> = cfg
-        .tensor_shapes()
-        .into_iter()
-        .map(|(name, shape)| {
-            let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
-            let scale = (3.0 / fan_in as f32).sqrt();
-            let n: usize = shape.iter().product();
-            let v: Vec<f32> = (0..n).map(|_| next() * scale).collect();
-            (
-                name,
-                Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor"),
-            )
-        })
-        .collect();
+    let tensors = fare_grm::model::random_tensors(&cfg, 0x9e37_79b9_7f4a_7c15);
     GrmModel::from_tensors(cfg, tensors).expect("model")
 }
 

@@ -559,30 +559,39 @@ fn push_planes(img: &RgbImage, [h, w]: [u32; 2], out: &mut Vec<f32>) {
     }
 }
 
+/// Deterministic random weights for `cfg` (xorshift64 from `seed`, uniform in ±sqrt(3/fan_in)):
+/// an untrained model of the right shapes, for tests and benchmarks.
+pub fn random_tensors(cfg: &GrmConfig, seed: u64) -> HashMap<String, Tensor> {
+    let mut s = seed.max(1);
+    let mut next = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
+    };
+    cfg.tensor_shapes()
+        .into_iter()
+        .map(|(name, shape)| {
+            let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+            let scale = (3.0 / fan_in as f32).sqrt();
+            let n: usize = shape.iter().product();
+            let v: Vec<f32> = (0..n).map(|_| next() * scale).collect();
+            let t = Tensor::from_vec(v, shape, &Device::Cpu);
+            (
+                name,
+                t.unwrap_or_else(|e| unreachable!("a tensor of its own shape: {e}")),
+            )
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use image::Rgb;
 
-    /// Deterministic weights from a small xorshift generator.
     fn tensors(cfg: &GrmConfig, seed: u64) -> HashMap<String, Tensor> {
-        let mut s = seed.max(1);
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
-        };
-        cfg.tensor_shapes()
-            .into_iter()
-            .map(|(name, shape)| {
-                let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
-                let scale = (3.0 / fan_in as f32).sqrt();
-                let n: usize = shape.iter().product();
-                let v: Vec<f32> = (0..n).map(|_| next() * scale).collect();
-                (name, Tensor::from_vec(v, shape, &Device::Cpu).unwrap())
-            })
-            .collect()
+        random_tensors(cfg, seed)
     }
 
     fn views(c: u8) -> [RgbImage; VIEWS] {

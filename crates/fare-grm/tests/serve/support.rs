@@ -8,7 +8,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use base64::Engine as _;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use fare_grm::{serve, GrmConfig, GrmModel, ServeOptions};
 use image::{ImageFormat, Rgb, RgbImage};
 use serde_json::{json, Value};
@@ -18,25 +18,9 @@ use tokio::task::JoinHandle;
 /// The model id the servers use.
 pub const MODEL_ID: &str = "fare-grm-sim";
 
-/// Deterministic weights for `cfg` from `seed` (xorshift64, uniform, scaled by fan-in).
+/// Deterministic weights for `cfg` from `seed`.
 pub fn random_tensors(cfg: &GrmConfig, seed: u64) -> HashMap<String, Tensor> {
-    let mut s = seed.max(1);
-    let mut next = move || {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
-    };
-    cfg.tensor_shapes()
-        .into_iter()
-        .map(|(name, shape)| {
-            let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
-            let scale = (3.0 / fan_in as f32).sqrt();
-            let n: usize = shape.iter().product();
-            let v: Vec<f32> = (0..n).map(|_| next() * scale).collect();
-            (name, Tensor::from_vec(v, shape, &Device::Cpu).unwrap())
-        })
-        .collect()
+    fare_grm::model::random_tensors(cfg, seed)
 }
 
 /// Write `config` (as JSON) and `tensors` into `dir`.
