@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # Training smoke test (`.ci/run` runs it): a few steps on a handful of episodes that fare-sim's
 # expert records; fails unless the VAE, video and action losses go down, fare serves the written
-# checkpoint (warm-up runs one whole chunk: encode, generate, decode) and `fare demo` runs a
+# checkpoint (warm-up runs one whole chunk: encode, generate, decode) and `fare-lab demo` runs a
 # short closed-loop episode on fare-sim over gRPC with it. Also: a tiny run interrupted
 # half-way and resumed (--resume) must give the uninterrupted run's weights bit for bit.
 #
 #   training/smoke.sh                         # makes the ignored .venv-train/ on first use
 #   PYTHON=path/to/python training/smoke.sh   # any python with training/requirements.txt
 #
-# Needs `cargo build -p fare-cli` and `cargo build -p fare-sim --example record` (or
-# FARE=path/to/fare RECORD=path/to/record). Everything is written under a temporary folder (kept
-# with KEEP=1). About 20 s on two cores once the venv exists.
+# Needs `cargo build -p fare-cli -p fare-lab` and `cargo build -p fare-sim --example record`
+# (or FARE=path/to/fare FARE_LAB=path/to/fare-lab RECORD=path/to/record). Everything is
+# written under a temporary folder (kept with KEEP=1). About 20 s on two cores once the venv exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ -z "${PYTHON:-}" ]; then
@@ -20,10 +20,12 @@ if [ -z "${PYTHON:-}" ]; then
 fi
 PY=$PYTHON
 FARE=${FARE:-target/debug/fare}
+FARE_LAB=${FARE_LAB:-target/debug/fare-lab}
 RECORD=${RECORD:-target/debug/examples/record}
 TMP=$(mktemp -d)
 [ "${KEEP:-0}" = 1 ] || trap 'kill ${SERVER:-} 2>/dev/null || true; rm -rf "$TMP"' EXIT
 [ -x "$FARE" ] || { echo "smoke: $FARE missing: cargo build -p fare-cli" >&2; exit 1; }
+[ -x "$FARE_LAB" ] || { echo "smoke: $FARE_LAB missing: cargo build -p fare-lab" >&2; exit 1; }
 [ -x "$RECORD" ] || { echo "smoke: $RECORD missing: cargo build -p fare-sim --example record" >&2; exit 1; }
 
 echo "== check: the masked training sequence computes what the cached chunk procedure does"
@@ -87,6 +89,6 @@ done
 PORT=${ADDR##*:}
 "$FARE" health --server "http://127.0.0.1:$PORT"
 INSTR=$("$PY" -c "import json,sys; print(json.load(open(sys.argv[1]))['instruction'])" "$TMP/data/meta.json")
-"$FARE" demo --server "http://127.0.0.1:$PORT" --chunks 3 --instruction "$INSTR" --no-fare
+"$FARE_LAB" demo --server "http://127.0.0.1:$PORT" --chunks 3 --instruction "$INSTR" --no-fare
 kill "$SERVER"; wait "$SERVER" 2>/dev/null || true
 echo "smoke: ok"

@@ -7,7 +7,7 @@ wrist). It predicts that observation's progress potential Phi in [0, 1]; a hop's
 fare-sim's relative hop between the Phi of BEFORE and AFTER (positive: a share of what was
 left; negative: a share of what had been achieved), the convention of the `client` backend.
 
-Data: folders written by `fare progress-data` (frames.bin, frames.jsonl, hops.jsonl,
+Data: folders written by `fare-lab progress-data` (frames.bin, frames.jsonl, hops.jsonl,
 meta.json): expert and bench-model episodes, real and imagined (decoded) frames, each with the
 true Phi of the state it shows (for an imagined frame, the state the robot reached at that
 step by executing that chunk).
@@ -147,7 +147,7 @@ def add_reconstructions(args, rng, top, left, right, phi, ref, ep, kind, val_fra
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="a `fare progress-data` folder (training seeds)")
+    ap.add_argument("--data", required=True, help="a `fare-lab progress-data` folder (training seeds)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=4000)

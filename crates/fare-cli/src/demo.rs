@@ -1,52 +1,111 @@
-//! `fare demo`: drives a server with the synthetic robot of [`fare_sim`].
-//!
-//! It asks the server for its cameras and action layout, builds a matching scene, opens a
-//! session with the goal view, streams one episode over StreamSession (the initial frame,
-//! then per chunk the keyframes captured while the chunk ran, the executed actions and the
-//! oracle progress hop), and prints one table row per chunk: round-trip latency, server
-//! time, p_t, P_t, the trigger and the committed hypothesis. The episode loop itself is
-//! [`crate::closed_loop`], shared with `fare bench-effect`; the episode ends when the block
-//! rests on the pad.
+//! `fare demo`: a plain client of a running server, with no simulator. It asks the server
+//! for its cameras and action layout, opens a session, streams synthetic camera frames (a
+//! pattern that drifts with time, one per view, at the server's sizes) and reports each
+//! chunk it receives as executed as sent, and prints one row per chunk: round trip, server
+//! time, p_t, P_t, the trigger, the committed hypothesis and the cache. What the robot
+//! would see is made up; everything the server does with it is real. The simulated robot
+//! that closes the loop on a physical task is the lab's (`fare-lab demo`).
 
 use std::io::Write;
-use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use fare_proto::overrides::{self, OverrideValue};
 use fare_proto::v1;
-use fare_sim::FailureConfig;
+use image::{Rgb, RgbImage};
 
-use crate::closed_loop::{
-    deferral, hypothesis_name, run_episode, trigger_name, ChunkOutcome, Connection, EpisodeSpec,
-};
-pub use crate::closed_loop::{WireEncoding, ACTION_DT_S};
+use crate::client::{hypothesis_name, keyframe, trigger_cell, Client, WireEncoding, ACTION_DT_S};
 
-/// Demo settings.
+/// The command-line options every demo client takes (`fare demo`, `fare-lab demo`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ClientArgs {
+    /// Server address.
+    #[arg(long, env = "FARE_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// Chunks to run.
+    #[arg(long, default_value_t = 12)]
+    pub chunks: u32,
+    /// Session seed (the simulated robot's scene seed too).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Wire encoding of camera views.
+    #[arg(long, value_enum, default_value_t = WireEncoding::Rgb8)]
+    pub image_encoding: WireEncoding,
+    /// API key, for servers started with one.
+    #[arg(long, env = "FARE_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// A per-session FaRe override, e.g. `--fare trigger=false`, `--fare tau_g=10`,
+    /// `--fare hypotheses=continue,reset` (repeatable).
+    #[arg(long = "fare", value_name = "KEY=VALUE")]
+    pub fare: Vec<String>,
+    /// Switch FaRe off for the session (the base model alone).
+    #[arg(long)]
+    pub no_fare: bool,
+}
+
+/// What a demo client's session is: where, how long, which episode, how views travel, and
+/// FaRe's per-session settings (`fare demo` and the lab's `fare-lab demo` alike).
 #[derive(Debug, Clone)]
-pub struct DemoOptions {
+pub struct SessionOptions {
     /// Server address, e.g. `http://127.0.0.1:50051` (a bare host:port gets `http://`).
     pub server: String,
     /// Chunks to run (the initial frame's response is chunk 0).
     pub chunks: u32,
-    /// Scene and session seed.
+    /// Session seed (the synthetic pattern's phase; the simulated robot's scene seed).
     pub seed: u64,
     /// Instruction.
     pub instruction: String,
-    /// Folder for the demo's own record (rows, goal and per-chunk top views); None: none.
-    pub trace_dir: Option<PathBuf>,
     /// API key for servers that require one.
     pub api_key: Option<String>,
     /// Wire encoding of views.
     pub encoding: WireEncoding,
-    /// Show a progress bar (on a terminal).
-    pub progress_bar: bool,
     /// Per-session FaRe overrides sent at CreateSession (see [`fare_overrides`]).
     pub fare: Option<v1::FareSettings>,
     /// Per-session master switch (None: the server's).
     pub fare_enabled: Option<bool>,
-    /// Execution failures injected into the scene.
-    pub failures: FailureConfig,
+}
+
+impl SessionOptions {
+    /// `chunks` chunks of `instruction` on `server`: seed 0, raw RGB8 views, no API key, the
+    /// server's FaRe settings.
+    pub fn new(server: impl Into<String>, chunks: u32, instruction: impl Into<String>) -> Self {
+        SessionOptions {
+            server: server.into(),
+            chunks,
+            seed: 0,
+            instruction: instruction.into(),
+            api_key: None,
+            encoding: WireEncoding::Rgb8,
+            fare: None,
+            fare_enabled: None,
+        }
+    }
+}
+
+impl ClientArgs {
+    /// The session these options describe, with `instruction`; a bad `--fare` is named.
+    pub fn session(&self, instruction: String) -> Result<SessionOptions> {
+        Ok(SessionOptions {
+            server: self.server.clone(),
+            chunks: self.chunks,
+            seed: self.seed,
+            instruction,
+            api_key: self.api_key.clone(),
+            encoding: self.image_encoding,
+            fare: fare_overrides(&self.fare)?,
+            fare_enabled: self.no_fare.then_some(false),
+        })
+    }
+}
+
+/// `fare demo`'s settings.
+#[derive(Debug, Clone)]
+pub struct DemoOptions {
+    /// The session.
+    pub session: SessionOptions,
+    /// A progress hop reported with every observation as `client_progress` (for servers
+    /// whose `progress.executed` is `client`); None: none is sent.
+    pub client_progress: Option<f32>,
 }
 
 /// Parses `KEY=VALUE` FaRe overrides for CreateSession: the switches `trigger`, `prefix`,
@@ -75,7 +134,7 @@ pub fn apply_fare_overrides(f: &mut v1::FareSettings, pairs: &[String]) -> Resul
     Ok(())
 }
 
-/// One printed row.
+/// One printed row (of `fare demo` and of the lab's simulated robot, `fare-lab demo`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct DemoRow {
     /// Chunk index.
@@ -84,14 +143,13 @@ pub struct DemoRow {
     pub rtt_ms: f64,
     /// Server-side total (ms).
     pub server_ms: f64,
-    /// p_t as the server saw it.
+    /// p_t as the server saw it (None: no valid estimate).
     pub progress: Option<f32>,
     /// P_t.
     pub accumulated: f32,
-    /// Oracle Φ after the chunk ran.
-    pub oracle_phi: f32,
-    /// Trigger reason ("-" when there is no stagnation; "defer:WHY" when stagnation was
-    /// detected but recovery was skipped: grasp = an arm mid-grasp, budget, cool).
+    /// The simulator's true progress Φ after the chunk ran (None: no simulator).
+    pub oracle_phi: Option<f32>,
+    /// Trigger reason (see [`trigger_cell`]).
     pub trigger: String,
     /// Committed hypothesis.
     pub choice: String,
@@ -99,171 +157,219 @@ pub struct DemoRow {
     pub triggered: bool,
     /// Hypotheses scored.
     pub hypotheses: usize,
+    /// Action steps executed.
+    pub action_steps: u32,
     /// Cache segments after the step.
     pub cache_chunks: u64,
 }
 
 impl DemoRow {
-    /// The row of one executed chunk.
-    pub fn from_chunk(c: &ChunkOutcome) -> Self {
-        let d = &c.decision;
+    /// The row of chunk `chunk`, answered after `rtt` with decision `d`, `server_ms` of
+    /// server time and `cache_chunks` segments; the robot executed `action_steps` steps of
+    /// it, reaching `oracle_phi` if a simulator knows it.
+    pub fn new(
+        chunk: u64,
+        rtt: Duration,
+        d: &v1::DecisionRecord,
+        server_ms: f64,
+        cache_chunks: u64,
+        action_steps: u32,
+        oracle_phi: Option<f32>,
+    ) -> Self {
         DemoRow {
-            chunk: c.chunk,
-            rtt_ms: c.rtt.as_secs_f64() * 1e3,
-            server_ms: c.timing.total_ms,
+            chunk,
+            rtt_ms: rtt.as_secs_f64() * 1e3,
+            server_ms,
             progress: d.progress,
             accumulated: d.accumulated_progress,
-            oracle_phi: c.phi,
+            oracle_phi,
             trigger: trigger_cell(d),
-            triggered: d.triggered,
             choice: hypothesis_name(d.choice).to_owned(),
+            triggered: d.triggered,
             hypotheses: d.hypotheses.len(),
-            cache_chunks: c.cache_chunks,
+            action_steps,
+            cache_chunks,
         }
     }
-}
 
-/// The trigger column: the reason when recovery ran, the deferral when stagnation was
-/// detected but recovery skipped, "-" otherwise.
-fn trigger_cell(d: &v1::DecisionRecord) -> String {
-    match deferral(d) {
-        Some(why) => format!("defer:{why}"),
-        None => trigger_name(d.trigger_reason).to_owned(),
+    /// The row as a line under [`TABLE_HEADER`].
+    pub fn line(&self) -> String {
+        let p = self
+            .progress
+            .map_or("    -".to_owned(), |p| format!("{p:+.3}"));
+        let phi = self
+            .oracle_phi
+            .map_or("       -".to_owned(), |p| format!("{p:>8.3}"));
+        format!(
+            "{:>5} {:>8.1} {:>10.1} {:>7} {:>7.3} {phi}  {:<11}  {:<8} {:>4} {:>6} {:>6}",
+            self.chunk,
+            self.rtt_ms,
+            self.server_ms,
+            p,
+            self.accumulated,
+            self.trigger,
+            self.choice,
+            self.hypotheses,
+            self.action_steps,
+            self.cache_chunks
+        )
     }
 }
 
 /// The table's header line.
 pub const TABLE_HEADER: &str =
-    "chunk   rtt_ms  server_ms     p_t     P_t   oracle  trigger      choice    hyp  cache";
+    "chunk   rtt_ms  server_ms     p_t     P_t   oracle  trigger      choice    hyp  steps  cache";
 
-fn format_row(r: &DemoRow) -> String {
-    let p = r
-        .progress
-        .map_or("    -".to_owned(), |p| format!("{p:+.3}"));
-    format!(
-        "{:>5} {:>8.1} {:>10.1} {:>7} {:>7.3} {:>8.3}  {:<11}  {:<8} {:>4} {:>6}",
-        r.chunk,
-        r.rtt_ms,
-        r.server_ms,
-        p,
-        r.accumulated,
-        r.oracle_phi,
-        r.trigger,
-        r.choice,
-        r.hypotheses,
-        r.cache_chunks
-    )
+/// View `view` of the synthetic camera at action step `step`: diagonal colour bands that
+/// drift by one pixel per step, phase-shifted by the seed and the view.
+pub fn synthetic_view(height: u32, width: u32, view: usize, step: u64, seed: u64) -> RgbImage {
+    let shift = step
+        .wrapping_add(seed.wrapping_mul(7))
+        .wrapping_add(view as u64 * 13);
+    RgbImage::from_fn(width, height, |x, y| {
+        let d = (u64::from(x) + u64::from(y)).wrapping_add(shift);
+        let band = (d / 8) % 3;
+        let level = (d % 8) as u8 * 24 + 40;
+        match band {
+            0 => Rgb([level, 60, 200 - level / 2]),
+            1 => Rgb([60, level, 120]),
+            _ => Rgb([200 - level / 2, 90, level]),
+        }
+    })
 }
 
-/// Runs one demo episode and writes the table to `out`. Returns the rows.
+fn views(client: &Client, step: u64, seed: u64) -> Vec<RgbImage> {
+    client
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, &(h, w))| synthetic_view(h, w, i, step, seed))
+        .collect()
+}
+
+/// Runs the demo and writes the table to `out`. Returns the rows. The session is closed
+/// whatever happens.
 pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec<DemoRow>> {
-    let mut conn = Connection::connect(&opts.server, opts.api_key.clone()).await?;
-    let info = &conn.info;
-    let chunk = info.chunk.unwrap_or_default();
-    writeln!(
-        out,
-        "fare demo: {} cameras ({}), {} actions x {} channels per chunk, {} keyframes per chunk, model {}",
-        conn.cameras.len(),
-        info.cameras.iter().map(|c| format!("{} {}x{}", c.name, c.height, c.width)).collect::<Vec<_>>().join(", "),
-        chunk.actions_per_chunk,
-        conn.channels,
-        chunk.keyframes_per_chunk,
-        info.model.as_ref().map_or("?".into(), |m| m.source.clone()),
-    )?;
-    if let Some(dir) = &opts.trace_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let goal = conn
-            .scene(opts.seed, &opts.failures)
-            .goal()
-            .render(&conn.cameras);
-        goal[0].save(dir.join("goal_view0.png"))?;
+    if opts.session.chunks == 0 {
+        bail!("--chunks must be at least 1");
     }
-    let spec = EpisodeSpec {
-        seed: opts.seed,
-        instruction: opts.instruction.clone(),
-        failures: opts.failures.clone(),
-        max_chunks: opts.chunks,
-        max_steps: None,
-        end_on_success: true,
-        fare: opts.fare.clone(),
-        fare_enabled: opts.fare_enabled,
-        encoding: opts.encoding,
-        robot_state: true,
-    };
+    let mut client = Client::connect(&opts.session.server, opts.session.api_key.clone()).await?;
+    writeln!(out, "fare demo: {}; synthetic frames", client.describe())?;
+    let session = client
+        .grpc
+        .create_session(client.request(v1::CreateSessionRequest {
+            instruction: opts.session.instruction.clone(),
+            seed: opts.session.seed,
+            goal: None,
+            fare: opts.session.fare.clone(),
+            fare_enabled: opts.session.fare_enabled,
+        })?)
+        .await
+        .context("CreateSession")?
+        .into_inner();
+    let id = session.session_id;
     writeln!(
         out,
-        "{:?}, seed {}, failures: {}",
-        opts.instruction,
-        opts.seed,
-        failures_label(&opts.failures)
+        "session {id}, {:?}, seed {}",
+        opts.session.instruction, opts.session.seed
     )?;
     writeln!(out, "{TABLE_HEADER}")?;
-    let bar = if opts.progress_bar {
-        indicatif::ProgressBar::new(u64::from(opts.chunks))
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} chunk {pos}/{len} [{elapsed}]")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.enable_steady_tick(Duration::from_millis(120));
-    let cams = conn.cameras.clone();
-    let mut rows = Vec::new();
-    let ep = run_episode(&mut conn, &spec, |c, sim| {
-        let row = DemoRow::from_chunk(c);
-        bar.suspend(|| writeln!(out, "{}", format_row(&row)))?;
-        if let Some(dir) = &opts.trace_dir {
-            sim.render(&cams)[0].save(dir.join(format!("chunk{:03}_view0.png", c.chunk)))?;
-            let mut f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(dir.join("demo.jsonl"))?;
-            writeln!(f, "{}", serde_json::to_string(&row)?)?;
-        }
-        rows.push(row);
-        bar.inc(1);
-        Ok(())
-    })
-    .await?;
-    bar.finish_and_clear();
+    let rows = stream(&mut client, opts, &id, out).await;
+    let closed = client
+        .grpc
+        .close_session(client.request(v1::CloseSessionRequest {
+            session_id: id.clone(),
+        })?)
+        .await;
+    let rows = rows?;
+    let summary = closed
+        .context("CloseSession")?
+        .into_inner()
+        .session
+        .unwrap_or_default();
     let mean_rtt = rows.iter().map(|r| r.rtt_ms).sum::<f64>() / rows.len().max(1) as f64;
-    let failures: Vec<String> = ep
-        .events
-        .iter()
-        .filter_map(|e| e.kind.failure().map(|k| format!("{k} at step {}", e.step)))
-        .collect();
     writeln!(
         out,
-        "done: {} chunks, mean round trip {mean_rtt:.1} ms, {} triggers, {} interventions, oracle progress {:.3}, {}{}",
+        "done: {} chunks, mean round trip {mean_rtt:.1} ms, {} triggers, {} interventions",
         rows.len(),
         rows.iter().filter(|r| r.triggered).count(),
-        ep.interventions,
-        ep.final_phi,
-        match ep.success_step {
-            Some(s) => format!("success at step {s}"),
-            None => format!("no success in {} steps", ep.steps),
-        },
-        if failures.is_empty() { String::new() } else { format!("; injected: {}", failures.join(", ")) },
+        summary.interventions,
     )?;
     Ok(rows)
 }
 
-/// A failure configuration's short description.
-pub fn failures_label(f: &FailureConfig) -> String {
-    if f.is_none() {
-        return "none".into();
+async fn stream(
+    client: &mut Client,
+    opts: &DemoOptions,
+    id: &str,
+    out: &mut (dyn Write + Send),
+) -> Result<Vec<DemoRow>> {
+    let initial = keyframe(
+        &views(client, 0, opts.session.seed),
+        0.0,
+        opts.session.encoding,
+    )?;
+    let mut stream = client.stream(id, initial).await?;
+    let mut rows = Vec::new();
+    let mut step = 0u64;
+    for k in 0..u64::from(opts.session.chunks) {
+        let (resp, rtt) = stream.next_chunk().await?;
+        let actions = resp.actions.clone().unwrap_or_default();
+        let steps = u64::from(actions.steps);
+        if steps == 0 || actions.channels as usize != client.channels {
+            bail!(
+                "chunk {k}: actions have shape [{}, {}]; the server's layout has {} channels",
+                actions.steps,
+                actions.channels,
+                client.channels
+            );
+        }
+        let d = resp.decision.clone().unwrap_or_default();
+        let server_ms = resp.timing.unwrap_or_default().total_ms;
+        let row = DemoRow::new(
+            k,
+            rtt,
+            &d,
+            server_ms,
+            resp.cache_chunks,
+            actions.steps,
+            None,
+        );
+        writeln!(out, "{}", row.line())?;
+        rows.push(row);
+        if k + 1 == u64::from(opts.session.chunks) {
+            break;
+        }
+        // The chunk "runs": the camera captures the keyframes the server asks for, evenly
+        // over its steps, and the actions are reported as executed as sent.
+        let want = if resp.next_keyframes > 0 {
+            u64::from(resp.next_keyframes)
+        } else {
+            client.keyframes_per_chunk as u64
+        };
+        let per = (steps / want.max(1)).max(1);
+        let keyframes = (1..=want)
+            .map(|i| {
+                let at = step + (i * per).min(steps);
+                keyframe(
+                    &views(client, at, opts.session.seed),
+                    at as f64 * ACTION_DT_S,
+                    opts.session.encoding,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        step += steps;
+        stream
+            .send(v1::Observation {
+                keyframes,
+                executed_actions: Some(actions),
+                robot_state: None,
+                client_progress: opts.client_progress,
+                expected_chunk_index: None,
+            })
+            .await?;
     }
-    let on: Vec<String> = [
-        ("grasp_miss", f.grasp_miss.probability),
-        ("slip", f.slip.probability),
-        ("release_nudge", f.release_nudge.probability),
-    ]
-    .iter()
-    .filter(|(_, p)| *p > 0.0)
-    .map(|(k, p)| format!("{k} p={p:.2}"))
-    .collect();
-    on.join(", ")
+    Ok(rows)
 }
 
 #[cfg(test)]

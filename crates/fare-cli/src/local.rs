@@ -1,7 +1,7 @@
 //! A fare server inside this process: the same `WamEngine`, FaRe controller, progress
 //! sources and session actors as `fare serve`, listening on 127.0.0.1 with a free port, for
-//! the commands that drive a checkpoint themselves (`fare bench-effect`, `fare demo
-//! --model-dir`).
+//! the commands that drive a checkpoint themselves (`fare bench`, and the lab's
+//! `fare-lab bench-effect` and `fare-lab demo --model-dir`).
 
 use std::net::SocketAddr;
 use std::sync::Arc;

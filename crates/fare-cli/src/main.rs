@@ -1,9 +1,11 @@
-//! The `fare` binary: `serve` (the gRPC daemon over the LingBot-VA engine, the FaRe controller
-//! and the progress backends), `demo` (a synthetic robot client), `health` (a health probe
-//! for containers), `bench-effect` (FaRe against the base model in closed loop), and the tools `init-tiny` (random-weight checkpoint in the reference
-//! layout), `check-parity` (model vs a parity fixture), `progress-probe` (one GRM estimate)
-//! `replay` (a trace re-run under another FaRe config) and `plot` (a traced episode as the
-//! paper's Fig. 4).
+//! The `fare` binary, the deployable daemon: `serve` (the gRPC daemon over the LingBot-VA
+//! engine, the FaRe controller and the progress backends), `health` (a health probe for
+//! containers), `demo` (a plain client streaming synthetic frames), `bench` (what a chunk, a
+//! step and a recovery cost), and the tools `init-tiny` (random-weight checkpoint in the
+//! reference layout), `check-parity` (model vs a parity fixture), `progress-probe` (one GRM
+//! estimate) and `replay` (a trace re-run under another FaRe config). The lab's tools (the
+//! simulated robot, bench-effect, plots, the learned progress model) are the `fare-lab`
+//! binary's.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,11 +14,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use fare_cli::demo::{self, DemoOptions, WireEncoding};
+use fare_cli::demo::{self, DemoOptions};
 use fare_cli::display::TerminalActivity;
-use fare_cli::plot::PlotArgs;
 use fare_cli::replay::ReplayArgs;
 use fare_cli::tools::{self, ProbeArgs};
+use fare_cli::{runtime, GlobalArgs};
 use fare_server::activity::ActivitySink;
 use fare_server::auth::ApiKeyAuth;
 use fare_server::config::{Config, ServeArgs};
@@ -32,9 +34,8 @@ use fare_server::wam::WamEngine;
     about = "World-action model server with FaRe recovery"
 )]
 struct Cli {
-    /// Log filter (tracing env-filter syntax), e.g. `info` or `fare_server=debug`.
-    #[arg(long, env = "FARE_LOG", default_value = "info", global = true)]
-    log: String,
+    #[command(flatten)]
+    global: GlobalArgs,
     #[command(subcommand)]
     command: Command,
 }
@@ -42,12 +43,10 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the gRPC server (embedded default config unless --config).
-    Serve(ServeArgs),
-    /// Drive a running server with a synthetic two-arm robot and print a per-chunk table.
+    Serve(Box<ServeArgs>),
+    /// Drive a running server with synthetic camera frames (no simulator; actions reported
+    /// as executed as sent) and print a per-chunk table.
     Demo(DemoArgs),
-    /// FaRe against the base model in closed loop on fare-sim with the trained bench model:
-    /// success rates with intervals, paired differences, every ablation of the paper.
-    BenchEffect(fare_cli::bench_effect::BenchEffectArgs),
     /// What a chunk, a step and a recovery cost here: the model alone (fare-wam), then the
     /// server's own path in this process (FaRe off, on, over gRPC, a recovery against its
     /// parts), the machine and the resident memory; a table, or JSON with --json.
@@ -93,68 +92,23 @@ enum Command {
     ProgressProbe(ProbeArgs),
     /// Replay a recorded session trace through the FaRe controller under another config.
     Replay(ReplayArgs),
-    /// Draw a traced episode as the paper's Fig. 4 (p_t, P_t, P*, recoveries, J terms,
-    /// camera views) to a PNG or SVG.
-    Plot(PlotArgs),
-    /// Write frames of fare-sim (expert and bench-model episodes, real and imagined)
-    /// labelled with their true progress, for training the learned progress model.
-    ProgressData(fare_cli::progress_data::ProgressDataArgs),
-    /// Serve the learned hop-progress model (models/grm-sim) over the OpenAI-compatible
-    /// API that fare's `openai` progress backend calls, as vLLM serves GRM.
-    ProgressServe(fare_cli::grm::ProgressServeArgs),
-    /// Measure the learned progress model on a `fare progress-data` folder of held-out
-    /// seeds: Pearson r and sign accuracy of its hops, real and imagined.
-    ProgressEval(fare_cli::grm::ProgressEvalArgs),
 }
 
 #[derive(clap::Args)]
 struct DemoArgs {
-    /// Server address.
-    #[arg(long, env = "FARE_SERVER", default_value = "http://127.0.0.1:50051")]
-    server: String,
-    /// Chunks to run.
-    #[arg(long, default_value_t = 12)]
-    chunks: u32,
-    /// Folder for the demo's record (rows as JSONL, the goal and each chunk's top view).
-    #[arg(long)]
-    trace_dir: Option<PathBuf>,
-    /// Scene and session seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Instruction (the one the bench model was trained on by default).
-    #[arg(long, default_value = fare_sim::INSTRUCTION)]
+    #[command(flatten)]
+    client: demo::ClientArgs,
+    /// Instruction.
+    #[arg(
+        long,
+        default_value = "pick up the red block and place it on the green pad"
+    )]
     instruction: String,
-    /// Serve this checkpoint folder (with its fare.toml) inside the demo instead of
-    /// connecting to --server; `--model-dir` alone serves the committed bench model
-    /// (models/bench-v3).
-    #[arg(long, num_args = 0..=1, default_missing_value = fare_cli::bench_effect::DEFAULT_MODEL_DIR)]
-    model_dir: Option<PathBuf>,
-    /// Wire encoding of camera views.
-    #[arg(long, value_enum, default_value_t = WireEncoding::Rgb8)]
-    image_encoding: WireEncoding,
-    /// API key, for servers started with one.
-    #[arg(long, env = "FARE_API_KEY", hide_env_values = true)]
-    api_key: Option<String>,
-    /// A per-session FaRe override, e.g. `--fare trigger=false`, `--fare tau_g=10`,
-    /// `--fare hypotheses=continue,reset` (repeatable).
-    #[arg(long = "fare", value_name = "KEY=VALUE")]
-    fare: Vec<String>,
-    /// Switch FaRe off for the session (the base model alone).
-    #[arg(long)]
-    no_fare: bool,
-    /// Execution failures injected into the scene: none, mix (each kind with probability
-    /// 1/3), grasp_miss, slip or release_nudge (that kind, always).
-    #[arg(long, default_value = "none")]
-    failures: fare_sim::FailureConfig,
-}
-
-fn init_tracing(filter: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_new(filter)
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    /// Report this progress hop with every observation (`client_progress`, for servers whose
+    /// `progress.executed` is `client`, the embedded default's): 0 stalls progress, so FaRe's
+    /// trigger fires after N_s chunks.
+    #[arg(long, allow_negative_numbers = true)]
+    client_progress: Option<f32>,
 }
 
 /// A spinner on stderr while `work` runs (for the model tools).
@@ -277,12 +231,6 @@ async fn health(server: String, service: String) -> Result<bool> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let runtime = || {
-        tokio::runtime::Builder::new_multi_thread()
-            .enable_all()
-            .build()
-            .context("cannot start the async runtime")
-    };
     let result = match cli.command {
         Command::InitTiny { preset, out, seed } => with_spinner(
             &format!("writing the {preset} checkpoint to {}", out.display()),
@@ -325,7 +273,6 @@ fn main() -> ExitCode {
             };
         }
         Command::Replay(args) => fare_cli::replay::run(&args, &mut std::io::stdout()).map(|_| ()),
-        Command::Plot(args) => fare_cli::plot::run(&args, &mut std::io::stdout()).map(|_| ()),
         Command::Health { server, service } => {
             return match runtime().and_then(|rt| rt.block_on(health(server, service))) {
                 Ok(true) => ExitCode::SUCCESS,
@@ -337,11 +284,11 @@ fn main() -> ExitCode {
             };
         }
         Command::Serve(args) => {
-            init_tracing(&cli.log);
+            cli.global.init_tracing();
             // (the runtime is shut down without waiting for blocking model jobs still
             // running: they hold no state the process needs)
             let r = runtime().and_then(|rt| {
-                let r = rt.block_on(serve(args));
+                let r = rt.block_on(serve(*args));
                 rt.shutdown_timeout(SHUTDOWN_MARGIN);
                 r
             });
@@ -351,37 +298,8 @@ fn main() -> ExitCode {
                 Err(e) => Err(e),
             }
         }
-        Command::ProgressServe(args) => {
-            init_tracing(&cli.log);
-            runtime().and_then(|rt| rt.block_on(fare_cli::grm::serve(&args)))
-        }
-        Command::ProgressEval(args) => fare_cli::grm::eval(&args).and_then(|r| {
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                print!("{}", fare_cli::grm::table(&r));
-            }
-            Ok(())
-        }),
-        Command::ProgressData(args) => {
-            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
-            fare_cli::progress_data::run(&args)
-        }
-        Command::BenchEffect(args) => {
-            // The in-process server logs at warn unless asked otherwise: the bars are the
-            // progress display.
-            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
-            runtime().and_then(|rt| {
-                rt.block_on(async {
-                    let mut out = std::io::stdout();
-                    fare_cli::bench_effect::run(&args, &mut out)
-                        .await
-                        .map(|_| ())
-                })
-            })
-        }
         Command::Bench(args) => {
-            init_tracing(if cli.log == "info" { "warn" } else { &cli.log });
+            cli.global.init_quiet_tracing();
             runtime().and_then(|rt| {
                 rt.block_on(async {
                     let report = fare_cli::bench::run(&args).await?;
@@ -395,50 +313,19 @@ fn main() -> ExitCode {
             })
         }
         Command::Demo(a) => {
-            init_tracing(&cli.log);
-            let fare = match demo::fare_overrides(&a.fare) {
-                Ok(f) => f,
+            cli.global.init_tracing();
+            let opts = match a.client.session(a.instruction) {
+                Ok(session) => DemoOptions {
+                    session,
+                    client_progress: a.client_progress,
+                },
                 Err(e) => {
                     eprintln!("fare demo: {e:#}");
                     return ExitCode::FAILURE;
                 }
             };
-            let opts = DemoOptions {
-                fare,
-                fare_enabled: a.no_fare.then_some(false),
-                server: a.server,
-                chunks: a.chunks,
-                seed: a.seed,
-                instruction: a.instruction,
-                trace_dir: a.trace_dir,
-                api_key: a.api_key,
-                encoding: a.image_encoding,
-                progress_bar: true,
-                failures: a.failures,
-            };
-            let model_dir = a.model_dir;
             runtime().and_then(|rt| {
-                rt.block_on(async {
-                    let mut out = std::io::stdout();
-                    let Some(dir) = model_dir else {
-                        return demo::run(&opts, &mut out).await.map(|_| ());
-                    };
-                    let args = ServeArgs {
-                        model_dir: Some(dir.clone()),
-                        ..ServeArgs::default()
-                    };
-                    let cfg = Config::layered(None, &args)
-                        .with_context(|| format!("--model-dir {}", dir.display()))?;
-                    let server = fare_cli::local::LocalServer::start(cfg).await?;
-                    let opts = DemoOptions {
-                        server: server.addr().to_string(),
-                        api_key: None,
-                        ..opts
-                    };
-                    let r = demo::run(&opts, &mut out).await.map(|_| ());
-                    server.shutdown().await?;
-                    r
-                })
+                rt.block_on(async { demo::run(&opts, &mut std::io::stdout()).await.map(|_| ()) })
             })
         }
     };

@@ -1,6 +1,7 @@
-//! The real `fare` binary under session-side faults: SIGTERM with sessions still open must
-//! leave complete traces (every chunk the client received, then a `closed` line), and a
-//! second SIGTERM during the graceful shutdown exits at once.
+//! The real `fare` binary as a process: the daemon's commands and none of the lab's, and
+//! under session-side faults: SIGTERM with sessions still open must leave complete traces
+//! (every chunk the client received, then a `closed` line), and a second SIGTERM during the
+//! graceful shutdown exits at once.
 //!
 //! The test lives in fare-cli, the package of the `fare` binary, so that cargo builds the binary
 //! with the tests, in the same build (`CARGO_BIN_EXE_fare`), and nothing is built twice.
@@ -178,4 +179,38 @@ async fn a_second_sigterm_exits_at_once() {
     );
     assert_eq!(status.code(), Some(130), "{status}");
     drop(tx);
+}
+
+#[test]
+fn the_daemon_binary_has_the_daemon_commands_and_none_of_the_lab() {
+    let out = Command::new(env!("CARGO_BIN_EXE_fare"))
+        .arg("--help")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let help = String::from_utf8(out.stdout).unwrap();
+    for cmd in [
+        "serve",
+        "health",
+        "demo",
+        "bench",
+        "init-tiny",
+        "check-parity",
+        "progress-probe",
+        "replay",
+    ] {
+        assert!(help.contains(cmd), "{cmd} missing from:\n{help}");
+    }
+    for lab in [
+        "bench-effect",
+        "plot",
+        "progress-data",
+        "progress-serve",
+        "progress-eval",
+    ] {
+        assert!(
+            !help.contains(lab),
+            "{lab} is a lab command (fare-lab):\n{help}"
+        );
+    }
 }

@@ -1,9 +1,9 @@
-//! `fare bench-effect` on the committed bench checkpoint: a short closed-loop run through the
+//! `fare-lab bench-effect` on the committed bench checkpoint: a short closed-loop run through the
 //! real server (in-process, over gRPC) with injected failures. Checks the JSON's keys, that
 //! the same seeds give the same outcomes, that FaRe off never records a recovery, and that
 //! the variant without a trigger does recover (so the comparison exercises recovery).
 
-use fare_cli::bench_effect::{self, report, BenchEffectArgs, ProgressSource, Variant};
+use fare_lab::bench_effect::{self, report, BenchEffectArgs, ProgressSource, Variant};
 
 fn args(out: Option<std::path::PathBuf>) -> BenchEffectArgs {
     BenchEffectArgs {
@@ -191,8 +191,8 @@ async fn the_horizon_is_a_step_budget_and_training_seeds_are_refused() {
 
 #[test]
 fn progress_data_labels_every_frame_and_progress_eval_reads_it() {
-    use fare_cli::grm::{self, ProgressEvalArgs};
-    use fare_cli::progress_data::{self, ProgressDataArgs};
+    use fare_lab::grm::{self, ProgressEvalArgs};
+    use fare_lab::progress_data::{self, ProgressDataArgs};
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("data");
     let a = ProgressDataArgs {

@@ -518,27 +518,28 @@ async fn the_demo_robot_runs_an_episode() {
         .unwrap();
     server.manager.wait_ready().await;
     let dir = tempfile::tempdir().unwrap();
-    let opts = fare_cli::demo::DemoOptions {
+    let opts = fare_lab::demo::DemoOptions {
+        session: fare_lab::demo::SessionOptions {
+            seed: 5,
+            encoding: fare_lab::demo::WireEncoding::Png,
+            ..fare_lab::demo::SessionOptions::new(
+                server.addr.to_string(),
+                3,
+                "put the red block on the green pad",
+            )
+        },
         failures: fare_sim::FailureConfig::none(),
-        server: server.addr.to_string(),
-        chunks: 3,
-        seed: 5,
-        instruction: "put the red block on the green pad".into(),
         trace_dir: Some(dir.path().to_owned()),
-        api_key: None,
-        encoding: fare_cli::demo::WireEncoding::Png,
         progress_bar: false,
-        fare: None,
-        fare_enabled: None,
     };
     let mut out = Vec::new();
-    let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();
+    let rows = fare_lab::demo::run(&opts, &mut out).await.unwrap();
     assert_eq!(rows.iter().map(|r| r.chunk).collect::<Vec<_>>(), [0, 1, 2]);
     // The demo reports the oracle hop as client progress: p_t of chunks 1 and 2 are present.
     assert!(rows[0].progress.is_none());
     assert!(rows[1].progress.is_some() && rows[2].progress.is_some());
     let text = String::from_utf8(out).unwrap();
-    assert!(text.contains(fare_cli::demo::TABLE_HEADER), "{text}");
+    assert!(text.contains(fare_lab::demo::TABLE_HEADER), "{text}");
     assert!(text.contains("done: 3 chunks"), "{text}");
     let lines = std::fs::read_to_string(dir.path().join("demo.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 3);
@@ -546,5 +547,44 @@ async fn the_demo_robot_runs_an_episode() {
     assert!(dir.path().join("chunk002_view0.png").exists());
     // The session was closed at the end.
     assert!(server.manager.is_empty());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_plain_demo_client_streams_synthetic_frames() {
+    // `fare demo`, the daemon's own client: no simulator, synthetic frames at the server's
+    // camera sizes, the received actions reported as executed. With a client progress of 0
+    // the embedded default (p_t from the client) stalls, and the trigger must fire by the
+    // N_s-th chunk on the scripted engine.
+    let cfg = fare_server::Config::embedded().unwrap();
+    let n_s = cfg.fare.n_s as usize;
+    let engine = Arc::new(ScriptedEngine::new(EngineInfo::from_config(&cfg)));
+    let server = start(engine, scripted(), ApiKeyAuth::new(None), None, |_| {})
+        .await
+        .unwrap();
+    server.manager.wait_ready().await;
+    let chunks = (n_s + 3) as u32;
+    let opts = fare_cli::demo::DemoOptions {
+        session: fare_cli::demo::SessionOptions {
+            seed: 3,
+            encoding: fare_cli::client::WireEncoding::Jpeg,
+            ..fare_cli::demo::SessionOptions::new(server.addr.to_string(), chunks, "stack the cups")
+        },
+        client_progress: Some(0.0),
+    };
+    let mut out = Vec::new();
+    let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();
+    let text = String::from_utf8(out).unwrap();
+    assert_eq!(rows.len(), chunks as usize, "{text}");
+    assert!(rows[0].progress.is_none(), "{text}");
+    assert!(rows[1..].iter().all(|r| r.progress == Some(0.0)), "{text}");
+    assert!(rows.iter().all(|r| r.action_steps > 0), "{text}");
+    assert!(rows.iter().any(|r| r.triggered), "no trigger in {text}");
+    assert!(text.contains(fare_cli::demo::TABLE_HEADER), "{text}");
+    assert!(text.contains(&format!("done: {chunks} chunks")), "{text}");
+    assert!(server.manager.is_empty(), "the demo left its session open");
+    // A bad override is named before anything is sent.
+    let e = fare_cli::demo::fare_overrides(&["tau_q=1".into()]).unwrap_err();
+    assert!(e.to_string().contains("tau_q"), "{e}");
     server.shutdown().await.unwrap();
 }

@@ -4,12 +4,14 @@
 //!   doubles of `fare_server::testing`;
 //! - `hardening_front`: the front end against hostile or unlucky clients (test doubles);
 //! - `model`: `fare serve`'s real pipeline, nothing doubled (the `tiny` preset);
-//! - `bench_effect`: `fare bench-effect` on the committed bench checkpoint;
+//! - `bench_effect`: `fare-lab bench-effect` on the committed bench checkpoint;
 //! - `history_forms`: the cache fare builds for each history form (Continue, Prefix, Reset)
 //!   holds what the trainer trains the committed bench checkpoint on;
+//! - `architecture`: ARCHITECTURE.md's crate list against every `Cargo.toml`;
 //! - `edge`: the limits of both ports (gRPC and websocket: connection caps, timeouts; the
 //!   websocket's origins and decoder budget).
 
+mod architecture;
 mod bench_effect;
 mod e2e;
 mod edge;

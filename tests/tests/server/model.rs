@@ -530,23 +530,25 @@ async fn the_demo_robot_runs_an_episode_on_the_model() {
     let server = start_tiny(None, |_| {}).await.unwrap();
     server.manager.wait_ready().await;
     let dir = tempfile::tempdir().unwrap();
-    let opts = fare_cli::demo::DemoOptions {
+    let opts = fare_lab::demo::DemoOptions {
+        session: fare_lab::demo::SessionOptions {
+            seed: 5,
+            encoding: fare_lab::demo::WireEncoding::Jpeg,
+            // Random weights jitter the grippers, which defers every recovery (g_t = 0); a
+            // large tau_g lifts that gate, so the stalled episode recovers.
+            fare: fare_lab::demo::fare_overrides(&["tau_g=10".into()]).unwrap(),
+            ..fare_lab::demo::SessionOptions::new(
+                server.addr.to_string(),
+                6,
+                "put the red block on the green pad",
+            )
+        },
         failures: fare_sim::FailureConfig::none(),
-        server: server.addr.to_string(),
-        chunks: 6,
-        seed: 5,
-        instruction: "put the red block on the green pad".into(),
         trace_dir: Some(dir.path().to_owned()),
-        api_key: None,
-        encoding: fare_cli::demo::WireEncoding::Jpeg,
         progress_bar: false,
-        // Random weights jitter the grippers, which defers every recovery (g_t = 0); a
-        // large tau_g lifts that gate, so the stalled episode recovers.
-        fare: fare_cli::demo::fare_overrides(&["tau_g=10".into()]).unwrap(),
-        fare_enabled: None,
     };
     let mut out = Vec::new();
-    let rows = fare_cli::demo::run(&opts, &mut out).await.unwrap();
+    let rows = fare_lab::demo::run(&opts, &mut out).await.unwrap();
     assert_eq!(rows.len(), 6);
     assert!(rows[0].progress.is_none());
     assert!(rows[1..].iter().all(|r| r.progress.is_some()));

@@ -1,5 +1,5 @@
 //! `fare bench`: what one chunk, one step and one recovery cost on this machine, in one run,
-//! as a table or as JSON (`--json`, the keys of `BENCHMARKS.md`).
+//! as a table or as JSON (`--json`, the keys of `docs/results/performance.md`).
 //!
 //! Two halves, each on the real path:
 //! - [`model`]: fare-wam alone on a preset with random weights (seed 0): a closed-loop chunk,
@@ -32,7 +32,7 @@ pub struct BenchArgs {
     pub preset: String,
     /// The transformer's number format (model.dtype): f32 or bf16. On the CPU bf16 halves
     /// the weights' and the KV cache's memory and stream; the arithmetic stays f32 (no bf16
-    /// dot-product kernels yet, see BENCHMARKS.md).
+    /// dot-product kernels yet, see docs/results/performance.md).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
     /// `cpu` or `cuda:N` (a binary built with `--features cuda`). On a GPU the model half
@@ -141,7 +141,7 @@ fn status_mib(key: &str) -> Option<f64> {
 
 /// The median (nearest rank, as bench-effect's statistics); 0 for none.
 pub(crate) fn median(v: Vec<f64>) -> f64 {
-    crate::bench_effect::stats::quantile(&v, 0.5)
+    crate::stats::quantile(&v, 0.5)
 }
 
 /// The server half's config: `--config`, else the preset's own run settings (the embedded

@@ -25,9 +25,9 @@ use image::{Rgb, RgbImage};
 use serde::Serialize;
 
 use super::median;
-use crate::bench_effect::stats::mean;
-use crate::closed_loop::{encode_view, WireEncoding};
+use crate::client::{encode_view, WireEncoding};
 use crate::local::LocalServer;
+use crate::stats::mean;
 
 /// Instruction of every session.
 const INSTRUCTION: &str = "put the red block on the green pad";

@@ -1,4 +1,4 @@
-//! The results of `fare bench-effect`: the summary object (results.json and `--json`), the
+//! The results of `fare-lab bench-effect`: the summary object (results.json and `--json`), the
 //! markdown table, the success plot (PNG via plotters) and the per-episode records.
 
 use std::collections::BTreeMap;
@@ -12,9 +12,9 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use super::label::LabelSummary;
-use super::stats::{self, Paired};
 use super::{BenchEffectArgs, EpisodeRecord, Run, Variant};
 use crate::demo::failures_label;
+use fare_cli::stats::{self, Paired};
 
 /// Seed of the paired bootstrap (fixed: the same outcomes give the same interval).
 pub const BOOTSTRAP_SEED: u64 = 0x6661_7265;
@@ -340,7 +340,7 @@ fn counts(m: &BTreeMap<String, usize>) -> String {
 /// The markdown table of a report.
 pub fn markdown(r: &Report) -> String {
     let mut s = format!(
-        "fare bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{} ({}), at most {} action steps{}, robot state {}, model {}, {:.0} s\n\n",
+        "fare-lab bench-effect: {} episodes per variant, progress {}, failures: {}, seeds {}..{} ({}), at most {} action steps{}, robot state {}, model {}, {:.0} s\n\n",
         r.episodes,
         r.progress,
         r.failures,

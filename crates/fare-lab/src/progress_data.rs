@@ -1,4 +1,4 @@
-//! `fare progress-data`: frames of fare-sim labelled with their true progress Φ, for
+//! `fare-lab progress-data`: frames of fare-sim labelled with their true progress Φ, for
 //! training and evaluating the learned hop-progress model (`fare-grm`).
 //!
 //! Two sources, each on its own seeds:
@@ -51,7 +51,7 @@ use crate::bench_effect::{default_model_dir, resolve_model};
 const SEND_MAX: (u32, u32) = (320, 240);
 const SEND_QUALITY: u8 = 90;
 
-/// `fare progress-data` arguments.
+/// `fare-lab progress-data` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProgressDataArgs {
     /// Output folder (created; must not hold a dataset already).

@@ -1,4 +1,4 @@
-//! `fare plot TRACE.jsonl -o FILE.png|FILE.svg`: the paper's Fig. 4 for one traced episode.
+//! `fare-lab plot TRACE.jsonl -o FILE.png|FILE.svg`: the paper's Fig. 4 for one traced episode.
 //!
 //! A trace written by `fare serve --trace-dir D` (`D/<session>/trace.jsonl`, see
 //! `fare_server::trace`) holds per chunk the server's decision record, the observation's
@@ -44,7 +44,7 @@ mod trace;
 pub use output::render;
 pub use trace::{load, TracedEpisode, TracedStep};
 
-/// `fare plot` arguments.
+/// `fare-lab plot` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlotArgs {
     /// A session's trace file (`<trace-dir>/<session>/trace.jsonl`).
@@ -98,7 +98,7 @@ pub(crate) fn register_fonts() {
     });
 }
 
-/// `fare plot`: loads the trace, draws it and says what it drew.
+/// `fare-lab plot`: loads the trace, draws it and says what it drew.
 pub fn run(args: &PlotArgs, out: &mut dyn Write) -> Result<PlotSummary> {
     let ep = load(&args.trace)?;
     let s = render(&ep, &args.out, args.width)?;

@@ -1,7 +1,7 @@
-//! The learned hop-progress model (`fare-grm`) from the command line: `fare progress-serve`
+//! The learned hop-progress model (`fare-grm`) from the command line: `fare-lab progress-serve`
 //! serves it over the OpenAI-compatible API fare's `openai` progress backend calls (the way
-//! vLLM serves Robo-Dopamine GRM), and `fare progress-eval` measures it on a
-//! `fare progress-data` folder of held-out seeds.
+//! vLLM serves Robo-Dopamine GRM), and `fare-lab progress-eval` measures it on a
+//! `fare-lab progress-data` folder of held-out seeds.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -22,7 +22,7 @@ pub fn default_grm_dir() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/grm-sim"))
 }
 
-/// `fare progress-serve` arguments.
+/// `fare-lab progress-serve` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProgressServeArgs {
     /// The model folder (config.json, model.safetensors); default: the committed one.
@@ -68,10 +68,10 @@ pub async fn serve(args: &ProgressServeArgs) -> Result<()> {
     .context("serving")
 }
 
-/// `fare progress-eval` arguments.
+/// `fare-lab progress-eval` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProgressEvalArgs {
-    /// A `fare progress-data` folder (held-out seeds).
+    /// A `fare-lab progress-data` folder (held-out seeds).
     #[arg(long)]
     pub data: PathBuf,
     /// The model folder; default: the committed one.
@@ -120,7 +120,7 @@ pub struct HopAccuracy {
     pub mae: f64,
 }
 
-/// What `fare progress-eval` reports.
+/// What `fare-lab progress-eval` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     /// The model folder.

@@ -1,6 +1,7 @@
-//! The statistics of `fare bench-effect`: Wilson intervals for success rates, and for the
-//! paired difference against `base` a seeded bootstrap over episodes plus the exact
-//! McNemar test on the discordant pairs. Pure functions, no I/O.
+//! The statistics of the benchmarks (`fare bench`, `fare-lab bench-effect`): means and
+//! quantiles, Wilson intervals for success rates, and for the paired difference against
+//! `base` a seeded bootstrap over episodes plus the exact McNemar test on the discordant
+//! pairs. Pure functions, no I/O.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

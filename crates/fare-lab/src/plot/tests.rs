@@ -47,17 +47,18 @@ async fn record_episode(dir: &Path, chunks: u32) -> PathBuf {
     .unwrap();
     running.manager.wait_ready().await;
     let opts = crate::demo::DemoOptions {
+        session: crate::demo::SessionOptions {
+            seed: 3,
+            fare: crate::demo::fare_overrides(&["tau_g=10".into()]).unwrap(),
+            ..crate::demo::SessionOptions::new(
+                running.addr.to_string(),
+                chunks,
+                "put the red block on the green pad",
+            )
+        },
         failures: fare_sim::FailureConfig::none(),
-        server: running.addr.to_string(),
-        chunks,
-        seed: 3,
-        instruction: "put the red block on the green pad".into(),
         trace_dir: None,
-        api_key: None,
-        encoding: crate::demo::WireEncoding::Rgb8,
         progress_bar: false,
-        fare: crate::demo::fare_overrides(&["tau_g=10".into()]).unwrap(),
-        fare_enabled: None,
     };
     let mut out = Vec::new();
     crate::demo::run(&opts, &mut out).await.unwrap();

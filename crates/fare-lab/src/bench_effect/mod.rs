@@ -1,9 +1,9 @@
-//! `fare bench-effect`: FaRe against the base model in closed loop, on [`fare_sim`]'s
+//! `fare-lab bench-effect`: FaRe against the base model in closed loop, on [`fare_sim`]'s
 //! pick-and-place task with injected execution failures and the trained `bench` model.
 //!
 //! It starts the real server in-process (the same `WamEngine`, FaRe controller, progress
 //! sources and session actors as `fare serve`, on 127.0.0.1 with a free port) and drives it
-//! over gRPC with [`crate::closed_loop::run_episode`], the loop `fare demo` runs: there is no
+//! over gRPC with [`crate::closed_loop::run_episode`], the loop `fare-lab demo` runs: there is no
 //! second session loop. Each variant is a per-session override at CreateSession (`base` turns
 //! FaRe off; every other variant is one row of the paper's Tables III–V, applied by
 //! [`fare_controller::Ablation::apply`] to the paper's configuration). Every variant runs the
@@ -27,7 +27,7 @@
 
 pub mod label;
 pub mod report;
-pub mod stats;
+pub use fare_cli::stats;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -45,7 +45,7 @@ use crate::closed_loop::{
     deferral, hypothesis_name, run_episode, trigger_name, Connection, EpisodeOutcome, EpisodeSpec,
     WireEncoding,
 };
-use crate::local::LocalServer;
+use fare_cli::local::LocalServer;
 
 /// The seeds evaluation runs on (training data stays below their start).
 pub const EVALUATION_SEEDS: std::ops::Range<u64> = 1000..2000;
@@ -327,7 +327,7 @@ pub fn parse_failures(s: &str) -> Result<FailureConfig, String> {
     Ok(cfg)
 }
 
-/// `fare bench-effect` arguments.
+/// `fare-lab bench-effect` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchEffectArgs {
     /// Episodes per variant (seeds `--seed` .. `--seed`+N).
@@ -347,7 +347,7 @@ pub struct BenchEffectArgs {
     #[arg(long)]
     pub grm_model: Option<PathBuf>,
     /// Use a progress endpoint already running here (its `/v1` base URL, e.g. one started
-    /// with `fare progress-serve`) instead of serving `--grm-model` in this process.
+    /// with `fare-lab progress-serve`) instead of serving `--grm-model` in this process.
     #[arg(long)]
     pub progress_url: Option<String>,
     /// Print the results object on stdout as JSON (the table is not printed).
@@ -370,7 +370,7 @@ pub struct BenchEffectArgs {
     /// Chunks per episode at most, on top of the step budget (default: none).
     #[arg(long)]
     pub max_chunks: Option<u32>,
-    /// Record server traces of every session here (for `fare plot`).
+    /// Record server traces of every session here (for `fare-lab plot`).
     #[arg(long)]
     pub trace_dir: Option<PathBuf>,
     /// A FaRe override applied to every variant with FaRe on, on top of its row (for sweeps,
@@ -833,7 +833,7 @@ fn max_chunks_for(max_steps: u64) -> u32 {
     u32::try_from(max_steps / 16 + 2).unwrap_or(u32::MAX)
 }
 
-/// `fare bench-effect`: runs, writes `--out`, prints the table (or the JSON).
+/// `fare-lab bench-effect`: runs, writes `--out`, prints the table (or the JSON).
 pub async fn run(
     args: &BenchEffectArgs,
     out: &mut (dyn std::io::Write + Send),

@@ -1,5 +1,6 @@
 //! One closed-loop episode of [`fare_sim`]'s robot against a fare server, over gRPC: the
-//! loop `fare demo` prints and `fare bench-effect` aggregates (one implementation for both).
+//! loop `fare-lab demo` prints and `fare-lab bench-effect` aggregates (one implementation for
+//! both).
 //!
 //! The client side of a deployment, step by step: open a session with the goal view,
 //! stream the initial frame, then per chunk execute the actions the server sent (capturing
@@ -9,68 +10,13 @@
 //! [`EpisodeSpec::max_chunks`] chunks or after [`EpisodeSpec::max_steps`] executed action
 //! steps; the session is then closed.
 
-use std::io::Cursor;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use fare_proto::v1::world_action_service_client::WorldActionServiceClient;
-use fare_proto::v1::{self, Hypothesis, TriggerReason};
+pub use fare_cli::client::{deferral, hypothesis_name, trigger_name, WireEncoding};
+use fare_cli::client::{keyframe, Client, ACTION_DT_S};
+use fare_proto::v1;
 use fare_sim::{ArmChannels, Event, FailureConfig, Sim};
-use image::RgbImage;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
-use tonic::Request;
-
-/// Seconds per action step of the synthetic robot (25 Hz control), for capture times.
-pub const ACTION_DT_S: f64 = 0.04;
-
-/// JPEG quality of `--image-encoding jpeg`.
-const JPEG_QUALITY: u8 = 90;
-
-/// How camera views travel on the wire.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum WireEncoding {
-    /// Raw RGB8.
-    Rgb8,
-    /// PNG (lossless).
-    Png,
-    /// JPEG (quality 90).
-    Jpeg,
-}
-
-/// Encodes one view for the wire.
-pub fn encode_view(img: &RgbImage, enc: WireEncoding) -> Result<v1::Image> {
-    let (data, encoding) = match enc {
-        WireEncoding::Rgb8 => (img.as_raw().clone(), v1::ImageEncoding::Rgb8),
-        WireEncoding::Png => {
-            let mut buf = Vec::new();
-            img.write_to(&mut Cursor::new(&mut buf), image::ImageFormat::Png)?;
-            (buf, v1::ImageEncoding::Png)
-        }
-        WireEncoding::Jpeg => {
-            let mut buf = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, JPEG_QUALITY)
-                .encode_image(img)?;
-            (buf, v1::ImageEncoding::Jpeg)
-        }
-    };
-    Ok(v1::Image {
-        width: img.width(),
-        height: img.height(),
-        encoding: encoding as i32,
-        data,
-    })
-}
-
-fn keyframe(views: &[RgbImage], t: f64, enc: WireEncoding) -> Result<v1::Keyframe> {
-    Ok(v1::Keyframe {
-        views: views
-            .iter()
-            .map(|v| encode_view(v, enc))
-            .collect::<Result<_>>()?,
-        capture_time_s: t,
-    })
-}
 
 /// The arm layout as the server describes it (channels grouped by arm and kind).
 pub fn arms_from_layout(layout: &v1::ActionLayout) -> Result<Vec<ArmChannels>> {
@@ -116,97 +62,36 @@ pub fn arms_from_layout(layout: &v1::ActionLayout) -> Result<Vec<ArmChannels>> {
     Ok(arms)
 }
 
-fn endpoint(server: &str) -> String {
-    if server.contains("://") {
-        server.to_owned()
-    } else {
-        format!("http://{server}")
-    }
-}
-
-/// A connected client with what the server said about itself. A clone shares the
-/// connection (tonic multiplexes the calls of its clones over it).
-#[derive(Clone)]
+/// A connected client and the simulated robot's arms in the server's action layout. A clone
+/// shares the connection.
+#[derive(Clone, Debug)]
 pub struct Connection {
-    client: WorldActionServiceClient<Channel>,
-    api_key: Option<String>,
-    /// GetServerInfo's answer.
-    pub info: v1::ServerInfo,
+    /// The plain client (layout, cameras, requests with the key).
+    pub client: Client,
     /// The robot's arms in the server's action layout.
     pub arms: Vec<ArmChannels>,
-    /// Camera sizes (height, width), in the server's view order.
-    pub cameras: Vec<(u32, u32)>,
-    /// Action channels per step.
-    pub channels: usize,
-    /// Keyframes per chunk (the default capture count).
-    pub keyframes_per_chunk: usize,
 }
 
-impl std::fmt::Debug for Connection {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Connection")
-            .field("cameras", &self.cameras)
-            .field("channels", &self.channels)
-            .finish_non_exhaustive()
+impl std::ops::Deref for Connection {
+    type Target = Client;
+    fn deref(&self) -> &Client {
+        &self.client
     }
 }
 
 impl Connection {
-    /// Connects to `server` (a bare host:port gets `http://`) and reads its layout.
+    /// Connects to `server` (a bare host:port gets `http://`) and checks that the simulated
+    /// robot fits its action layout.
     pub async fn connect(server: &str, api_key: Option<String>) -> Result<Self> {
-        let addr = endpoint(server);
-        let channel = Channel::from_shared(addr.clone())
-            .with_context(|| format!("bad server address {addr}"))?
-            .connect_timeout(Duration::from_secs(10))
-            .connect()
-            .await
-            .with_context(|| format!("cannot connect to {addr} (is `fare serve` running?)"))?;
-        let mut client = WorldActionServiceClient::new(channel)
-            .max_decoding_message_size(usize::MAX)
-            .max_encoding_message_size(usize::MAX);
-        let info = client
-            .get_server_info(with_key(v1::GetServerInfoRequest {}, &api_key)?)
-            .await
-            .context("GetServerInfo")?
-            .into_inner();
-        let layout = info.action_layout.clone().unwrap_or_default();
-        let chunk = info.chunk.unwrap_or_default();
-        let arms = arms_from_layout(&layout)?;
-        if chunk.actions_per_chunk == 0 || chunk.keyframes_per_chunk == 0 {
-            bail!("the server reports an empty chunk layout");
-        }
-        Ok(Self {
-            cameras: info.cameras.iter().map(|c| (c.height, c.width)).collect(),
-            channels: layout.channels.len(),
-            keyframes_per_chunk: chunk.keyframes_per_chunk as usize,
-            client,
-            api_key,
-            arms,
-            info,
-        })
+        let client = Client::connect(server, api_key).await?;
+        let arms = arms_from_layout(&client.info.action_layout.clone().unwrap_or_default())?;
+        Ok(Self { client, arms })
     }
 
     /// A scene for `seed` matching the server's robot, with `failures` injected.
     pub fn scene(&self, seed: u64, failures: &FailureConfig) -> Sim {
         Sim::new(seed, self.arms.clone(), self.channels).with_failures(failures.clone())
     }
-
-    fn request<T>(&self, msg: T) -> Result<Request<T>> {
-        with_key(msg, &self.api_key)
-    }
-}
-
-fn with_key<T>(msg: T, key: &Option<String>) -> Result<Request<T>> {
-    let mut r = Request::new(msg);
-    if let Some(k) = key {
-        r.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {k}")
-                .parse()
-                .context("API key is not valid header text")?,
-        );
-    }
-    Ok(r)
 }
 
 /// What one episode runs.
@@ -282,46 +167,6 @@ impl EpisodeOutcome {
     }
 }
 
-/// The trigger reason's short name.
-pub fn trigger_name(r: i32) -> &'static str {
-    match TriggerReason::try_from(r).unwrap_or(TriggerReason::None) {
-        TriggerReason::None => "-",
-        TriggerReason::Stagnation => "s_t>=N_s",
-        TriggerReason::PeakStall => "k_t>=N_k",
-        TriggerReason::Both => "s_t&k_t",
-        TriggerReason::Always => "always",
-    }
-}
-
-/// Why stagnation was detected but recovery skipped (grasp = an arm mid-grasp, budget,
-/// cool = cool-down), if it was.
-pub fn deferral(d: &v1::DecisionRecord) -> Option<&'static str> {
-    if d.triggered || d.trigger_reason == TriggerReason::None as i32 {
-        return None;
-    }
-    Some(
-        d.skip_reasons
-            .iter()
-            .find_map(|r| match v1::SkipReason::try_from(*r).ok()? {
-                v1::SkipReason::Inadmissible => Some("grasp"),
-                v1::SkipReason::BudgetSpent => Some("budget"),
-                v1::SkipReason::Cooldown => Some("cool"),
-                _ => None,
-            })
-            .unwrap_or("other"),
-    )
-}
-
-/// The hypothesis' short name.
-pub fn hypothesis_name(h: i32) -> &'static str {
-    match Hypothesis::try_from(h).unwrap_or(Hypothesis::Unspecified) {
-        Hypothesis::Continue => "continue",
-        Hypothesis::Prefix => "prefix",
-        Hypothesis::Reset => "reset",
-        Hypothesis::Unspecified => "?",
-    }
-}
-
 /// Runs one episode on `conn`. `on_chunk` sees each chunk right after the robot executed
 /// it, with the scene in its state after the chunk (for displays and traces).
 pub async fn run_episode(
@@ -334,6 +179,7 @@ pub async fn run_episode(
     let goal_views = sim.goal().render(&cams);
     let session = conn
         .client
+        .grpc
         .create_session(conn.request(v1::CreateSessionRequest {
             instruction: spec.instruction.clone(),
             seed: spec.seed,
@@ -349,6 +195,7 @@ pub async fn run_episode(
     // Close whatever happened, so a failed episode leaves no session behind.
     let closed = conn
         .client
+        .grpc
         .close_session(conn.request(v1::CloseSessionRequest {
             session_id: id.clone(),
         })?)
@@ -378,39 +225,11 @@ async fn stream_episode(
     on_chunk: &mut impl FnMut(&ChunkOutcome, &Sim) -> Result<()>,
 ) -> Result<Vec<ChunkOutcome>> {
     let cams = conn.cameras.clone();
-    let (tx, rx) = tokio::sync::mpsc::channel::<v1::StreamSessionRequest>(1);
-    let first = v1::StreamSessionRequest {
-        session_id: id.to_owned(),
-        observation: Some(v1::Observation {
-            keyframes: vec![keyframe(&sim.render(&cams), 0.0, spec.encoding)?],
-            executed_actions: None,
-            robot_state: None,
-            client_progress: None,
-            expected_chunk_index: Some(0),
-        }),
-    };
-    tx.send(first).await.context("stream closed")?;
-    let mut sent_at = Instant::now();
-    let mut responses = conn
-        .client
-        .stream_session(conn.request(ReceiverStream::new(rx))?)
-        .await
-        .context("StreamSession")?
-        .into_inner();
+    let initial = keyframe(&sim.render(&cams), 0.0, spec.encoding)?;
+    let mut stream = conn.client.stream(id, initial).await?;
     let mut chunks = Vec::new();
     for k in 0..u64::from(spec.max_chunks) {
-        let resp = responses
-            .message()
-            .await
-            .with_context(|| format!("chunk {k}"))?
-            .with_context(|| format!("the server ended the stream before chunk {k}"))?;
-        let rtt = sent_at.elapsed();
-        if resp.chunk_index != k {
-            bail!(
-                "expected chunk {k}, the server sent chunk {}",
-                resp.chunk_index
-            );
-        }
+        let (resp, rtt) = stream.next_chunk().await?;
         let actions = resp.actions.clone().unwrap_or_default();
         let (steps, channels) = (actions.steps as usize, actions.channels as usize);
         if channels != sim.channels() || steps == 0 || actions.data.len() != steps * channels {
@@ -469,9 +288,8 @@ async fn stream_episode(
         {
             break;
         }
-        let next = v1::StreamSessionRequest {
-            session_id: String::new(),
-            observation: Some(v1::Observation {
+        stream
+            .send(v1::Observation {
                 keyframes,
                 executed_actions: Some(v1::ActionChunk {
                     data: executed,
@@ -484,14 +302,9 @@ async fn stream_episode(
                     channels: channels as u32,
                 }),
                 client_progress: Some(hop),
-                expected_chunk_index: Some(k + 1),
-            }),
-        };
-        sent_at = Instant::now();
-        tx.send(next)
-            .await
-            .context("the server closed the stream")?;
+                expected_chunk_index: None,
+            })
+            .await?;
     }
-    drop(tx);
     Ok(chunks)
 }
