@@ -48,6 +48,9 @@
 //!   [`attention_packed`] over pre-packed segments with the same call on plain blocks);
 //!   `bench/torch_bench.py` gives PyTorch's numbers for the same.
 
+// Every unsafe block says why it is sound, on the line before it (`// SAFETY: ...`).
+#![deny(clippy::undocumented_unsafe_blocks)]
+
 pub mod activation;
 mod aligned;
 mod error;

@@ -400,8 +400,8 @@ fn pack_rows<E: Elem>(k: &[f32], v: &[f32], shape: PackShape, kd: &mut [E], vd: 
                     }
                 } else {
                     for (i, x) in chunk.iter_mut().enumerate() {
-                        // SAFETY: as above.
                         *x = if i < n {
+                            // SAFETY: c < d elements of a validated row (see above).
                             E::from_f32(unsafe { *rows[i].add(c) })
                         } else {
                             E::default()
@@ -867,7 +867,7 @@ unsafe fn task_g<V: F32x, const NQ: usize>(
             let nq = mb.div_ceil(l);
             let pf = b == 0 && next_v.is_some();
             let lanes = b * ld..b * ld + nq * l;
-            // SAFETY (block): the tile's f32 keys k0 (groups g0..g1, at most KEY_TILE / g of them)
+            // SAFETY: (the block) the tile's f32 keys k0 (groups g0..g1, at most KEY_TILE / g of them)
             // and values v0 (dpad / g column groups v_step apart) are readable; S^T rows stay
             // under KEY_TILE rows of ld floats; block b's Q^T
             // (d rows) and O^T (dpad rows) lie inside their buffers; every vector access covers

@@ -429,7 +429,7 @@ unsafe fn run_tile_g<V: F32x, E: Elem, const MR: usize, const NV: usize>(
             let w = if p + 1 == n_panels { last_w } else { nr };
             let cols = (layer.out_dim - p * nr).min(nr);
             let nv = w / l;
-            // SAFETY (block): block (k0, p) starts at k0*total_w + kc*p*nr and holds kc rows of
+            // SAFETY: (the block) block (k0, p) starts at k0*total_w + kc*p*nr and holds kc rows of
             // w elements; the bias holds n_panels*nr floats; row/column offsets stay inside the
             // tile's validated rows and the panel's columns. The prefetch address may point
             // past the buffer: it is formed with wrapping arithmetic and never dereferenced.

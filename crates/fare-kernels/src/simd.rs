@@ -329,7 +329,7 @@ const EXP_C: [f32; 6] = [
 /// (gradually), `exp(+inf) = +inf`, `exp(-inf) = 0`, NaN in, NaN out.
 #[inline(always)]
 pub(crate) unsafe fn exp<V: F32x>(x: V) -> V {
-    // SAFETY (whole body): lane arithmetic only; the caller guarantees the instruction set.
+    // SAFETY: (the whole body) lane arithmetic only; the caller guarantees the instruction set.
     unsafe {
         // Operand order keeps NaN: min/max return their second operand on NaN.
         let x = V::splat(EXP_CLAMP_HI).min(x);
