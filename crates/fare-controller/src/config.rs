@@ -207,7 +207,7 @@ impl Default for HypothesisSet {
     }
 }
 
-/// Which terms of Eq. 5 are used (Table V).
+/// Which terms of Eq. 6 are used (Table V).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScoreTerms {

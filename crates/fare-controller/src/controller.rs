@@ -89,7 +89,7 @@ struct Episode {
     cooldown_remaining: u32,
 }
 
-/// What Eq. 5 needs of one hypothesis: `p̂_q`, `e_q`, `m_q`.
+/// What Eq. 6 needs of one hypothesis: `p̂_q`, `e_q`, `m_q`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct ScoreInputs {
     p_hat: Option<f64>,
@@ -427,7 +427,7 @@ impl Controller {
         Ok(StepPlan { step, action })
     }
 
-    /// Scores the generated hypotheses (Eq. 5) and picks `q* = argmax_q J_q`. Needs exactly
+    /// Scores the generated hypotheses (Eq. 6) and picks `q* = argmax_q J_q`. Needs exactly
     /// one result per requested revision, in any order. On error the step stays pending,
     /// so corrected results can be submitted.
     pub fn submit_hypotheses(&mut self, results: Vec<HypothesisResult>) -> Result<Verdict, Error> {

@@ -41,7 +41,7 @@
 //! | `beta_t`, `r_min`, Eq. 4 `d_i`, `tau_v`, `i*` | [`anchor::retrieve_anchor`] |
 //! | `ō_t` | [`vision::mean_observation`] |
 //! | `e_q`, `m_q` | [`vision::max_view_mse`], [`motion::max_arm_displacement`] |
-//! | Eq. 5 `J_q`, `argmax` | [`score::score`], [`score::select`] |
+//! | Eq. 6 `J_q`, `argmax` | [`score::score`], [`score::select`] |
 //!
 //! Choices the paper leaves open (what counts as an intervention, counters / `P` / `P*`
 //! after a recovery, cool-down, missing progress, displacement measures, resolution) are
@@ -56,7 +56,7 @@
 //! - [`motion`]: [`ActionLayout`], displacement / gripper measures, admissibility, `m_q`.
 //! - [`vision`]: pixel MSE, max over views, reference observation.
 //! - [`anchor`]: history entries and anchor retrieval.
-//! - [`score`]: Eq. 5 and the tie-break.
+//! - [`score`]: Eq. 6 and the tie-break.
 //! - [`record`]: [`DecisionRecord`] and its parts (the streamed/traced contract).
 //! - [`controller`]: the sans-I/O [`Controller`] state machine.
 //! - [`replay`](mod@replay): [`Recording`] and [`replay()`](fn@replay).

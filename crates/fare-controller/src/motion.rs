@@ -1,6 +1,6 @@
 //! Arm layout of the action space and the motion statistics built on it:
 //! `M_{t,b}` / `G_{t,b}` for the admissibility gate `g_t` (§III-A) and `m_q`, the maximum
-//! arm displacement of a predicted chunk, for the motion term of Eq. 5 (§III-C).
+//! arm displacement of a predicted chunk, for the motion term of Eq. 6 (§III-C).
 //!
 //! The paper does not define "displacement" or "gripper variation" exactly; both are
 //! named config values ([`DisplacementMeasure`], [`GripperMeasure`]) with these defaults:

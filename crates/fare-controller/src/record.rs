@@ -116,7 +116,7 @@ pub enum TermStatus {
     Unavailable,
 }
 
-/// Status of the three terms of Eq. 5 at one verification.
+/// Status of the three terms of Eq. 6 at one verification.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TermStatuses {
     /// `p̂_q`.
@@ -127,7 +127,7 @@ pub struct TermStatuses {
     pub motion: TermStatus,
 }
 
-/// One scored hypothesis (Eq. 5).
+/// One scored hypothesis (Eq. 6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HypothesisScore {
     /// Which hypothesis.

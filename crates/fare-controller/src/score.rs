@@ -1,8 +1,8 @@
-//! Hypothesis verification score (Eq. 5) and the committed choice `q* = argmax_q J_q`.
+//! Hypothesis verification score (Eq. 6) and the committed choice `q* = argmax_q J_q`.
 
 use crate::types::Revision;
 
-/// Weights and threshold of Eq. 5.
+/// Weights and threshold of Eq. 6.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScoreParams {
     /// `lambda_c`.
@@ -30,7 +30,7 @@ pub fn motion_shortfall(m: f64, tau_m: f64) -> f64 {
     (tau_m - m).max(0.0) / tau_m
 }
 
-/// The contributions of Eq. 5 for one hypothesis and their sum `J_q`:
+/// The contributions of Eq. 6 for one hypothesis and their sum `J_q`:
 /// `J_q = p̂_q - lambda_c e_q - lambda_m [tau_m - m_q]_+ / tau_m`.
 ///
 /// Inactive terms contribute nothing and are `None`. An active term needs its input:
@@ -47,7 +47,7 @@ pub struct ScoreParts {
     pub score: f64,
 }
 
-/// Computes [`ScoreParts`] (Eq. 5).
+/// Computes [`ScoreParts`] (Eq. 6).
 pub fn score(
     p_hat: Option<f64>,
     e: Option<f64>,

@@ -180,9 +180,9 @@ pub struct FareSettings {
     /// tau_v (0.06): an anchor candidate qualifies when its observation is within this
     /// pixel MSE d_i of the reference o-bar_t (Eq. 4).
     pub tau_v: f32,
-    /// lambda_c (2.0): weight of the visual discrepancy e_q in the score J_q (Eq. 5).
+    /// lambda_c (2.0): weight of the visual discrepancy e_q in the score J_q (Eq. 6).
     pub lambda_c: f32,
-    /// lambda_m (0.10): weight of the motion shortfall penalty in J_q (Eq. 5).
+    /// lambda_m (0.10): weight of the motion shortfall penalty in J_q (Eq. 6).
     pub lambda_m: f32,
     /// tau_m (0.01, robot units): a hypothesis whose largest arm displacement m_q is below
     /// this is penalised as (nearly) static.

@@ -55,7 +55,7 @@ impl fmt::Display for BackendKind {
 pub enum Role {
     /// p_t = R(o_t, o_{t+1}, ℓ) for the chunk the robot really executed (paper Eq. 2).
     Executed,
-    /// p̂_q = R(o_t, ô^q_{t,H}, ℓ) for a recovery hypothesis' last imagined frame (Eq. 7).
+    /// p̂_q = R(o_t, ô^q_{t,H}, ℓ) for a recovery hypothesis' last imagined frame (§III-C, the progress term of Eq. 6).
     Imagined,
 }
 

@@ -1,7 +1,7 @@
 //! Progress-model backends for FaRe.
 //!
 //! FaRe needs p_t = R(o_t, o_{t+1}, ℓ) ∈ [−1, 1] for every executed chunk (paper Eq. 2) and
-//! p̂_q = R(o_t, ô^q_{t,H}, ℓ) for each recovery hypothesis (Eq. 7). This crate provides
+//! p̂_q = R(o_t, ô^q_{t,H}, ℓ) for each recovery hypothesis (§III-C, the progress term of Eq. 6). This crate provides
 //! one async trait, [`ProgressBackend`], with four backends:
 //!
 //! - `openai` ([`OpenAiBackend`]): an OpenAI-compatible chat-completions endpoint, e.g. vLLM
