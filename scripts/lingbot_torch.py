@@ -19,14 +19,14 @@ Four uses, one implementation (and a matmul probe):
                            error to 1.5x of it (--weights DIR: a fixture that borrows another's
                            transformer/, e.g. lingbot-va-tiny-evict).
   matmul                   PyTorch's own matmul speed in f32 and bf16 on this machine (best of up to 5,
-                           GFLOP/s), for the shapes of BENCHMARKS.md's bf16 table: what the CPU's bf16
-                           units (AMX, AVX512-BF16, or none) give before any fare kernel is
-                           judged against them.
+                           GFLOP/s), for the shapes of docs/results/performance.md's bf16 table:
+                           what the CPU's bf16 units (AMX, AVX512-BF16, or none) give before any
+                           fare kernel is judged against them.
 
-Conventions (DESIGN.md §2): keys are cached after QK-RMSNorm and RoPE (RoPE in float64), a
-pass attends to every valid cache entry plus its own tokens with no mask, partial eviction of
-an entry drops its earliest tokens, and "predicted" entries are dropped before cache
-construction from the real observation.
+Conventions (docs/design/spec.md §2): keys are cached after QK-RMSNorm and RoPE (RoPE in
+float64), a pass attends to every valid cache entry plus its own tokens with no mask, partial
+eviction of an entry drops its earliest tokens, and "predicted" entries are dropped before
+cache construction from the real observation.
 
 Needs torch and safetensors (pip install torch safetensors). CI does not run it.
 """

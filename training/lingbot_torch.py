@@ -3,7 +3,8 @@ reference tensor names, and the chunk procedure fare-wam runs (crates/fare-wam/s
 
 Two ways to run the same function:
 - `ChunkSampler`: the inference chunk procedure over an explicit KV cache (video loop, predicted
-  write, action loop, cache construction), as DESIGN.md §2 and the parity fixture describe it.
+  write, action loop, cache construction), as docs/design/spec.md §2 and the parity fixture
+  describe it.
 - `LingBot.forward_sequence`: one pass over many token groups with a block mask, used for
   training: a clean copy and a noisy copy of every chunk, where each group attends exactly to
   what the cache holds when fare runs the corresponding pass (see `sequence_mask`).

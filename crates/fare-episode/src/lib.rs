@@ -7,7 +7,7 @@
 //! plus the predicted entries of the chunk last sent), the committed VAE stream, and the one
 //! record of the chunk last sent (its full action chunk, and whether it was pinned).
 //!
-//! # One step (DESIGN.md §4)
+//! # One step (docs/design/spec.md §4)
 //! 1. [`EpisodeModel::ingest`] → [`Branch`]:
 //!    - **initial frame** (chunk 0): o_0 is encoded as the first frame of a fresh VAE stream,
 //!      to be pinned as latent frame 0 of chunk 0 (action frame 0 pinned to zeros);

@@ -13,7 +13,7 @@
 //! Eviction follows the reference's slot pool of `capacity` tokens: before every forward pass of
 //! `n` tokens (temporary or not) the oldest tokens are evicted until `n` fit, and what a
 //! temporary pass evicts stays gone. When only part of the oldest entry must go, its earliest
-//! tokens go (the reference's choice there rests on an unstable sort; DESIGN.md §2).
+//! tokens go (the reference's choice there rests on an unstable sort; docs/design/spec.md §2).
 //!
 //! Chunk bookkeeping: after cache construction of chunk i the cache keeps a [`ChunkRecord`]
 //! (its real latents and executed actions), so `truncate(i)` can restore `frame_st_id`, and a

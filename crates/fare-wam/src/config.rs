@@ -282,7 +282,7 @@ impl WanConfig {
 /// Chunk layout and sampler settings of a deployment.
 ///
 /// Field names follow the parity fixtures' `case_config.json`. Defaults are LingBot-VA's
-/// RoboTwin settings (DESIGN.md §2).
+/// RoboTwin settings (docs/design/spec.md §2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {

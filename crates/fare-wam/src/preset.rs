@@ -36,10 +36,10 @@ pub enum Preset {
     Small,
     /// The size the bench model is trained at (`training/train.py`).
     Bench,
-    /// The released LingBot-VA's sizes (DESIGN.md §2: 30 layers, width 3072, FFN 14336, text
-    /// 4096 x 512) with random weights: about 5.3 B parameters, 21 GB in f32. For timing on a
-    /// GPU (`fare bench --preset full --device cuda:0 --model-only`, scripts/gpu-check.sh); the server
-    /// has no encoders of this size and refuses it as a preset.
+    /// The released LingBot-VA's sizes (docs/design/spec.md §2: 30 layers, width 3072, FFN
+    /// 14336, text 4096 x 512) with random weights: about 5.3 B parameters, 21 GB in f32. For
+    /// timing on a GPU (`fare bench --preset full --device cuda:0 --model-only`,
+    /// scripts/gpu-check.sh); the server has no encoders of this size and refuses it as a preset.
     Full,
 }
 
@@ -222,7 +222,7 @@ mod tests {
         cfg.validate("full").unwrap();
         run.validate(&cfg).unwrap();
         assert_eq!("full".parse::<Preset>().unwrap(), Preset::Full);
-        // DESIGN.md §2: 30 layers, 24 heads x 128, FFN 14336, text 4096 x 512, freq 256.
+        // docs/design/spec.md §2: 30 layers, 24 heads x 128, FFN 14336, text 4096 x 512, freq 256.
         assert_eq!(
             (
                 cfg.dim(),

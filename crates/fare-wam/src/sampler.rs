@@ -1,4 +1,4 @@
-//! Flow-matching Euler sampling and the chunk procedure (DESIGN.md §2, fixture README).
+//! Flow-matching Euler sampling and the chunk procedure (docs/design/spec.md §2, fixture README).
 //!
 //! Per chunk: (1) the video loop, then a timestep-0 pass that writes the imagined video into the
 //! cache as predicted; (2) the action loop attending to it, then the reference's timestep-0 pass

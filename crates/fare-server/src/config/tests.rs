@@ -293,3 +293,39 @@ fn clients_see_the_checkpoint_folder_by_name_only() {
     c.model.source = ModelSource::Preset;
     assert_eq!(c.model.source_label(), format!("preset:{}", c.model.preset));
 }
+
+/// The configuration reference stays true: every leaf key of `config/default.toml` (dotted,
+/// nested tables included; an array, of tables too, is one key) appears in backticks in
+/// `docs/guide/configuration.md`.
+#[test]
+fn configuration_reference_names_every_default_key() {
+    const REFERENCE: &str = include_str!("../../../../docs/guide/configuration.md");
+    fn leaves(prefix: &str, value: &toml::Value, out: &mut Vec<String>) {
+        match value {
+            toml::Value::Table(table) => {
+                for (key, v) in table {
+                    let dotted = if prefix.is_empty() {
+                        key.clone()
+                    } else {
+                        format!("{prefix}.{key}")
+                    };
+                    leaves(&dotted, v, out);
+                }
+            }
+            _ => out.push(prefix.to_owned()),
+        }
+    }
+    let default: toml::Value = toml::from_str(crate::config::DEFAULT_TOML).unwrap();
+    let mut keys = Vec::new();
+    leaves("", &default, &mut keys);
+    assert!(keys.len() > 50, "too few keys found: {keys:?}");
+    let missing: Vec<&String> = keys
+        .iter()
+        .filter(|k| !REFERENCE.contains(&format!("`{k}`")))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "docs/guide/configuration.md does not name these keys of config/default.toml \
+         (write each as `section.key`): {missing:?}"
+    );
+}
