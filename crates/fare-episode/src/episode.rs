@@ -60,6 +60,24 @@ impl Episode {
     pub fn last_chunk_pinned(&self) -> Option<bool> {
         self.pending.as_ref().map(|p| p.pinned)
     }
+
+    /// What the committed cache holds: the chunk last sent included (by its predicted
+    /// entries), not how many chunks the episode has had.
+    pub fn cache_stats(&self) -> CacheStats {
+        CacheStats {
+            chunks: self.cache.held_chunks() as u64,
+            bytes: self.cache.bytes() as u64,
+        }
+    }
+}
+
+/// What an episode's committed cache holds ([`Episode::cache_stats`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CacheStats {
+    /// Chunk segments in the cache.
+    pub chunks: u64,
+    /// Bytes held.
+    pub bytes: u64,
 }
 
 /// What the robot executed of the chunk last sent: `[steps, channels]` in robot units, the
@@ -151,6 +169,17 @@ impl Candidate {
     /// Steps of the pinned latent frame (0 when not pinned).
     pub fn pinned_steps(&self) -> usize {
         self.pinned_steps
+    }
+
+    /// Steps the robot gets ([`Self::robot_actions`] holds this many rows of
+    /// [`Self::channels`]).
+    pub fn robot_steps(&self) -> usize {
+        self.actions.steps - self.pinned_steps
+    }
+
+    /// Action channels per step.
+    pub fn channels(&self) -> usize {
+        self.actions.channels
     }
 
     /// The leading robot steps m_q is taken over (`fare.score_horizon`): with the common

@@ -28,10 +28,10 @@
 //!    episode's; the losers are dropped and leave no trace.
 //!
 //! # Noise
-//! The caller hands each generation its [`fare_wam::NoiseRng`], seeded by
-//! [`fare_wam::chunk_seed`] from the episode's seed, the chunk index and a stream id, so
-//! committing the chosen candidate equals regenerating it and no scheduling (speculation,
-//! concurrent sessions, hypothesis order) changes an output.
+//! The caller hands each generation its [`fare_wam::NoiseRng`], made by [`noise_rng`] from
+//! the episode's seed, the chunk index and the hypothesis kind's stream id
+//! ([`noise_stream`]), so committing the chosen candidate equals regenerating it and no
+//! scheduling (speculation, concurrent sessions, hypothesis order) changes an output.
 //!
 //! # Scoring horizon
 //! With [`ScoreHorizon::Common`] a candidate's [`Candidate::scored_steps`] and its imagined
@@ -56,13 +56,42 @@
 //! continuation it was generated as. ô_{t,1} is the first decoded frame that the model
 //! generated (for a pinned candidate the one after the o_t reconstruction), ô_{t,H} the last.
 
+pub mod config;
 pub mod episode;
 pub mod error;
 pub mod model;
+pub mod noise;
 
+pub use config::{ModelConfig, ModelSource, PRESETS};
 pub use episode::{
-    check_executed_actions, scored_frames, Branch, Candidate, Episode, Executed, Imagined,
+    check_executed_actions, scored_frames, Branch, CacheStats, Candidate, Episode, Executed,
+    Imagined,
 };
 pub use error::{EpisodeError, Result};
 pub use fare_controller::{Revision, ScoreHorizon};
 pub use model::{device, EpisodeModel, ModelSpec, Weights, NEGATIVE_PROMPT, TEXT_CACHE_ENTRIES};
+pub use noise::{noise_rng, noise_stream};
+
+// The vocabulary a server needs of the model's crates, so that it reaches them through this
+// crate only: the number format, the chunk procedure's settings and their errors, the
+// transformer's sizes, the cache and the noise stream a generation draws from, and the
+// cameras' layout on the latent canvas.
+pub use fare_encoders::observation::{CameraLayout, CanvasError, CanvasInput};
+pub use fare_wam::{Dtype, KvCache, NoiseRng, Preset, RunConfig, WamError, WanConfig};
+
+/// The cameras' layout `kind` (`robotwin` or `side_by_side`) of the views `cameras` on the
+/// latent canvas of `run` (see [`CameraLayout::for_canvas`]; Wan2.2's VAE compresses space by
+/// 16).
+pub fn canvas_layout(
+    kind: &str,
+    cameras: Vec<String>,
+    run: &RunConfig,
+) -> std::result::Result<CameraLayout, CanvasError> {
+    CameraLayout::for_canvas(
+        kind,
+        cameras,
+        run.lat_h,
+        run.lat_w,
+        fare_encoders::observation::WAN22_SPATIAL_FACTOR,
+    )
+}

@@ -321,14 +321,8 @@ pub struct ImaginedViews {
     pub horizon: Vec<RgbImage>,
 }
 
-/// The committed cache after a step.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CacheStats {
-    /// Chunk segments in the cache.
-    pub chunks: u64,
-    /// Bytes held.
-    pub bytes: u64,
-}
+/// The committed cache after a step (fare-episode's type: what an episode's cache holds).
+pub use fare_episode::CacheStats;
 
 /// The model side of the boundary: owns the weights; per-session state is passed in.
 ///

@@ -32,7 +32,7 @@ pub struct ServeArgs {
     pub device: Option<String>,
     /// Weight and KV-cache format (model.dtype): f32 or bf16.
     #[arg(long, env = "FARE_DTYPE")]
-    pub dtype: Option<fare_wam::Dtype>,
+    pub dtype: Option<fare_episode::Dtype>,
     /// Most sessions at once (server.max_sessions).
     #[arg(long, env = "FARE_MAX_SESSIONS")]
     pub max_sessions: Option<usize>,

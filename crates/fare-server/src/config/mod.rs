@@ -10,9 +10,9 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+pub use fare_episode::{ModelConfig, ModelSource, RunConfig, PRESETS};
 use fare_progress::{GoalConfig, OpenAiConfig};
 use fare_proto::domain::CameraSpec;
-pub use fare_wam::RunConfig;
 use serde::{Deserialize, Serialize};
 
 /// The embedded default configuration (`config/default.toml`).
@@ -67,7 +67,7 @@ pub struct Config {
     /// Per-session traces.
     pub trace: TraceSection,
     /// The model and its chunk procedure.
-    pub model: ModelSection,
+    pub model: ModelConfig,
     /// Cameras and their layout on the latent canvas.
     pub cameras: CamerasSection,
     /// Action layout (arms and channels).
@@ -248,80 +248,12 @@ impl TraceSection {
     }
 }
 
-/// Where the model weights come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ModelSource {
-    /// Generated in memory from a preset and a seed.
-    Preset,
-    /// Loaded from a checkpoint folder.
-    Dir,
-}
-
-/// `[model]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ModelSection {
-    /// Preset or folder.
-    pub source: ModelSource,
-    /// Preset name (`small`, `tiny` or `bench`).
-    pub preset: String,
-    /// Seed of the preset's weights.
-    pub seed: u64,
-    /// Checkpoint folder (for `source = "dir"`).
-    pub dir: PathBuf,
-    /// `cpu` or `cuda:N`.
-    pub device: String,
-    /// The number format of the transformer's linear-layer weights and KV cache (`f32` or
-    /// `bf16`).
-    pub dtype: fare_wam::Dtype,
-    /// Precomputed instruction embeddings (safetensors keyed by instruction, `""` the
-    /// negative prompt) used instead of the checkpoint's umT5; empty: umT5.
-    pub text_embeddings: PathBuf,
-    /// Run one chunk through encode, generate and decode before reporting SERVING.
-    pub warm_up_chunk: bool,
-    /// `[model.run]`: the chunk procedure, fare-wam's own type (canvas, chunk shape,
-    /// sampler steps, shifts and guidance, cache window, action channels and quantiles,
-    /// instruction length); it checks itself under `model.run`.
-    pub run: RunConfig,
-}
-
-impl ModelSection {
-    /// "preset:small", "dir:bench-v3": how GetServerInfo and the websocket metadata name
-    /// the model source to clients. A folder is named by its last component only: where
-    /// the server keeps its checkpoints is none of a client's business (the log and
-    /// [`Self::source_detail`] have the whole path).
-    pub fn source_label(&self) -> String {
-        match self.source {
-            ModelSource::Preset => format!("preset:{}", self.preset),
-            ModelSource::Dir => {
-                let name = self
-                    .dir
-                    .file_name()
-                    .map_or_else(|| "checkpoint".into(), |n| n.to_string_lossy());
-                format!("dir:{name}")
-            }
-        }
-    }
-
-    /// The source with the folder's whole path, for the operator (logs, reports).
-    pub fn source_detail(&self) -> String {
-        match self.source {
-            ModelSource::Preset => format!("preset:{}", self.preset),
-            ModelSource::Dir => format!("dir:{}", self.dir.display()),
-        }
-    }
-}
-
 /// The smallest trace cap accepted (1 MiB): below it a single session's header and a few
 /// chunks would not fit.
 pub const MIN_TRACE_BYTES: u64 = 1 << 20;
 
 /// The config file a trained checkpoint folder carries (see [`Config::layered`]).
 pub const CHECKPOINT_CONFIG: &str = "fare.toml";
-
-/// The presets fare-wam provides.
-pub const PRESETS: [&str; 3] = ["tiny", "small", "bench"];
 
 /// `[cameras]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

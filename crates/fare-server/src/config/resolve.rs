@@ -1,11 +1,11 @@
 //! The configuration resolved into each subsystem's own config type, every error naming
-//! its key: fare-wam's run config, fare-encoders' camera layout, fare-progress's config.
+//! its key: the model's run config and camera layout (through fare-episode), fare-progress's
+//! config.
 
 use std::time::Duration;
 
-use fare_encoders::observation::{CameraLayout, CanvasInput, WAN22_SPATIAL_FACTOR};
+use fare_episode::{canvas_layout, CameraLayout, CanvasInput, RunConfig, WamError};
 use fare_progress::{BackendConfig, ProgressConfig};
-use fare_wam::{RunConfig, WamError};
 
 use super::{invalid, Config, ConfigError, ProgressBackend, ProgressSection};
 
@@ -19,17 +19,10 @@ pub fn check_run(run: &RunConfig) -> Result<(), ConfigError> {
 }
 
 /// The encoder's camera layout for `[cameras]` on the model's latent canvas
-/// ([`CameraLayout::for_canvas`]), its errors named by config key.
+/// ([`fare_episode::canvas_layout`]), its errors named by config key.
 pub fn camera_layout(cfg: &Config) -> Result<CameraLayout, ConfigError> {
     let names = cfg.cameras.views.iter().map(|v| v.name.clone()).collect();
-    CameraLayout::for_canvas(
-        &cfg.cameras.layout,
-        names,
-        cfg.model.run.lat_h,
-        cfg.model.run.lat_w,
-        WAN22_SPATIAL_FACTOR,
-    )
-    .map_err(|e| {
+    canvas_layout(&cfg.cameras.layout, names, &cfg.model.run).map_err(|e| {
         let key = match e.input {
             CanvasInput::Kind => "cameras.layout",
             CanvasInput::Cameras => "cameras.views",

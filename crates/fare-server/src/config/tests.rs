@@ -1,6 +1,6 @@
 use super::*;
 use clap::Parser;
-use fare_encoders::observation::CameraLayout;
+use fare_episode::CameraLayout;
 
 #[derive(Parser)]
 struct Cli {
@@ -60,13 +60,13 @@ fn flags_beat_file_beat_default() {
     let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
     assert_eq!(c.model.seed, 9);
     // model.dtype: f32 by default, bf16 from the file, f32 again from the flag.
-    assert_eq!(c.model.dtype, fare_wam::Dtype::F32);
+    assert_eq!(c.model.dtype, fare_episode::Dtype::F32);
     let file = "[model]\ndtype = \"bf16\"\n";
     let c = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap();
-    assert_eq!(c.model.dtype, fare_wam::Dtype::Bf16);
+    assert_eq!(c.model.dtype, fare_episode::Dtype::Bf16);
     let args = Cli::try_parse_from(["x", "--dtype", "f32"]).unwrap().serve;
     let c = Config::from_layers(Some(("f.toml", file)), &args).unwrap();
-    assert_eq!(c.model.dtype, fare_wam::Dtype::F32);
+    assert_eq!(c.model.dtype, fare_episode::Dtype::F32);
     assert!(Cli::try_parse_from(["x", "--dtype", "f16"]).is_err());
     let file = "[model]\ndtype = \"f16\"\n";
     let e = Config::from_layers(Some(("f.toml", file)), &ServeArgs::default()).unwrap_err();
@@ -231,7 +231,7 @@ fn robotwin_layout_tiles_the_latent_canvas() {
 #[test]
 fn model_run_is_fare_wams_run_config_and_names_its_keys() {
     let cfg = Config::embedded().unwrap();
-    assert_eq!(cfg.model.run, fare_wam::Preset::Small.run_config());
+    assert_eq!(cfg.model.run, fare_episode::Preset::Small.run_config());
     let layered = |text: &str| {
         Config::from_layers(Some(("t.toml", text)), &ServeArgs::default())
             .unwrap_err()

@@ -6,13 +6,14 @@
 
 use std::sync::{Arc, Mutex, OnceLock};
 
-use fare_episode::{EpisodeError, EpisodeModel, Executed, ModelSpec, Revision, Weights};
+use fare_episode::{
+    noise_rng, EpisodeError, EpisodeModel, Executed, KvCache, ModelSpec, Revision, WanConfig,
+};
 use fare_proto::domain::{ActionChunk, FieldError, HypothesisKind, Keyframe, Observation};
-use fare_wam::{NoiseRng, WanConfig};
 use image::RgbImage;
 
 use crate::activity::{Activity, ActivitySink};
-use crate::config::{camera_layout, Config, ConfigError, ModelSource};
+use crate::config::{camera_layout, Config, ConfigError};
 use crate::engine::{
     CacheStats, CandidateSummary, Engine, EngineInfo, ImaginedViews, NextObservation, NoiseKey,
     SessionSpec,
@@ -31,20 +32,6 @@ fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
     }
 }
 
-/// The noise stream id of a hypothesis kind (pinned: recorded seeds depend on it).
-fn noise_stream(kind: HypothesisKind) -> u64 {
-    match kind {
-        HypothesisKind::Continue => 1,
-        HypothesisKind::Prefix => 2,
-        HypothesisKind::Reset => 3,
-    }
-}
-
-/// The noise of one generation: the session seed and the key through [`fare_wam::chunk_seed`].
-pub fn noise_rng(session_seed: u64, key: NoiseKey) -> NoiseRng {
-    NoiseRng::for_chunk(session_seed, key.chunk_index, noise_stream(key.hypothesis))
-}
-
 /// Everything the engine needs from the configuration, resolved and checked.
 #[derive(Debug, Clone)]
 pub struct WamSettings {
@@ -57,33 +44,17 @@ pub struct WamSettings {
 impl WamSettings {
     /// Resolves `[model]`, `[cameras]` and `[actions]`.
     pub fn from_config(cfg: &Config) -> Result<Self, ConfigError> {
-        let m = &cfg.model;
-        let weights = match m.source {
-            ModelSource::Preset => Weights::Preset {
-                name: m.preset.clone(),
-                seed: m.seed,
-            },
-            ModelSource::Dir => Weights::Dir {
-                dir: m.dir.clone(),
-                text_embeddings: (!m.text_embeddings.as_os_str().is_empty())
-                    .then(|| m.text_embeddings.clone()),
-            },
-        };
         let channel_names = EngineInfo::channels_from_arms(&cfg.actions.arms, cfg.actions.channels)
             .into_iter()
             .map(|c| c.name)
             .collect();
         Ok(Self {
-            model: ModelSpec {
-                weights,
-                device: m.device.clone(),
-                dtype: m.dtype,
-                run: m.run.clone(),
-                layout: camera_layout(cfg)?,
+            model: cfg.model.spec(
+                camera_layout(cfg)?,
                 channel_names,
-                max_normalized_abs: cfg.actions.max_normalized_abs,
-            },
-            warm_up_chunk: m.warm_up_chunk,
+                cfg.actions.max_normalized_abs,
+            ),
+            warm_up_chunk: cfg.model.warm_up_chunk,
         })
     }
 }
@@ -143,7 +114,7 @@ pub struct WamCandidate {
 
 impl WamCandidate {
     /// The candidate's cache (predicted entries of its chunk included).
-    pub fn cache(&self) -> &fare_wam::KvCache {
+    pub fn cache(&self) -> &KvCache {
         self.inner.cache()
     }
 }
@@ -242,11 +213,10 @@ impl WamEngine {
 
 /// The robot's part of a candidate's chunk, in the wire vocabulary.
 fn robot_chunk(c: &fare_episode::Candidate) -> ActionChunk {
-    let chunk = c.chunk();
     ActionChunk {
         data: c.robot_actions().to_vec(),
-        steps: chunk.steps - c.pinned_steps(),
-        channels: chunk.channels,
+        steps: c.robot_steps(),
+        channels: c.channels(),
     }
 }
 
@@ -314,7 +284,7 @@ impl Engine for WamEngine {
         revision: Revision,
         noise: NoiseKey,
     ) -> Result<WamCandidate, EngineError> {
-        let mut rng = noise_rng(b.seed(), noise);
+        let mut rng = noise_rng(b.seed(), noise.chunk_index, noise.hypothesis);
         let inner = self.loaded()?.generate(b, revision, &mut rng)?;
         let summary = CandidateSummary {
             plan: inner.revision(),
@@ -350,12 +320,7 @@ impl Engine for WamEngine {
     }
 
     fn cache_stats(&self, s: &WamSession) -> CacheStats {
-        // What the cache holds (the chunk last sent included, by its predicted entries), not
-        // how many chunks the episode has had.
-        CacheStats {
-            chunks: s.cache().held_chunks() as u64,
-            bytes: s.cache().bytes() as u64,
-        }
+        s.cache_stats()
     }
 
     fn next_observation(&self, s: &WamSession) -> NextObservation {

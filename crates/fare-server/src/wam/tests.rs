@@ -432,7 +432,7 @@ fn small_preset_engine_describes_the_model_before_loading() {
     assert_eq!(m.kv_bytes_per_chunk, 4 * 2 * 272 * 256 * 4 * 2);
     // In bf16 the cache stores K/V in bf16: 2 B a value.
     let mut bf16 = Config::embedded().unwrap();
-    bf16.model.dtype = fare_wam::Dtype::Bf16;
+    bf16.model.dtype = fare_episode::Dtype::Bf16;
     let e16 = WamEngine::new(&bf16, None).unwrap();
     assert_eq!(
         e16.info().model.kv_bytes_per_chunk,
