@@ -151,7 +151,7 @@ pub async fn probe(args: &ProbeArgs, out: &mut dyn Write) -> Result<ProbeResult>
     let cfg =
         Config::layered(args.config.as_deref(), &ServeArgs::default()).context("configuration")?;
     let mut section = cfg.progress.clone();
-    section.executed = fare_server::config::ProgressBackend::Openai;
+    section.executed = fare_progress::BackendKind::Openai;
     if let Some(u) = &args.url {
         section.openai.base_url = u.clone();
     }

@@ -43,6 +43,25 @@ impl BackendKind {
     }
 }
 
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+
+    /// The config tag: `openai`, `goal`, `client` or `none`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        [
+            BackendKind::Openai,
+            BackendKind::Goal,
+            BackendKind::Client,
+            BackendKind::None,
+        ]
+        .into_iter()
+        .find(|k| k.as_str() == s)
+        .ok_or_else(|| {
+            format!("unknown progress backend {s:?}: expected openai, goal, client or none")
+        })
+    }
+}
+
 impl fmt::Display for BackendKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())

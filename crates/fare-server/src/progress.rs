@@ -18,12 +18,13 @@ use std::time::Duration;
 
 use fare_progress::{EpisodeContext, ProgressError, ProgressModels};
 
-use crate::config::{progress_config, Config, ConfigError, ProgressBackend};
+use crate::config::{progress_config, Config, ConfigError};
 use crate::engine::{
     BoxFuture, ExecutedQuery, ImaginedQuery, ProgressEstimate, ProgressFactory, ProgressSource,
     SessionSpec,
 };
 use crate::error::EngineError;
+use fare_progress::BackendKind;
 use fare_proto::domain::{FieldError, Keyframe};
 
 /// Prefix of the reason of an estimate that is invalid because progress is switched off for
@@ -34,8 +35,8 @@ pub const PROGRESS_OFF: &str = "progress off";
 #[derive(Debug, Clone)]
 pub struct ModelProgressFactory {
     models: ProgressModels,
-    executed: ProgressBackend,
-    imagined: ProgressBackend,
+    executed: BackendKind,
+    imagined: BackendKind,
     deadline: Duration,
 }
 

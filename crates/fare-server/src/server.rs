@@ -24,7 +24,7 @@ use tonic_health::ServingStatus;
 
 use crate::activity::ActivitySink;
 use crate::auth::{exposure_warnings, ApiKeyAuth};
-use crate::config::{Config, ConfigError, ProgressBackend, TlsSection};
+use crate::config::{Config, ConfigError, TlsSection};
 use crate::controller::FareControllerFactory;
 use crate::engine::{ControllerFactory, Engine, ProgressFactory};
 use crate::error::{oversize_to_resource_exhausted, ServerError};
@@ -33,6 +33,7 @@ use crate::pool::EnginePool;
 use crate::service::{FareService, ServiceInfo};
 use crate::trace::{JsonlTraceSink, TraceSink};
 use crate::ws;
+use fare_progress::BackendKind;
 
 /// The health-check name of the whole server (the empty service name).
 const OVERALL: &str = "";
@@ -206,8 +207,7 @@ impl<E: Engine> RunningServer<E> {
 
 fn progress_info(cfg: &Config) -> fare_proto::v1::ProgressInfo {
     let p = &cfg.progress;
-    let uses_openai =
-        p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai;
+    let uses_openai = p.executed == BackendKind::Openai || p.imagined == BackendKind::Openai;
     fare_proto::v1::ProgressInfo {
         executed: p.executed.as_str().to_owned(),
         imagined: p.imagined.as_str().to_owned(),
@@ -229,20 +229,18 @@ pub const KEYFRAME_INTERVAL_S: f64 = 0.16;
 /// progress nor a goal image.
 fn ws_progress_note(cfg: &Config) -> String {
     match cfg.progress.executed {
-        ProgressBackend::Openai => format!(
+        BackendKind::Openai => format!(
             "p_t from an OpenAI-compatible progress endpoint (model {}): FaRe can trigger",
             cfg.progress.openai.model
         ),
-        ProgressBackend::Goal => "p_t from the goal backend, which needs a goal image on reset \
+        BackendKind::Goal => "p_t from the goal backend, which needs a goal image on reset \
             (LingBot-VA's clients send none): without one FaRe never triggers and fare serves \
             the base model"
             .into(),
-        ProgressBackend::Client => "p_t from client_progress on compute_kv_cache (LingBot-VA's \
+        BackendKind::Client => "p_t from client_progress on compute_kv_cache (LingBot-VA's \
             clients send none): without it FaRe never triggers and fare serves the base model"
             .into(),
-        ProgressBackend::None => {
-            "progress off: FaRe never triggers; fare serves the base model".into()
-        }
+        BackendKind::None => "progress off: FaRe never triggers; fare serves the base model".into(),
     }
 }
 
@@ -518,7 +516,7 @@ pub async fn start_on<E: Engine>(
     });
     tracing::info!(%addr, tls = cfg.server.tls.enabled(), "fare listening");
     let p = &cfg.progress;
-    if p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai {
+    if p.executed == BackendKind::Openai || p.imagined == BackendKind::Openai {
         tracing::info!(
             url = %p.openai.base_url,
             model = %p.openai.model,
@@ -576,7 +574,7 @@ mod tests {
     #[test]
     fn clients_are_not_told_where_the_progress_endpoint_is() {
         let mut cfg = Config::embedded().unwrap();
-        cfg.progress.executed = ProgressBackend::Openai;
+        cfg.progress.executed = BackendKind::Openai;
         cfg.progress.openai.base_url = "http://10.1.2.3:8000/v1".into();
         cfg.progress.openai.model = "grm".into();
         let p = progress_info(&cfg);

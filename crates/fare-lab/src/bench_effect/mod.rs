@@ -35,8 +35,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use fare_controller::{Ablation, FareConfig};
+use fare_progress::BackendKind;
 use fare_proto::v1::{self, Hypothesis};
-use fare_server::config::{Config, ProgressBackend, ServeArgs, CHECKPOINT_CONFIG};
+use fare_server::config::{Config, ServeArgs, CHECKPOINT_CONFIG};
 use fare_sim::{FailureConfig, FailureKind};
 use futures_util::StreamExt;
 use serde::Serialize;
@@ -285,19 +286,19 @@ impl ProgressSource {
     }
 
     /// The backends of (executed, imagined).
-    pub fn backends(self) -> (ProgressBackend, ProgressBackend) {
+    pub fn backends(self) -> (BackendKind, BackendKind) {
         match self {
-            ProgressSource::Oracle => (ProgressBackend::Client, ProgressBackend::Openai),
-            ProgressSource::Grm => (ProgressBackend::Openai, ProgressBackend::Openai),
-            ProgressSource::OracleGoal => (ProgressBackend::Client, ProgressBackend::Goal),
-            ProgressSource::Goal => (ProgressBackend::Goal, ProgressBackend::Goal),
+            ProgressSource::Oracle => (BackendKind::Client, BackendKind::Openai),
+            ProgressSource::Grm => (BackendKind::Openai, BackendKind::Openai),
+            ProgressSource::OracleGoal => (BackendKind::Client, BackendKind::Goal),
+            ProgressSource::Goal => (BackendKind::Goal, BackendKind::Goal),
         }
     }
 
     /// Whether a role uses the learned model.
     pub fn uses_model(self) -> bool {
         let (e, i) = self.backends();
-        e == ProgressBackend::Openai || i == ProgressBackend::Openai
+        e == BackendKind::Openai || i == BackendKind::Openai
     }
 }
 

@@ -48,12 +48,12 @@ pub struct ServeArgs {
     /// Model name sent to that endpoint (progress.openai.model).
     #[arg(long, env = "FARE_PROGRESS_MODEL")]
     pub progress_model: Option<String>,
-    /// Backend of p_t for executed chunks (progress.executed).
-    #[arg(long, env = "FARE_PROGRESS_EXECUTED", value_enum)]
-    pub progress_executed: Option<ProgressBackend>,
-    /// Backend of p̂ for imagined frames (progress.imagined).
-    #[arg(long, env = "FARE_PROGRESS_IMAGINED", value_enum)]
-    pub progress_imagined: Option<ProgressBackend>,
+    /// Backend of p_t for executed chunks (progress.executed): openai, goal, client or none.
+    #[arg(long, env = "FARE_PROGRESS_EXECUTED")]
+    pub progress_executed: Option<BackendKind>,
+    /// Backend of p̂ for imagined frames (progress.imagined): openai, goal or none.
+    #[arg(long, env = "FARE_PROGRESS_IMAGINED")]
+    pub progress_imagined: Option<BackendKind>,
     /// Server certificate chain, PEM (server.tls.cert); with --tls-key turns TLS on.
     #[arg(long, env = "FARE_TLS_CERT")]
     pub tls_cert: Option<PathBuf>,

@@ -11,7 +11,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 pub use fare_episode::{ModelConfig, ModelSource, RunConfig, PRESETS};
-use fare_progress::{GoalConfig, OpenAiConfig};
+use fare_progress::{BackendKind, GoalConfig, OpenAiConfig};
 use fare_proto::domain::CameraSpec;
 use serde::{Deserialize, Serialize};
 
@@ -301,41 +301,15 @@ pub struct ActionsSection {
     pub frame: String,
 }
 
-/// A progress backend.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum ProgressBackend {
-    /// OpenAI-compatible endpoint (GRM on vLLM).
-    Openai,
-    /// Goal-image distance (sessions with a goal observation).
-    Goal,
-    /// The observation carries p_t (executed role only).
-    Client,
-    /// No progress: no recovery.
-    None,
-}
-
-impl ProgressBackend {
-    /// Lower-case name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Openai => "openai",
-            Self::Goal => "goal",
-            Self::Client => "client",
-            Self::None => "none",
-        }
-    }
-}
-
 /// `[progress]`. The `openai` and `goal` tables are fare-progress's own types, checked by
 /// fare-progress under their keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ProgressSection {
     /// Backend for executed chunks.
-    pub executed: ProgressBackend,
+    pub executed: BackendKind,
     /// Backend for imagined futures.
-    pub imagined: ProgressBackend,
+    pub imagined: BackendKind,
     /// `[progress.openai]`: the OpenAI-compatible client (endpoint, model, timeouts,
     /// retries, circuit breaker, image limits).
     pub openai: OpenAiConfig,

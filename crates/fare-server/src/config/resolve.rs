@@ -7,7 +7,8 @@ use std::time::Duration;
 use fare_episode::{canvas_layout, CameraLayout, CanvasInput, RunConfig, WamError};
 use fare_progress::{BackendConfig, ProgressConfig};
 
-use super::{invalid, Config, ConfigError, ProgressBackend, ProgressSection};
+use super::{invalid, Config, ConfigError, ProgressSection};
+use fare_progress::BackendKind;
 
 /// `[model.run]`'s own checks ([`RunConfig::validate_fields`]), the error under
 /// `model.run.<field>`. The checks against the model's sizes run when it loads.
@@ -33,12 +34,12 @@ pub fn camera_layout(cfg: &Config) -> Result<CameraLayout, ConfigError> {
     })
 }
 
-fn backend_config(kind: ProgressBackend, section: &ProgressSection) -> BackendConfig {
+fn backend_config(kind: BackendKind, section: &ProgressSection) -> BackendConfig {
     match kind {
-        ProgressBackend::Openai => BackendConfig::Openai(section.openai.clone()),
-        ProgressBackend::Goal => BackendConfig::Goal(section.goal.clone()),
-        ProgressBackend::Client => BackendConfig::Client {},
-        ProgressBackend::None => BackendConfig::None {},
+        BackendKind::Openai => BackendConfig::Openai(section.openai.clone()),
+        BackendKind::Goal => BackendConfig::Goal(section.goal.clone()),
+        BackendKind::Client => BackendConfig::Client {},
+        BackendKind::None => BackendConfig::None {},
     }
 }
 

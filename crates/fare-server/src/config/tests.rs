@@ -14,8 +14,8 @@ fn embedded_default_is_valid_and_has_the_documented_values() {
     assert_eq!(c.server.bind, "127.0.0.1:50051".parse().unwrap());
     assert_eq!(c.model.source, ModelSource::Preset);
     assert_eq!(c.model.preset, "small");
-    assert_eq!(c.progress.executed, ProgressBackend::Client);
-    assert_eq!(c.progress.imagined, ProgressBackend::Goal);
+    assert_eq!(c.progress.executed, BackendKind::Client);
+    assert_eq!(c.progress.imagined, BackendKind::Goal);
     assert_eq!(c.keyframes_per_chunk(), 8);
     assert_eq!(c.model.run.actions_per_chunk(), 32);
     assert_eq!(c.cameras.views.len(), 3);
@@ -39,7 +39,7 @@ fn robotwin_file_layers_over_the_default() {
     let c = Config::from_layers(Some(("robotwin", text)), &ServeArgs::default()).unwrap();
     assert_eq!(c.model.source, ModelSource::Dir);
     assert_eq!(c.model.device, "cuda:0");
-    assert_eq!(c.progress.executed, ProgressBackend::Openai);
+    assert_eq!(c.progress.executed, BackendKind::Openai);
     assert_eq!(c.server.max_sessions, 4);
     // Inherited from the default.
     assert_eq!(c.server.bind.port(), 50051);
@@ -91,14 +91,21 @@ fn progress_flags_point_both_roles_at_an_endpoint() {
     .unwrap()
     .serve;
     let c = Config::from_layers(None, &args).unwrap();
-    assert_eq!(c.progress.executed, ProgressBackend::Openai);
-    assert_eq!(c.progress.imagined, ProgressBackend::Openai);
+    assert_eq!(c.progress.executed, BackendKind::Openai);
+    assert_eq!(c.progress.imagined, BackendKind::Openai);
     assert_eq!(c.progress.openai.base_url, "http://127.0.0.1:8000/v1");
     assert_eq!(c.progress.openai.model, "fare-grm-sim");
     // Without the flags, the embedded default's backends.
     let c = Config::from_layers(None, &ServeArgs::default()).unwrap();
-    assert_eq!(c.progress.executed, ProgressBackend::Client);
-    assert!(Cli::try_parse_from(["x", "--progress-imagined", "client2"]).is_err());
+    assert_eq!(c.progress.executed, BackendKind::Client);
+    let e = Cli::try_parse_from(["x", "--progress-imagined", "client2"])
+        .err()
+        .expect("an unknown backend is refused")
+        .to_string();
+    assert!(
+        e.contains("--progress-imagined") && e.contains("openai, goal, client or none"),
+        "{e}"
+    );
 }
 
 #[test]

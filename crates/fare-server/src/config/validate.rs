@@ -171,13 +171,13 @@ impl Config {
         }
         super::camera_layout(self)?;
         let p = &self.progress;
-        if p.imagined == ProgressBackend::Client {
+        if p.imagined == BackendKind::Client {
             return Err(invalid(
                 "progress.imagined",
                 "`client` cannot judge imagined frames (nobody can report their progress): use openai, goal or none",
             ));
         }
-        if (p.executed == ProgressBackend::Openai || p.imagined == ProgressBackend::Openai)
+        if (p.executed == BackendKind::Openai || p.imagined == BackendKind::Openai)
             && (p.openai.base_url.is_empty() || p.openai.model.is_empty())
         {
             return Err(invalid(
