@@ -1,19 +1,34 @@
 """LingBot-VA's shared-backbone transformer (`WanTransformer3DModel`) in PyTorch, with the
-reference tensor names, and the chunk procedure fare-wam runs (crates/fare-wam/src/sampler.rs).
+reference tensor names, and the chunk procedure fare-wam runs (crates/fare-wam/src/sampler.rs):
+the project's one PyTorch implementation of the model. The trainer (`train.py`) trains it; the
+comparisons with fare (`scripts/lingbot_torch.py`: parity, PyTorch's bf16 error, speed, extra
+fixtures) run it.
 
 Two ways to run the same function:
 - `ChunkSampler`: the inference chunk procedure over an explicit KV cache (video loop, predicted
   write, action loop, cache construction), as docs/design/spec.md §2 and the parity fixture
-  describe it.
+  describe it. By default it skips what fare skips (write-only passes stop after the last
+  layer's K/V; the action loop's final predicted write only evicts), with identical outputs;
+  `reference_work=True` runs every pass of the reference procedure in full (what `time`
+  measures).
 - `LingBot.forward_sequence`: one pass over many token groups with a block mask, used for
   training: a clean copy and a noisy copy of every chunk, where each group attends exactly to
   what the cache holds when fare runs the corresponding pass (see `sequence_mask`).
+
+Conventions (docs/design/spec.md §2): keys are cached after QK-RMSNorm and RoPE (RoPE in
+float64 with `double_rope=True`, as the reference), a pass attends to every valid cache entry
+plus its own tokens with no mask, partial eviction of an entry drops its earliest tokens, and
+"predicted" entries are dropped before cache construction from the real observation.
+
 `python training/lingbot_torch.py check-fixture DIR` reproduces a lingbot-va-tiny-format parity
-fixture; `check-equivalence` proves the masked training pass equals the cached chunk procedure.
+fixture; `check-equivalence` proves the masked training pass equals the cached chunk procedure;
+`patch1-fixture OUT` writes the patch-1x1x1 parity fixture.
 
 Layout on disk: `transformer/config.json` (diffusers style, the keys fare-wam's `WanConfig`
-reads) and `transformer/diffusion_pytorch_model.safetensors`."""
+reads) and `transformer/diffusion_pytorch_model.safetensors` (any `*.safetensors` there is
+read)."""
 import argparse
+import glob
 import json
 import math
 import os
@@ -28,6 +43,9 @@ CLASS_NAME = 'WanTransformer3DModel'
 NUM_TRAIN_TIMESTEPS = 1000.0
 # RoboTwin's 16 used channels of the 30 canonical ones: left xyz+quat, left gripper, right ...
 ROBOTWIN_USED = [0, 1, 2, 3, 4, 5, 6, 28, 7, 8, 9, 10, 11, 12, 13, 29]
+# ... and their quantile statistics over the 30 canonical channels (the `small` preset's defaults).
+ROBOTWIN_Q01 = [-0.0617, -3.7e-05, -0.0878, -1, -1, -1, -1, -0.3547, -1.3e-06, -0.1198, -1, -1, -1, -1] + [0.0] * 16
+ROBOTWIN_Q99 = [0.3463, 0.3997, 0.1475, 1, 1, 1, 1, 0.0342, 0.3914, 0.1792, 1, 1, 1, 1] + [0.0] * 14 + [1.0, 1.0]
 NORM_EPS = 1e-6  # of the quantile normalisation
 
 
@@ -203,10 +221,17 @@ class LingBot(nn.Module):
     # -- io ------------------------------------------------------------------------------------
     @classmethod
     def load(cls, tdir):
+        """A `transformer/` folder: config.json and every *.safetensors in it (a sharded
+        checkpoint too), in float32."""
         from safetensors.torch import load_file
         cfg = json.load(open(os.path.join(tdir, 'config.json')))
         m = cls(cfg)
-        sd = {k: v.float() for k, v in load_file(os.path.join(tdir, WEIGHTS_FILE)).items()}
+        files = sorted(glob.glob(os.path.join(tdir, '*.safetensors')))
+        if not files:
+            raise ValueError(f'{tdir}: no *.safetensors')
+        sd = {}
+        for f in files:
+            sd.update({k: v.float() for k, v in load_file(f).items()})
         missing, unexpected = m.load_state_dict(sd, strict=False)
         if missing:
             raise ValueError(f'{tdir}: missing tensors {missing}')
@@ -226,6 +251,15 @@ class LingBot(nn.Module):
                 sd['condition_embedder_action.' + k[len('condition_embedder.'):]] = sd[k].clone()
         save_file(sd, os.path.join(tdir, WEIGHTS_FILE))
         json.dump(self.cfg, open(os.path.join(tdir, 'config.json'), 'w'), indent=2)
+
+    def bf16_linear_weights(self):
+        """Every linear layer's weight (the 2-d tensors) in bf16, the rest as it is: the released
+        checkpoint's format, and what fare's `model.dtype = "bf16"` converts. Run it under
+        `torch.autocast(..., dtype=torch.bfloat16)`."""
+        for p in self.parameters():
+            if p.dim() == 2:
+                p.data = p.data.to(torch.bfloat16)
+        return self
 
     # -- pieces ----------------------------------------------------------------------------------
     def embed(self, mode, tokens, t_tok):
@@ -334,7 +368,8 @@ class ActionCodec:
 class KvCache:
     """Per layer a list of entries [k, v, kind, tag] (kind 0 temporary, 1 predicted, 2 real) in a
     fixed pool of `capacity` tokens, oldest-first eviction (an entry's earliest tokens when only
-    part of it must go), as the reference and fare-wam's cache do."""
+    part of it must go), as the reference and fare-wam's cache do. A tag is `<what> <chunk>`
+    (e.g. `real video 3`); `events` lists the evictions, as seen by layer 0."""
 
     def __init__(self, layers, capacity):
         self.layers = [[] for _ in range(layers)]
@@ -366,9 +401,15 @@ class KvCache:
 
 class ChunkSampler:
     """One episode's chunk procedure (fare-wam's WorldActionModel::generate_chunk and
-    construct_cache), over a `KvCache`."""
+    construct_cache), over a `KvCache`. `run` holds the run configuration's keys (lat_h, lat_w,
+    frame_chunk_size, action_per_frame, video/action steps, shifts and guidance, attn_window,
+    used_action_channel_ids, norm_q01/q99; a `cache_capacity_tokens` there must agree with
+    attn_window). `double_rope`: RoPE angles in float64, as the reference. `reference_work`:
+    run the work the reference does and never uses as well (write passes to the output head,
+    the action loop's final timestep-0 pass writing predicted actions); the outputs are the
+    same either way."""
 
-    def __init__(self, model, run, text_emb, negative_emb=None, double_rope=False):
+    def __init__(self, model, run, text_emb, negative_emb=None, double_rope=False, reference_work=False):
         self.m, self.run = model, run
         self.A = run['action_per_frame']; self.F = run['frame_chunk_size']
         self.lh, self.lw = run['lat_h'], run['lat_w']
@@ -380,13 +421,20 @@ class ChunkSampler:
         self.text = text.float()
         self.codec = ActionCodec(run['used_action_channel_ids'], run['norm_q01'], run['norm_q99'])
         self.double = double_rope
+        self.reference_work = reference_work
         lat_tok = self.F * self.gh * self.gw; act_tok = self.F * self.A
-        self.cache = KvCache(len(model.blocks), (run['attn_window'] // 2) * (lat_tok + act_tok))
+        capacity = (run['attn_window'] // 2) * (lat_tok + act_tok)
+        if run.get('cache_capacity_tokens', capacity) != capacity:
+            raise ValueError(f"cache_capacity_tokens {run['cache_capacity_tokens']}: attn_window "
+                             f"{run['attn_window']} gives {capacity}")
+        self.cache = KvCache(len(model.blocks), capacity)
         self.fs = 0
+        self.chunk = 0
         self.pending_first = None
 
     def _pass(self, mode, tokens, t_tok, pos, write, tag, need_output=True):
         B, L, _ = tokens.shape
+        need_output = need_output or self.reference_work
         x, temb, tproj = self.m.embed(mode, tokens, t_tok)
         fr = rope_freqs(pos, self.m.hd, self.double)
         cache = self.cache
@@ -409,10 +457,25 @@ class ChunkSampler:
     def vid_tokens(self, lat, B):
         return patchify(lat, self.p).expand(B, -1, -1)
 
+    def single_pass(self, mode, x, t):
+        """One pass that writes nothing, every row, every token at timestep `t` (the fixture's
+        `fwd.*` cases): video latents [1,C,F',lh,lw] -> [B, F'*gh*gw*ph*pw, C] (proj_out's
+        `b l (n c)` read as `b (l n) c`); actions [1,30,F',A,1] (unused channels zeroed) ->
+        [B, F'*A, 30]. Positions start at the current frame."""
+        B = self.B
+        if mode == 'video':
+            F = x.shape[2]
+            y = self._pass('video', self.vid_tokens(x.float(), B), torch.full((B, F * self.gh * self.gw), float(t)),
+                           video_positions(F, self.gh, self.gw, self.fs), 0, '')
+            return y.reshape(B, -1, self.m.C)
+        a = x.float().clone(); a[:, ~self.codec.mask] = 0
+        return self._pass('action', action_tokens(a).expand(B, -1, -1), torch.full((B, a.shape[2] * a.shape[3]), float(t)),
+                          action_positions(a.shape[2], a.shape[3], self.fs), 0, '')
+
     def generate(self, noise_video, noise_action, first_frame=None):
         """Returns (pred_latents [1,C,F,lh,lw], actions normalised [1,30,F,A,1], robot actions [16,F,A])."""
         run, F, A, B = self.run, self.F, self.A, self.B
-        fs = self.fs
+        fs, c = self.fs, self.chunk
         if fs == 0 and first_frame is None:
             raise ValueError('first_frame: chunk 0 needs the encoded first observation')
         pinned = first_frame
@@ -430,7 +493,7 @@ class ChunkSampler:
             if pinned is not None: tt[0] = 0
             rows = rows_a if last else rows_v
             y = self._pass('video', self.vid_tokens(lat, rows), tt.repeat_interleave(nv)[None].expand(rows, -1),
-                           video_positions(F, self.gh, self.gw, fs), 1 if last else 0, f'pred video {fs}',
+                           video_positions(F, self.gh, self.gw, fs), 1 if last else 0, f'pred video {c}',
                            need_output=not last)
             if not last:
                 v = unpatchify(guide(y, run['guidance']), F, self.lh, self.lw, self.m.C, self.p)
@@ -448,11 +511,16 @@ class ChunkSampler:
                            tt.repeat_interleave(A)[None].expand(rows_a, -1), action_positions(F, A, fs), 0, '')
             act = act + action_untokens(guide(y, run['action_guidance']), F) * \
                 ((sig[i + 1] if i + 1 < len(sig) else 0.0) - sig[i])
-        # the reference's final timestep-0 action pass only evicts (its entry is dropped unread)
-        for li in range(len(self.cache.layers)):
-            self.cache.make_room(li, F * A)
         if pinned is not None: act[:, :, 0:1] = 0
         act[:, ~mask] = 0
+        # The reference's final timestep-0 action pass writes predicted actions that the next
+        # cache construction drops unread: only its eviction matters.
+        if self.reference_work:
+            self._pass('action', action_tokens(act).expand(rows_a, -1, -1), torch.zeros(rows_a, F * A),
+                       action_positions(F, A, fs), 1, f'pred action {c}')
+        else:
+            for li in range(len(self.cache.layers)):
+                self.cache.make_room(li, F * A)
         self.pending_first = pinned
         return lat, act, self.codec.denormalize(act)
 
@@ -466,12 +534,67 @@ class ChunkSampler:
         self.pending_first = None
         an = self.codec.normalize(executed.float())
         Fr = lat.shape[2]
-        B = self.B
+        B, c = self.B, self.chunk
         self._pass('video', self.vid_tokens(lat, B), torch.zeros(B, Fr * self.gh * self.gw),
-                   video_positions(Fr, self.gh, self.gw, self.fs), 2, f'real video {self.fs}', need_output=False)
+                   video_positions(Fr, self.gh, self.gw, self.fs), 2, f'real video {c}', need_output=False)
         self._pass('action', action_tokens(an).expand(B, -1, -1), torch.zeros(B, an.shape[2] * self.A),
-                   action_positions(an.shape[2], self.A, self.fs), 2, f'real action {self.fs}', need_output=False)
+                   action_positions(an.shape[2], self.A, self.fs), 2, f'real action {c}', need_output=False)
         self.fs += Fr
+        self.chunk += 1
+
+
+def run_episode(model, run, C, chunks, double_rope=True, reference_work=False):
+    """One closed-loop episode of `chunks` chunks on the inputs C (the fixture's names:
+    text_emb, negative_text_emb, chunk0.init_latent, chunkK.noise_video / noise_action /
+    real_latents / executed_actions). Returns the outputs (chunkK.frame_st_id, pred_latents,
+    pred_actions in robot units) and the cache's eviction events."""
+    s = ChunkSampler(model, run, C['text_emb'], C['negative_text_emb'], double_rope=double_rope,
+                     reference_work=reference_work)
+    out = {}
+    for c in range(chunks):
+        p = f'chunk{c}.'
+        out[p + 'frame_st_id'] = torch.tensor([float(s.fs)])
+        lat, _, acts = s.generate(C[p + 'noise_video'], C[p + 'noise_action'],
+                                  C['chunk0.init_latent'].float() if c == 0 else None)
+        out[p + 'pred_latents'], out[p + 'pred_actions'] = lat.clone(), acts.clone()
+        s.construct(C[p + 'real_latents'], C[p + 'executed_actions'])
+    return out, s.cache.events
+
+
+def model_outputs(model, run, C, double_rope=True, reference_work=False):
+    """Every output a fixture records, from its inputs C: the `fwd.*` single passes (when the
+    fixture has them) and its episode's pred_latents / pred_actions (run['chunks'] chunks)."""
+    out = {}
+    if 'fwd.video_in' in C:
+        s = ChunkSampler(model, run, C['text_emb'], C['negative_text_emb'], double_rope=double_rope,
+                         reference_work=reference_work)
+        out['fwd.video_out'] = s.single_pass('video', C['fwd.video_in'], C['fwd.video_t'].item())
+        out['fwd.action_out'] = s.single_pass('action', C['fwd.action_in'], C['fwd.action_t'].item())
+    ep, _ = run_episode(model, run, C, run.get('chunks', 3), double_rope, reference_work)
+    out.update({k: v for k, v in ep.items() if not k.endswith('frame_st_id')})
+    return out, ep
+
+
+def fixture_outputs(fixture_dir, weights_dir=None, bf16=False, reference_work=False):
+    """(outputs, tensors, episode): the model's outputs for a fixture (`model_outputs`; weights
+    from `weights_dir`/transformer, by default the fixture's own; f64 RoPE), the fixture's
+    tensors (float32), and `run_episode`'s outputs (with the chunkK.frame_st_id it ran at).
+    bf16: bf16 weights for every linear layer and `torch.autocast("cpu", bfloat16)`."""
+    from safetensors.torch import load_file
+    m = LingBot.load(os.path.join(weights_dir or fixture_dir, 'transformer')).eval()
+    if bf16:
+        m.bf16_linear_weights()
+    run = json.load(open(os.path.join(fixture_dir, 'case_config.json')))
+    C = {k: v.float() for k, v in load_file(os.path.join(fixture_dir, 'cases.safetensors')).items()}
+    with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
+        ours, ep = model_outputs(m, run, C, reference_work=reference_work)
+    return {k: v.float() for k, v in ours.items()}, C, ep
+
+
+def max_rel(v, ref):
+    """max |v - ref| / max |ref| (in float64), the measure of fare's parity report."""
+    ref = ref.double()
+    return ((v.double() - ref).abs().max() / ref.abs().max().clamp_min(1e-30)).item()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -505,53 +628,21 @@ def sequence_mask(n_chunks, video_tok, action_tok):
     return earlier | own | sees_video
 
 
-def episode_chunks(F, n_lat):
-    return n_lat // F
-
-
 # ----------------------------------------------------------------------------------------------
 # Checks
 def check_fixture(fixture_dir, tol, weights_dir=None):
-    """Runs the fixture's cases through LingBot + ChunkSampler and compares every tensor
-    (weights from `weights_dir`/transformer, default the fixture's own)."""
-    from safetensors.torch import load_file
+    """Runs the fixture's cases through LingBot + ChunkSampler (skipping what fare skips) and
+    compares every tensor (weights from `weights_dir`/transformer, default the fixture's own)."""
     torch.set_grad_enabled(False)
-    m = LingBot.load(os.path.join(weights_dir or fixture_dir, 'transformer')).eval()
-    case = json.load(open(os.path.join(fixture_dir, 'case_config.json')))
-    C = {k: v.float() for k, v in load_file(os.path.join(fixture_dir, 'cases.safetensors')).items()}
-    run = dict(case)
+    ours, C, ep = fixture_outputs(fixture_dir, weights_dir)
+    for k, v in ep.items():
+        if k.endswith('frame_st_id') and k in C:
+            assert int(v.item()) == int(C[k].item()), (k, v, C[k])
     worst = 0.0
-    lines = []
-
-    def cmp(name, ours, ref):
-        nonlocal worst
-        rel = ((ours - ref).abs().max() / ref.abs().max()).item()
+    for name, v in ours.items():
+        rel = max_rel(v, C[name])
         worst = max(worst, rel)
-        lines.append(f'{name:<28} max_abs {(ours - ref).abs().max().item():.3e}  max_rel {rel:.3e}')
-    text = torch.cat([C['text_emb'], C['negative_text_emb']], 0)
-    lh, lw = case['lat_h'], case['lat_w']
-    if 'fwd.video_in' in C:
-        s = ChunkSampler(m, run, C['text_emb'], C['negative_text_emb'], double_rope=True)
-        x = C['fwd.video_in']; F = x.shape[2]
-        y = s._pass('video', patchify(x, s.p).expand(2, -1, -1),
-                    torch.full((2, F * s.gh * s.gw), C['fwd.video_t'].item()),
-                    video_positions(F, s.gh, s.gw, 0), 0, '')
-        cmp('fwd.video_out', y.reshape(2, -1, m.C), C['fwd.video_out'])
-        a = C['fwd.action_in'].clone(); a[:, ~s.codec.mask] = 0
-        y = s._pass('action', action_tokens(a).expand(2, -1, -1),
-                    torch.full((2, a.shape[2] * a.shape[3]), C['fwd.action_t'].item()),
-                    action_positions(a.shape[2], a.shape[3], 0), 0, '')
-        cmp('fwd.action_out', y, C['fwd.action_out'])
-    s = ChunkSampler(m, run, C['text_emb'], C['negative_text_emb'], double_rope=True)
-    for c in range(case['chunks']):
-        p = f'chunk{c}.'
-        assert s.fs == int(C[p + 'frame_st_id'].item()), (s.fs, C[p + 'frame_st_id'])
-        lat, _, acts = s.generate(C[p + 'noise_video'], C[p + 'noise_action'],
-                                  C['chunk0.init_latent'] if c == 0 else None)
-        cmp(p + 'pred_latents', lat, C[p + 'pred_latents'])
-        cmp(p + 'pred_actions', acts, C[p + 'pred_actions'])
-        s.construct(C[p + 'real_latents'], C[p + 'executed_actions'])
-    print('\n'.join(lines))
+        print(f'{name:<28} max_abs {(v - C[name]).abs().max().item():.3e}  max_rel {rel:.3e}')
     ok = worst <= tol
     print(f'fixture {fixture_dir}: worst relative error {worst:.3e} (tolerance {tol:.0e}): {"ok" if ok else "FAIL"}')
     return ok
@@ -560,11 +651,10 @@ def check_fixture(fixture_dir, tol, weights_dir=None):
 def truncate_cache(sampler, keep):
     """A Prefix's truncation on the Python cache: keeps the real entries of chunks `0..keep`
     (fare-wam's `KvCache::keep_chunks`; no eviction in these checks) and the next chunk starts
-    at frame `keep * F`, right after them."""
-    F = sampler.F
+    at frame `keep * F`, right after them (every chunk here spans F frames)."""
     for l in sampler.cache.layers:
-        l[:] = [e for e in l if e[2] == 2 and int(e[3].split()[-1]) < keep * F]
-    sampler.fs = keep * F
+        l[:] = [e for e in l if e[2] == 2 and int(e[3].split()[-1]) < keep]
+    sampler.fs, sampler.chunk = keep * sampler.F, keep
     sampler.pending_first = None
 
 
@@ -583,17 +673,18 @@ def teacher_forced_outputs_cached(m, run, text, lat, act_norm, noisy_v, noisy_a,
     s = ChunkSampler(m, run, text, double_rope=True)
     gh, gw, p = s.gh, s.gw, s.p
 
-    def write_real(real, acts, fs):
+    def write_real(real, acts, c):
+        fs = c * F
         s._pass('video', patchify(real, p), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 2,
-                f'rv {fs}', need_output=False)
+                f'real video {c}', need_output=False)
         s._pass('action', action_tokens(acts), torch.zeros(1, F * A), action_positions(F, A, fs), 2,
-                f'ra {fs}', need_output=False)
+                f'real action {c}', need_output=False)
     outs_v, outs_a = [], []
     for c in range(n):
         if discarded and c in discarded:
             dl, da = discarded[c]
             for k in range(dl.shape[2] // F):
-                write_real(dl[:, :, k * F:(k + 1) * F], da[:, :, k * F:(k + 1) * F], (c + k) * F)
+                write_real(dl[:, :, k * F:(k + 1) * F], da[:, :, k * F:(k + 1) * F], c + k)
             truncate_cache(s, c)
         fs = c * F
         real = lat[:, :, fs:fs + F]
@@ -604,15 +695,15 @@ def teacher_forced_outputs_cached(m, run, text, lat, act_norm, noisy_v, noisy_a,
                     0, '')
         outs_v.append(y)
         # the predicted-video write, teacher-forced with the real latents
-        s._pass('video', patchify(real, p), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 1, 'pv',
-                need_output=False)
+        s._pass('video', patchify(real, p), torch.zeros(1, F * gh * gw), video_positions(F, gh, gw, fs), 1,
+                f'pred video {c}', need_output=False)
         na = noisy_a[:, :, fs:fs + F].clone()
         tt = torch.full((F,), float(ta[c]))
         if pinned[c]: na[:, :, 0:1] = 0; tt[0] = 0
         y = s._pass('action', action_tokens(na), tt.repeat_interleave(A)[None], action_positions(F, A, fs), 0, '')
         outs_a.append(y)
         s.cache.drop_predicted()
-        write_real(real, act_norm[:, :, fs:fs + F], fs)
+        write_real(real, act_norm[:, :, fs:fs + F], c)
     return outs_v, outs_a
 
 
@@ -720,21 +811,8 @@ def write_patch1_fixture(reference_dir, out):
     case['cache_capacity_tokens'] = case['attn_window'] // 2 * (vt + F * case['action_per_frame'])
     json.dump(case, open(os.path.join(out, 'case_config.json'), 'w'), indent=2)
     R = dict(C)
-    s = ChunkSampler(m, case, C['text_emb'], C['negative_text_emb'], double_rope=True)
-    x = C['fwd.video_in']
-    R['fwd.video_out'] = s._pass('video', patchify(x, s.p).expand(2, -1, -1),
-                                 torch.full((2, x.shape[2] * s.gh * s.gw), C['fwd.video_t'].item()),
-                                 video_positions(x.shape[2], s.gh, s.gw, 0), 0, '').reshape(2, -1, m.C)
-    a = C['fwd.action_in'].clone(); a[:, ~s.codec.mask] = 0
-    R['fwd.action_out'] = s._pass('action', action_tokens(a).expand(2, -1, -1),
-                                  torch.full((2, a.shape[2] * a.shape[3]), C['fwd.action_t'].item()),
-                                  action_positions(a.shape[2], a.shape[3], 0), 0, '')
-    s = ChunkSampler(m, case, C['text_emb'], C['negative_text_emb'], double_rope=True)
-    for c in range(case['chunks']):
-        p = f'chunk{c}.'
-        lat, _, acts = s.generate(C[p + 'noise_video'], C[p + 'noise_action'], C['chunk0.init_latent'] if c == 0 else None)
-        R[p + 'pred_latents'], R[p + 'pred_actions'] = lat, acts
-        s.construct(C[p + 'real_latents'], C[p + 'executed_actions'])
+    ours, _ = model_outputs(m, case, C)
+    R.update(ours)
     save_file({k: v.contiguous() for k, v in R.items()}, os.path.join(out, 'cases.safetensors'))
     print(f'wrote {out}')
     return True
