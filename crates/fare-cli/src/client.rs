@@ -142,6 +142,35 @@ impl Client {
         with_key(msg, &self.api_key)
     }
 
+    /// Opens a session.
+    pub async fn create_session(
+        &mut self,
+        req: v1::CreateSessionRequest,
+    ) -> Result<v1::SessionInfo> {
+        let req = self.request(req)?;
+        Ok(self
+            .grpc
+            .create_session(req)
+            .await
+            .context("CreateSession")?
+            .into_inner())
+    }
+
+    /// Closes session `session_id`; its final state.
+    pub async fn close_session(&mut self, session_id: &str) -> Result<v1::SessionInfo> {
+        let req = self.request(v1::CloseSessionRequest {
+            session_id: session_id.to_owned(),
+        })?;
+        Ok(self
+            .grpc
+            .close_session(req)
+            .await
+            .context("CloseSession")?
+            .into_inner()
+            .session
+            .unwrap_or_default())
+    }
+
     /// One line on what the server serves: cameras, chunk layout, model.
     pub fn describe(&self) -> String {
         let info = &self.info;

@@ -256,17 +256,14 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
     let mut client = Client::connect(&opts.session.server, opts.session.api_key.clone()).await?;
     writeln!(out, "fare demo: {}; synthetic frames", client.describe())?;
     let session = client
-        .grpc
-        .create_session(client.request(v1::CreateSessionRequest {
+        .create_session(v1::CreateSessionRequest {
             instruction: opts.session.instruction.clone(),
             seed: opts.session.seed,
             goal: None,
             fare: opts.session.fare.clone(),
             fare_enabled: opts.session.fare_enabled,
-        })?)
-        .await
-        .context("CreateSession")?
-        .into_inner();
+        })
+        .await?;
     let id = session.session_id;
     writeln!(
         out,
@@ -275,18 +272,10 @@ pub async fn run(opts: &DemoOptions, out: &mut (dyn Write + Send)) -> Result<Vec
     )?;
     writeln!(out, "{TABLE_HEADER}")?;
     let rows = stream(&mut client, opts, &id, out).await;
-    let closed = client
-        .grpc
-        .close_session(client.request(v1::CloseSessionRequest {
-            session_id: id.clone(),
-        })?)
-        .await;
+    // Close whatever happened, so a failed demo leaves no session behind.
+    let closed = client.close_session(&id).await;
     let rows = rows?;
-    let summary = closed
-        .context("CloseSession")?
-        .into_inner()
-        .session
-        .unwrap_or_default();
+    let summary = closed?;
     let mean_rtt = rows.iter().map(|r| r.rtt_ms).sum::<f64>() / rows.len().max(1) as f64;
     writeln!(
         out,

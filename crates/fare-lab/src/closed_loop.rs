@@ -12,7 +12,7 @@
 
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 pub use fare_cli::client::{deferral, hypothesis_name, trigger_name, WireEncoding};
 use fare_cli::client::{keyframe, Client, ACTION_DT_S};
 use fare_proto::v1;
@@ -179,33 +179,20 @@ pub async fn run_episode(
     let goal_views = sim.goal().render(&cams);
     let session = conn
         .client
-        .grpc
-        .create_session(conn.request(v1::CreateSessionRequest {
+        .create_session(v1::CreateSessionRequest {
             instruction: spec.instruction.clone(),
             seed: spec.seed,
             goal: Some(keyframe(&goal_views, 0.0, spec.encoding)?),
             fare: spec.fare.clone(),
             fare_enabled: spec.fare_enabled,
-        })?)
-        .await
-        .context("CreateSession")?
-        .into_inner();
+        })
+        .await?;
     let id = session.session_id.clone();
     let result = stream_episode(conn, spec, &id, &mut sim, &mut on_chunk).await;
     // Close whatever happened, so a failed episode leaves no session behind.
-    let closed = conn
-        .client
-        .grpc
-        .close_session(conn.request(v1::CloseSessionRequest {
-            session_id: id.clone(),
-        })?)
-        .await;
+    let closed = conn.client.close_session(&id).await;
     let chunks = result?;
-    let summary = closed
-        .context("CloseSession")?
-        .into_inner()
-        .session
-        .unwrap_or_default();
+    let summary = closed?;
     Ok(EpisodeOutcome {
         session_id: id,
         chunks,
