@@ -68,7 +68,7 @@ pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
-/// Logs to stderr under `filter` (tracing env-filter syntax; `info` when it does not parse),
+/// Logs to stderr under `filter` (tracing env-filter syntax; `info` when it does not parse).
 fn init_tracing(filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_new(filter)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
